@@ -1,0 +1,1 @@
+//! The campaign manifest and the time-series driver.

@@ -1,0 +1,1 @@
+//! Strain to stress: Hooke's law, isotropic or with crystal anisotropy.

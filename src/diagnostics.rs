@@ -1,0 +1,1 @@
+//! Fit quality, outliers and the macroscopic stress.

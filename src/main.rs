@@ -1,0 +1,7 @@
+//! The `grainforce` command: parses the arguments and hands them to the library.
+use clap::Parser;
+
+fn main() {
+    let args = grainforce::cli::Args::parse();
+    std::process::exit(grainforce::cli::run(args));
+}

@@ -1,0 +1,4 @@
+//! Writers of results: CSV tables, netCDF, VTK and plots.
+
+pub mod atomic;
+pub mod netcdf;

@@ -1,0 +1,1 @@
+//! The netCDF-4 results file of a campaign.

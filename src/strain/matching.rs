@@ -1,0 +1,1 @@
+//! Matching diffraction grains to CT grains, and the frame transform between them.

@@ -1,0 +1,1 @@
+//! Generated packings with exactly known, statically admissible force networks.
