@@ -1,1 +1,762 @@
-//! Solvers for the GEM system.
+//! Solvers for the GEM system `K f = b` (Eq. 9).
+//!
+//! Three estimators (METHOD.md), all on the scaled system of [`crate::assemble`]:
+//! - [`Method::LeastSquares`]: `min ‖W(K x − b)‖²`, by sparse QR ([`Backend::Qr`], the reference)
+//!   or by the Cholesky factor of the normal matrix with iterative refinement
+//!   ([`Backend::Normal`], faster); `W` is the identity, or from the measurement uncertainties.
+//! - [`Method::Equilibrium`]: `min ‖W_s(K_s x − b_s)‖²` subject to force and moment balance (and
+//!   known boundary totals) exactly, `K_e x = b_e`, by a regularised KKT factorisation with
+//!   iterative refinement.
+//! - [`Method::Conic`]: the same, plus no tension (`f_n ≥ 0`) and Coulomb friction
+//!   `|f_t| ≤ μ f_n` as exact second-order cones, with `clarabel`; optional Tikhonov term.
+//!
+//! Before any of them, [`analyse`] checks the column rank of `K` (Sect. 3: the solution is unique
+//! iff K has full column rank) and estimates its condition number; if columns are dependent it
+//! names the contacts that span the null space instead of returning garbage. [`dense`] is the
+//! dense SVD path of the paper (Remark 6), for small systems and cross-checks.
+
+pub mod conic;
+pub mod dense;
+pub mod sparse;
+
+use std::fmt;
+
+use faer::sparse::linalg::solvers::{Qr, SymbolicQr};
+use faer::linalg::solvers::SolveLstsqCore;
+use faer::Mat;
+
+use crate::assemble::System;
+use crate::fabric::Fabric;
+use crate::tensor::Vec3;
+use sparse::{matvec, matvec_t, norm, normal_upper, select_rows, Factor};
+
+/// Which estimator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Method {
+    /// Least squares on all rows.
+    LeastSquares,
+    /// Least squares on the stress rows subject to exact equilibrium.
+    Equilibrium,
+    /// Exact equilibrium, no tension, and Coulomb friction with coefficient `friction`
+    /// (`None`: no-tension only; `Some(0.0)`: frictionless, normal forces only).
+    Conic {
+        /// Coulomb coefficient μ.
+        friction: Option<f64>,
+    },
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Method::LeastSquares => f.write_str("lsq"),
+            Method::Equilibrium => f.write_str("equilibrium"),
+            Method::Conic { friction: Some(mu) } => write!(f, "conic (mu = {mu})"),
+            Method::Conic { friction: None } => f.write_str("conic (no tension)"),
+        }
+    }
+}
+
+/// Linear-algebra backend of the least-squares solve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// Sparse QR of `W K` (faer): the reference answer.
+    Qr,
+    /// Cholesky of `KᵀW²K` with iterative refinement on `K` (corrected semi-normal equations).
+    Normal,
+    /// Dense SVD (small systems only).
+    DenseSvd,
+}
+
+/// How rows are weighted.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Weighting {
+    /// All scaled rows weigh 1.
+    Unit,
+    /// Stress rows weigh `1/std` (scaled units) where the grain has a `std`; rows without one
+    /// (equilibrium rows, unmeasured std) weigh as the median measured row, so that equilibrium
+    /// is trusted as much as a typical measurement.
+    Measurement,
+}
+
+/// Solver options (Params of the Params/Info/Error triple).
+#[derive(Debug, Clone, Copy)]
+pub struct SolveParams {
+    /// The estimator.
+    pub method: Method,
+    /// Least-squares backend.
+    pub backend: Backend,
+    /// Row weights.
+    pub weighting: Weighting,
+    /// Tikhonov weight τ on `‖x‖²` (scaled units), conic solve only.
+    pub tikhonov: f64,
+    /// Condition number of K above which the columns are treated as dependent.
+    pub rank_condition_limit: f64,
+    /// Skip the rank analysis (when the caller has done it on the same fabric).
+    pub skip_analysis: bool,
+}
+
+impl Default for SolveParams {
+    fn default() -> Self {
+        SolveParams {
+            method: Method::LeastSquares,
+            backend: Backend::Normal,
+            weighting: Weighting::Measurement,
+            tikhonov: 0.0,
+            rank_condition_limit: 1e8,
+            skip_analysis: false,
+        }
+    }
+}
+
+/// The result of the rank analysis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RankReport {
+    /// Numerical column rank of K (equal to the number of unknowns when full).
+    pub rank: usize,
+    /// Whether K has full column rank.
+    pub full_rank: bool,
+    /// Estimate of the 2-norm condition number of the (scaled, weighted) K.
+    pub condition: f64,
+    /// Contacts (dense indices) that take part in the null space of K: their forces are not
+    /// determined by the data.
+    pub undetermined: Vec<usize>,
+}
+
+/// What a solve did (the Info of the triple).
+#[derive(Debug, Clone)]
+pub struct Solution {
+    /// Contact forces (N, on `grain_a`), one per contact, prescribed ones included.
+    pub forces: Vec<Vec3>,
+    /// Scaled unknowns.
+    pub x: Vec<f64>,
+    /// The rank analysis (if run).
+    pub rank: Option<RankReport>,
+    /// `‖W(Kx − b)‖ / ‖W b‖` over all rows.
+    pub relative_residual: f64,
+    /// Largest |K_e x − b_e| (scaled) over the equilibrium rows: ~1e-15 for exact-equilibrium
+    /// methods.
+    pub equilibrium_residual: f64,
+    /// Iterations (refinement steps, or interior-point iterations).
+    pub iterations: usize,
+    /// Status of the conic solver, if used.
+    pub conic_status: Option<String>,
+    /// The estimator used.
+    pub method: Method,
+}
+
+/// Why a solve failed.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum SolveError {
+    /// The columns of K are dependent: some forces are not determined by the data.
+    #[error("the system is rank deficient (rank {rank} of {unknowns} unknowns, condition ≈ {condition:.2e}): the forces of {n} contact(s) are not determined by the data: {list}. Add measurements (stress of a neighbouring grain, a known boundary force) or remove these contacts.", n = undetermined.len(), list = described.join(", "))]
+    RankDeficient {
+        /// Numerical rank.
+        rank: usize,
+        /// Number of unknowns.
+        unknowns: usize,
+        /// Condition estimate.
+        condition: f64,
+        /// Dense contact indices.
+        undetermined: Vec<usize>,
+        /// Human-readable descriptions ("contact 17 (grain 412 – grain 977)").
+        described: Vec<String>,
+    },
+    /// More unknowns than equations: the system cannot have a unique solution.
+    #[error("{unknowns} unknowns but only {equations} equations: N_c/N_p = {ratio:.2} exceeds what the data can determine (bound N_sd + 1 = {bound}); measure more grains' stresses or prescribe some forces")]
+    Underdetermined {
+        /// Unknowns.
+        unknowns: usize,
+        /// Equations.
+        equations: usize,
+        /// N_c / N_p.
+        ratio: f64,
+        /// N_sd + 1.
+        bound: f64,
+    },
+    /// The system has no unknowns (every force prescribed, or no contacts).
+    #[error("the system has no unknowns (no contacts, or every force is prescribed)")]
+    Empty,
+    /// The conic solver did not converge or found the problem infeasible.
+    #[error("the conic solve did not succeed: {status}{hint}")]
+    Conic {
+        /// Clarabel's status.
+        status: String,
+        /// What it may mean.
+        hint: String,
+    },
+    /// A method needs contact normals that some contacts lack.
+    #[error("the {method} solve needs contact normals, but {n} contact(s) have none (first: {first}); give nx,ny(,nz) in contacts.csv")]
+    MissingNormals {
+        /// The method.
+        method: String,
+        /// How many lack one.
+        n: usize,
+        /// The first.
+        first: String,
+    },
+    /// The dense path was asked for a system too large for it.
+    #[error("the dense SVD path is for small systems ({unknowns} unknowns > {limit}); use the sparse backends")]
+    TooLargeForDense {
+        /// Unknowns.
+        unknowns: usize,
+        /// Limit.
+        limit: usize,
+    },
+}
+
+/// The row weights of `weighting` (scaled units).
+pub fn row_weights(sys: &System, weighting: Weighting) -> Vec<f64> {
+    match weighting {
+        Weighting::Unit => vec![1.0; sys.rows.len()],
+        Weighting::Measurement => {
+            let mut stds: Vec<f64> = sys.row_std.iter().flatten().copied().collect();
+            let Some(med) = crate::fabric::median(&mut stds) else {
+                return vec![1.0; sys.rows.len()];
+            };
+            // Normalised so that a median measured row weighs 1.
+            sys.row_std.iter().map(|s| med / s.unwrap_or(med)).collect()
+        }
+    }
+}
+
+/// Rank and condition of the weighted K: Cholesky of `KᵀW²K`, inverse and power iteration for
+/// the extreme eigenvalues, and, if the columns are dependent, subspace iteration for the null
+/// space (the contacts it touches are reported).
+pub fn analyse(sys: &System, fabric: &Fabric, w: &[f64], limit: f64) -> RankReport {
+    let n = sys.unknowns.len();
+    if n == 0 {
+        return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![] };
+    }
+    let kw = weighted(sys, w);
+    let h = normal_upper(kw.as_ref(), None, 0.0);
+    let lmax = power_iteration(&kw, 30);
+    let factor = Factor::llt(h.as_ref());
+    let cond = match &factor {
+        Ok(f) => {
+            let lmin = 1.0 / inverse_iteration(f, n, 20);
+            (lmax / lmin.max(f64::MIN_POSITIVE)).sqrt()
+        }
+        Err(_) => f64::INFINITY,
+    };
+    if cond <= limit {
+        return RankReport { rank: n, full_rank: true, condition: cond, undetermined: vec![] };
+    }
+    // Null space: subspace iteration with (H + ε λmax I)⁻¹.
+    let shifted = normal_upper(kw.as_ref(), None, 1e-10 * lmax);
+    let f = Factor::llt(shifted.as_ref()).expect("a positive shift makes the normal matrix definite");
+    let k = n.min(12);
+    let mut v: Vec<Vec<f64>> = (0..k).map(|i| start_vector(n, i as u64 + 1)).collect();
+    for _ in 0..25 {
+        for vi in v.iter_mut() {
+            f.solve_in_place(vi);
+        }
+        orthonormalise(&mut v);
+    }
+    // Rayleigh–Ritz on the subspace.
+    let kv: Vec<Vec<f64>> = v.iter().map(|vi| matvec(kw.as_ref(), vi)).collect();
+    let mut g = nalgebra::DMatrix::<f64>::zeros(k, k);
+    for i in 0..k {
+        for j in 0..k {
+            g[(i, j)] = kv[i].iter().zip(&kv[j]).map(|(a, b)| a * b).sum();
+        }
+    }
+    let eig = nalgebra::SymmetricEigen::new(g);
+    let thresh = lmax / (limit * limit);
+    let mut undetermined = std::collections::BTreeSet::new();
+    let mut nullity = 0;
+    for (e, &lam) in eig.eigenvalues.iter().enumerate() {
+        if lam > thresh {
+            continue;
+        }
+        nullity += 1;
+        let mut z = vec![0.0; n];
+        for i in 0..k {
+            let c = eig.eigenvectors[(i, e)];
+            for (zj, vj) in z.iter_mut().zip(&v[i]) {
+                *zj += c * vj;
+            }
+        }
+        let zmax = z.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        for (j, zj) in z.iter().enumerate() {
+            if zj.abs() > 0.05 * zmax {
+                undetermined.insert(sys.unknowns[j].contact);
+            }
+        }
+    }
+    let _ = fabric;
+    RankReport {
+        rank: n - nullity.max(1),
+        full_rank: false,
+        condition: cond,
+        undetermined: undetermined.into_iter().collect(),
+    }
+}
+
+fn weighted(sys: &System, w: &[f64]) -> faer::sparse::SparseColMat<usize, f64> {
+    let all: Vec<usize> = (0..sys.rows.len()).collect();
+    select_rows(sys.k.as_ref(), &all, Some(w))
+}
+
+/// Deterministic pseudo-random start vector.
+fn start_vector(n: usize, seed: u64) -> Vec<f64> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        })
+        .collect()
+}
+
+fn orthonormalise(v: &mut [Vec<f64>]) {
+    for i in 0..v.len() {
+        for j in 0..i {
+            let d: f64 = v[i].iter().zip(&v[j]).map(|(a, b)| a * b).sum();
+            let (head, tail) = v.split_at_mut(i);
+            for (a, b) in tail[0].iter_mut().zip(&head[j]) {
+                *a -= d * b;
+            }
+        }
+        let nrm = norm(&v[i]);
+        if nrm > 0.0 {
+            v[i].iter_mut().for_each(|a| *a /= nrm);
+        }
+    }
+}
+
+/// Largest eigenvalue of `KᵀK` by power iteration.
+fn power_iteration(k: &faer::sparse::SparseColMat<usize, f64>, iters: usize) -> f64 {
+    let n = k.ncols();
+    let mut v = start_vector(n, 7);
+    let mut lam = 0.0;
+    for _ in 0..iters {
+        let nv = norm(&v);
+        v.iter_mut().for_each(|a| *a /= nv);
+        let kv = matvec(k.as_ref(), &v);
+        lam = kv.iter().map(|a| a * a).sum::<f64>();
+        v = matvec_t(k.as_ref(), &kv);
+    }
+    lam
+}
+
+/// Largest eigenvalue of `H⁻¹` by inverse iteration with the factor of H.
+fn inverse_iteration(f: &Factor, n: usize, iters: usize) -> f64 {
+    let mut v = start_vector(n, 11);
+    let mut mu = 0.0;
+    for _ in 0..iters {
+        let nv = norm(&v);
+        v.iter_mut().for_each(|a| *a /= nv);
+        let mut y = v.clone();
+        f.solve_in_place(&mut y);
+        mu = y.iter().zip(&v).map(|(a, b)| a * b).sum::<f64>();
+        v = y;
+    }
+    mu
+}
+
+/// Solves the assembled system with `params`.
+pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solution, SolveError> {
+    let n = sys.unknowns.len();
+    if n == 0 {
+        return Err(SolveError::Empty);
+    }
+    let c = &sys.counts;
+    if c.unknowns > c.equations {
+        return Err(SolveError::Underdetermined { unknowns: c.unknowns, equations: c.equations, ratio: c.contacts_per_grain(), bound: c.bound() });
+    }
+    let w = row_weights(sys, params.weighting);
+    let rank = if params.skip_analysis {
+        None
+    } else {
+        let r = analyse(sys, fabric, &w, params.rank_condition_limit);
+        if !r.full_rank {
+            let described = r.undetermined.iter().map(|&ci| fabric.describe_contact(ci)).collect();
+            return Err(SolveError::RankDeficient { rank: r.rank, unknowns: n, condition: r.condition, undetermined: r.undetermined.clone(), described });
+        }
+        Some(r)
+    };
+    let (x, iterations, conic_status) = match params.method {
+        Method::LeastSquares => match params.backend {
+            Backend::Qr => (lsq_qr(sys, &w), 0, None),
+            Backend::Normal => {
+                let (x, it) = lsq_normal(sys, &w);
+                (x, it, None)
+            }
+            Backend::DenseSvd => (dense::lsq(sys, &w, dense::DENSE_LIMIT)?.0, 0, None),
+        },
+        Method::Equilibrium => {
+            let (x, it) = equilibrium(sys, &w);
+            (x, it, None)
+        }
+        Method::Conic { friction } => {
+            let out = conic::solve(sys, fabric, &w, friction, params.tikhonov)?;
+            (out.x, out.iterations, Some(out.status))
+        }
+    };
+    Ok(finish(sys, &w, x, rank, iterations, conic_status, params.method))
+}
+
+/// Residual measures and forces of a scaled solution.
+fn finish(sys: &System, w: &[f64], x: Vec<f64>, rank: Option<RankReport>, iterations: usize, conic_status: Option<String>, method: Method) -> Solution {
+    let kx = sys.apply(&x);
+    let mut num = 0.0;
+    let mut den = 0.0;
+    let mut eq = 0.0f64;
+    for i in 0..kx.len() {
+        let r = kx[i] - sys.b[i];
+        num += (w[i] * r).powi(2);
+        den += (w[i] * sys.b[i]).powi(2);
+        if sys.rows[i].kind.is_equilibrium() {
+            eq = eq.max(r.abs());
+        }
+    }
+    let relative_residual = if den > 0.0 { (num / den).sqrt() } else { num.sqrt() };
+    Solution { forces: sys.forces(&x), x, rank, relative_residual, equilibrium_residual: eq, iterations, conic_status, method }
+}
+
+/// Least squares by sparse QR of `W K` (the reference path).
+pub fn lsq_qr(sys: &System, w: &[f64]) -> Vec<f64> {
+    let kw = weighted(sys, w);
+    let symbolic = SymbolicQr::try_new(kw.symbolic()).expect("symbolic QR of a valid matrix");
+    let qr = Qr::try_new_with_symbolic(symbolic, kw.as_ref()).expect("numeric QR");
+    let m = sys.rows.len();
+    let mut rhs = Mat::<f64>::from_fn(m, 1, |i, _| w[i] * sys.b[i]);
+    qr.solve_lstsq_in_place_with_conj(faer::Conj::No, rhs.as_mut());
+    (0..sys.unknowns.len()).map(|i| rhs[(i, 0)]).collect()
+}
+
+/// Least squares by the Cholesky factor of `KᵀW²K`, with iterative refinement of the residual on
+/// `K` itself (corrected semi-normal equations): accurate to the QR answer for the condition
+/// numbers the rank check admits.
+pub fn lsq_normal(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
+    let kw = weighted(sys, w);
+    let h = normal_upper(kw.as_ref(), None, 0.0);
+    let f = Factor::llt(h.as_ref()).unwrap_or_else(|_| {
+        // Only reachable when the rank analysis was skipped on a deficient system: a tiny shift
+        // gives the minimum-norm-like answer rather than a crash.
+        Factor::llt(normal_upper(kw.as_ref(), None, 1e-12).as_ref()).expect("shifted normal matrix is definite")
+    });
+    let bw: Vec<f64> = sys.b.iter().zip(w).map(|(b, w)| b * w).collect();
+    let mut x = matvec_t(kw.as_ref(), &bw);
+    f.solve_in_place(&mut x);
+    let mut it = 0;
+    let mut last = f64::INFINITY;
+    for _ in 0..4 {
+        let kx = matvec(kw.as_ref(), &x);
+        let r: Vec<f64> = bw.iter().zip(&kx).map(|(b, a)| b - a).collect();
+        let mut dx = matvec_t(kw.as_ref(), &r);
+        f.solve_in_place(&mut dx);
+        let step = norm(&dx);
+        x.iter_mut().zip(&dx).for_each(|(a, d)| *a += d);
+        it += 1;
+        if step <= 1e-15 * norm(&x) || step >= last {
+            break;
+        }
+        last = step;
+    }
+    (x, it)
+}
+
+/// Least squares on the stress rows subject to the equilibrium rows exactly:
+/// the KKT system `[[H_s, K_eᵀ], [K_e, 0]] [x; y] = [K_sᵀW_s²b_s; b_e]`, factorised as a
+/// regularised quasi-definite `LDLᵀ` and refined on the unregularised operator.
+pub fn equilibrium(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
+    let n = sys.unknowns.len();
+    let (eq_rows, st_rows) = sys.split_rows();
+    let ks = select_rows(sys.k.as_ref(), &st_rows, Some(w));
+    let ke = select_rows(sys.k.as_ref(), &eq_rows, None);
+    let bs: Vec<f64> = st_rows.iter().map(|&i| sys.b[i] * w[i]).collect();
+    let be: Vec<f64> = eq_rows.iter().map(|&i| sys.b[i]).collect();
+    let me = eq_rows.len();
+    let hs = normal_upper(ks.as_ref(), None, 0.0);
+    let scale = (0..n).map(|j| diag_of(&hs, j)).fold(0.0f64, f64::max).max(1.0);
+    let (rho, delta) = (1e-9 * scale, 1e-9);
+    let kkt = kkt_upper(&hs, &ke, rho, delta);
+    let signs: Vec<i8> = (0..n + me).map(|i| if i < n { 1 } else { -1 }).collect();
+    let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14 * scale, 1e-7 * scale);
+    // Right-hand side and refinement on the exact operator.
+    let mut rhs = matvec_t(ks.as_ref(), &bs);
+    rhs.extend_from_slice(&be);
+    let apply = |z: &[f64]| -> Vec<f64> {
+        let (x, y) = z.split_at(n);
+        let mut top = matvec_t(ks.as_ref(), &matvec(ks.as_ref(), x));
+        let ety = matvec_t(ke.as_ref(), y);
+        top.iter_mut().zip(&ety).for_each(|(a, b)| *a += b);
+        let mut bot = matvec(ke.as_ref(), x);
+        top.append(&mut bot);
+        top
+    };
+    let mut z = vec![0.0; n + me];
+    let rn = norm(&rhs).max(f64::MIN_POSITIVE);
+    let mut it = 0;
+    for _ in 0..50 {
+        let mz = apply(&z);
+        let mut r: Vec<f64> = rhs.iter().zip(&mz).map(|(a, b)| a - b).collect();
+        if norm(&r) <= 1e-14 * rn {
+            break;
+        }
+        f.solve_in_place(&mut r);
+        z.iter_mut().zip(&r).for_each(|(a, d)| *a += d);
+        it += 1;
+    }
+    z.truncate(n);
+    (z, it)
+}
+
+fn diag_of(h: &faer::sparse::SparseColMat<usize, f64>, j: usize) -> f64 {
+    let (cp, ri, v) = (h.symbolic().col_ptr(), h.symbolic().row_idx(), h.val());
+    (cp[j]..cp[j + 1]).find(|&p| ri[p] == j).map_or(0.0, |p| v[p])
+}
+
+/// Upper triangle of `[[H + ρI, Eᵀ], [E, −δI]]`.
+fn kkt_upper(h: &faer::sparse::SparseColMat<usize, f64>, e: &faer::sparse::SparseColMat<usize, f64>, rho: f64, delta: f64) -> faer::sparse::SparseColMat<usize, f64> {
+    let n = h.ncols();
+    let me = e.nrows();
+    let (cp, ri, v) = (h.symbolic().col_ptr(), h.symbolic().row_idx(), h.val());
+    let mut cols: Vec<Vec<(usize, f64)>> = Vec::with_capacity(n + me);
+    for j in 0..n {
+        let mut c: Vec<(usize, f64)> = (cp[j]..cp[j + 1]).map(|p| (ri[p], v[p])).collect();
+        match c.last_mut() {
+            Some(last) if last.0 == j => last.1 += rho,
+            _ => c.push((j, rho)),
+        }
+        cols.push(c);
+    }
+    let csr = sparse::Csr::from_csc(e.as_ref());
+    for i in 0..me {
+        let mut c: Vec<(usize, f64)> = (csr.row_ptr[i]..csr.row_ptr[i + 1]).map(|q| (csr.col[q], csr.val[q])).collect();
+        c.push((n + i, -delta));
+        cols.push(c);
+    }
+    sparse::from_columns(n + me, n + me, cols)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::assemble::{assemble, AssembleParams};
+    use crate::fabric::{Boundary, ContactId, ContactRecord, Dim, FabricSources, Grain, GrainId, GrainStresses, PartnerRef};
+    use crate::tensor::{Stress, Mat3};
+    use rand::{Rng, SeedableRng};
+
+    /// A jittered simple-cubic lattice of spheres with lattice-neighbour contacts and six smooth
+    /// walls (3D), or its 2D analogue; every grain measured.
+    pub(crate) fn lattice(dim: Dim, n: usize, seed: u64) -> Fabric {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let nz = if dim == Dim::Three { n } else { 1 };
+        let id = |i: usize, j: usize, k: usize| (i + n * (j + n * k)) as i64 + 1;
+        let mut grains = Vec::new();
+        for k in 0..nz {
+            for j in 0..n {
+                for i in 0..n {
+                    let mut c = Vec3::new(i as f64 + 0.5, j as f64 + 0.5, if dim == Dim::Three { k as f64 + 0.5 } else { 0.0 });
+                    for a in 0..dim.n() {
+                        c[a] += rng.random_range(-0.1..0.1);
+                    }
+                    grains.push(Grain { id: GrainId(id(i, j, k)), centroid: c * 1e-3, volume: rng.random_range(0.3..0.6) * 1e-9 });
+                }
+            }
+        }
+        let mut contacts = Vec::new();
+        let mut cid = 0;
+        let mut push = |a: i64, b: PartnerRef, p: Vec3, nrm: Vec3| {
+            contacts.push(ContactRecord { id: ContactId(cid), grain_a: GrainId(a), grain_b: b, point: p, normal: Some(nrm), area: None, prescribed: [None; 3], line: None });
+            cid += 1;
+        };
+        let centroid = |g: &Vec<Grain>, i: i64| g[(i - 1) as usize].centroid;
+        let names = ["xmin", "xmax", "ymin", "ymax", "zmin", "zmax"];
+        for k in 0..nz {
+            for j in 0..n {
+                for i in 0..n {
+                    let a = id(i, j, k);
+                    let ca = centroid(&grains, a);
+                    let idx = [i, j, k];
+                    for ax in 0..dim.n() {
+                        let mut nb = idx;
+                        if idx[ax] + 1 < n {
+                            nb[ax] += 1;
+                            let b = id(nb[0], nb[1], nb[2]);
+                            let cb = centroid(&grains, b);
+                            let mut p = (ca + cb) * 0.5;
+                            // Off-centre contact points so that lever arms are not collinear.
+                            for q in 0..dim.n() {
+                                if q != ax {
+                                    p[q] += rng.random_range(-0.05..0.05) * 1e-3;
+                                }
+                            }
+                            push(a, PartnerRef::Grain(GrainId(b)), p, (cb - ca).normalize());
+                        }
+                        for (side, at) in [(0usize, 0usize), (1, n - 1)] {
+                            if idx[ax] == at {
+                                let mut p = ca;
+                                p[ax] = if side == 0 { 0.0 } else { n as f64 * 1e-3 };
+                                let mut nrm = Vec3::zeros();
+                                nrm[ax] = if side == 0 { -1.0 } else { 1.0 };
+                                push(a, PartnerRef::Boundary(names[2 * ax + side].into()), p, nrm);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let boundaries = (0..2 * dim.n())
+            .map(|i| {
+                let mut nrm = Vec3::zeros();
+                nrm[i / 2] = if i % 2 == 0 { -1.0 } else { 1.0 };
+                Boundary { name: names[i].into(), normal: nrm, smooth: true, total_force: None, area: None }
+            })
+            .collect();
+        Fabric::new(dim, grains, contacts, boundaries, &FabricSources::generated()).unwrap()
+    }
+
+    /// A random force network in exact equilibrium on `fabric` (random forces projected on the
+    /// equilibrium constraints), and the grain stresses Eq. 5 gives.
+    pub(crate) fn equilibrium_network(fabric: &Fabric, seed: u64) -> (Vec<Vec3>, GrainStresses) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let none = GrainStresses::none(fabric.grains.len());
+        let sys = assemble(fabric, &none, &AssembleParams { force_scale: Some(1.0) });
+        let n = sys.unknowns.len();
+        let x0: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        // min ‖x − x0‖² s.t. K_e x = 0: KKT with H = I.
+        let ident = sparse::from_columns(n, n, (0..n).map(|j| vec![(j, 1.0)]).collect());
+        let kkt = kkt_upper(&ident, &sys.k, 1e-12, 1e-12);
+        let me = sys.rows.len();
+        let signs: Vec<i8> = (0..n + me).map(|i| if i < n { 1 } else { -1 }).collect();
+        let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14, 1e-8);
+        let mut z = vec![0.0; n + me];
+        let mut rhs = x0.clone();
+        rhs.extend(vec![0.0; me]);
+        for _ in 0..30 {
+            let (x, y) = z.split_at(n);
+            let mut top: Vec<f64> = x.to_vec();
+            top.iter_mut().zip(matvec_t(sys.k.as_ref(), y)).for_each(|(a, b)| *a += b);
+            top.extend(matvec(sys.k.as_ref(), x));
+            let mut r: Vec<f64> = rhs.iter().zip(&top).map(|(a, b)| a - b).collect();
+            f.solve_in_place(&mut r);
+            z.iter_mut().zip(&r).for_each(|(a, d)| *a += d);
+        }
+        let forces = sys.forces(&z[..n]);
+        (forces.clone(), GrainStresses::from_stresses(eq5(fabric, &forces)))
+    }
+
+    /// Eq. 5: σ̄_p = (1/V_p) Σ_α s_pα sym(f_α ⊗ l_pα).
+    pub(crate) fn eq5(fabric: &Fabric, forces: &[Vec3]) -> Vec<Stress> {
+        let mut m = vec![Mat3::zeros(); fabric.grains.len()];
+        for (c, f) in fabric.contacts.iter().zip(forces) {
+            m[c.a] += f * (c.point - fabric.grains[c.a].centroid).transpose();
+            if let crate::fabric::Partner::Grain(b) = c.b {
+                m[b] -= f * (c.point - fabric.grains[b].centroid).transpose();
+            }
+        }
+        m.iter().zip(&fabric.grains).map(|(m, g)| Stress(crate::tensor::sym(m) / g.volume)).collect()
+    }
+
+    fn max_rel_error(a: &[Vec3], b: &[Vec3]) -> f64 {
+        let scale = b.iter().map(|f| f.norm()).fold(0.0, f64::max);
+        a.iter().zip(b).map(|(x, y)| (x - y).norm()).fold(0.0, f64::max) / scale
+    }
+
+    #[test]
+    fn noise_free_recovery_all_methods_2d_and_3d() {
+        for (dim, n) in [(Dim::Two, 6), (Dim::Three, 4)] {
+            let fabric = lattice(dim, n, 3);
+            let (truth, stresses) = equilibrium_network(&fabric, 5);
+            let sys = assemble(&fabric, &stresses, &AssembleParams::default());
+            for (method, backend) in [
+                (Method::LeastSquares, Backend::Qr),
+                (Method::LeastSquares, Backend::Normal),
+                (Method::LeastSquares, Backend::DenseSvd),
+                (Method::Equilibrium, Backend::Normal),
+            ] {
+                let p = SolveParams { method, backend, ..Default::default() };
+                let sol = solve(&sys, &fabric, &p).unwrap();
+                let err = max_rel_error(&sol.forces, &truth);
+                assert!(err < 1e-9, "{dim:?} {method} {backend:?}: error {err}");
+                assert!(sol.rank.as_ref().unwrap().full_rank);
+            }
+        }
+    }
+
+    #[test]
+    fn wrong_stresses_are_not_recovered() {
+        // The test above would pass trivially if the solver ignored the data: check it does not.
+        let fabric = lattice(Dim::Three, 3, 1);
+        let (truth, mut stresses) = equilibrium_network(&fabric, 2);
+        stresses.stress[4] = Some(Stress(stresses.stress[4].unwrap().0 * 3.0));
+        let sys = assemble(&fabric, &stresses, &AssembleParams::default());
+        let sol = solve(&sys, &fabric, &SolveParams::default()).unwrap();
+        assert!(max_rel_error(&sol.forces, &truth) > 1e-3);
+        assert!(sol.relative_residual > 1e-3);
+    }
+
+    #[test]
+    fn rank_deficiency_names_the_contacts() {
+        // A contact given twice at the same point (as a segmentation can do): only the sum of the
+        // two forces is determined, which the dense SVD confirms.
+        let base = lattice(Dim::Two, 3, 9);
+        let (_, stresses) = equilibrium_network(&base, 4);
+        let mut records: Vec<ContactRecord> = base
+            .contacts
+            .iter()
+            .map(|c| ContactRecord { id: c.id, grain_a: base.grains[c.a].id, grain_b: match c.b { crate::fabric::Partner::Grain(b) => PartnerRef::Grain(base.grains[b].id), crate::fabric::Partner::Boundary(bi) => PartnerRef::Boundary(base.boundaries[bi].name.clone()) }, point: c.point, normal: c.normal, area: None, prescribed: [None; 3], line: None })
+            .collect();
+        let first_gg = records.iter().position(|r| matches!(r.grain_b, PartnerRef::Grain(_))).unwrap();
+        let mut dup = records[first_gg].clone();
+        dup.id = ContactId(999);
+        records.push(dup);
+        let fabric = Fabric::new(Dim::Two, base.grains.clone(), records, base.boundaries.clone(), &FabricSources::generated()).unwrap();
+        let sys = assemble(&fabric, &stresses, &AssembleParams::default());
+        let w = row_weights(&sys, Weighting::Unit);
+        let (rank, _) = dense::rank_and_condition(&sys, &w, 1e-10);
+        assert_eq!(rank, sys.unknowns.len() - 2, "two free directions: the difference of the duplicated forces");
+        match solve(&sys, &fabric, &SolveParams::default()) {
+            Err(SolveError::RankDeficient { rank: r, undetermined, described, .. }) => {
+                let ids: Vec<i64> = undetermined.iter().map(|&c| fabric.contacts[c].id.0).collect();
+                assert_eq!(ids, vec![fabric.contacts[first_gg].id.0, 999], "{described:?}");
+                assert_eq!(r, rank);
+            }
+            other => panic!("expected a rank-deficiency error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn equilibrium_is_exact_with_noise_and_lsq_is_not() {
+        let fabric = lattice(Dim::Three, 4, 21);
+        let (_, mut stresses) = equilibrium_network(&fabric, 22);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
+        let scale = stresses.stress.iter().flatten().map(|s| s.norm()).fold(0.0, f64::max);
+        for s in stresses.stress.iter_mut().flatten() {
+            let v = s.voigt().map(|x| x + rng.random_range(-0.05..0.05) * scale);
+            *s = Stress::from_voigt(v);
+        }
+        let sys = assemble(&fabric, &stresses, &AssembleParams::default());
+        let lsq = solve(&sys, &fabric, &SolveParams::default()).unwrap();
+        let eq = solve(&sys, &fabric, &SolveParams { method: Method::Equilibrium, ..Default::default() }).unwrap();
+        assert!(eq.equilibrium_residual < 1e-12, "{}", eq.equilibrium_residual);
+        assert!(lsq.equilibrium_residual > 1e-6, "{}", lsq.equilibrium_residual);
+        // Constrained optimum has a larger total residual than the unconstrained one.
+        assert!(eq.relative_residual >= lsq.relative_residual * (1.0 - 1e-12));
+    }
+
+    #[test]
+    fn sparse_qr_and_normal_and_dense_agree_with_noise() {
+        let fabric = lattice(Dim::Three, 4, 31);
+        let (_, mut stresses) = equilibrium_network(&fabric, 32);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(33);
+        for s in stresses.stress.iter_mut().flatten() {
+            let sc = s.norm();
+            *s = Stress::from_voigt(s.voigt().map(|x| x + rng.random_range(-0.1..0.1) * sc));
+        }
+        let sys = assemble(&fabric, &stresses, &AssembleParams::default());
+        let w = row_weights(&sys, Weighting::Unit);
+        let a = lsq_qr(&sys, &w);
+        let (b, _) = lsq_normal(&sys, &w);
+        let (c, _) = dense::lsq(&sys, &w, 10_000).unwrap();
+        let nrm = norm(&a);
+        let d1 = norm(&a.iter().zip(&b).map(|(x, y)| x - y).collect::<Vec<_>>()) / nrm;
+        let d2 = norm(&a.iter().zip(&c).map(|(x, y)| x - y).collect::<Vec<_>>()) / nrm;
+        assert!(d1 < 1e-10 && d2 < 1e-10, "{d1} {d2}");
+    }
+}

@@ -1,0 +1,169 @@
+//! The physically admissible estimator, with `clarabel`:
+//!
+//! `min ½‖W_s(K_s x − b_s)‖² + ½τ‖x‖²` subject to `K_e x = b_e` (force and moment balance, known
+//! boundary totals) and, per contact with normal `n` and tangent basis `(t1, t2)`:
+//! - Coulomb: `(μ f_n, f·t1, f·t2)` in the second-order cone, with `f_n = −f·n` (positive in
+//!   compression), i.e. `|f_t| ≤ μ f_n` (which implies `f_n ≥ 0`);
+//! - no-tension only (μ = ∞): `f_n ≥ 0`;
+//! - frictionless (μ = 0): `f_n ≥ 0` and `f·t1 = f·t2 = 0`;
+//! - smooth-boundary contacts (`f = λ n_B`): `λ ≤ 0`.
+//!
+//! Clarabel's form is `min ½xᵀPx + qᵀx` s.t. `Ax + s = b`, `s ∈ K`; the cone rows are written
+//! `s = M f` with `f = D x + f_p` (unknown directions and prescribed part, scaled), so
+//! `A = −M D` and `b = M f_p`.
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+
+use super::sparse::{matvec_t, normal_upper, select_rows};
+use super::SolveError;
+use crate::assemble::{System, UnknownKind};
+use crate::fabric::{Dim, Fabric};
+use crate::tensor::{tangent_basis, Vec3};
+
+/// The conic solve's raw output.
+pub struct ConicOutput {
+    /// Scaled unknowns.
+    pub x: Vec<f64>,
+    /// Interior-point iterations.
+    pub iterations: usize,
+    /// Clarabel's status.
+    pub status: String,
+}
+
+/// Solves the conic problem; `w` are the row weights, `friction` μ (`None` = no-tension only).
+pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, tikhonov: f64) -> Result<ConicOutput, SolveError> {
+    let n = sys.unknowns.len();
+    let nsd = sys.dim.n();
+    let (eq_rows, st_rows) = sys.split_rows();
+    let ks = select_rows(sys.k.as_ref(), &st_rows, Some(w));
+    let ke = select_rows(sys.k.as_ref(), &eq_rows, None);
+    let bs: Vec<f64> = st_rows.iter().map(|&i| sys.b[i] * w[i]).collect();
+
+    // Objective.
+    let h = normal_upper(ks.as_ref(), None, tikhonov);
+    let p = to_clarabel(&h);
+    let q: Vec<f64> = matvec_t(ks.as_ref(), &bs).into_iter().map(|v| -v).collect();
+
+    // Constraint rows as triplets.
+    let (mut ti, mut tj, mut tv) = (Vec::new(), Vec::new(), Vec::new());
+    let mut b = Vec::new();
+    let mut cones = Vec::new();
+    // Equalities.
+    {
+        let (cp, ri, v) = (ke.symbolic().col_ptr(), ke.symbolic().row_idx(), ke.val());
+        for j in 0..n {
+            for k in cp[j]..cp[j + 1] {
+                ti.push(ri[k]);
+                tj.push(j);
+                tv.push(v[k]);
+            }
+        }
+        b.extend(eq_rows.iter().map(|&i| sys.b[i]));
+        if !eq_rows.is_empty() {
+            cones.push(SupportedConeT::ZeroConeT(eq_rows.len()));
+        }
+    }
+    let mut missing = Vec::new();
+    let fs = sys.force_scale;
+    for (ci, c) in fabric.contacts.iter().enumerate() {
+        let (first, nu) = sys.contact_unknowns[ci];
+        if nu == 0 {
+            continue; // fully prescribed: nothing to constrain
+        }
+        let fp = sys.prescribed_force[ci] / fs;
+        let dirs: Vec<(usize, Vec3)> = (first..first + nu as usize).map(|j| (j, sys.directions[j] / fs)).collect();
+        if nu == 1 && sys.unknowns[first].kind == UnknownKind::Normal {
+            // Smooth boundary: s = −λ ≥ 0.
+            let row = b.len();
+            ti.push(row);
+            tj.push(first);
+            tv.push(1.0);
+            b.push(0.0);
+            cones.push(SupportedConeT::NonnegativeConeT(1));
+            continue;
+        }
+        let Some(nrm) = fabric.normal(c) else {
+            missing.push(ci);
+            continue;
+        };
+        let mut push_row = |m: Vec3| {
+            // s = m·f = m·(D x + f_p)  ⇒  A row = −m·D, b = m·f_p.
+            let row = b.len();
+            for &(j, d) in &dirs {
+                let a = -m.dot(&d);
+                if a != 0.0 {
+                    ti.push(row);
+                    tj.push(j);
+                    tv.push(a);
+                }
+            }
+            b.push(m.dot(&fp));
+        };
+        let tangents: Vec<Vec3> = match sys.dim {
+            Dim::Three => {
+                let (t1, t2) = tangent_basis(&nrm);
+                vec![t1, t2]
+            }
+            Dim::Two => vec![Vec3::new(-nrm.y, nrm.x, 0.0)],
+        };
+        match friction {
+            None => {
+                push_row(-nrm);
+                cones.push(SupportedConeT::NonnegativeConeT(1));
+            }
+            Some(mu) if mu == 0.0 => {
+                for t in &tangents {
+                    push_row(*t);
+                }
+                cones.push(SupportedConeT::ZeroConeT(tangents.len()));
+                push_row(-nrm);
+                cones.push(SupportedConeT::NonnegativeConeT(1));
+            }
+            Some(mu) => {
+                push_row(-nrm * mu);
+                for t in &tangents {
+                    push_row(*t);
+                }
+                cones.push(SupportedConeT::SecondOrderConeT(nsd));
+            }
+        }
+    }
+    if !missing.is_empty() {
+        return Err(SolveError::MissingNormals {
+            method: "conic".into(),
+            n: missing.len(),
+            first: fabric.describe_contact(missing[0]),
+        });
+    }
+    let m = b.len();
+    let a = CscMatrix::new_from_triplets(m, n, ti, tj, tv);
+    let settings = DefaultSettingsBuilder::<f64>::default()
+        .verbose(false)
+        .max_iter(400)
+        .tol_gap_abs(1e-12)
+        .tol_gap_rel(1e-12)
+        .tol_feas(1e-12)
+        .tol_ktratio(1e-10)
+        .build()
+        .expect("valid clarabel settings");
+    let mut solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings).map_err(|e| SolveError::Conic { status: format!("{e}"), hint: String::new() })?;
+    solver.solve();
+    let status = solver.solution.status;
+    let ok = matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved);
+    if !ok {
+        let hint = match status {
+            SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+                ": no force network satisfies equilibrium with compressive forces inside the friction cones; check the friction coefficient, the boundary totals and the contact normals"
+            }
+            SolverStatus::MaxIterations => ": raise the iteration limit or use --method equilibrium",
+            _ => "",
+        };
+        return Err(SolveError::Conic { status: format!("{status:?}"), hint: hint.into() });
+    }
+    Ok(ConicOutput { x: solver.solution.x.clone(), iterations: solver.solution.iterations as usize, status: format!("{status:?}") })
+}
+
+fn to_clarabel(h: &faer::sparse::SparseColMat<usize, f64>) -> CscMatrix<f64> {
+    CscMatrix::new(h.nrows(), h.ncols(), h.symbolic().col_ptr().to_vec(), h.symbolic().row_idx().to_vec(), h.val().to_vec())
+}

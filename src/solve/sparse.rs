@@ -1,0 +1,294 @@
+//! Sparse building blocks on faer: the normal matrix `KᵀW²K`, KKT matrices, and Cholesky-type
+//! factorisations with explicit (sequential) parallelism, so that results do not depend on the
+//! number of threads.
+
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::ldlt::factor::LdltRegularization;
+use faer::linalg::cholesky::llt::factor::LltRegularization;
+use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, CholeskySymbolicParams, LdltRef, LltRef, SymbolicCholesky, SymmetricOrdering};
+use faer::sparse::{SparseColMat, SparseColMatRef, SymbolicSparseColMat};
+use faer::{Conj, MatMut, Par, Side};
+use rayon::prelude::*;
+
+/// Row-major (CSR) copy of a CSC matrix: for each row, its (column, value) entries.
+pub struct Csr {
+    /// Row pointers.
+    pub row_ptr: Vec<usize>,
+    /// Column of each entry.
+    pub col: Vec<usize>,
+    /// Value of each entry.
+    pub val: Vec<f64>,
+}
+
+impl Csr {
+    /// Transposes the storage of `a` in O(nnz).
+    pub fn from_csc(a: SparseColMatRef<'_, usize, f64>) -> Csr {
+        let (m, n) = (a.nrows(), a.ncols());
+        let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
+        let mut row_ptr = vec![0usize; m + 1];
+        for &r in ri {
+            row_ptr[r + 1] += 1;
+        }
+        for i in 0..m {
+            row_ptr[i + 1] += row_ptr[i];
+        }
+        let mut next = row_ptr.clone();
+        let mut col = vec![0usize; ri.len()];
+        let mut val = vec![0.0; ri.len()];
+        for j in 0..n {
+            for p in cp[j]..cp[j + 1] {
+                let r = ri[p];
+                col[next[r]] = j;
+                val[next[r]] = v[p];
+                next[r] += 1;
+            }
+        }
+        Csr { row_ptr, col, val }
+    }
+}
+
+/// The upper triangle of `Aᵀ diag(w²) A + shift·I` as a CSC matrix (Gustavson's algorithm,
+/// column by column in parallel; each column is computed in a fixed order, so the result is
+/// identical whatever the thread count). `w = None` means unit weights.
+pub fn normal_upper(a: SparseColMatRef<'_, usize, f64>, w: Option<&[f64]>, shift: f64) -> SparseColMat<usize, f64> {
+    let n = a.ncols();
+    let csr = Csr::from_csc(a);
+    let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
+    let cols: Vec<Vec<(usize, f64)>> = (0..n)
+        .into_par_iter()
+        .map_init(
+            || (vec![0.0f64; n], vec![usize::MAX; n], Vec::new()),
+            |(acc, mark, pat), j| {
+                pat.clear();
+                for p in cp[j]..cp[j + 1] {
+                    let r = ri[p];
+                    let wr = w.map_or(1.0, |w| w[r] * w[r]);
+                    let a_rj = v[p] * wr;
+                    for q in csr.row_ptr[r]..csr.row_ptr[r + 1] {
+                        let i = csr.col[q];
+                        if i > j {
+                            continue;
+                        }
+                        if mark[i] != j {
+                            mark[i] = j;
+                            acc[i] = 0.0;
+                            pat.push(i);
+                        }
+                        acc[i] += a_rj * csr.val[q];
+                    }
+                }
+                if shift != 0.0 && mark[j] != j {
+                    mark[j] = j;
+                    acc[j] = 0.0;
+                    pat.push(j);
+                }
+                pat.sort_unstable();
+                pat.iter().map(|&i| (i, if i == j { acc[i] + shift } else { acc[i] })).collect()
+            },
+        )
+        .collect();
+    from_columns(n, n, cols)
+}
+
+/// A CSC matrix from sorted columns.
+pub fn from_columns(m: usize, n: usize, cols: Vec<Vec<(usize, f64)>>) -> SparseColMat<usize, f64> {
+    let nnz: usize = cols.iter().map(Vec::len).sum();
+    let mut col_ptr = Vec::with_capacity(n + 1);
+    let mut row_idx = Vec::with_capacity(nnz);
+    let mut val = Vec::with_capacity(nnz);
+    col_ptr.push(0);
+    for c in cols {
+        for (i, x) in c {
+            row_idx.push(i);
+            val.push(x);
+        }
+        col_ptr.push(row_idx.len());
+    }
+    SparseColMat::new(SymbolicSparseColMat::new_checked(m, n, col_ptr, None, row_idx), val)
+}
+
+/// A sparse symmetric factorisation: `LLᵀ` of a positive definite matrix, or `LDLᵀ` of a
+/// quasi-definite one (with dynamic regularisation of pivots of the wrong sign).
+pub struct Factor {
+    symbolic: SymbolicCholesky<usize>,
+    values: Vec<f64>,
+    ldlt: bool,
+    /// Number of pivots that were regularised (LDLᵀ only).
+    pub regularized: usize,
+}
+
+/// A factorisation failed: the matrix is not (numerically) positive definite at this pivot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct NotPositive {
+    /// Pivot index, in the permuted order.
+    pub pivot: usize,
+}
+
+impl Factor {
+    /// Symbolic analysis (AMD ordering) of the upper triangle of `h`.
+    pub fn analyse(h: SparseColMatRef<'_, usize, f64>) -> SymbolicCholesky<usize> {
+        factorize_symbolic_cholesky(h.symbolic(), Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default())
+            .expect("symbolic Cholesky analysis of a valid sparse matrix")
+    }
+
+    /// `LLᵀ` of the symmetric positive definite matrix whose upper triangle is `h`.
+    pub fn llt(h: SparseColMatRef<'_, usize, f64>) -> Result<Factor, NotPositive> {
+        let symbolic = Self::analyse(h);
+        let mut values = vec![0.0; symbolic.len_val()];
+        let par = Par::Seq;
+        let mut mem = MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()));
+        let res = symbolic.factorize_numeric_llt(
+            &mut values,
+            h,
+            Side::Upper,
+            LltRegularization { dynamic_regularization_delta: 0.0, dynamic_regularization_epsilon: 0.0 },
+            par,
+            MemStack::new(&mut mem),
+            Default::default(),
+        );
+        let outcome = match res {
+            Ok(_) => Ok(()),
+            Err(faer::linalg::solvers::LltError::NonPositivePivot { index }) => Err(NotPositive { pivot: index }),
+        };
+        outcome.map(|()| Factor { symbolic, values, ldlt: false, regularized: 0 })
+    }
+
+    /// `LDLᵀ` of the symmetric quasi-definite matrix whose upper triangle is `h`; `signs[i]` is the
+    /// expected sign of pivot i (+1 for primal, −1 for dual variables). Pivots of the wrong sign or
+    /// smaller than `eps` are replaced by `±delta`.
+    pub fn ldlt(h: SparseColMatRef<'_, usize, f64>, signs: &[i8], eps: f64, delta: f64) -> Factor {
+        let symbolic = Self::analyse(h);
+        let mut values = vec![0.0; symbolic.len_val()];
+        let par = Par::Seq;
+        let mut mem = MemBuffer::new(symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default()));
+        let res = symbolic.factorize_numeric_ldlt(
+            &mut values,
+            h,
+            Side::Upper,
+            LdltRegularization { dynamic_regularization_signs: Some(signs), dynamic_regularization_delta: delta, dynamic_regularization_epsilon: eps },
+            par,
+            MemStack::new(&mut mem),
+            Default::default(),
+        );
+        let regularized = match res {
+            Ok(_) => 0,
+            Err(e) => panic!("regularised LDLT cannot meet a zero pivot: {e:?}"),
+        };
+        let regularized: usize = regularized;
+        Factor { symbolic, values, ldlt: true, regularized }
+    }
+
+    /// Solves `H x = rhs` in place.
+    pub fn solve_in_place(&self, rhs: &mut [f64]) {
+        let n = rhs.len();
+        let par = Par::Seq;
+        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(1, par));
+        let stack = MemStack::new(&mut mem);
+        let mat = MatMut::from_column_major_slice_mut(rhs, n, 1);
+        if self.ldlt {
+            LdltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, mat, par, stack);
+        } else {
+            LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, mat, par, stack);
+        }
+    }
+
+    /// Number of non-zeros of the factor (memory: 8 bytes each).
+    pub fn factor_nnz(&self) -> usize {
+        self.values.len()
+    }
+}
+
+/// `y = A x` for CSC `a`.
+pub fn matvec(a: SparseColMatRef<'_, usize, f64>, x: &[f64]) -> Vec<f64> {
+    let mut y = vec![0.0; a.nrows()];
+    let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
+    for j in 0..a.ncols() {
+        let xj = x[j];
+        if xj != 0.0 {
+            for p in cp[j]..cp[j + 1] {
+                y[ri[p]] += v[p] * xj;
+            }
+        }
+    }
+    y
+}
+
+/// `x = Aᵀ y` for CSC `a`.
+pub fn matvec_t(a: SparseColMatRef<'_, usize, f64>, y: &[f64]) -> Vec<f64> {
+    let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
+    (0..a.ncols()).map(|j| (cp[j]..cp[j + 1]).map(|p| v[p] * y[ri[p]]).sum()).collect()
+}
+
+/// The rows `rows` of `a` (CSC), keeping their order, optionally scaled by `w[row]`.
+pub fn select_rows(a: SparseColMatRef<'_, usize, f64>, rows: &[usize], w: Option<&[f64]>) -> SparseColMat<usize, f64> {
+    let mut newrow = vec![usize::MAX; a.nrows()];
+    for (k, &r) in rows.iter().enumerate() {
+        newrow[r] = k;
+    }
+    let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
+    let cols = (0..a.ncols())
+        .map(|j| {
+            let mut c: Vec<(usize, f64)> = (cp[j]..cp[j + 1])
+                .filter(|&p| newrow[ri[p]] != usize::MAX)
+                .map(|p| (newrow[ri[p]], v[p] * w.map_or(1.0, |w| w[ri[p]])))
+                .collect();
+            c.sort_unstable_by_key(|e| e.0);
+            c
+        })
+        .collect();
+    from_columns(rows.len(), a.ncols(), cols)
+}
+
+/// Euclidean norm.
+pub fn norm(v: &[f64]) -> f64 {
+    v.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> SparseColMat<usize, f64> {
+        // 4×3 with a known normal matrix.
+        from_columns(4, 3, vec![vec![(0, 1.0), (2, 2.0)], vec![(1, 3.0), (2, -1.0)], vec![(0, 0.5), (3, 4.0)]])
+    }
+
+    #[test]
+    fn normal_matrix_matches_dense() {
+        let a = small();
+        let w = [1.0, 2.0, 0.5, 1.5];
+        let h = normal_upper(a.as_ref(), Some(&w), 0.25);
+        let d = a.to_dense();
+        let mut ad = d.clone();
+        for i in 0..4 {
+            for j in 0..3 {
+                ad[(i, j)] *= w[i] * w[i];
+            }
+        }
+        let hd = d.transpose() * ad;
+        let hs = h.to_dense();
+        for i in 0..3 {
+            for j in i..3 {
+                let e = hd[(i, j)] + if i == j { 0.25 } else { 0.0 };
+                assert!((hs[(i, j)] - e).abs() < 1e-14, "{i},{j}");
+            }
+        }
+    }
+
+    #[test]
+    fn llt_solves_and_detects_indefinite() {
+        let a = small();
+        let h = normal_upper(a.as_ref(), None, 0.0);
+        let f = Factor::llt(h.as_ref()).unwrap();
+        let x_true = [1.0, -2.0, 0.5];
+        let ax = matvec(a.as_ref(), &x_true);
+        let mut rhs = matvec_t(a.as_ref(), &ax);
+        f.solve_in_place(&mut rhs);
+        for k in 0..3 {
+            assert!((rhs[k] - x_true[k]).abs() < 1e-12);
+        }
+        // A matrix with a negative pivot is rejected.
+        let ind = from_columns(2, 2, vec![vec![(0, 1.0)], vec![(0, 2.0), (1, 1.0)]]);
+        assert!(Factor::llt(ind.as_ref()).is_err());
+    }
+}
