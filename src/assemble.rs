@@ -40,10 +40,12 @@ pub enum RowKind {
 }
 
 impl RowKind {
-    /// Whether this is an equilibrium row (force or moment balance, boundary total), which the
-    /// hard-equilibrium estimator enforces exactly.
+    /// Whether this is a grain's force or moment balance: physics, which the hard-equilibrium
+    /// estimators enforce exactly. Stress rows and known boundary totals are measurements (a load
+    /// cell has errors too, and the totals of all walls are redundant with the grains' balances:
+    /// as hard constraints they would be slightly inconsistent), so they enter the misfit.
     pub fn is_equilibrium(self) -> bool {
-        !matches!(self, RowKind::Stress(_))
+        matches!(self, RowKind::Force(_) | RowKind::Moment(_))
     }
 }
 
@@ -98,7 +100,7 @@ pub struct Counts {
     pub unknowns: usize,
     /// Equations (rows).
     pub equations: usize,
-    /// Equilibrium rows among them.
+    /// Force and moment balance rows among them.
     pub equilibrium_rows: usize,
 }
 
@@ -214,7 +216,8 @@ impl System {
             .collect()
     }
 
-    /// Indices of the equilibrium rows and of the stress rows.
+    /// Indices of the balance rows (enforced exactly by the constrained estimators) and of the
+    /// measured rows (stresses, boundary totals).
     pub fn split_rows(&self) -> (Vec<usize>, Vec<usize>) {
         (0..self.rows.len()).partition(|&i| self.rows[i].kind.is_equilibrium())
     }

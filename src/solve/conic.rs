@@ -1,6 +1,6 @@
 //! The physically admissible estimator, with `clarabel`:
 //!
-//! `min ½‖W_s(K_s x − b_s)‖² + ½τ‖x‖²` subject to `K_e x = b_e` (force and moment balance, known
+//! `min ‖W_s(K_s x − b_s)‖ + ½τ‖x‖²` (the same minimiser as the squared misfit when τ = 0) subject to `K_e x = b_e` (force and moment balance, known
 //! boundary totals) and, per contact with normal `n` and tangent basis `(t1, t2)`:
 //! - Coulomb: `(μ f_n, f·t1, f·t2)` in the second-order cone, with `f_n = −f·n` (positive in
 //!   compression), i.e. `|f_t| ≤ μ f_n` (which implies `f_n ≥ 0`);
@@ -15,7 +15,7 @@
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 
-use super::sparse::{matvec_t, normal_upper, select_rows};
+use super::sparse::select_rows;
 use super::SolveError;
 use crate::assemble::{System, UnknownKind};
 use crate::fabric::{Dim, Fabric};
@@ -40,16 +40,19 @@ pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, ti
     let ke = select_rows(sys.k.as_ref(), &eq_rows, None);
     let bs: Vec<f64> = st_rows.iter().map(|&i| sys.b[i] * w[i]).collect();
 
-    // Objective.
-    let h = normal_upper(ks.as_ref(), None, tikhonov);
-    let p = to_clarabel(&h);
-    let q: Vec<f64> = matvec_t(ks.as_ref(), &bs).into_iter().map(|v| -v).collect();
-
+    // Objective: the misfit as an epigraph, min t with ‖W_s(K_s x − b_s)‖ ≤ t (a second-order
+    // cone), rather than the squared norm in P: an interior-point method pins a linear objective
+    // to its tolerance, where a quadratic one with a zero optimum (noise-free data) only reaches the
+    // square root of it. Variables are (x, t); the Tikhonov term stays quadratic on x.
+    let nz = n + 1;
+    let p = tikhonov_p(n, tikhonov);
+    let mut q = vec![0.0; nz];
+    q[n] = 1.0;
     // Constraint rows as triplets.
     let (mut ti, mut tj, mut tv) = (Vec::new(), Vec::new(), Vec::new());
     let mut b = Vec::new();
     let mut cones = Vec::new();
-    // Equalities.
+    // Equalities: every grain's force and moment balance.
     {
         let (cp, ri, v) = (ke.symbolic().col_ptr(), ke.symbolic().row_idx(), ke.val());
         for j in 0..n {
@@ -63,6 +66,24 @@ pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, ti
         if !eq_rows.is_empty() {
             cones.push(SupportedConeT::ZeroConeT(eq_rows.len()));
         }
+    }
+    // The misfit cone: s = (t, W_s K_s x − W_s b_s).
+    {
+        let r0 = b.len();
+        ti.push(r0);
+        tj.push(n);
+        tv.push(-1.0);
+        b.push(0.0);
+        let (cp, ri, v) = (ks.symbolic().col_ptr(), ks.symbolic().row_idx(), ks.val());
+        for j in 0..n {
+            for k in cp[j]..cp[j + 1] {
+                ti.push(r0 + 1 + ri[k]);
+                tj.push(j);
+                tv.push(-v[k]);
+            }
+        }
+        b.extend(bs.iter().map(|v| -v));
+        cones.push(SupportedConeT::SecondOrderConeT(1 + bs.len()));
     }
     let mut missing = Vec::new();
     let fs = sys.force_scale;
@@ -137,14 +158,13 @@ pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, ti
         });
     }
     let m = b.len();
-    let a = CscMatrix::new_from_triplets(m, n, ti, tj, tv);
+    let a = CscMatrix::new_from_triplets(m, nz, ti, tj, tv);
     let settings = DefaultSettingsBuilder::<f64>::default()
         .verbose(false)
         .max_iter(400)
-        .tol_gap_abs(1e-12)
-        .tol_gap_rel(1e-12)
-        .tol_feas(1e-12)
-        .tol_ktratio(1e-10)
+        .tol_gap_abs(1e-11)
+        .tol_gap_rel(1e-11)
+        .tol_feas(1e-11)
         .build()
         .expect("valid clarabel settings");
     let mut solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings).map_err(|e| SolveError::Conic { status: format!("{e}"), hint: String::new() })?;
@@ -161,9 +181,14 @@ pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, ti
         };
         return Err(SolveError::Conic { status: format!("{status:?}"), hint: hint.into() });
     }
-    Ok(ConicOutput { x: solver.solution.x.clone(), iterations: solver.solution.iterations as usize, status: format!("{status:?}") })
+    Ok(ConicOutput { x: solver.solution.x[..n].to_vec(), iterations: solver.solution.iterations as usize, status: format!("{status:?}") })
 }
 
-fn to_clarabel(h: &faer::sparse::SparseColMat<usize, f64>) -> CscMatrix<f64> {
-    CscMatrix::new(h.nrows(), h.ncols(), h.symbolic().col_ptr().to_vec(), h.symbolic().row_idx().to_vec(), h.val().to_vec())
+/// `P` for variables (x, t): τI on x (upper triangle), nothing on t.
+fn tikhonov_p(n: usize, tau: f64) -> CscMatrix<f64> {
+    if tau == 0.0 {
+        return CscMatrix::zeros((n + 1, n + 1));
+    }
+    let colptr: Vec<usize> = (0..=n).chain(std::iter::once(n)).collect();
+    CscMatrix::new(n + 1, n + 1, colptr, (0..n).collect(), vec![tau; n])
 }

@@ -4,9 +4,9 @@
 //! - [`Method::LeastSquares`]: `min ‖W(K x − b)‖²`, by sparse QR ([`Backend::Qr`], the reference)
 //!   or by the Cholesky factor of the normal matrix with iterative refinement
 //!   ([`Backend::Normal`], faster); `W` is the identity, or from the measurement uncertainties.
-//! - [`Method::Equilibrium`]: `min ‖W_s(K_s x − b_s)‖²` subject to force and moment balance (and
-//!   known boundary totals) exactly, `K_e x = b_e`, by a regularised KKT factorisation with
-//!   iterative refinement.
+//! - [`Method::Equilibrium`]: `min ‖W_s(K_s x − b_s)‖²` over the measured rows (stresses, known
+//!   boundary totals) subject to every grain's force and moment balance exactly, `K_e x = 0`, by a
+//!   regularised KKT factorisation with iterative refinement.
 //! - [`Method::Conic`]: the same, plus no tension (`f_n ≥ 0`) and Coulomb friction
 //!   `|f_t| ≤ μ f_n` as exact second-order cones, with `clarabel`; optional Tikhonov term.
 //!
