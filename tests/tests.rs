@@ -3,3 +3,4 @@
 mod common;
 mod dem;
 mod paper;
+mod cli_solve;

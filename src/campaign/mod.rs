@@ -1,1 +1,4 @@
-//! The campaign manifest and the time-series driver.
+//! The campaign manifest and the time-series driver; [`increment`] processes one load increment
+//! (the `solve` command, and each increment of a `run`).
+
+pub mod increment;

@@ -1,13 +1,208 @@
 //! The command-line interface: arguments, commands, printing and exit codes.
+//!
+//! Exit codes: 0 all good; 1 the command ran but something failed (a solve, an increment, flags
+//! over a threshold); 2 the command could not start (bad arguments, unreadable or malformed input).
+//! Errors are printed once, as `error: …` with their cause chain.
 
-use clap::Parser;
+mod solve;
 
-/// grainforce: contact forces between grains from X-ray CT and diffraction data.
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+/// Exit code: success.
+pub const EXIT_OK: i32 = 0;
+/// Exit code: ran, but something failed.
+pub const EXIT_FAILED: i32 = 1;
+/// Exit code: could not start.
+pub const EXIT_USAGE: i32 = 2;
+
+/// grainforce: contact forces between grains from X-ray CT fabric and 3D X-ray diffraction
+/// strains, with the granular element method (GEM).
 #[derive(Debug, Parser)]
-#[command(version, about)]
-pub struct Args {}
+#[command(version, about, long_about = None, propagate_version = true)]
+pub struct Args {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Solve one increment from its tables and write the contact forces.
+    Solve(SolveArgs),
+}
+
+/// Units of the input files, as declared by the user (never guessed; default SI).
+#[derive(Debug, Clone, clap::Args)]
+pub struct UnitArgs {
+    /// Unit of every position and length in the input files: m, mm, um.
+    #[arg(long, value_name = "UNIT", default_value = "m")]
+    pub length_unit: String,
+    /// Unit of stresses in the input files: Pa, kPa, MPa, GPa.
+    #[arg(long, value_name = "UNIT", default_value = "Pa")]
+    pub stress_unit: String,
+    /// Unit of forces in the input files (prescribed forces, boundary totals): N, kN, mN.
+    #[arg(long, value_name = "UNIT", default_value = "N")]
+    pub force_unit: String,
+}
+
+impl UnitArgs {
+    /// The validated units.
+    pub fn resolve(&self) -> Result<crate::units::InputUnits, crate::units::UnitError> {
+        Ok(crate::units::InputUnits { length: self.length_unit.parse()?, stress: self.stress_unit.parse()?, force: self.force_unit.parse()? })
+    }
+}
+
+/// The estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MethodArg {
+    /// Least squares on all equations.
+    Lsq,
+    /// Least squares on the measurements with force and moment balance exact.
+    Equilibrium,
+    /// Exact equilibrium, no tension and Coulomb friction (needs --friction, else no-tension only).
+    Conic,
+}
+
+/// The least-squares backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BackendArg {
+    /// Cholesky of the normal equations with refinement (fast).
+    Normal,
+    /// Sparse QR (the reference).
+    Qr,
+    /// Dense SVD (small systems).
+    Dense,
+}
+
+/// Solver options shared by `solve` and `run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SolverArgs {
+    /// Estimator.
+    #[arg(long, value_enum, default_value = "lsq")]
+    pub method: MethodArg,
+    /// Coulomb friction coefficient μ for --method conic (omit for no-tension only; 0 for
+    /// frictionless).
+    #[arg(long, value_name = "MU")]
+    pub friction: Option<f64>,
+    /// Linear-algebra backend of the least-squares solve.
+    #[arg(long, value_enum, default_value = "normal")]
+    pub backend: BackendArg,
+    /// Tikhonov regularisation weight (scaled units) for --method conic.
+    #[arg(long, value_name = "TAU", default_value_t = 0.0)]
+    pub tikhonov: f64,
+    /// Weigh every equation equally instead of by the stresses' `std` column.
+    #[arg(long)]
+    pub unweighted: bool,
+}
+
+impl SolverArgs {
+    /// The validated solver parameters.
+    pub fn resolve(&self) -> Result<crate::solve::SolveParams, String> {
+        use crate::solve::{Backend, Method, SolveParams, Weighting};
+        if let Some(mu) = self.friction {
+            if !(mu.is_finite() && mu >= 0.0) {
+                return Err(format!("--friction {mu}: the friction coefficient must be ≥ 0"));
+            }
+            if self.method != MethodArg::Conic {
+                return Err("--friction only applies to --method conic".into());
+            }
+        }
+        if !(self.tikhonov.is_finite() && self.tikhonov >= 0.0) {
+            return Err(format!("--tikhonov {}: must be ≥ 0", self.tikhonov));
+        }
+        Ok(SolveParams {
+            method: match self.method {
+                MethodArg::Lsq => Method::LeastSquares,
+                MethodArg::Equilibrium => Method::Equilibrium,
+                MethodArg::Conic => Method::Conic { friction: self.friction },
+            },
+            backend: match self.backend {
+                BackendArg::Normal => Backend::Normal,
+                BackendArg::Qr => Backend::Qr,
+                BackendArg::Dense => Backend::DenseSvd,
+            },
+            weighting: if self.unweighted { Weighting::Unit } else { Weighting::Measurement },
+            tikhonov: self.tikhonov,
+            ..SolveParams::default()
+        })
+    }
+}
+
+/// `grainforce solve`.
+#[derive(Debug, clap::Args)]
+pub struct SolveArgs {
+    /// Grains table: grain,x,y,z,volume (2D: grain,x,y,volume).
+    #[arg(long, value_name = "CSV")]
+    pub grains: PathBuf,
+    /// Contacts table: contact,grain_a,grain_b,x,y,z [nx,ny,nz] [area] [fx,fy,fz].
+    #[arg(long, value_name = "CSV")]
+    pub contacts: PathBuf,
+    /// Grain stresses: grain,sxx,syy,szz,syz,sxz,sxy [std] (2D: grain,sxx,syy,sxy [std]).
+    #[arg(long, value_name = "CSV")]
+    pub stress: PathBuf,
+    /// Boundaries: [[boundary]] name, normal (outward), smooth, total_force, area.
+    #[arg(long, value_name = "TOML")]
+    pub boundaries: Option<PathBuf>,
+    /// Declared input units.
+    #[command(flatten)]
+    pub units: UnitArgs,
+    /// Specimen volume Ω for ⟨σ⟩, in length unit cubed (default: the box the boundaries bound).
+    #[arg(long, value_name = "VOLUME")]
+    pub volume: Option<f64>,
+    /// Out-of-plane thickness of a 2D specimen, in length unit (for Ω from the boundaries).
+    #[arg(long, value_name = "LENGTH")]
+    pub thickness: Option<f64>,
+    /// Solver options.
+    #[command(flatten)]
+    pub solver: SolverArgs,
+    /// Output forces table: contact,grain_a,grain_b,fx,fy,fz,fn,ft (N).
+    #[arg(short, long, value_name = "CSV")]
+    pub output: PathBuf,
+    /// Also write the summary as JSON.
+    #[arg(long, value_name = "JSON")]
+    pub summary: Option<PathBuf>,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
 
 /// Runs the command; returns the process exit code.
-pub fn run(_args: Args) -> i32 {
-    0
+pub fn run(args: Args) -> i32 {
+    let result = match args.command {
+        Command::Solve(a) => solve::run(a),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {:#}", e.error);
+            e.code
+        }
+    }
+}
+
+/// An error with the exit code it maps to.
+pub struct CliError {
+    /// What went wrong.
+    pub error: anyhow::Error,
+    /// The exit code.
+    pub code: i32,
+}
+
+impl CliError {
+    /// Could not start (bad input or arguments): exit 2.
+    pub fn usage(e: impl Into<anyhow::Error>) -> Self {
+        CliError { error: e.into(), code: EXIT_USAGE }
+    }
+    /// Ran but failed: exit 1.
+    pub fn failed(e: impl Into<anyhow::Error>) -> Self {
+        CliError { error: e.into(), code: EXIT_FAILED }
+    }
+}
+
+/// The command line as typed, for provenance headers.
+pub fn command_line() -> String {
+    std::env::args().collect::<Vec<_>>().join(" ")
 }

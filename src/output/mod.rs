@@ -1,4 +1,5 @@
 //! Writers of results: CSV tables, netCDF, VTK and plots.
 
 pub mod atomic;
+pub mod csv;
 pub mod netcdf;

@@ -1,0 +1,272 @@
+//! One load increment from its fabric and stresses to forces, fit and macroscopic stress.
+
+use std::path::PathBuf;
+
+use serde::Serialize;
+
+use crate::assemble::{assemble, AssembleParams, Counts, System};
+use crate::diagnostics;
+use crate::error::InputError;
+use crate::fabric::tables;
+use crate::fabric::{Dim, Fabric, GrainStresses};
+use crate::solve::{solve, Solution, SolveError, SolveParams};
+use crate::tensor::{Mat3, Stress, Vec3};
+use crate::units::InputUnits;
+
+/// The input files of one increment, with their declared units.
+#[derive(Debug, Clone)]
+pub struct IncrementInputs {
+    /// `grains.csv`.
+    pub grains: PathBuf,
+    /// `contacts.csv`.
+    pub contacts: PathBuf,
+    /// `stress.csv` (none: no grain is measured, which only makes sense with prescribed forces).
+    pub stress: Option<PathBuf>,
+    /// `boundaries.toml`.
+    pub boundaries: Option<PathBuf>,
+    /// Declared units of all of them.
+    pub units: InputUnits,
+    /// 2D or 3D; `None`: from the grains table's header (a `z` column means 3D).
+    pub dim: Option<Dim>,
+}
+
+/// How the macroscopic stress volume Ω is obtained.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct VolumeSpec {
+    /// Given, m³.
+    pub volume: Option<f64>,
+    /// Out-of-plane thickness for 2D (m), to take Ω from the boundaries.
+    pub thickness: Option<f64>,
+}
+
+/// Everything computed for one increment.
+#[derive(Debug, Clone)]
+pub struct IncrementResult {
+    /// The fabric.
+    pub fabric: Fabric,
+    /// The measured stresses.
+    pub stresses: GrainStresses,
+    /// The assembled system's counts.
+    pub counts: Counts,
+    /// The solution.
+    pub solution: Solution,
+    /// Eq. 5 per grain with the solved forces.
+    pub reconstructed: Vec<Stress>,
+    /// Misfit per grain ([`diagnostics::grain_misfit`]).
+    pub misfit: Vec<Option<f64>>,
+    /// Ω (m³) and where it came from.
+    pub volume: Option<(f64, &'static str)>,
+    /// ⟨σ⟩ by Eq. 11, with the measured volume fraction.
+    pub macro_measured: Option<(Mat3, f64)>,
+    /// ⟨σ⟩ by Eq. 12 from the solved forces.
+    pub macro_reconstructed: Option<Mat3>,
+    /// ⟨σ⟩ from the boundary totals and areas, where known.
+    pub macro_applied: Option<Mat3>,
+}
+
+/// An increment could not be processed.
+#[derive(Debug, thiserror::Error)]
+pub enum IncrementError {
+    /// Bad input.
+    #[error(transparent)]
+    Input(#[from] InputError),
+    /// The solve failed.
+    #[error(transparent)]
+    Solve(#[from] SolveError),
+}
+
+/// Reads the tables of an increment.
+pub fn read_inputs(inp: &IncrementInputs) -> Result<(Fabric, GrainStresses), InputError> {
+    let dim = match inp.dim {
+        Some(d) => d,
+        None => detect_dim(&inp.grains)?,
+    };
+    let (bounds, bsrc) = match &inp.boundaries {
+        Some(p) => (tables::read_boundaries(p, dim, &inp.units)?, p.clone()),
+        None => (Vec::new(), PathBuf::from("<no boundaries file>")),
+    };
+    tables::read_increment(&inp.grains, &inp.contacts, inp.stress.as_deref(), bounds, &bsrc, dim, &inp.units)
+}
+
+/// 3D if the grains table's header has a `z` column, else 2D.
+pub fn detect_dim(grains: &std::path::Path) -> Result<Dim, InputError> {
+    let t = tables::Table::read(grains, &["grain"], &["x", "y", "z", "volume", "radius", "cut", "voxels"])?;
+    Ok(if t.has("z") { Dim::Three } else { Dim::Two })
+}
+
+/// Assembles, solves and diagnoses one increment.
+pub fn process(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vol: &VolumeSpec) -> Result<IncrementResult, SolveError> {
+    let sys: System = assemble(&fabric, &stresses, &AssembleParams::default());
+    let solution = solve(&sys, &fabric, params)?;
+    let reconstructed = diagnostics::grain_stress_reconstructed(&fabric, &solution.forces);
+    let misfit = diagnostics::grain_misfit(&fabric, &stresses, &reconstructed);
+    let volume = match vol.volume {
+        Some(v) => Some((v, "given")),
+        None => diagnostics::assembly_volume(&fabric, vol.thickness).ok().map(|v| (v, "box bounded by the boundaries")),
+    };
+    let macro_measured = volume.map(|(v, _)| diagnostics::macro_stress_measured(&fabric, &stresses, v));
+    let macro_reconstructed = volume.map(|(v, _)| diagnostics::macro_stress_reconstructed(&fabric, &solution.forces, v));
+    let macro_applied = diagnostics::applied_stress_from_boundaries(&fabric);
+    Ok(IncrementResult { counts: sys.counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied })
+}
+
+/// The summary of an increment, as printed and as written to `--summary` JSON.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// Estimator.
+    pub method: String,
+    /// `N_sd`.
+    pub dimensions: usize,
+    /// `N_p`.
+    pub grains: usize,
+    /// Grains with a measured stress.
+    pub measured_grains: usize,
+    /// Rattlers.
+    pub rattlers: usize,
+    /// `N_c`.
+    pub contacts: usize,
+    /// Grain–grain contacts.
+    pub grain_contacts: usize,
+    /// Boundary contacts.
+    pub boundary_contacts: usize,
+    /// Prescribed components.
+    pub prescribed_components: usize,
+    /// `N_u`.
+    pub unknowns: usize,
+    /// Equations.
+    pub equations: usize,
+    /// `N_c / N_p`.
+    pub contacts_per_grain: f64,
+    /// `N_sd + 1`.
+    pub uniqueness_bound: f64,
+    /// Numerical rank of K.
+    pub rank: Option<usize>,
+    /// Condition estimate of the scaled K.
+    pub condition: Option<f64>,
+    /// `‖W(Kx − b)‖ / ‖Wb‖`.
+    pub relative_residual: f64,
+    /// Largest force/moment imbalance of a grain (N, N·m).
+    pub max_force_imbalance: f64,
+    /// Largest moment imbalance of a grain, N·m.
+    pub max_moment_imbalance: f64,
+    /// Ω, m³.
+    pub volume: Option<f64>,
+    /// Where Ω came from.
+    pub volume_source: Option<String>,
+    /// Eq. 11, Pa.
+    pub macro_stress_measured: Option<[[f64; 3]; 3]>,
+    /// Fraction of the grain volume measured.
+    pub measured_volume_fraction: Option<f64>,
+    /// Eq. 12, Pa.
+    pub macro_stress_reconstructed: Option<[[f64; 3]; 3]>,
+    /// From the boundary totals, Pa (NaN components unknown, written as null).
+    pub macro_stress_applied: Option<[[Option<f64>; 3]; 3]>,
+    /// Conic solver status.
+    pub conic_status: Option<String>,
+}
+
+fn arr(m: &Mat3) -> [[f64; 3]; 3] {
+    [[m[(0, 0)], m[(0, 1)], m[(0, 2)]], [m[(1, 0)], m[(1, 1)], m[(1, 2)]], [m[(2, 0)], m[(2, 1)], m[(2, 2)]]]
+}
+
+impl IncrementResult {
+    /// The summary.
+    pub fn summary(&self) -> Summary {
+        let c = &self.counts;
+        let imb = diagnostics::grain_imbalance(&self.fabric, &self.solution.forces);
+        let maxf = imb.iter().map(|(f, _)| f.norm()).fold(0.0, f64::max);
+        let maxm = imb.iter().map(|(_, m)| m.norm()).fold(0.0, f64::max);
+        Summary {
+            method: self.solution.method.to_string(),
+            dimensions: c.dim,
+            grains: c.grains,
+            measured_grains: c.measured,
+            rattlers: c.rattlers,
+            contacts: c.contacts,
+            grain_contacts: c.grain_contacts,
+            boundary_contacts: c.boundary_contacts,
+            prescribed_components: c.prescribed,
+            unknowns: c.unknowns,
+            equations: c.equations,
+            contacts_per_grain: c.contacts_per_grain(),
+            uniqueness_bound: c.bound(),
+            rank: self.solution.rank.as_ref().map(|r| r.rank),
+            condition: self.solution.rank.as_ref().map(|r| r.condition),
+            relative_residual: self.solution.relative_residual,
+            max_force_imbalance: maxf,
+            max_moment_imbalance: maxm,
+            volume: self.volume.map(|v| v.0),
+            volume_source: self.volume.map(|v| v.1.to_string()),
+            macro_stress_measured: self.macro_measured.map(|(m, _)| arr(&m)),
+            measured_volume_fraction: self.macro_measured.map(|(_, f)| f),
+            macro_stress_reconstructed: self.macro_reconstructed.as_ref().map(arr),
+            macro_stress_applied: self.macro_applied.as_ref().map(|m| arr(m).map(|r| r.map(|v| v.is_finite().then_some(v)))),
+            conic_status: self.solution.conic_status.clone(),
+        }
+    }
+}
+
+impl Summary {
+    /// A few lines for the terminal.
+    pub fn render(&self) -> String {
+        let mut s = String::new();
+        use std::fmt::Write;
+        let _ = writeln!(s, "method            {}", self.method);
+        let _ = writeln!(
+            s,
+            "grains            {} ({} measured, {} rattlers)   contacts {} ({} grain–grain, {} boundary)",
+            self.grains, self.measured_grains, self.rattlers, self.contacts, self.grain_contacts, self.boundary_contacts
+        );
+        let _ = writeln!(
+            s,
+            "unknowns          {}   equations {}   N_c/N_p = {:.2} (uniqueness bound N_sd+1 = {})   prescribed components {}",
+            self.unknowns, self.equations, self.contacts_per_grain, self.uniqueness_bound, self.prescribed_components
+        );
+        if let (Some(r), Some(c)) = (self.rank, self.condition) {
+            let _ = writeln!(s, "rank              {r} of {} (full), condition ≈ {c:.2e}", self.unknowns);
+        }
+        let _ = writeln!(s, "relative residual {:.3e}   max grain imbalance {:.3e} N, {:.3e} N·m", self.relative_residual, self.max_force_imbalance, self.max_moment_imbalance);
+        if let Some(st) = &self.conic_status {
+            let _ = writeln!(s, "conic solver      {st}");
+        }
+        let fmt_m = |m: &[[f64; 3]; 3], n: usize| -> String {
+            (0..n).map(|i| (0..n).map(|j| format!("{:>11.4e}", m[i][j])).collect::<Vec<_>>().join(" ")).collect::<Vec<_>>().join(" | ")
+        };
+        let n = self.dimensions;
+        match (self.volume, &self.volume_source) {
+            (Some(v), Some(src)) => {
+                let _ = writeln!(s, "volume Ω          {v:.4e} m³ ({src})");
+            }
+            _ => {
+                let _ = writeln!(s, "volume Ω          unknown: give --volume (or boundaries on every side) for ⟨σ⟩");
+            }
+        }
+        if let Some(m) = &self.macro_stress_measured {
+            let _ = writeln!(s, "⟨σ⟩ measured      {} Pa (Eq. 11, {:.0}% of grain volume measured)", fmt_m(m, n), 100.0 * self.measured_volume_fraction.unwrap_or(0.0));
+        }
+        if let Some(m) = &self.macro_stress_reconstructed {
+            let _ = writeln!(s, "⟨σ⟩ reconstructed {} Pa (Eq. 12)", fmt_m(m, n));
+        }
+        if let Some(m) = &self.macro_stress_applied {
+            let mm = m.map(|r| r.map(|v| v.unwrap_or(f64::NAN)));
+            let _ = writeln!(s, "⟨σ⟩ applied       {} Pa (boundary totals / areas)", fmt_m(&mm, n));
+        }
+        s
+    }
+}
+
+/// The force of each contact, for writers: `(f, fn, ft)` with NaN where there is no normal.
+pub fn force_components(fabric: &Fabric, forces: &[Vec3]) -> Vec<(Vec3, f64, f64)> {
+    fabric
+        .contacts
+        .iter()
+        .zip(forces)
+        .map(|(c, f)| match fabric.normal(c) {
+            Some(n) => {
+                let (a, b) = crate::output::csv::normal_tangential(f, &n);
+                (*f, a, b)
+            }
+            None => (*f, f64::NAN, f64::NAN),
+        })
+        .collect()
+}

@@ -1,0 +1,40 @@
+//! `grainforce solve`: one increment from its tables.
+
+use super::{command_line, CliError, SolveArgs, EXIT_OK};
+use crate::campaign::increment::{process, read_inputs, IncrementInputs, VolumeSpec};
+use crate::output::csv::write_forces;
+
+pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
+    let units = a.units.resolve().map_err(CliError::usage)?;
+    let params = a.solver.resolve().map_err(|e| CliError::usage(anyhow::anyhow!(e)))?;
+    let inputs = IncrementInputs {
+        grains: a.grains.clone(),
+        contacts: a.contacts.clone(),
+        stress: Some(a.stress.clone()),
+        boundaries: a.boundaries.clone(),
+        units,
+        dim: None,
+    };
+    for (v, name) in [(a.volume, "--volume"), (a.thickness, "--thickness")] {
+        if let Some(v) = v {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(CliError::usage(anyhow::anyhow!("{name} {v}: must be positive")));
+            }
+        }
+    }
+    let (fabric, stresses) = read_inputs(&inputs).map_err(CliError::usage)?;
+    let vol = VolumeSpec { volume: a.volume.map(|v| v * units.volume()), thickness: a.thickness.map(|t| t * units.length()) };
+    let result = process(fabric, stresses, &params, &vol).map_err(CliError::failed)?;
+    let header = format!("grainforce {} forces\n{}", env!("CARGO_PKG_VERSION"), command_line());
+    write_forces(&a.output, &result.fabric, &result.solution.forces, &header).map_err(CliError::failed)?;
+    let summary = result.summary();
+    if let Some(p) = &a.summary {
+        let json = serde_json::to_string_pretty(&summary).expect("summary serialises");
+        crate::output::atomic::write_atomic(p, |w| w.write_all(json.as_bytes())).map_err(CliError::failed)?;
+    }
+    if !a.quiet {
+        print!("{}", summary.render());
+        println!("forces            {}", a.output.display());
+    }
+    Ok(EXIT_OK)
+}

@@ -1,0 +1,104 @@
+//! `grainforce solve` run as a user would: tables in, forces table and summary out.
+
+use std::path::Path;
+use std::process::Command;
+
+use crate::common::*;
+use grainforce::fabric::tables;
+
+pub fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_grainforce"))
+}
+
+/// Reads a forces.csv back: (fx, fy, fz) per row, in file order.
+fn read_forces(p: &Path) -> Vec<grainforce::tensor::Vec3> {
+    let t = tables::Table::read(p, &["contact", "grain_a", "grain_b", "fx", "fy", "fn", "ft"], &["fz"]).unwrap();
+    t.rows().map(|r| grainforce::tensor::Vec3::new(r.f64("fx").unwrap(), r.f64("fy").unwrap(), r.opt_f64("fz").unwrap().unwrap_or(0.0))).collect()
+}
+
+#[test]
+fn solve_dem_tables_in_millimetres() {
+    let s = load_dem("triaxial3d-300-step01.json");
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // Write the tables in SI, then rewrite them in mm / MPa to exercise the declared units.
+    tables::write_grains(&d.join("g_si.csv"), &s.fabric, "dem").unwrap();
+    tables::write_contacts(&d.join("c_si.csv"), &s.fabric, "dem").unwrap();
+    tables::write_stress(&d.join("s_si.csv"), &s.fabric, &s.stresses, "dem").unwrap();
+    tables::write_boundaries(&d.join("b_si.toml"), &s.fabric, "dem").unwrap();
+    scale_csv(&d.join("g_si.csv"), &d.join("grains.csv"), &[("x", 1e3), ("y", 1e3), ("z", 1e3), ("volume", 1e9)]);
+    scale_csv(&d.join("c_si.csv"), &d.join("contacts.csv"), &[("x", 1e3), ("y", 1e3), ("z", 1e3)]);
+    scale_csv(&d.join("s_si.csv"), &d.join("stress.csv"), &[("sxx", 1e-6), ("syy", 1e-6), ("szz", 1e-6), ("syz", 1e-6), ("sxz", 1e-6), ("sxy", 1e-6)]);
+    let b = std::fs::read_to_string(d.join("b_si.toml")).unwrap();
+    // Areas are in length unit²: convert them too.
+    let b: String = b
+        .lines()
+        .map(|l| match l.strip_prefix("area = ") {
+            Some(v) => format!("area = {:?}", v.parse::<f64>().unwrap() * 1e6),
+            None => l.to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    std::fs::write(d.join("boundaries.toml"), b).unwrap();
+    let vol_mm3 = s.volume * 1e9;
+    let out = bin()
+        .current_dir(d)
+        .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "--boundaries", "boundaries.toml"])
+        .args(["--length-unit", "mm", "--stress-unit", "MPa", "--force-unit", "N", "--volume", &vol_mm3.to_string()])
+        .args(["-o", "forces.csv", "--summary", "summary.json"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}\n{}", stdout, String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("rank              1721 of 1721"), "{stdout}");
+    let f = read_forces(&d.join("forces.csv"));
+    assert_eq!(f.len(), s.truth.len());
+    assert!(max_rel_error(&f, &s.truth) < 1e-8);
+    let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(js["unknowns"], 1721);
+    let rec = js["macro_stress_reconstructed"][1][1].as_f64().unwrap();
+    assert!((rec - s.boundary_stress[(1, 1)]).abs() < 1e-6 * s.boundary_stress.norm(), "{rec}");
+}
+
+/// Copies a CSV, multiplying the named columns.
+fn scale_csv(src: &Path, dst: &Path, factors: &[(&str, f64)]) {
+    let text = std::fs::read_to_string(src).unwrap();
+    let mut header: Vec<String> = Vec::new();
+    let mut out = String::new();
+    for line in text.lines() {
+        if line.starts_with('#') {
+            continue;
+        }
+        if header.is_empty() {
+            header = line.split(',').map(String::from).collect();
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        }
+        let fields: Vec<String> = line
+            .split(',')
+            .enumerate()
+            .map(|(i, v)| match factors.iter().find(|(c, _)| *c == header[i]) {
+                Some((_, k)) if !v.is_empty() => format!("{:?}", v.parse::<f64>().unwrap() * k),
+                _ => v.to_string(),
+            })
+            .collect();
+        out.push_str(&fields.join(","));
+        out.push('\n');
+    }
+    std::fs::write(dst, out).unwrap();
+}
+
+#[test]
+fn solve_reports_bad_input_with_exit_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("g.csv"), "grain,x,y,z,volume\n1,0,0,0,1\n2,1,0,0,1\n").unwrap();
+    std::fs::write(d.join("c.csv"), "contact,grain_a,grain_b,x,y,z\n1,1,3,0.5,0,0\n").unwrap();
+    std::fs::write(d.join("s.csv"), "grain,sxx,syy,szz,syz,sxz,sxy\n1,0,0,0,0,0,0\n").unwrap();
+    let out = bin().current_dir(d).args(["solve", "--grains", "g.csv", "--contacts", "c.csv", "--stress", "s.csv", "-o", "f.csv"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("c.csv:2: column 'grain_b': contact 1 names grain 3 which is not in the grains table"), "{err}");
+    assert!(!d.join("f.csv").exists());
+}
