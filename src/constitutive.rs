@@ -1,1 +1,0 @@
-//! Strain to stress: Hooke's law, isotropic or with crystal anisotropy.
