@@ -108,11 +108,12 @@ impl FromStr for StrainMeasure {
     }
 }
 
-/// `f(S) = W diag(f(λ_i)) Wᵀ` for the symmetric part `S` of `m`.
+/// `f(S) = W diag(f(λ_i)) Wᵀ` for the symmetric part `S = W diag(λ) Wᵀ` of `m`, exactly symmetric.
 pub fn spectral(m: &Mat3, f: impl Fn(f64) -> f64) -> Mat3 {
     let e = nalgebra::SymmetricEigen::new(crate::tensor::sym(m));
     let d = Mat3::from_diagonal(&e.eigenvalues.map(f));
-    e.eigenvectors * d * e.eigenvectors.transpose()
+    // Exactly symmetric (the product is so only to rounding).
+    crate::tensor::sym(&(e.eigenvectors * d * e.eigenvectors.transpose()))
 }
 
 /// Why a stress could not be computed.

@@ -198,7 +198,7 @@ impl Stiffness {
         let (required, optional) = class.constants();
         let all = || {
             let mut v: Vec<&str> = required.to_vec();
-            v.extend(optional.iter().map(|o| *o));
+            v.extend(optional.iter().copied());
             v.join(", ")
         };
         for (k, &v) in constants {
