@@ -206,6 +206,7 @@ fn imaged11_cualbe_reproduces_test_out() {
             ds = ds.max((a - b).abs());
         }
     }
+    eprintln!("test.out: max |Δε| = {de:e} %, max |Δσ| = {ds:e} MPa, max |ΔU| = {du:e}");
     // test.out prints strains (in %) and stresses with 16–17 significant digits and U with 6 decimals.
     assert!(de < 1e-11, "strain deviation {de} %");
     assert!(ds < 1e-8, "stress deviation {ds} MPa");
@@ -509,4 +510,35 @@ fn format_names() {
     assert_eq!("midas".parse::<StrainFormat>(), Ok(StrainFormat::Midas));
     assert_eq!("table".parse::<StrainFormat>(), Ok(StrainFormat::Table));
     assert!("fit2d".parse::<StrainFormat>().unwrap_err().contains("hexrd, imaged11, midas, table"));
+}
+
+#[test]
+fn imaged11_quartz_grain_end_to_end_through_the_frame_conversion() {
+    // Generated truth: a quartz grain with HEXRD-frame orientation U_h and Biot strain ε_s,
+    // written as an ImageD11 UBI (Fable frame); stress_table with the HEXRD-frame preset must give
+    // C:ε for U_h — only if the 30° between a and a* is handled.
+    let quartz = Material::preset("alpha-quartz").unwrap();
+    let cell = quartz.reference_cell.unwrap();
+    let u_h = nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(nalgebra::Vector3::new(-0.2, 0.6, 0.3)), 0.9).into_inner();
+    let eps = crate::tensor::sym_from_voigt([8e-4, -3e-4, 2e-4, -1e-4, 2.5e-4, 1.5e-4]);
+    let a_s = (Mat3::identity() + eps) * u_h * cell.direct(CrystalFrame::Hexrd);
+    let ubi = a_s.transpose();
+    let mut text = String::from("#translation: 10 -20 30\n#npks 99\n#UBI:\n");
+    for i in 0..3 {
+        text.push_str(&format!("{} {} {}\n", ubi[(i, 0)], ubi[(i, 1)], ubi[(i, 2)]));
+    }
+    let (_d, p) = temp_file("quartz.map", &text);
+    let o = ReadOptions { length_unit: Some(LengthUnit::Um), ..ReadOptions::for_material(&quartz) };
+    let t = stress_table(&p, StrainFormat::Imaged11, &quartz, &o).unwrap();
+    let want = quartz.stress(&eps, Some(&u_h)).unwrap();
+    let row = &t.rows[0];
+    assert!((row.grain.strain - eps).amax() < 1e-14);
+    assert!((row.grain.orientation.unwrap() - u_h).amax() < 1e-14);
+    assert!((row.stress.0 - want.0).amax() < 1e-2, "{} Pa", (row.stress.0 - want.0).amax());
+    assert!((row.grain.position - Vec3::new(10e-6, -20e-6, 30e-6)).amax() < 1e-20);
+    // Read raw, the orientation is the Fable one, 30° away about c.
+    let raw = read_imaged11_map(&p, &o).unwrap();
+    let rel = u_h.transpose() * raw[0].orientation.unwrap();
+    let angle = ((rel.trace() - 1.0) / 2.0).acos().to_degrees();
+    assert!((angle - 30.0).abs() < 1e-9, "{angle}");
 }
