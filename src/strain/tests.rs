@@ -542,3 +542,19 @@ fn imaged11_quartz_grain_end_to_end_through_the_frame_conversion() {
     let angle = ((rel.trace() - 1.0) / 2.0).acos().to_degrees();
     assert!((angle - 30.0).abs() < 1e-9, "{angle}");
 }
+
+#[test]
+fn strain_std_becomes_a_stress_std() {
+    let (_d, p) = temp_file("strain.csv", "grain,exx,eyy,ezz,eyz,exz,exy,std\n1,1e-3,0,0,0,0,0,1e-5\n2,0,0,0,0,0,0,\n");
+    let glass = Material::preset("glass").unwrap();
+    let t = stress_table(&p, StrainFormat::Table, &glass, &ReadOptions::default()).unwrap();
+    // ‖C‖ of an isotropic material is its hydrostatic eigenvalue 3K = E/(1 − 2ν).
+    let three_k = 72e9 / (1.0 - 2.0 * 0.23);
+    assert!((t.rows[0].stress_std.unwrap() - three_k * 1e-5).abs() < 1e-3);
+    assert_eq!(t.rows[1].stress_std, None);
+    let out = p.with_file_name("stress.csv");
+    write_stress_table(&out, &t).unwrap();
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert!(text.contains("grain,x,y,z,sxx,syy,szz,syz,sxz,sxy,std\n"), "{text}");
+    assert!(text.contains("\n2,,,,0,0,0,0,0,0,\n"), "{text}");
+}
