@@ -5,6 +5,7 @@
 //! Errors are printed once, as `error: …` with their cause chain.
 
 mod solve;
+mod stress;
 
 use std::path::PathBuf;
 
@@ -32,6 +33,58 @@ pub struct Args {
 pub enum Command {
     /// Solve one increment from its tables and write the contact forces.
     Solve(SolveArgs),
+    /// Turn a 3DXRD grain file into per-grain stresses (and strains) to check before solving.
+    Stress(StressArgs),
+}
+
+/// Format of a diffraction grain file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum StrainFormatArg {
+    /// HEXRD `grains.out`.
+    Hexrd,
+    /// ImageD11 `.map`/`.ubi`, or `*_grains.h5`.
+    Imaged11,
+    /// MIDAS `Grains.csv`.
+    Midas,
+    /// grainforce `strain.csv` (grain,x,y,z,exx,eyy,ezz,eyz,exz,exy [std] [u11..u33]).
+    Table,
+}
+
+/// `grainforce stress`.
+#[derive(Debug, clap::Args)]
+pub struct StressArgs {
+    /// The diffraction grain file.
+    #[arg(value_name = "FILE")]
+    pub input: PathBuf,
+    /// Its format.
+    #[arg(long, value_enum)]
+    pub format: StrainFormatArg,
+    /// Material: model, symmetry + stiffness or preset, stress_unit, crystal_frame,
+    /// reference_cell, strain_measure.
+    #[arg(long, value_name = "TOML")]
+    pub material: PathBuf,
+    /// Unit of positions in the file where the format does not fix it (ImageD11 translations,
+    /// tables): m, mm, um. HEXRD is always mm and MIDAS µm.
+    #[arg(long, value_name = "UNIT")]
+    pub length_unit: Option<String>,
+    /// Reject grains with completeness below this.
+    #[arg(long, value_name = "FRACTION")]
+    pub min_completeness: Option<f64>,
+    /// Reject grains with chi² above this.
+    #[arg(long, value_name = "CHI2")]
+    pub max_chi2: Option<f64>,
+    /// Reject grains indexed with fewer peaks than this.
+    #[arg(long, value_name = "N")]
+    pub min_npks: Option<u64>,
+    /// Output stresses: grain,x,y,z,sxx,syy,szz,syz,sxz,sxy (m, Pa, sample frame).
+    #[arg(short, long, value_name = "CSV")]
+    pub output: PathBuf,
+    /// Also write the strains: grain,x,y,z,exx,eyy,ezz,eyz,exz,exy (tensor shear).
+    #[arg(long, value_name = "CSV")]
+    pub strain_out: Option<PathBuf>,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
 }
 
 /// Units of the input files, as declared by the user (never guessed; default SI).
@@ -173,6 +226,7 @@ pub struct SolveArgs {
 pub fn run(args: Args) -> i32 {
     let result = match args.command {
         Command::Solve(a) => solve::run(a),
+        Command::Stress(a) => stress::run(a),
     };
     match result {
         Ok(code) => code,
