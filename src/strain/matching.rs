@@ -58,8 +58,8 @@ pub enum MatchError {
         last_step_deg: f64,
         /// Translation change of the last iteration (at the diffraction centroid), m.
         last_step_m: f64,
-        /// The last estimate.
-        transform: RigidTransform,
+        /// The last estimate (boxed to keep the error small).
+        transform: Box<RigidTransform>,
     },
     /// A rotation matrix that is not a proper rotation, or a bad axis/angle.
     #[error("invalid rotation: {0}")]
@@ -720,7 +720,7 @@ pub fn match_grains(
         comps[k].0.push(c);
     }
 
-    let solved: Vec<(Vec<(usize, usize, f64)>, bool)> = comps
+    let solved: Vec<(Vec<Pair>, bool)> = comps
         .par_iter()
         .map(|(cs, ds)| {
             if cs.len() == 1 && ds.len() == 1 {
@@ -767,6 +767,9 @@ pub fn match_grains(
         greedy_components,
     }
 }
+
+/// `(ct_index, dif_index, distance)`.
+type Pair = (usize, usize, f64);
 
 struct UnionFind {
     parent: Vec<usize>,
@@ -1086,7 +1089,7 @@ pub fn fit_transform(
             rms: out.report.residual_rms,
             last_step_deg: out.last_step_deg,
             last_step_m: out.last_step_m,
-            transform: out.report.transform,
+            transform: Box::new(out.report.transform),
         });
     }
     Ok(out.report)
