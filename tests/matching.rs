@@ -498,3 +498,31 @@ fn hundred_thousand_grains_match_and_fit() {
     // O(N²) would take minutes here; a generous guard against it.
     assert!(t_match.as_secs_f64() < 20.0);
 }
+
+#[test]
+fn fit_converges_on_many_small_noisy_sets() {
+    // Small sets with large noise (σ√2 = 85 µm against a 300 µm minimum spacing) are where an
+    // inlier at the threshold flips in and out between iterations, a cycle that never meets a
+    // step tolerance (2 of these 200 seeds before cycle detection); the fit must still settle,
+    // within the noise bound.
+    let mut not_converged = 0;
+    for seed in 0..200 {
+        let truth = RigidTransform::from_rotation_vector_deg(
+            Vec3::new(seed as f64, 90.0, -3.0 * seed as f64),
+            Vec3::new(1e-3, 0.0, -(seed as f64) * 1e-4),
+        )
+        .unwrap();
+        let s = scene(100 + seed, [8, 7, 5], &truth, 60e-6, 60e-6, 0.15);
+        let nudge = RigidTransform::from_axis_angle_deg(Vec3::new(1.0, -1.0, 0.5), 2.0, Vec3::new(40e-6, 0.0, 20e-6)).unwrap();
+        match fit_transform(&s.ct, &s.dif, &nudge.compose(&truth), &FitParams::default()) {
+            Ok(fit) => {
+                let (rot_bound, trans_bound, _) = noise_bounds(&s, 60e-6 * 2f64.sqrt());
+                let (rot_err, trans_err) = errors(&s, &fit.transform, &truth);
+                assert!(rot_err <= rot_bound && trans_err <= trans_bound, "seed {seed}: {rot_err:e}° {trans_err:e} m");
+            }
+            Err(MatchError::NotConverged { .. }) => not_converged += 1,
+            Err(e) => panic!("seed {seed}: {e}"),
+        }
+    }
+    assert_eq!(not_converged, 0);
+}

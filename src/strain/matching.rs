@@ -22,6 +22,7 @@ use nalgebra::{Rotation3, SymmetricEigen};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::fmt;
+use std::hash::{Hash, Hasher};
 
 // ---------------------------------------------------------------------------------------------
 // Errors
@@ -1062,7 +1063,10 @@ struct IcpOutcome {
 /// nearest CT centre (k-d tree), keeps the inliers `d ≤ outlier_k · σ̂` with the robust noise
 /// estimate `σ̂² = median(d²) / median(χ²₃)` (so that grains missing from either set, ≈ half of
 /// all pairs at most, do not pull the fit), and refits `R`, `t` to the inliers by [`kabsch`] from
-/// the original positions. It stops when the step is below `convergence`.
+/// the original positions. It stops when the step is below `convergence`, or when the inlier
+/// correspondences repeat those of an earlier iteration (a fixed point, or a cycle of an inlier
+/// at the threshold flipping in and out, which moves the estimate by a fraction of its standard
+/// error).
 ///
 /// ICP converges to the nearest local optimum: `initial` must be within a fraction of a grain
 /// spacing at the edge of the sample (a rotation error of roughly `spacing / sample size`
@@ -1129,6 +1133,7 @@ fn icp(
     let mut from = Vec::with_capacity(dif.len());
     let mut to = Vec::with_capacity(dif.len());
     let mut d2s: Vec<f64>;
+    let mut seen: Vec<u64> = Vec::new();
     while iterations < max_iterations {
         iterations += 1;
         let nn: Vec<Option<(usize, f64)>> = dif.par_iter().map(|p| tree.nearest(&t.apply(p))).collect();
@@ -1136,14 +1141,23 @@ fn icp(
         let thr2 = inlier_threshold2(&mut d2s, params, floor);
         from.clear();
         to.clear();
-        for (p, m) in dif.iter().zip(&nn) {
+        let mut hasher = std::collections::hash_map::DefaultHasher::new();
+        for (k, (p, m)) in dif.iter().zip(&nn).enumerate() {
             if let Some((c, d2)) = m {
                 if *d2 <= thr2 {
                     from.push(*p);
                     to.push(tree.pts[*c]);
+                    (k, *c).hash(&mut hasher);
                 }
             }
         }
+        // The estimate is a function of the inlier correspondences alone: when they repeat an
+        // earlier iteration's, ICP is at a fixed point (the previous set) or in a cycle (an
+        // inlier at the threshold flipping in and out, which moves the estimate by a fraction of
+        // its standard error). Either way further iterations change nothing: stop.
+        let key = hasher.finish();
+        let repeated = seen.contains(&key);
+        seen.push(key);
         if from.len() < params.min_inliers.max(3) {
             return Err(MatchError::TooFewPoints {
                 what: "inlier pairs",
@@ -1155,7 +1169,9 @@ fn icp(
         last_step_deg = t.angle_to_deg(&next);
         last_step_m = (t.apply(&centroid) - next.apply(&centroid)).norm();
         t = next;
-        if last_step_deg.to_radians() <= params.convergence && last_step_m <= params.convergence * scale {
+        if repeated
+            || (last_step_deg.to_radians() <= params.convergence && last_step_m <= params.convergence * scale)
+        {
             converged = true;
             break;
         }
