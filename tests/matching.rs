@@ -526,3 +526,30 @@ fn fit_converges_on_many_small_noisy_sets() {
     }
     assert_eq!(not_converged, 0);
 }
+
+#[test]
+fn global_fit_on_a_cubic_sample_uses_the_axis_aligned_candidates() {
+    // A cube of grains has no distinct principal axes, so only the 24 axis-aligned candidates
+    // can start ICP near the truth: 90° about z with a 2° tilt.
+    let truth = truth_90z_tilt();
+    let s = scene(20, [11, 11, 11], &truth, SIGMA, SIGMA, 0.1);
+    let fit = fit_transform_global(&s.ct, &s.dif, &FitParams::default()).unwrap();
+    let (rot_bound, trans_bound, _) = noise_bounds(&s, SIGMA * 2f64.sqrt());
+    let (rot_err, trans_err) = errors(&s, &fit.transform, &truth);
+    assert!(rot_err <= rot_bound && trans_err <= trans_bound, "{rot_err:e}° {trans_err:e} m");
+    // The candidates include the exact 90° about z.
+    let rz = RigidTransform::from_axis_angle_deg(Vec3::z(), 90.0, Vec3::zeros()).unwrap();
+    let g = initial_guesses(&s.ct, &s.dif).unwrap();
+    assert_eq!(g.len(), 28);
+    assert!(g.iter().any(|t| (t.rotation - rz.rotation).amax() < 1e-15));
+}
+
+#[test]
+fn match_errors_locate_in_the_manifest() {
+    let e = RigidTransform::from_rotation_matrix(Mat3::from_diagonal(&Vec3::new(1.0, -1.0, 1.0)), Vec3::zeros())
+        .unwrap_err()
+        .to_input_error("run.toml", Some(12), "frame_transform.rotation");
+    assert_eq!(e.kind, grainforce::error::InputErrorKind::Physics);
+    let text = e.to_string();
+    assert!(text.starts_with("run.toml:12: column 'frame_transform.rotation': invalid rotation"), "{text}");
+}

@@ -73,6 +73,30 @@ pub enum MatchError {
     NonFinite(String),
 }
 
+impl MatchError {
+    /// This error as an [`InputError`](crate::error::InputError) located at a manifest key, for
+    /// the manifest reader (a bad rotation is a physics error, an incomplete table a format
+    /// error, a NaN a value error).
+    pub fn to_input_error(
+        &self,
+        file: impl AsRef<std::path::Path>,
+        line: Option<usize>,
+        key: &str,
+    ) -> crate::error::InputError {
+        use crate::error::{InputError, InputErrorKind};
+        let kind = match self {
+            MatchError::InvalidRotation(_) => InputErrorKind::Physics,
+            MatchError::NonFinite(_) => InputErrorKind::Value,
+            _ => InputErrorKind::Format,
+        };
+        let e = InputError::new(kind, file, self.to_string()).in_column(key);
+        match line {
+            Some(l) => e.at_line(l),
+            None => e,
+        }
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Rigid transforms
 // ---------------------------------------------------------------------------------------------
@@ -438,27 +462,32 @@ impl<'a> KdTree<'a> {
 
     /// The nearest point to `q`: (index into `pts`, squared distance).
     fn nearest(&self, q: &Vec3) -> Option<(usize, f64)> {
+        self.nearest_excluding(q, usize::MAX)
+    }
+
+    /// The nearest point to `q` other than the point `skip`.
+    fn nearest_excluding(&self, q: &Vec3, skip: usize) -> Option<(usize, f64)> {
         let mut best = (usize::MAX, f64::INFINITY);
-        self.nearest_in(q, 0, self.order.len(), &mut best);
+        self.nearest_in(q, skip, 0, self.order.len(), &mut best);
         (best.0 != usize::MAX).then_some(best)
     }
 
-    fn nearest_in(&self, q: &Vec3, lo: usize, hi: usize, best: &mut (usize, f64)) {
+    fn nearest_in(&self, q: &Vec3, skip: usize, lo: usize, hi: usize, best: &mut (usize, f64)) {
         if lo >= hi {
             return;
         }
         let mid = (lo + hi) / 2;
         let i = self.order[mid];
         let d2 = (self.pts[i] - q).norm_squared();
-        if d2 < best.1 {
+        if d2 < best.1 && i != skip {
             *best = (i, d2);
         }
         let dim = self.dims[mid] as usize;
         let diff = q[dim] - self.pts[i][dim];
         let (first, second) = if diff <= 0.0 { ((lo, mid), (mid + 1, hi)) } else { ((mid + 1, hi), (lo, mid)) };
-        self.nearest_in(q, first.0, first.1, best);
+        self.nearest_in(q, skip, first.0, first.1, best);
         if diff * diff < best.1 {
-            self.nearest_in(q, second.0, second.1, best);
+            self.nearest_in(q, skip, second.0, second.1, best);
         }
     }
 
@@ -1301,10 +1330,10 @@ fn principal_axes(pts: &[Vec3]) -> (Vec3, Mat3) {
     (c, vecs)
 }
 
-/// Estimates the transform with no initial guess: ICP (on an evenly strided subset of
-/// `coarse_points` diffraction grains) from every [`initial_guesses`] candidate, ranked by how
-/// many mapped grains land within `score_radius` of a CT grain (then by residual), and a full
-/// [`fit_transform`] from the best. See [`initial_guesses`] for what this can and cannot find.
+/// Estimates the transform with no initial guess: 8 ICP iterations (on an evenly strided subset
+/// of `coarse_points` diffraction grains) from every [`initial_guesses`] candidate, ranked by how
+/// many mapped grains land within `score_radius` of a CT grain (then by residual); 40 more from
+/// the best 4, ranked again; and a full [`fit_transform`] from the best. See [`initial_guesses`] for what this can and cannot find.
 pub fn fit_transform_global(ct: &[MatchPoint], dif: &[MatchPoint], params: &FitParams) -> Result<FitReport, MatchError> {
     let guesses = initial_guesses(ct, dif)?;
     let ct_pos: Vec<Vec3> = ct.iter().map(|p| p.position).collect();
@@ -1323,38 +1352,34 @@ pub fn fit_transform_global(ct: &[MatchPoint], dif: &[MatchPoint], params: &FitP
             let mut nn: Vec<f64> = ct_idx
                 .iter()
                 .step_by(cstride)
-                .map(|&i| {
-                    let mut out = Vec::new();
-                    // The nearest other point: search outward until one is found.
-                    let mut r = 1e-9_f64.max(1e-6 * ct_pos[i].norm());
-                    loop {
-                        out.clear();
-                        tree.within(&ct_pos[i], r, &mut out);
-                        if out.len() >= 2 || r > 1e6 {
-                            break;
-                        }
-                        r *= 2.0;
-                    }
-                    out.iter().filter(|x| x.0 != i).map(|x| x.1).fold(f64::INFINITY, f64::min)
-                })
+                .filter_map(|&i| tree.nearest_excluding(&ct_pos[i], i).map(|x| x.1.sqrt()))
                 .collect();
             nn.sort_by(|a, b| a.total_cmp(b));
-            0.5 * nn[nn.len() / 2]
+            0.5 * nn.get(nn.len() / 2).copied().unwrap_or(f64::INFINITY)
         }
     };
-    let coarse_iter = params.max_iterations.min(40);
-    let scored: Vec<(usize, f64, RigidTransform)> = guesses
-        .par_iter()
-        .filter_map(|g| {
-            let out = icp(&tree, &sub, g, params, coarse_iter).ok()?;
-            let t = out.report.transform;
-            let hits = sub.iter().filter(|p| tree.nearest(&t.apply(p)).is_some_and(|x| x.1.sqrt() <= radius)).count();
-            Some((hits, out.report.residual_rms, t))
-        })
-        .collect();
-    let best = scored
-        .iter()
-        .max_by(|a, b| a.0.cmp(&b.0).then(b.1.total_cmp(&a.1)))
+    // Two rounds: a few ICP iterations from every candidate, then more from the best few (a
+    // candidate near the truth already lands most grains within the radius after a few steps;
+    // the wrong ones land a small fraction).
+    let score = |guesses: &[RigidTransform], iterations: usize| -> Vec<(usize, f64, RigidTransform)> {
+        let mut scored: Vec<(usize, f64, RigidTransform)> = guesses
+            .par_iter()
+            .filter_map(|g| {
+                let out = icp(&tree, &sub, g, params, iterations).ok()?;
+                let t = out.report.transform;
+                let hits =
+                    sub.iter().filter(|p| tree.nearest(&t.apply(p)).is_some_and(|x| x.1.sqrt() <= radius)).count();
+                Some((hits, out.report.residual_rms, t))
+            })
+            .collect();
+        scored.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.total_cmp(&b.1)));
+        scored
+    };
+    let first = score(&guesses, params.max_iterations.min(8));
+    let finalists: Vec<RigidTransform> = first.iter().take(4).map(|x| x.2).collect();
+    let second = score(&finalists, params.max_iterations.min(40));
+    let best = second
+        .first()
         .ok_or(MatchError::TooFewPoints { what: "inlier pairs", needed: params.min_inliers.max(3), found: 0 })?;
     fit_transform(ct, dif, &best.2, params)
 }
@@ -1376,6 +1401,10 @@ mod tests {
         let tree = KdTree::new(&p, (0..p.len()).collect());
         for q in pts(&mut rng, 200) {
             let (i, d2) = tree.nearest(&q).unwrap();
+            let (i2, d22) = tree.nearest_excluding(&q, i).unwrap();
+            let bf2 = (0..p.len()).filter(|&j| j != i).map(|j| (p[j] - q).norm_squared()).fold(f64::INFINITY, f64::min);
+            assert_eq!(d22, bf2);
+            assert!(i2 != i);
             let bf = (0..p.len()).map(|j| (p[j] - q).norm_squared()).fold(f64::INFINITY, f64::min);
             assert_eq!(d2, bf);
             assert_eq!((p[i] - q).norm_squared(), bf);
