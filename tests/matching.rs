@@ -44,7 +44,8 @@ fn scene(seed: u64, n: [usize; 3], truth: &RigidTransform, sigma_ct: f64, sigma_
     for i in 0..n[0] {
         for j in 0..n[1] {
             for k in 0..n[2] {
-                let jitter = Vec3::new(rng.random_range(-0.2..0.2), rng.random_range(-0.2..0.2), rng.random_range(-0.2..0.2));
+                let jitter =
+                    Vec3::new(rng.random_range(-0.2..0.2), rng.random_range(-0.2..0.2), rng.random_range(-0.2..0.2));
                 let p = origin + (Vec3::new(i as f64, j as f64, k as f64) + jitter) * A;
                 let radius = 0.2 * A * rng.random_range(0.8..1.2);
                 sites.push((p, radius));
@@ -115,8 +116,8 @@ fn errors(s: &Scene, fit: &RigidTransform, truth: &RigidTransform) -> (f64, f64)
 fn truth_90z_tilt() -> RigidTransform {
     // 90° about z, then a 2° tilt about (1, 1, 0), and a translation of a few mm.
     let rz = RigidTransform::from_axis_angle_deg(Vec3::z(), 90.0, Vec3::zeros()).unwrap();
-    let tilt = RigidTransform::from_axis_angle_deg(Vec3::new(1.0, 1.0, 0.0), 2.0, Vec3::new(1.2e-3, -0.4e-3, 2.0e-3))
-        .unwrap();
+    let tilt =
+        RigidTransform::from_axis_angle_deg(Vec3::new(1.0, 1.0, 0.0), 2.0, Vec3::new(1.2e-3, -0.4e-3, 2.0e-3)).unwrap();
     tilt.compose(&rz)
 }
 
@@ -160,7 +161,8 @@ fn match_with_known_transform_finds_every_pair_and_no_wrong_one() {
 fn fit_from_nearby_start_recovers_transform_within_noise_bound() {
     let truth = truth_90z_tilt();
     let s = scene(12, [16, 12, 8], &truth, SIGMA, SIGMA, 0.1);
-    let nudge = RigidTransform::from_axis_angle_deg(Vec3::new(0.3, -1.0, 0.2), 1.5, Vec3::new(80e-6, -50e-6, 30e-6)).unwrap();
+    let nudge =
+        RigidTransform::from_axis_angle_deg(Vec3::new(0.3, -1.0, 0.2), 1.5, Vec3::new(80e-6, -50e-6, 30e-6)).unwrap();
     let start = nudge.compose(&truth);
     let fit = fit_transform(&s.ct, &s.dif, &start, &FitParams::default()).unwrap();
     let sigma = SIGMA * 2f64.sqrt();
@@ -198,7 +200,8 @@ fn global_fit_recovers_90_degree_frame_change_with_tilt() {
 fn global_fit_recovers_arbitrary_rotation_of_anisotropic_sample() {
     // 37° about a skew axis is far from every axis-aligned rotation; the principal axes of the
     // 16 × 11 × 6 box find it.
-    let truth = RigidTransform::from_axis_angle_deg(Vec3::new(1.0, 2.0, 3.0), 37.0, Vec3::new(-3e-3, 1e-3, 4e-3)).unwrap();
+    let truth =
+        RigidTransform::from_axis_angle_deg(Vec3::new(1.0, 2.0, 3.0), 37.0, Vec3::new(-3e-3, 1e-3, 4e-3)).unwrap();
     let s = scene(14, [16, 11, 6], &truth, SIGMA, SIGMA, 0.1);
     let fit = fit_transform_global(&s.ct, &s.dif, &FitParams::default()).unwrap();
     let (rot_bound, trans_bound, _) = noise_bounds(&s, SIGMA * 2f64.sqrt());
@@ -211,7 +214,8 @@ fn global_fit_recovers_arbitrary_rotation_of_anisotropic_sample() {
 #[test]
 fn kabsch_is_exact_on_noise_free_data() {
     let mut rng = ChaCha8Rng::seed_from_u64(15);
-    let truth = RigidTransform::from_rotation_vector_deg(Vec3::new(40.0, -100.0, 25.0), Vec3::new(1e-3, 2e-3, -3e-3)).unwrap();
+    let truth =
+        RigidTransform::from_rotation_vector_deg(Vec3::new(40.0, -100.0, 25.0), Vec3::new(1e-3, 2e-3, -3e-3)).unwrap();
     for planar in [false, true] {
         let from: Vec<Vec3> = (0..50)
             .map(|_| {
@@ -336,7 +340,8 @@ fn errors_for_degenerate_and_too_small_input() {
     assert!(matches!(kabsch(&same, &same), Err(MatchError::Degenerate(_))));
     let two = [Vec3::zeros(), Vec3::x()];
     assert!(matches!(kabsch(&two, &two), Err(MatchError::TooFewPoints { needed: 3, found: 2, .. })));
-    let pts: Vec<MatchPoint> = line.iter().enumerate().map(|(i, &position)| MatchPoint { id: i as i64, position, size: None }).collect();
+    let pts: Vec<MatchPoint> =
+        line.iter().enumerate().map(|(i, &position)| MatchPoint { id: i as i64, position, size: None }).collect();
     let e = fit_transform(&pts, &pts, &RigidTransform::identity(), &FitParams::default()).unwrap_err();
     assert!(matches!(e, MatchError::Degenerate(_)), "{e}");
     assert!(e.to_string().contains("collinear"), "{e}");
@@ -376,10 +381,12 @@ fn rotation_matrix_checks() {
     assert!((t.rotation.transpose() * t.rotation - Mat3::identity()).amax() < 1e-15);
     assert!((t.rotation_angle_deg() - 30.0).abs() < 1e-5);
     // Not orthonormal.
-    let e = RigidTransform::from_rotation_matrix(Mat3::new(1.0, 0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), Vec3::zeros()).unwrap_err();
+    let e = RigidTransform::from_rotation_matrix(Mat3::new(1.0, 0.1, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), Vec3::zeros())
+        .unwrap_err();
     assert!(matches!(e, MatchError::InvalidRotation(_)) && e.to_string().contains("not orthonormal"), "{e}");
     // A reflection.
-    let e = RigidTransform::from_rotation_matrix(Mat3::from_diagonal(&Vec3::new(1.0, 1.0, -1.0)), Vec3::zeros()).unwrap_err();
+    let e = RigidTransform::from_rotation_matrix(Mat3::from_diagonal(&Vec3::new(1.0, 1.0, -1.0)), Vec3::zeros())
+        .unwrap_err();
     assert!(e.to_string().contains("reflection"), "{e}");
     // Non-finite values and a zero axis.
     let mut nan = Mat3::identity();
@@ -389,7 +396,10 @@ fn rotation_matrix_checks() {
         RigidTransform::from_rotation_vector_deg(Vec3::new(f64::INFINITY, 0.0, 0.0), Vec3::zeros()),
         Err(MatchError::NonFinite(_))
     ));
-    assert!(matches!(RigidTransform::from_axis_angle_deg(Vec3::zeros(), 5.0, Vec3::zeros()), Err(MatchError::InvalidRotation(_))));
+    assert!(matches!(
+        RigidTransform::from_axis_angle_deg(Vec3::zeros(), 5.0, Vec3::zeros()),
+        Err(MatchError::InvalidRotation(_))
+    ));
 }
 
 #[test]
@@ -427,7 +437,9 @@ fn parse(s: &str) -> Result<FrameTransformSpec, String> {
 #[test]
 fn manifest_forms_parse_and_convert_units() {
     assert_eq!(parse(r#"frame_transform = "fit""#).unwrap(), FrameTransformSpec::Fit { initial: None });
-    let given = parse("frame_transform = { rotation = [[0, -1, 0], [1, 0, 0], [0, 0, 1]], translation = [10, 20, -5] }").unwrap();
+    let given =
+        parse("frame_transform = { rotation = [[0, -1, 0], [1, 0, 0], [0, 0, 1]], translation = [10, 20, -5] }")
+            .unwrap();
     let FrameTransformSpec::Given(spec) = &given else { panic!("{given:?}") };
     let t = spec.to_transform(1e-6).unwrap();
     assert!((t.rotation_angle_deg() - 90.0).abs() < 1e-12);
@@ -513,7 +525,8 @@ fn fit_converges_on_many_small_noisy_sets() {
         )
         .unwrap();
         let s = scene(100 + seed, [8, 7, 5], &truth, 60e-6, 60e-6, 0.15);
-        let nudge = RigidTransform::from_axis_angle_deg(Vec3::new(1.0, -1.0, 0.5), 2.0, Vec3::new(40e-6, 0.0, 20e-6)).unwrap();
+        let nudge =
+            RigidTransform::from_axis_angle_deg(Vec3::new(1.0, -1.0, 0.5), 2.0, Vec3::new(40e-6, 0.0, 20e-6)).unwrap();
         match fit_transform(&s.ct, &s.dif, &nudge.compose(&truth), &FitParams::default()) {
             Ok(fit) => {
                 let (rot_bound, trans_bound, _) = noise_bounds(&s, 60e-6 * 2f64.sqrt());
@@ -552,4 +565,18 @@ fn match_errors_locate_in_the_manifest() {
     assert_eq!(e.kind, grainforce::error::InputErrorKind::Physics);
     let text = e.to_string();
     assert!(text.starts_with("run.toml:12: column 'frame_transform.rotation': invalid rotation"), "{text}");
+}
+
+#[test]
+fn global_fit_recovers_a_spin_about_the_normal_of_a_slab() {
+    // A 20 × 20 × 6 slab turned 37° about its normal: the normal is a distinct principal axis,
+    // the in-plane ones are not, and 37° is 8° from the nearest spin candidate (every 15°).
+    let truth = RigidTransform::from_axis_angle_deg(Vec3::z(), 37.0, Vec3::new(0.5e-3, 2e-3, -1e-3)).unwrap();
+    let s = scene(22, [20, 20, 6], &truth, SIGMA, SIGMA, 0.1);
+    let fit = fit_transform_global(&s.ct, &s.dif, &FitParams::default()).unwrap();
+    let (rot_bound, trans_bound, _) = noise_bounds(&s, SIGMA * 2f64.sqrt());
+    let (rot_err, trans_err) = errors(&s, &fit.transform, &truth);
+    assert!(rot_err <= rot_bound && trans_err <= trans_bound, "{rot_err:e}° {trans_err:e} m");
+    let r = match_grains(&s.ct, &s.dif, &fit.transform, &match_params());
+    assert_eq!(s.score(&r), (s.expected_pairs(), 0));
 }

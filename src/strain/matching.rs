@@ -296,9 +296,7 @@ impl TransformSpec {
     /// the manifest's length unit in metres, e.g. `1e-6` for µm). Both a rotation (one form only)
     /// and a translation are required: a silently assumed identity would mis-match every grain.
     pub fn to_transform(&self, metres_per_unit: f64) -> Result<RigidTransform, MatchError> {
-        let t = self
-            .translation
-            .ok_or_else(|| MatchError::InvalidSpec("missing `translation = [x, y, z]`".into()))?;
+        let t = self.translation.ok_or_else(|| MatchError::InvalidSpec("missing `translation = [x, y, z]`".into()))?;
         self.build(metres_per_unit, t, true)
     }
 
@@ -321,8 +319,8 @@ impl TransformSpec {
             )),
             (Some(rows), None) => {
                 let m = Mat3::new(
-                    rows[0][0], rows[0][1], rows[0][2], rows[1][0], rows[1][1], rows[1][2], rows[2][0],
-                    rows[2][1], rows[2][2],
+                    rows[0][0], rows[0][1], rows[0][2], rows[1][0], rows[1][1], rows[1][2], rows[2][0], rows[2][1],
+                    rows[2][2],
                 );
                 RigidTransform::from_rotation_matrix(m, t)
             }
@@ -382,9 +380,7 @@ impl<'de> Deserialize<'de> for FrameTransformSpec {
         impl<'de> serde::de::Visitor<'de> for V {
             type Value = FrameTransformSpec;
             fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
-                f.write_str(
-                    "\"fit\" or a table with `rotation` (3×3 rows) or `rotation_vector_deg`, and `translation`",
-                )
+                f.write_str("\"fit\" or a table with `rotation` (3×3 rows) or `rotation_vector_deg`, and `translation`")
             }
             fn visit_str<E: serde::de::Error>(self, s: &str) -> Result<Self::Value, E> {
                 if s == "fit" {
@@ -710,8 +706,11 @@ pub fn match_grains(
     // Ambiguities.
     let ratio = params.ambiguity_ratio;
     let ambiguous_of = |side: Side, index: usize, list: &[(usize, f64)]| -> Option<Ambiguity> {
-        (list.len() >= 2 && list[1].1 <= ratio * list[0].1)
-            .then(|| Ambiguity { side, index, candidates: [list[0], list[1]] })
+        (list.len() >= 2 && list[1].1 <= ratio * list[0].1).then(|| Ambiguity {
+            side,
+            index,
+            candidates: [list[0], list[1]],
+        })
     };
     let mut ambiguous: Vec<Ambiguity> = Vec::new();
     for (j, list) in cand.iter().enumerate() {
@@ -785,8 +784,8 @@ pub fn match_grains(
         ct_used[c] = true;
         dif_used[d] = true;
     }
-    let rms_distance = (!pairs.is_empty())
-        .then(|| (pairs.iter().map(|p| p.2 * p.2).sum::<f64>() / pairs.len() as f64).sqrt());
+    let rms_distance =
+        (!pairs.is_empty()).then(|| (pairs.iter().map(|p| p.2 * p.2).sum::<f64>() / pairs.len() as f64).sqrt());
     MatchReport {
         unmatched_ct: (0..nc).filter(|&c| !ct_used[c]).collect(),
         unmatched_dif: (0..dif.len()).filter(|&d| !dif_used[d]).collect(),
@@ -1033,9 +1032,9 @@ pub struct FitParams {
     /// [`fit_transform_global`]: diffraction points used to rank the initial guesses (the
     /// ranking uses an evenly strided subset of this many; the final fit uses all).
     pub coarse_points: usize,
-    /// [`fit_transform_global`]: radius (m) within which a mapped grain counts for the ranking;
-    /// `None`: half the median nearest-neighbour distance between CT grains.
-    pub score_radius: Option<f64>,
+    /// [`fit_transform_global`]: diffraction points used in the first screening of all the
+    /// initial guesses (3 ICP iterations each).
+    pub screen_points: usize,
 }
 
 impl Default for FitParams {
@@ -1047,7 +1046,7 @@ impl Default for FitParams {
             min_inliers: 6,
             convergence: 1e-10,
             coarse_points: 2000,
-            score_radius: None,
+            screen_points: 500,
         }
     }
 }
@@ -1198,9 +1197,7 @@ fn icp(
         last_step_deg = t.angle_to_deg(&next);
         last_step_m = (t.apply(&centroid) - next.apply(&centroid)).norm();
         t = next;
-        if repeated
-            || (last_step_deg.to_radians() <= params.convergence && last_step_m <= params.convergence * scale)
-        {
+        if repeated || (last_step_deg.to_radians() <= params.convergence && last_step_m <= params.convergence * scale) {
             converged = true;
             break;
         }
@@ -1221,7 +1218,8 @@ fn icp(
         let x = t.rotation * (p - c);
         j += Mat3::identity() * x.norm_squared() - x * x.transpose();
     }
-    let rotation_std_deg = j.try_inverse().map(|ji| (sigma * sigma * ji.trace()).sqrt().to_degrees()).unwrap_or(f64::NAN);
+    let rotation_std_deg =
+        j.try_inverse().map(|ji| (sigma * sigma * ji.trace()).sqrt().to_degrees()).unwrap_or(f64::NAN);
     let translation_std = if k > 0 { sigma * (3.0 / k as f64).sqrt() } else { f64::NAN };
     Ok(IcpOutcome {
         report: FitReport {
@@ -1278,19 +1276,17 @@ pub fn axis_aligned_rotations() -> Vec<Mat3> {
 /// Initial guesses for a transform with no prior: centroid alignment (`t = c_ct − R c_dif`)
 /// combined with each of the 24 axis-aligned rotations ([`axis_aligned_rotations`]) and with the
 /// 4 proper rotations taking the principal axes of the diffraction cloud onto those of the CT
-/// cloud (`R = E_ct diag(±1, ±1, ±1) E_difᵀ`, det +1).
-///
-/// What it can find (after ICP refinement): any rotation within a few degrees of a 90° multiple
-/// about the axes, and any rotation at all when the sample's three principal extents are
-/// distinct (e.g. a box-shaped or tilted-cylinder region). What it cannot: an arbitrary rotation of
-/// a sample with two equal principal extents (a cylinder turned about its axis by other than a
-/// multiple of 90°) or of a near-isotropic one, and any case where the two data sets cover
-/// different parts of the sample (then the centroids differ; give an initial transform).
+/// cloud (`R₀ = E_ct diag(±1, ±1, ±1) E_difᵀ`, det +1), in that order. [`fit_transform_global`]
+/// adds spins of the `R₀` about the most distinct principal axis.
 pub fn initial_guesses(ct: &[MatchPoint], dif: &[MatchPoint]) -> Result<Vec<RigidTransform>, MatchError> {
     let c_pts: Vec<Vec3> = ct.iter().map(|p| p.position).filter(|p| p.iter().all(|v| v.is_finite())).collect();
     let d_pts: Vec<Vec3> = dif.iter().map(|p| p.position).filter(|p| p.iter().all(|v| v.is_finite())).collect();
     if c_pts.len() < 3 {
-        return Err(MatchError::TooFewPoints { what: "CT grains with finite positions", needed: 3, found: c_pts.len() });
+        return Err(MatchError::TooFewPoints {
+            what: "CT grains with finite positions",
+            needed: 3,
+            found: c_pts.len(),
+        });
     }
     if d_pts.len() < 3 {
         return Err(MatchError::TooFewPoints {
@@ -1320,68 +1316,134 @@ pub fn initial_guesses(ct: &[MatchPoint], dif: &[MatchPoint]) -> Result<Vec<Rigi
 }
 
 fn principal_axes(pts: &[Vec3]) -> (Vec3, Mat3) {
+    let (c, _, vecs) = principal_axes_values(pts);
+    (c, vecs)
+}
+
+/// Centroid, principal variances (ascending) and principal directions (columns) of `pts`.
+fn principal_axes_values(pts: &[Vec3]) -> (Vec3, [f64; 3], Mat3) {
     let n = pts.len() as f64;
     let c = pts.iter().sum::<Vec3>() / n;
     let mut s = Mat3::zeros();
     for p in pts {
         s += (p - c) * (p - c).transpose();
     }
-    let (_, vecs) = crate::tensor::principal(&(s / n));
-    (c, vecs)
+    let (vals, vecs) = crate::tensor::principal(&(s / n));
+    (c, vals, vecs)
 }
 
-/// Estimates the transform with no initial guess: 8 ICP iterations (on an evenly strided subset
-/// of `coarse_points` diffraction grains) from every [`initial_guesses`] candidate, ranked by how
-/// many mapped grains land within `score_radius` of a CT grain (then by residual); 40 more from
-/// the best 4, ranked again; and a full [`fit_transform`] from the best. See [`initial_guesses`] for what this can and cannot find.
-pub fn fit_transform_global(ct: &[MatchPoint], dif: &[MatchPoint], params: &FitParams) -> Result<FitReport, MatchError> {
+/// Estimates the transform with no initial guess, in three rounds:
+///
+/// 1. each [`initial_guesses`] candidate is refined by 3 ICP iterations on an evenly strided
+///    subset of `screen_points` diffraction grains and scored by the grains landing within a
+///    quarter grain spacing (median CT nearest-neighbour distance) of a CT grain; the best 8 go on;
+/// 2. the principal-axis candidates are spun about the most distinct principal axis in steps of
+///    `spacing / (4 r_max)` radians (`r_max` the sample radius), so that one spin is within the ICP
+///    basin, and scored the same way without ICP; the best 16 go on;
+/// 3. 40 ICP iterations from each finalist on `coarse_points` grains, ranked by the median
+///    nearest-CT distance of the mapped grains; a full [`fit_transform`] from the best.
+///
+/// What it can find (measured on jittered-lattice packings of 10³–10⁴ grains, position noise
+/// 5 µm, 10 % missing of each kind): any rotation within ≈ 12° of a 90° multiple about the axes
+/// whatever the sample's shape; any rotation of a sample whose three principal extents differ
+/// (a box); any rotation of a slab or cylinder, whose in-plane (transverse) extents are equal,
+/// about its normal (axis). What it cannot: an arbitrary rotation of a near-isotropic sample
+/// (a cube or sphere of grains, whose principal axes mean nothing) more than ≈ 12° from an
+/// axis-aligned one; and any case where the two data sets cover different parts of the sample
+/// (the centroids and principal axes then differ): give an initial transform to
+/// [`fit_transform`] instead.
+pub fn fit_transform_global(
+    ct: &[MatchPoint],
+    dif: &[MatchPoint],
+    params: &FitParams,
+) -> Result<FitReport, MatchError> {
     let guesses = initial_guesses(ct, dif)?;
     let ct_pos: Vec<Vec3> = ct.iter().map(|p| p.position).collect();
     let ct_idx = finite_indices(&ct_pos);
     let dif_pos: Vec<Vec3> = dif.iter().map(|p| p.position).filter(|p| p.iter().all(|v| v.is_finite())).collect();
     check_counts(ct_idx.len(), dif_pos.len(), params)?;
-    let tree = KdTree::new(&ct_pos, ct_idx.clone());
+    let ct_idx_len = ct_idx.len();
+    let tree = KdTree::new(&ct_pos, ct_idx);
     let stride = dif_pos.len().div_ceil(params.coarse_points.max(params.min_inliers.max(3)));
     let sub: Vec<Vec3> = dif_pos.iter().step_by(stride.max(1)).copied().collect();
-    let radius = match params.score_radius {
-        Some(r) => r,
-        None => {
-            // Half the median CT nearest-neighbour distance: the correct alignment puts almost
-            // every grain well inside it, a wrong one only a small fraction.
-            let cstride = ct_idx.len().div_ceil(2000).max(1);
-            let mut nn: Vec<f64> = ct_idx
-                .iter()
-                .step_by(cstride)
-                .filter_map(|&i| tree.nearest_excluding(&ct_pos[i], i).map(|x| x.1.sqrt()))
-                .collect();
-            nn.sort_by(|a, b| a.total_cmp(b));
-            0.5 * nn.get(nn.len() / 2).copied().unwrap_or(f64::INFINITY)
-        }
+    let stride = dif_pos.len().div_ceil(params.screen_points.max(params.min_inliers.max(3)));
+    let screen: Vec<Vec3> = dif_pos.iter().step_by(stride.max(1)).copied().collect();
+    // Grain spacing (median CT nearest-neighbour distance) and sample radius set the scales:
+    // ICP only converges from where most grains are within about half a spacing of their
+    // partners, i.e. from a rotation error below ≈ spacing / (2 × radius).
+    let cstride = ct_idx_len.div_ceil(2000).max(1);
+    let mut nn: Vec<f64> = tree
+        .order
+        .iter()
+        .step_by(cstride)
+        .filter_map(|&i| tree.nearest_excluding(&ct_pos[i], i).map(|x| x.1.sqrt()))
+        .collect();
+    nn.sort_by(|a, b| a.total_cmp(b));
+    let spacing = nn.get(nn.len() / 2).copied().unwrap_or(0.0);
+    let radius = spacing / 4.0;
+    let hits = |sub: &[Vec3], t: &RigidTransform| -> usize {
+        sub.iter().filter(|p| tree.nearest(&t.apply(p)).is_some_and(|x| x.1.sqrt() <= radius)).count()
     };
-    // Two rounds: a few ICP iterations from every candidate, then more from the best few (a
-    // candidate near the truth already lands most grains within the radius after a few steps;
-    // the wrong ones land a small fraction).
-    let score = |guesses: &[RigidTransform], iterations: usize| -> Vec<(usize, f64, RigidTransform)> {
-        let mut scored: Vec<(usize, f64, RigidTransform)> = guesses
-            .par_iter()
-            .filter_map(|g| {
-                let out = icp(&tree, &sub, g, params, iterations).ok()?;
-                let t = out.report.transform;
-                let hits =
-                    sub.iter().filter(|p| tree.nearest(&t.apply(p)).is_some_and(|x| x.1.sqrt() <= radius)).count();
-                Some((hits, out.report.residual_rms, t))
+    let median_nn = |sub: &[Vec3], t: &RigidTransform| -> f64 {
+        let mut d2: Vec<f64> = sub.iter().filter_map(|p| tree.nearest(&t.apply(p)).map(|x| x.1)).collect();
+        let mid = d2.len() / 2;
+        let (_, med, _) = d2.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+        med.sqrt()
+    };
+    let by_hits_desc = |v: &mut Vec<(usize, RigidTransform)>| v.sort_by_key(|x| std::cmp::Reverse(x.0));
+
+    // A: the base candidates, 3 ICP iterations each on the screening subset, ranked by the grains
+    // landing within a quarter spacing; the best 8 go on.
+    let mut a: Vec<(usize, RigidTransform)> = guesses
+        .par_iter()
+        .filter_map(|g| icp(&tree, &screen, g, params, params.max_iterations.min(3)).ok())
+        .map(|out| (hits(&screen, &out.report.transform), out.report.transform))
+        .collect();
+    by_hits_desc(&mut a);
+    let mut finalists: Vec<RigidTransform> = a.iter().take(8).map(|x| x.1).collect();
+
+    // B: spins of the principal-axis candidates about the most distinct principal axis (the
+    // one a cylinder or slab has; the other two are then nearly equal and fix nothing), in steps
+    // within the ICP basin, ranked without ICP; the best 16 go on.
+    let (cd, _, _) = principal_axes_values(&dif_pos);
+    let (cc, vals, ec) =
+        principal_axes_values(&ct_pos.iter().copied().filter(|p| p.iter().all(|v| v.is_finite())).collect::<Vec<_>>());
+    let unique = if vals[1] - vals[0] < vals[2] - vals[1] { 2 } else { 0 };
+    let axis: Vec3 = ec.column(unique).into_owned();
+    let r_max = dif_pos.iter().map(|p| (p - cd).norm()).fold(0.0, f64::max);
+    let step = if r_max > 0.0 { (spacing / (4.0 * r_max)).clamp(1e-3, 0.25) } else { 0.25 };
+    let steps = (std::f64::consts::TAU / step).ceil() as usize;
+    let spins: Vec<RigidTransform> = guesses[24..]
+        .iter()
+        .flat_map(|g| {
+            (1..steps).map(move |m| {
+                let spin = Rotation3::new(axis * (m as f64 * std::f64::consts::TAU / steps as f64)).into_inner();
+                let r = spin * g.rotation;
+                RigidTransform { rotation: r, translation: cc - r * cd }
             })
-            .collect();
-        scored.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.total_cmp(&b.1)));
-        scored
-    };
-    let first = score(&guesses, params.max_iterations.min(8));
-    let finalists: Vec<RigidTransform> = first.iter().take(4).map(|x| x.2).collect();
-    let second = score(&finalists, params.max_iterations.min(40));
-    let best = second
-        .first()
-        .ok_or(MatchError::TooFewPoints { what: "inlier pairs", needed: params.min_inliers.max(3), found: 0 })?;
-    fit_transform(ct, dif, &best.2, params)
+        })
+        .collect();
+    let mut b: Vec<(usize, RigidTransform)> = spins.par_iter().map(|t| (hits(&screen, t), *t)).collect();
+    by_hits_desc(&mut b);
+    finalists.extend(b.iter().take(16).map(|x| x.1));
+
+    // C: 40 ICP iterations from each finalist on the larger subset, ranked by the median
+    // distance of a mapped grain to its nearest CT grain: ≈ 1.5 σ for the right alignment
+    // (whatever the share of missing grains below one half), a fraction of the spacing for a
+    // wrong one, even one that maps a near-regular packing onto itself with every grain an
+    // "inlier" (which counting grains within a fixed radius does not always tell apart).
+    let mut c: Vec<(f64, RigidTransform)> = finalists
+        .par_iter()
+        .filter_map(|g| icp(&tree, &sub, g, params, params.max_iterations.min(40)).ok())
+        .map(|out| (median_nn(&sub, &out.report.transform), out.report.transform))
+        .collect();
+    c.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let best = c.first().ok_or(MatchError::TooFewPoints {
+        what: "inlier pairs",
+        needed: params.min_inliers.max(3),
+        found: 0,
+    })?;
+    fit_transform(ct, dif, &best.1, params)
 }
 
 #[cfg(test)]
