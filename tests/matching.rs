@@ -580,3 +580,39 @@ fn global_fit_recovers_a_spin_about_the_normal_of_a_slab() {
     let r = match_grains(&s.ct, &s.dif, &fit.transform, &match_params());
     assert_eq!(s.score(&r), (s.expected_pairs(), 0));
 }
+
+#[test]
+fn fit_tolerates_a_third_of_grains_missing_from_each_set() {
+    // 30 % missing of each kind: 30 % of the diffraction grains have no partner, well inside the
+    // one-half breakdown of the median noise estimate.
+    let truth = truth_90z_tilt();
+    let s = scene(24, [14, 12, 8], &truth, SIGMA, SIGMA, 0.3);
+    let nudge = RigidTransform::from_axis_angle_deg(Vec3::new(0.0, 1.0, 1.0), 1.0, Vec3::new(0.0, 60e-6, 0.0)).unwrap();
+    let fit = fit_transform(&s.ct, &s.dif, &nudge.compose(&truth), &FitParams::default()).unwrap();
+    let (rot_bound, trans_bound, _) = noise_bounds(&s, SIGMA * 2f64.sqrt());
+    let (rot_err, trans_err) = errors(&s, &fit.transform, &truth);
+    assert!(rot_err <= rot_bound && trans_err <= trans_bound, "{rot_err:e}° {trans_err:e} m");
+    let r = match_grains(&s.ct, &s.dif, &fit.transform, &match_params());
+    assert_eq!(s.score(&r), (s.expected_pairs(), 0));
+    // The CT → diffraction lookup the assembler uses: a stress row only where a partner exists.
+    let lookup = r.dif_of_ct(s.ct.len());
+    assert_eq!(lookup.iter().filter(|x| x.is_some()).count(), s.expected_pairs());
+    for (c, d) in lookup.iter().enumerate() {
+        if let Some(d) = d {
+            assert_eq!(s.ct_truth[c], s.dif_truth[*d]);
+        }
+    }
+}
+
+#[test]
+fn match_params_read_from_toml_with_defaults() {
+    let p: MatchParams = toml::from_str("tolerance = 2e-5\nuse_size = true").unwrap();
+    assert_eq!(p.tolerance, 2e-5);
+    assert!(p.use_size);
+    assert_eq!(p.ambiguity_ratio, MatchParams::default().ambiguity_ratio);
+    let e = toml::from_str::<MatchParams>("tolerence = 2e-5").unwrap_err().to_string();
+    assert!(e.contains("tolerence"), "{e}");
+    let f: FitParams = toml::from_str("max_iterations = 7").unwrap();
+    assert_eq!(f.max_iterations, 7);
+    assert_eq!(f.outlier_k, FitParams::default().outlier_k);
+}

@@ -9,13 +9,14 @@
 //! * [`fit_transform`] estimates the transform from the data by iterative closest point (ICP) with
 //!   robust (χ²-median) outlier rejection and a Kabsch step ([`kabsch`]); [`fit_transform_global`]
 //!   does the same without an initial guess, from the 24 axis-aligned rotations and the principal
-//!   axes of the two clouds ([`initial_guesses`]).
+//!   axes of the two clouds ([`initial_guesses`]), spun about the most distinct one.
 //! * [`FrameTransformSpec`] / [`TransformSpec`] parse the manifest's frame transform
 //!   (`rotation = [[…],[…],[…]]` or `rotation_vector_deg = […]`, `translation = […]`, or `"fit"`).
 //!
 //! Everything here takes plain slices of [`MatchPoint`] (SI: metres) and returns indices into them,
 //! so it is independent of the file readers. Neighbour searches use a k-d tree: matching and each
-//! ICP iteration cost O(N log N), and 10⁵ grains take well under a second.
+//! ICP iteration cost O(N log N). Measured on 10⁵ grains (test build, 2 shared cores): matching
+//! ≈ 0.6 s, a fit from a nearby start ≈ 2 s, a fit with no initial guess ≈ 14 s.
 
 use crate::tensor::{Mat3, Vec3};
 use nalgebra::{Rotation3, SymmetricEigen};
@@ -1386,6 +1387,9 @@ pub fn fit_transform_global(
     };
     let median_nn = |sub: &[Vec3], t: &RigidTransform| -> f64 {
         let mut d2: Vec<f64> = sub.iter().filter_map(|p| tree.nearest(&t.apply(p)).map(|x| x.1)).collect();
+        if d2.is_empty() {
+            return f64::INFINITY;
+        }
         let mid = d2.len() / 2;
         let (_, med, _) = d2.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
         med.sqrt()
