@@ -219,21 +219,81 @@ pub fn row_weights(sys: &System, weighting: Weighting) -> Vec<f64> {
     }
 }
 
+/// The weighted matrix `W K` with the Cholesky factor of `KᵀW²K`: made once per fabric and
+/// weighting, and reused by the rank analysis, the least-squares solve and every re-solve with new
+/// stresses on the same fabric (only `b` changes).
+pub struct NormalSystem {
+    /// `W K`.
+    pub kw: faer::sparse::SparseColMat<usize, f64>,
+    /// The row weights `W`.
+    pub w: Vec<f64>,
+    /// `LLᵀ = KᵀW²K`, or the pivot where it broke down (dependent columns).
+    pub factor: Result<Factor, sparse::NotPositive>,
+}
+
+impl NormalSystem {
+    /// Forms `W K` and factorises its normal matrix.
+    pub fn new(sys: &System, w: &[f64]) -> NormalSystem {
+        let kw = weighted(sys, w);
+        let h = normal_upper(kw.as_ref(), None, 0.0);
+        let factor = Factor::llt(h.as_ref());
+        NormalSystem { kw, w: w.to_vec(), factor }
+    }
+
+    /// Least squares for the right-hand side `b` (scaled), by the factor with iterative
+    /// refinement of the residual on `W K` itself (corrected semi-normal equations).
+    pub fn solve(&self, b: &[f64]) -> (Vec<f64>, usize) {
+        let kw = &self.kw;
+        let shifted;
+        let f = match &self.factor {
+            Ok(f) => f,
+            Err(_) => {
+                // Only reachable when the rank analysis was skipped on a deficient system: a tiny
+                // shift gives a minimum-norm-like answer rather than a crash.
+                shifted = Factor::llt(normal_upper(kw.as_ref(), None, 1e-12).as_ref()).expect("shifted normal matrix is definite");
+                &shifted
+            }
+        };
+        let bw: Vec<f64> = b.iter().zip(&self.w).map(|(b, w)| b * w).collect();
+        let mut x = matvec_t(kw.as_ref(), &bw);
+        f.solve_in_place(&mut x);
+        let mut it = 0;
+        let mut last = f64::INFINITY;
+        for _ in 0..4 {
+            let kx = matvec(kw.as_ref(), &x);
+            let r: Vec<f64> = bw.iter().zip(&kx).map(|(b, a)| b - a).collect();
+            let mut dx = matvec_t(kw.as_ref(), &r);
+            f.solve_in_place(&mut dx);
+            let step = norm(&dx);
+            x.iter_mut().zip(&dx).for_each(|(a, d)| *a += d);
+            it += 1;
+            if step <= 1e-15 * norm(&x) || step >= last {
+                break;
+            }
+            last = step;
+        }
+        (x, it)
+    }
+}
+
 /// Rank and condition of the weighted K: Cholesky of `KᵀW²K`, inverse and power iteration for
 /// the extreme eigenvalues, and, if the columns are dependent, subspace iteration for the null
 /// space (the contacts it touches are reported).
 pub fn analyse(sys: &System, fabric: &Fabric, w: &[f64], limit: f64) -> RankReport {
+    analyse_normal(sys, fabric, &NormalSystem::new(sys, w), limit)
+}
+
+/// [`analyse`] on an already factorised [`NormalSystem`].
+pub fn analyse_normal(sys: &System, fabric: &Fabric, ns: &NormalSystem, limit: f64) -> RankReport {
     let n = sys.unknowns.len();
     if n == 0 {
         return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![] };
     }
-    let kw = weighted(sys, w);
-    let h = normal_upper(kw.as_ref(), None, 0.0);
-    let lmax = power_iteration(&kw, 30);
-    let factor = Factor::llt(h.as_ref());
-    let cond = match &factor {
+    let kw = &ns.kw;
+    let lmax = power_iteration(kw, 30);
+    let cond = match &ns.factor {
         Ok(f) => {
-            let lmin = 1.0 / inverse_iteration(f, n, 20);
+            let lmin = 1.0 / inverse_iteration(f, n, 12);
             (lmax / lmin.max(f64::MIN_POSITIVE)).sqrt()
         }
         Err(_) => f64::INFINITY,
@@ -367,10 +427,11 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         return Err(SolveError::Underdetermined { unknowns: c.unknowns, equations: c.equations, ratio: c.contacts_per_grain(), bound: c.bound() });
     }
     let w = row_weights(sys, params.weighting);
+    let normal = (!params.skip_analysis || (params.method == Method::LeastSquares && params.backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
     let rank = if params.skip_analysis {
         None
     } else {
-        let r = analyse(sys, fabric, &w, params.rank_condition_limit);
+        let r = analyse_normal(sys, fabric, normal.as_ref().expect("formed for the analysis"), params.rank_condition_limit);
         if !r.full_rank {
             let described = r.undetermined.iter().map(|&ci| fabric.describe_contact(ci)).collect();
             return Err(SolveError::RankDeficient { rank: r.rank, unknowns: n, condition: r.condition, undetermined: r.undetermined.clone(), described });
@@ -381,7 +442,7 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         Method::LeastSquares => match params.backend {
             Backend::Qr => (lsq_qr(sys, &w), 0, None),
             Backend::Normal => {
-                let (x, it) = lsq_normal(sys, &w);
+                let (x, it) = normal.as_ref().expect("formed for the normal backend").solve(&sys.b);
                 (x, it, None)
             }
             Backend::DenseSvd => (dense::lsq(sys, &w, dense::DENSE_LIMIT)?.0, 0, None),
@@ -431,32 +492,7 @@ pub fn lsq_qr(sys: &System, w: &[f64]) -> Vec<f64> {
 /// `K` itself (corrected semi-normal equations): accurate to the QR answer for the condition
 /// numbers the rank check admits.
 pub fn lsq_normal(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
-    let kw = weighted(sys, w);
-    let h = normal_upper(kw.as_ref(), None, 0.0);
-    let f = Factor::llt(h.as_ref()).unwrap_or_else(|_| {
-        // Only reachable when the rank analysis was skipped on a deficient system: a tiny shift
-        // gives the minimum-norm-like answer rather than a crash.
-        Factor::llt(normal_upper(kw.as_ref(), None, 1e-12).as_ref()).expect("shifted normal matrix is definite")
-    });
-    let bw: Vec<f64> = sys.b.iter().zip(w).map(|(b, w)| b * w).collect();
-    let mut x = matvec_t(kw.as_ref(), &bw);
-    f.solve_in_place(&mut x);
-    let mut it = 0;
-    let mut last = f64::INFINITY;
-    for _ in 0..4 {
-        let kx = matvec(kw.as_ref(), &x);
-        let r: Vec<f64> = bw.iter().zip(&kx).map(|(b, a)| b - a).collect();
-        let mut dx = matvec_t(kw.as_ref(), &r);
-        f.solve_in_place(&mut dx);
-        let step = norm(&dx);
-        x.iter_mut().zip(&dx).for_each(|(a, d)| *a += d);
-        it += 1;
-        if step <= 1e-15 * norm(&x) || step >= last {
-            break;
-        }
-        last = step;
-    }
-    (x, it)
+    NormalSystem::new(sys, w).solve(&sys.b)
 }
 
 /// Least squares on the stress rows subject to the equilibrium rows exactly:

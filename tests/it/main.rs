@@ -1,4 +1,5 @@
 //! Integration tests: the library on exact and independent data, and the binary on fixture files.
+//! One test binary (`tests/it/`), its topics as modules.
 
 mod common;
 mod dem;
