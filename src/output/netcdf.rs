@@ -1,1 +1,0 @@
-//! The netCDF-4 results file of a campaign.

@@ -1,0 +1,349 @@
+//! [`read_results`]: the reader, exact inverse of the writer; also what `merge`, `--resume` and
+//! `report` open files with.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use ::netcdf::{AttributeValue, File, NcTypeDescriptor};
+
+use super::write::{nc, EXTRA_ATTR};
+use super::{
+    ContactKey, ContactRecordOut, ExtraKind, ExtraVariable, GrainRecord, IncrementRecord, NetcdfError, ResultsFile,
+    ResultsMeta, FORMAT,
+};
+use crate::tensor::{Mat3, Vec3};
+
+/// Reads a results file written by [`write_results`](super::write_results). The value returned
+/// is in canonical form and equal in content to the one written.
+///
+/// Errors name the file and the variable or attribute: a file that is not a grainforce results
+/// file, a missing variable, a variable with the wrong dimensions, an unreadable value.
+pub fn read_results(path: &Path) -> Result<ResultsFile, NetcdfError> {
+    let file = nc(path, ::netcdf::open(path), || "cannot open as netCDF".into())?;
+    let r = Reader { path, file: &file };
+    r.read()
+}
+
+struct Reader<'a> {
+    path: &'a Path,
+    file: &'a File,
+}
+
+fn layout(path: &Path, variable: &str, message: impl Into<String>) -> NetcdfError {
+    NetcdfError::Layout {
+        path: path.to_path_buf(),
+        variable: if variable.is_empty() { None } else { Some(variable.to_string()) },
+        message: message.into(),
+    }
+}
+
+impl Reader<'_> {
+    fn global_value(&self, name: &str) -> Result<Option<AttributeValue>, NetcdfError> {
+        match self.file.attribute(name) {
+            None => Ok(None),
+            Some(a) => nc(self.path, a.value(), || format!("global attribute '{name}'")).map(Some),
+        }
+    }
+
+    fn global_str(&self, name: &str) -> Result<String, NetcdfError> {
+        match self.global_value(name)? {
+            Some(AttributeValue::Str(s)) => Ok(s),
+            Some(other) => Err(layout(self.path, "", format!("global attribute '{name}' should be text, found {other:?}"))),
+            None => Err(layout(self.path, "", format!("missing global attribute '{name}'"))),
+        }
+    }
+
+    fn dim_len(&self, name: &str) -> Result<usize, NetcdfError> {
+        self.file.dimension_len(name).ok_or_else(|| layout(self.path, "", format!("missing dimension '{name}'")))
+    }
+
+    fn var(&self, name: &str, dims: &[&str]) -> Result<::netcdf::Variable<'_>, NetcdfError> {
+        let v = self.file.variable(name).ok_or_else(|| layout(self.path, name, "missing"))?;
+        let found: Vec<String> = v.dimensions().iter().map(|d| d.name()).collect();
+        if found != dims {
+            return Err(layout(
+                self.path,
+                name,
+                format!("expected dimensions ({}), found ({})", dims.join(", "), found.join(", ")),
+            ));
+        }
+        Ok(v)
+    }
+
+    fn var_str_attr(&self, v: &::netcdf::Variable<'_>, name: &str, attr: &str) -> Result<Option<String>, NetcdfError> {
+        match v.attribute(attr) {
+            None => Ok(None),
+            Some(a) => match nc(self.path, a.value(), || format!("variable '{name}': attribute '{attr}'"))? {
+                AttributeValue::Str(s) => Ok(Some(s)),
+                other => Err(layout(self.path, name, format!("attribute '{attr}' should be text, found {other:?}"))),
+            },
+        }
+    }
+
+    /// All values of a numeric variable with dimensions `dims`, C order.
+    fn values<T: NcTypeDescriptor + Copy>(&self, name: &str, dims: &[&str]) -> Result<Vec<T>, NetcdfError> {
+        let v = self.var(name, dims)?;
+        if v.len() == 0 {
+            return Ok(Vec::new());
+        }
+        nc(self.path, v.get_values::<T, _>(..), || format!("variable '{name}': read values"))
+    }
+
+    fn strings(&self, name: &str, dim: &str) -> Result<Vec<String>, NetcdfError> {
+        let v = self.var(name, &[dim])?;
+        (0..v.len()).map(|i| nc(self.path, v.get_string([i]), || format!("variable '{name}': read value {i}"))).collect()
+    }
+
+    fn read(&self) -> Result<ResultsFile, NetcdfError> {
+        let path = self.path;
+        match self.global_value("grainforce_format")? {
+            Some(AttributeValue::Str(s)) if s == FORMAT => {}
+            Some(other) => {
+                return Err(layout(path, "", format!("global attribute 'grainforce_format' is {other:?}; this grainforce reads '{FORMAT}'")))
+            }
+            None => return Err(layout(path, "", "not a grainforce results file (no global attribute 'grainforce_format')")),
+        }
+        let d = match self.global_value("spatial_dimension")? {
+            Some(AttributeValue::Int(2)) => 2,
+            Some(AttributeValue::Int(3)) => 3,
+            other => return Err(layout(path, "", format!("global attribute 'spatial_dimension' should be 2 or 3, found {other:?}"))),
+        };
+        for name in ["component", "row", "col"] {
+            let n = self.dim_len(name)?;
+            if n != d {
+                return Err(layout(path, "", format!("dimension '{name}' has length {n}, expected {d} (spatial_dimension)")));
+            }
+        }
+        let ni = self.dim_len("increment")?;
+        let ng = self.dim_len("grain")?;
+        let nk = self.dim_len("contact")?;
+
+        // Metadata.
+        let mut solver_settings = Vec::new();
+        for a in self.file.attributes() {
+            if let Some(key) = a.name().strip_prefix("solver_") {
+                match nc(path, a.value(), || format!("global attribute '{}'", a.name()))? {
+                    AttributeValue::Str(s) => solver_settings.push((key.to_string(), s)),
+                    other => return Err(layout(path, "", format!("global attribute '{}' should be text, found {other:?}", a.name()))),
+                }
+            }
+        }
+        let status_var = self.var("status", &["increment"])?;
+        let codes: Vec<i32> = match status_var.attribute("flag_values") {
+            None => Vec::new(),
+            Some(a) => match nc(path, a.value(), || "variable 'status': attribute 'flag_values'".into())? {
+                AttributeValue::Int(c) => vec![c],
+                AttributeValue::Ints(c) => c,
+                other => return Err(layout(path, "status", format!("attribute 'flag_values' should be int, found {other:?}"))),
+            },
+        };
+        let meanings = self.var_str_attr(&status_var, "status", "flag_meanings")?.unwrap_or_default();
+        let meanings: Vec<&str> = meanings.split_whitespace().collect();
+        if meanings.len() != codes.len() {
+            return Err(layout(path, "status", format!("{} flag_values but {} flag_meanings", codes.len(), meanings.len())));
+        }
+        let status_meanings = codes.into_iter().zip(meanings).map(|(c, m)| (c, m.to_string())).collect();
+        let flagged_var = self.var("grain_flagged", &["increment", "grain"])?;
+        let flag_rule = self.var_str_attr(&flagged_var, "grain_flagged", "flag_rule")?.unwrap_or_default();
+        let mut extra_variables = Vec::new();
+        for v in self.file.variables() {
+            let name = v.name();
+            let Some(kind) = self.var_str_attr(&v, &name, EXTRA_ATTR)? else { continue };
+            let kind = match kind.as_str() {
+                "increment" => ExtraKind::Increment,
+                "grain" => ExtraKind::Grain,
+                "contact" => ExtraKind::Contact,
+                other => return Err(layout(path, &name, format!("attribute '{EXTRA_ATTR}' should be increment, grain or contact, found '{other}'"))),
+            };
+            let units = self.var_str_attr(&v, &name, "units")?.unwrap_or_default();
+            let long_name = self.var_str_attr(&v, &name, "long_name")?.unwrap_or_default();
+            extra_variables.push(ExtraVariable { name, kind, units, long_name });
+        }
+        let meta = ResultsMeta {
+            title: self.global_str("title")?,
+            campaign: self.global_str("campaign")?,
+            source: self.global_str("source")?,
+            history: self.global_str("history")?,
+            conventions: self.global_str("sign_conventions")?,
+            solver_settings,
+            flag_rule,
+            status_meanings,
+            extra_variables,
+        };
+
+        // Coordinates.
+        let ids: Vec<i64> = self.values("increment", &["increment"])?;
+        let grain_ids: Vec<i64> = self.values("grain", &["grain"])?;
+        let ga: Vec<i64> = self.values("contact_grain_a", &["contact"])?;
+        let gb: Vec<i64> = self.values("contact_grain_b", &["contact"])?;
+        let bn = self.strings("contact_boundary", "contact")?;
+        let contacts: Vec<ContactKey> = (0..nk)
+            .map(|k| {
+                if bn[k].is_empty() {
+                    ContactKey::grains(ga[k], gb[k])
+                } else {
+                    ContactKey::boundary(ga[k], bn[k].clone())
+                }
+            })
+            .collect();
+        if let Some(w) = grain_ids.windows(2).find(|w| w[0] >= w[1]) {
+            return Err(layout(path, "grain", format!("ids not strictly increasing at {} then {}", w[0], w[1])));
+        }
+        if let Some(w) = contacts.windows(2).find(|w| w[0] >= w[1]) {
+            return Err(layout(path, "contact_grain_a", format!("contacts not strictly increasing at {} then {}", w[0], w[1])));
+        }
+
+        // Per increment.
+        let inc = ["increment"];
+        let applied: Vec<f64> = self.values("applied_load", &inc)?;
+        let status: Vec<i32> = self.values("status", &inc)?;
+        let messages = self.strings("status_message", "increment")?;
+        let counts: Vec<Vec<i64>> = ["n_grains", "n_contacts", "n_unknowns", "n_equations", "rank", "n_flagged"]
+            .iter()
+            .map(|n| self.values(n, &inc))
+            .collect::<Result<_, _>>()?;
+        let resid: Vec<f64> = self.values("relative_residual", &inc)?;
+        let cond: Vec<f64> = self.values("condition_estimate", &inc)?;
+        let tens = ["increment", "row", "col"];
+        let msm: Vec<f64> = self.values("macro_stress_measured", &tens)?;
+        let msr: Vec<f64> = self.values("macro_stress_reconstructed", &tens)?;
+        let msa: Vec<f64> = self.values("macro_stress_applied", &tens)?;
+
+        let ig = ["increment", "grain"];
+        let gpresent: Vec<i8> = self.values("grain_present", &ig)?;
+        let centroid: Vec<f64> = self.values("grain_centroid", &["increment", "grain", "component"])?;
+        let volume: Vec<f64> = self.values("grain_volume", &ig)?;
+        let gt = ["increment", "grain", "row", "col"];
+        let gsm: Vec<f64> = self.values("grain_stress_measured", &gt)?;
+        let gsr: Vec<f64> = self.values("grain_stress_reconstructed", &gt)?;
+        let misfit: Vec<f64> = self.values("grain_misfit", &ig)?;
+        let flagged: Vec<i8> = self.values("grain_flagged", &ig)?;
+
+        let ic = ["increment", "contact"];
+        let icc = ["increment", "contact", "component"];
+        let cpresent: Vec<i8> = self.values("contact_present", &ic)?;
+        let point: Vec<f64> = self.values("contact_point", &icc)?;
+        let normal: Vec<f64> = self.values("contact_normal", &icc)?;
+        let force: Vec<f64> = self.values("contact_force", &icc)?;
+        let fstd: Vec<f64> = self.values("contact_force_std", &icc)?;
+        let fnorm: Vec<f64> = self.values("contact_normal_force", &ic)?;
+        let ftan: Vec<f64> = self.values("contact_tangential_force", &ic)?;
+
+        let mut extras = Vec::new();
+        for x in &meta.extra_variables {
+            let dims: &[&str] = match x.kind {
+                ExtraKind::Increment => &["increment"],
+                ExtraKind::Grain => &["increment", "grain"],
+                ExtraKind::Contact => &["increment", "contact"],
+            };
+            extras.push(self.values::<f64>(&x.name, dims)?);
+        }
+        let extra_of = |kind: ExtraKind, p: usize| -> BTreeMap<String, f64> {
+            meta.extra_variables
+                .iter()
+                .zip(&extras)
+                .filter(|(x, v)| x.kind == kind && !v[p].is_nan())
+                .map(|(x, v)| (x.name.clone(), v[p]))
+                .collect()
+        };
+
+        if let Some(w) = ids.windows(2).find(|w| w[0] >= w[1]) {
+            return Err(layout(path, "increment", format!("ids not strictly increasing at {} then {}", w[0], w[1])));
+        }
+        let present = |v: &[i8], p: usize, name: &str| -> Result<bool, NetcdfError> {
+            match v[p] {
+                0 => Ok(false),
+                1 => Ok(true),
+                x => Err(layout(path, name, format!("value {x} at flat index {p}, expected 0 or 1"))),
+            }
+        };
+        let mut increments = Vec::with_capacity(ni);
+        for k in 0..ni {
+            let mut rec = IncrementRecord::new(ids[k]);
+            rec.applied_load = opt(applied[k]);
+            rec.status = status[k];
+            rec.message = messages[k].clone();
+            rec.n_grains = counts[0][k];
+            rec.n_contacts = counts[1][k];
+            rec.n_unknowns = counts[2][k];
+            rec.n_equations = counts[3][k];
+            rec.rank = counts[4][k];
+            rec.n_flagged = counts[5][k];
+            rec.relative_residual = resid[k];
+            rec.condition_estimate = opt(cond[k]);
+            rec.macro_stress_measured = mat(&msm[k * d * d..(k + 1) * d * d], d);
+            rec.macro_stress_reconstructed = mat(&msr[k * d * d..(k + 1) * d * d], d);
+            rec.macro_stress_applied = opt_mat(&msa[k * d * d..(k + 1) * d * d], d);
+            rec.extra = extra_of(ExtraKind::Increment, k);
+            for (g, &id) in grain_ids.iter().enumerate() {
+                let p = k * ng + g;
+                if !present(&gpresent, p, "grain_present")? {
+                    continue;
+                }
+                let t = p * d * d..(p + 1) * d * d;
+                rec.grains.push(GrainRecord {
+                    id,
+                    centroid: vec(&centroid[p * d..(p + 1) * d]),
+                    volume: volume[p],
+                    stress_measured: opt_mat(&gsm[t.clone()], d),
+                    stress_reconstructed: opt_mat(&gsr[t], d),
+                    misfit: opt(misfit[p]),
+                    flagged: match flagged[p] {
+                        -1 => None,
+                        0 => Some(false),
+                        1 => Some(true),
+                        x => return Err(layout(path, "grain_flagged", format!("value {x} at flat index {p}, expected 0, 1 or -1 (fill)"))),
+                    },
+                    extra: extra_of(ExtraKind::Grain, p),
+                });
+            }
+            for (c, key) in contacts.iter().enumerate() {
+                let p = k * nk + c;
+                if !present(&cpresent, p, "contact_present")? {
+                    continue;
+                }
+                let s = p * d..(p + 1) * d;
+                rec.contacts.push(ContactRecordOut {
+                    key: key.clone(),
+                    point: vec(&point[s.clone()]),
+                    normal: vec(&normal[s.clone()]),
+                    force: opt_vec(&force[s.clone()]),
+                    force_std: opt_vec(&fstd[s]),
+                    normal_force: opt(fnorm[p]),
+                    tangential_force: opt(ftan[p]),
+                    extra: extra_of(ExtraKind::Contact, p),
+                });
+            }
+            increments.push(rec);
+        }
+        Ok(ResultsFile { meta, dim: d, grain_ids, contacts, increments })
+    }
+}
+
+fn opt(x: f64) -> Option<f64> {
+    (!x.is_nan()).then_some(x)
+}
+
+fn mat(v: &[f64], d: usize) -> Mat3 {
+    let mut m = Mat3::zeros();
+    for i in 0..d {
+        for j in 0..d {
+            m[(i, j)] = v[i * d + j];
+        }
+    }
+    m
+}
+
+fn opt_mat(v: &[f64], d: usize) -> Option<Mat3> {
+    (!v.iter().all(|x| x.is_nan())).then(|| mat(v, d))
+}
+
+fn vec(v: &[f64]) -> Vec3 {
+    let mut out = Vec3::zeros();
+    out.as_mut_slice()[..v.len()].copy_from_slice(v);
+    out
+}
+
+fn opt_vec(v: &[f64]) -> Option<Vec3> {
+    (!v.iter().all(|x| x.is_nan())).then(|| vec(v))
+}
