@@ -423,6 +423,14 @@ pub struct ResultsFile {
     pub increments: Vec<IncrementRecord>,
 }
 
+/// HDF5 prints its error stack to stderr on every failed lookup (netCDF probes attributes that
+/// usually do not exist, e.g. `_QuantizeBitGroomNumberOfSignificantDigits`), and its
+/// "automatic printing" setting is per thread: netCDF turns it off only in the thread that first
+/// initialised it. The library never prints, so every entry point turns it off in its own thread.
+pub(crate) fn quiet_hdf5() {
+    hdf5_metno::silence_errors(true);
+}
+
 fn invalid(path: &std::path::Path, message: impl Into<String>) -> NetcdfError {
     NetcdfError::Invalid { path: path.to_path_buf(), message: message.into() }
 }

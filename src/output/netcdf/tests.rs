@@ -1,0 +1,519 @@
+//! Round trips, merges, malformed files and the schema, on generated results whose every value is
+//! known.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use super::*;
+use crate::tensor::{Mat3, Vec3};
+
+/// A distinct, exactly representable value for every (increment, item, slot).
+fn val(k: i64, item: i64, slot: i64) -> f64 {
+    (k * 10_000 + item * 10 + slot) as f64 * 0.25 - 7.0
+}
+
+fn tensor(k: i64, item: i64, base: i64) -> Mat3 {
+    let s = |i: i64| val(k, item, base + i);
+    // Symmetric, as stresses are; the file stores all d×d components anyway.
+    Mat3::new(s(0), s(5), s(4), s(5), s(1), s(3), s(4), s(3), s(2))
+}
+
+fn meta() -> ResultsMeta {
+    let mut m = ResultsMeta::new("Test campaign results", "beads-2026", "grainforce solve campaign.toml");
+    m.solver_settings = vec![("method".into(), "equilibrium_exact".into()), ("alpha".into(), "0.5".into())];
+    m.flag_rule = "misfit > 3 (median absolute deviation)".into();
+    m.extra_variables = vec![
+        ExtraVariable { name: "chi2".into(), kind: ExtraKind::Increment, units: "1".into(), long_name: "chi-squared".into() },
+        ExtraVariable { name: "grain_leverage".into(), kind: ExtraKind::Grain, units: "1".into(), long_name: "leverage".into() },
+        ExtraVariable { name: "contact_z".into(), kind: ExtraKind::Contact, units: "1".into(), long_name: "z-score".into() },
+    ];
+    m
+}
+
+/// Increment `k` of a campaign over grains 1..=5 and contacts between them and boundary `zmax`;
+/// grain 5 only exists from increment 2 on, grain 3 has no measurement in increment 1, and the
+/// contacts change.
+fn increment(k: i64, dim: usize) -> IncrementRecord {
+    let z = |v: Vec3| if dim == 2 { Vec3::new(v.x, v.y, 0.0) } else { v };
+    let zm = |m: Mat3| {
+        if dim == 2 {
+            let mut o = Mat3::zeros();
+            o.fixed_view_mut::<2, 2>(0, 0).copy_from(&m.fixed_view::<2, 2>(0, 0));
+            o
+        } else {
+            m
+        }
+    };
+    let mut inc = IncrementRecord::new(k * 10);
+    inc.applied_load = if k == 1 { None } else { Some(val(k, 0, 1)) };
+    inc.status = if k == 3 { status::RANK_DEFICIENT } else { status::OK };
+    inc.message = if k == 3 { "2 contacts span the null space of K".into() } else { String::new() };
+    inc.n_grains = 4 + (k >= 2) as i64;
+    inc.n_contacts = 5;
+    inc.n_unknowns = 13 + k;
+    inc.n_equations = 48 + k;
+    inc.rank = 13;
+    inc.n_flagged = k;
+    inc.relative_residual = if k == 3 { f64::NAN } else { 1e-3 * k as f64 };
+    inc.condition_estimate = (k != 1).then_some(1e4 * k as f64);
+    inc.macro_stress_measured = zm(tensor(k, 0, 20));
+    inc.macro_stress_reconstructed = zm(tensor(k, 0, 30));
+    inc.macro_stress_applied = (k != 2).then(|| zm(tensor(k, 0, 40)));
+    if k != 2 {
+        inc.extra.insert("chi2".into(), val(k, 0, 9));
+    }
+    let grains: Vec<i64> = if k >= 2 { vec![5, 1, 2, 3, 4] } else { vec![4, 3, 2, 1] };
+    for g in grains {
+        let mut r = GrainRecord::new(g, z(Vec3::new(val(k, g, 0), val(k, g, 1), val(k, g, 2))), 1e-9 * g as f64);
+        r.stress_measured = (!(k == 1 && g == 3)).then(|| zm(tensor(k, g, 3)));
+        r.stress_reconstructed = Some(zm(tensor(k, g, 13)));
+        r.misfit = (g != 4).then_some(val(k, g, 7) / 100.0);
+        r.flagged = match g {
+            1 => Some(true),
+            2 => None,
+            _ => Some(false),
+        };
+        if g % 2 == 1 {
+            r.extra.insert("grain_leverage".into(), val(k, g, 8));
+        }
+        inc.grains.push(r);
+    }
+    let mut keys = vec![ContactKey::grains(1, 2), ContactKey::grains(2, 3), ContactKey::boundary(1, "zmax"), ContactKey::boundary(3, "xmin")];
+    keys.push(if k >= 2 { ContactKey::grains(1, 5) } else { ContactKey::grains(3, 4) });
+    for (c, key) in keys.into_iter().enumerate() {
+        let c = c as i64 + 100;
+        let n = z(Vec3::new(0.6, 0.8, 0.0));
+        let f = (!(k == 3 && c == 101)).then(|| z(Vec3::new(val(k, c, 0), val(k, c, 1), val(k, c, 2))));
+        let std = (c % 2 == 0).then(|| z(Vec3::new(0.5, 0.25, 0.125)));
+        let mut r = ContactRecordOut::new(key, z(Vec3::new(val(k, c, 3), val(k, c, 4), val(k, c, 5))), n, f, std);
+        if c == 102 {
+            r.extra.insert("contact_z".into(), val(k, c, 6));
+        }
+        inc.contacts.push(r);
+    }
+    inc
+}
+
+fn sample(dim: usize, ks: &[i64]) -> ResultsFile {
+    ResultsFile::from_increments(meta(), dim, ks.iter().map(|&k| increment(k, dim)).collect()).unwrap()
+}
+
+fn tmp(dir: &tempfile::TempDir, name: &str) -> PathBuf {
+    dir.path().join(name)
+}
+
+#[test]
+fn from_increments_builds_sorted_unions() {
+    let r = sample(3, &[3, 1, 2]);
+    assert_eq!(r.increment_ids(), vec![10, 20, 30]);
+    assert_eq!(r.grain_ids, vec![1, 2, 3, 4, 5]);
+    let labels: Vec<String> = r.contacts.iter().map(|c| c.to_string()).collect();
+    assert_eq!(labels, ["1-2", "1-5", "1-zmax", "2-3", "3-4", "3-xmin"]);
+    assert_eq!(r.increments[0].grains.iter().map(|g| g.id).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
+    assert_eq!(r.contact_index()[&ContactKey::boundary(3, "xmin")], 5);
+    assert_eq!(r.grain_index()[&4], 3);
+}
+
+#[test]
+fn from_increments_rejects_duplicates() {
+    let e = ResultsFile::from_increments(meta(), 3, vec![increment(1, 3), increment(1, 3)]).unwrap_err();
+    assert!(e.to_string().contains("increment 10 appears twice"), "{e}");
+    let mut inc = increment(1, 3);
+    inc.grains.push(inc.grains[0].clone());
+    let e = ResultsFile::from_increments(meta(), 3, vec![inc]).unwrap_err();
+    assert!(e.to_string().contains("grain 4 appears twice"), "{e}");
+    let e = ResultsFile::from_increments(meta(), 4, vec![]).unwrap_err();
+    assert!(e.to_string().contains("2 or 3"), "{e}");
+}
+
+#[test]
+fn normal_and_tangential_force_from_force() {
+    // f = (-3, 4, 0) on a contact with n = x: fn = 3 (compression), ft = 4.
+    let r = ContactRecordOut::new(ContactKey::grains(1, 2), Vec3::zeros(), Vec3::x(), Some(Vec3::new(-3.0, 4.0, 0.0)), None);
+    assert_eq!(r.normal_force, Some(3.0));
+    assert_eq!(r.tangential_force, Some(4.0));
+}
+
+#[test]
+fn round_trip_3d_is_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "r.nc");
+    let r = sample(3, &[1, 2, 3]);
+    write_results(&p, &r).unwrap();
+    let back = read_results(&p).unwrap();
+    assert!(back.same_content(&r), "round trip differs:\n{back:#?}\nvs\n{r:#?}");
+    // The parts without NaN compare equal with the derived PartialEq too.
+    assert_eq!(back.meta, r.meta);
+    assert_eq!(back.grain_ids, r.grain_ids);
+    assert_eq!(back.contacts, r.contacts);
+    assert_eq!(back.increments[0].grains, r.increments[0].grains);
+    assert_eq!(back.increments[1].contacts, r.increments[1].contacts);
+    // Absent values come back as absent, NaN as NaN.
+    assert!(back.increments[0].applied_load.is_none());
+    assert!(back.increments[2].relative_residual.is_nan());
+    assert!(back.increments[1].macro_stress_applied.is_none());
+    assert!(back.increments[0].grains[2].stress_measured.is_none());
+    assert_eq!(back.increments[0].grains[1].flagged, None);
+    assert_eq!(back.increments[0].grains[0].flagged, Some(true));
+    assert!(back.increments[2].contacts.iter().find(|c| c.key == ContactKey::grains(2, 3)).unwrap().force.is_none());
+    // Grain 5 is absent from increment 10 and present in 20.
+    assert!(back.increments[0].grains.iter().all(|g| g.id != 5));
+    assert!(back.increments[1].grains.iter().any(|g| g.id == 5));
+    assert_eq!(back.increments[2].message, "2 contacts span the null space of K");
+}
+
+#[test]
+fn same_content_sees_a_single_changed_value() {
+    let r = sample(3, &[1, 2]);
+    let mut s = r.clone();
+    assert!(s.same_content(&r));
+    s.increments[1].contacts[3].force.as_mut().unwrap()[2] += 0.25;
+    assert!(!s.same_content(&r));
+    let mut s = r.clone();
+    s.meta.history.push('x');
+    assert!(!s.same_content(&r) && s.same_data(&r));
+    let mut s = r.clone();
+    s.increments[0].grains[0].extra.insert("grain_leverage".into(), 1.0);
+    assert!(!s.same_content(&r));
+}
+
+#[test]
+fn round_trip_2d_stores_only_plane_components() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "r2.nc");
+    let r = sample(2, &[1, 2, 3]);
+    write_results(&p, &r).unwrap();
+    let back = read_results(&p).unwrap();
+    assert_eq!(back.dim, 2);
+    assert!(back.same_content(&r));
+    let f = ::netcdf::open(&p).unwrap();
+    assert_eq!(f.dimension_len("component"), Some(2));
+    assert_eq!(f.variable("grain_stress_measured").unwrap().len(), 3 * 5 * 4);
+    // A 2D record with NaN in its (unstored) z entries still round-trips: only x, y count.
+    let mut r = sample(2, &[1]);
+    r.increments[0].macro_stress_measured[(2, 2)] = f64::NAN;
+    write_results(&p, &r).unwrap();
+    assert!(read_results(&p).unwrap().same_content(&r));
+}
+
+#[test]
+fn empty_files_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "empty.nc");
+    let r = ResultsFile::from_increments(meta(), 3, vec![]).unwrap();
+    write_results(&p, &r).unwrap();
+    assert!(read_results(&p).unwrap().same_content(&r));
+    // One failed increment: no grains, no contacts.
+    let mut inc = IncrementRecord::new(7);
+    inc.status = status::INPUT_ERROR;
+    inc.message = "grains.csv:3: column 'x': not a number".into();
+    let r = ResultsFile::from_increments(meta(), 3, vec![inc]).unwrap();
+    write_results(&p, &r).unwrap();
+    let back = read_results(&p).unwrap();
+    assert!(back.same_content(&r));
+    assert_eq!(back.increments[0].status, status::INPUT_ERROR);
+}
+
+#[test]
+fn every_variable_has_units_and_long_name_and_floats_a_nan_fill() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "r.nc");
+    write_results(&p, &sample(3, &[1, 2])).unwrap();
+    let f = ::netcdf::open(&p).unwrap();
+    let mut n = 0;
+    for v in f.variables() {
+        n += 1;
+        let name = v.name();
+        for a in ["units", "long_name"] {
+            assert!(v.attribute(a).is_some(), "{name} has no {a}");
+        }
+        if v.vartype() == ::netcdf::types::NcVariableType::Float(::netcdf::types::FloatType::F64) {
+            let fill: Option<f64> = v.fill_value().unwrap();
+            assert!(fill.is_some_and(f64::is_nan), "{name} fill {fill:?}");
+        }
+    }
+    assert_eq!(n, write::BUILTIN_NAMES.len() - 1 + 3, "every built-in name but the contact dimension, plus 3 extras");
+    let units = |v: &str| match f.variable(v).unwrap().attribute_value("units").unwrap().unwrap() {
+        ::netcdf::AttributeValue::Str(s) => s,
+        o => panic!("{o:?}"),
+    };
+    assert_eq!(units("contact_force"), "N");
+    assert_eq!(units("grain_volume"), "m3");
+    assert_eq!(units("macro_stress_applied"), "Pa");
+    assert_eq!(units("grain_centroid"), "m");
+}
+
+#[test]
+fn writing_twice_gives_identical_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp(&dir, "a.nc"), tmp(&dir, "b.nc"));
+    let r = sample(3, &[1, 2, 3]);
+    write_results(&a, &r).unwrap();
+    write_results(&b, &r).unwrap();
+    assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "two writes of the same results differ");
+}
+
+/// Every variable of `a` and `b`: same names, dimensions, type, attributes (but `history`) and
+/// values, bit for bit.
+fn assert_same_file_content(a: &Path, b: &Path) {
+    let (fa, fb) = (::netcdf::open(a).unwrap(), ::netcdf::open(b).unwrap());
+    let attrs = |f: &::netcdf::File| -> Vec<(String, String)> {
+        f.attributes().filter(|x| x.name() != "history").map(|x| (x.name().to_string(), format!("{:?}", x.value().unwrap()))).collect()
+    };
+    assert_eq!(attrs(&fa), attrs(&fb));
+    let names = |f: &::netcdf::File| f.variables().map(|v| v.name()).collect::<Vec<_>>();
+    assert_eq!(names(&fa), names(&fb));
+    for va in fa.variables() {
+        let name = va.name();
+        let vb = fb.variable(&name).unwrap();
+        let dims = |v: &::netcdf::Variable| v.dimensions().iter().map(|d| (d.name(), d.len())).collect::<Vec<_>>();
+        assert_eq!(dims(&va), dims(&vb), "{name}");
+        assert_eq!(va.vartype(), vb.vartype(), "{name}");
+        let at = |v: &::netcdf::Variable| v.attributes().map(|x| (x.name().to_string(), format!("{:?}", x.value().unwrap()))).collect::<Vec<_>>();
+        assert_eq!(at(&va), at(&vb), "{name}");
+        if va.vartype() == ::netcdf::types::NcVariableType::String {
+            for i in 0..va.len() {
+                assert_eq!(va.get_string([i]).unwrap(), vb.get_string([i]).unwrap(), "{name}[{i}]");
+            }
+        } else if va.len() > 0 {
+            assert_eq!(va.get_raw_values(..).unwrap(), vb.get_raw_values(..).unwrap(), "{name}");
+        }
+    }
+}
+
+#[test]
+fn merge_of_parts_equals_the_single_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let single = tmp(&dir, "single.nc");
+    write_results(&single, &sample(3, &[1, 2, 3])).unwrap();
+    // Shard 1 has increments 30 and 10 (grain 5 and contact 1-5 only in 30), shard 2 has 20 and,
+    // as a resumed part would, 30 again.
+    let (p1, p2) = (tmp(&dir, "part1.nc"), tmp(&dir, "part2.nc"));
+    let mut s1 = sample(3, &[3, 1]);
+    s1.meta.history = "grainforce solve --shard 1/2".into();
+    let mut s2 = sample(3, &[2, 3]);
+    s2.meta.history = "grainforce solve --shard 2/2".into();
+    write_results(&p1, &s1).unwrap();
+    write_results(&p2, &s2).unwrap();
+    // Listed in the other order: the result does not depend on it, but for history.
+    let m = merge(&[p2.clone(), p1.clone()]).unwrap();
+    assert!(m.same_data(&sample(3, &[1, 2, 3])));
+    assert_eq!(m.meta.history, "grainforce solve --shard 2/2\ngrainforce solve --shard 1/2");
+    let merged = tmp(&dir, "merged.nc");
+    write_results(&merged, &m).unwrap();
+    assert_same_file_content(&single, &merged);
+}
+
+#[test]
+fn merge_detects_conflicts_and_names_the_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let (p1, p2) = (tmp(&dir, "part1.nc"), tmp(&dir, "part2.nc"));
+    write_results(&p1, &sample(3, &[1, 2])).unwrap();
+    let mut s2 = sample(3, &[2, 3]);
+    s2.increments[0].grains[1].volume *= 2.0;
+    write_results(&p2, &s2).unwrap();
+    let e = merge(&[p1.clone(), p2.clone()]).unwrap_err().to_string();
+    assert!(e.contains("part2.nc") && e.contains("increment 20") && e.contains("part1.nc"), "{e}");
+
+    write_results(&p2, &sample(2, &[3])).unwrap();
+    let e = merge(&[p1.clone(), p2.clone()]).unwrap_err().to_string();
+    assert!(e.contains("part2.nc") && e.contains("spatial dimension"), "{e}");
+
+    let mut s2 = sample(3, &[3]);
+    s2.meta.source = "grainforce 0.0.9".into();
+    write_results(&p2, &s2).unwrap();
+    let e = merge(&[p1.clone(), p2.clone()]).unwrap_err().to_string();
+    assert!(e.contains("part2.nc") && e.contains("source"), "{e}");
+
+    let mut s2 = sample(3, &[3]);
+    s2.meta.solver_settings[1].1 = "0.25".into();
+    write_results(&p2, &s2).unwrap();
+    let e = merge(&[p1.clone(), p2]).unwrap_err().to_string();
+    assert!(e.contains("solver settings"), "{e}");
+
+    assert!(merge(&[]).is_err());
+    // A single part merges to itself.
+    assert!(merge(&[p1.clone()]).unwrap().same_content(&read_results(&p1).unwrap()));
+}
+
+#[test]
+fn writer_rejects_inconsistent_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "bad.nc");
+    let check = |r: &ResultsFile, want: &str| {
+        let e = write_results(&p, r).unwrap_err().to_string();
+        assert!(e.contains(want) && e.contains("bad.nc"), "{e}");
+        assert!(!p.exists());
+    };
+    let mut r = sample(3, &[1]);
+    r.grain_ids.swap(0, 1);
+    check(&r, "grain ids not strictly increasing");
+    let mut r = sample(3, &[1]);
+    r.grain_ids.retain(|&g| g != 3);
+    check(&r, "grain 3 is not in grain_ids");
+    let mut r = sample(3, &[1]);
+    r.meta.status_meanings.push((9, "two words".into()));
+    check(&r, "must be one word");
+    let mut r = sample(3, &[1]);
+    r.increments[0].extra.insert("undeclared".into(), 1.0);
+    check(&r, "'undeclared' is not declared");
+    let mut r = sample(3, &[1]);
+    r.meta.extra_variables[0].name = "contact_force".into();
+    check(&r, "not a built-in name");
+    let mut r = sample(3, &[1]);
+    r.meta.solver_settings.push(("bad key".into(), "1".into()));
+    check(&r, "solver setting name 'bad key'");
+    let mut r = sample(3, &[1]);
+    r.contacts[0] = ContactKey { grain_a: 1, grain_b: Some(2), boundary: Some("zmax".into()) };
+    check(&r, "exactly one of grain_b");
+}
+
+#[test]
+fn failed_write_keeps_the_old_file_and_leaves_no_temporary() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "r.nc");
+    let r = sample(3, &[1]);
+    write_results(&p, &r).unwrap();
+    let mut bad = sample(3, &[1, 2]);
+    bad.increments[1].message = "nul \0 inside".into();
+    let e = write_results(&p, &bad).unwrap_err().to_string();
+    assert!(e.contains("r.nc") && e.contains("status_message"), "{e}");
+    assert!(read_results(&p).unwrap().same_content(&r));
+    let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names.len(), 1, "{names:?}");
+    let e = write_results(&dir.path().join("no/such/dir/r.nc"), &r).unwrap_err().to_string();
+    assert!(e.contains("no/such/dir/r.nc"), "{e}");
+}
+
+#[test]
+fn reader_errors_name_the_file_and_variable() {
+    let dir = tempfile::tempdir().unwrap();
+    let txt = tmp(&dir, "notes.nc");
+    std::fs::write(&txt, "not netcdf\n").unwrap();
+    let e = read_results(&txt).unwrap_err().to_string();
+    assert!(e.contains("notes.nc") && e.contains("cannot open"), "{e}");
+    let e = read_results(&tmp(&dir, "missing.nc")).unwrap_err().to_string();
+    assert!(e.contains("missing.nc"), "{e}");
+
+    // A netCDF file that is not ours.
+    let other = tmp(&dir, "other.nc");
+    {
+        let mut f = ::netcdf::create(&other).unwrap();
+        f.add_dimension("x", 2).unwrap();
+    }
+    let e = read_results(&other).unwrap_err().to_string();
+    assert!(e.contains("other.nc") && e.contains("not a grainforce results file"), "{e}");
+
+    // Ours but damaged: a variable with the wrong dimensions, a missing variable.
+    let p2 = tmp(&dir, "r2.nc");
+    {
+        let mut f = ::netcdf::create_with(&p2, ::netcdf::Options::NETCDF4).unwrap();
+        f.add_attribute("grainforce_format", FORMAT).unwrap();
+        f.add_attribute("spatial_dimension", 3i32).unwrap();
+        for (d, n) in [("component", 3), ("row", 3), ("col", 3), ("grain", 1), ("contact", 1)] {
+            f.add_dimension(d, n).unwrap();
+        }
+        f.add_unlimited_dimension("increment").unwrap();
+        f.add_variable::<i32>("status", &["grain"]).unwrap();
+    }
+    let e = read_results(&p2).unwrap_err().to_string();
+    assert!(e.contains("r2.nc: variable 'status': expected dimensions (increment), found (grain)"), "{e}");
+    let p3 = tmp(&dir, "r3.nc");
+    {
+        let mut f = ::netcdf::create_with(&p3, ::netcdf::Options::NETCDF4).unwrap();
+        f.add_attribute("grainforce_format", FORMAT).unwrap();
+        f.add_attribute("spatial_dimension", 3i32).unwrap();
+        for (d, n) in [("component", 3), ("row", 3), ("col", 3), ("grain", 1), ("contact", 1)] {
+            f.add_dimension(d, n).unwrap();
+        }
+        f.add_unlimited_dimension("increment").unwrap();
+        f.add_variable::<i32>("status", &["increment"]).unwrap();
+    }
+    let e = read_results(&p3).unwrap_err().to_string();
+    assert!(e.contains("r3.nc: variable 'grain_flagged': missing"), "{e}");
+}
+
+#[test]
+fn extras_round_trip_in_declaration_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "r.nc");
+    let r = sample(3, &[1, 2]);
+    write_results(&p, &r).unwrap();
+    let back = read_results(&p).unwrap();
+    assert_eq!(back.meta.extra_variables, r.meta.extra_variables);
+    assert_eq!(back.increments[0].extra, BTreeMap::from([("chi2".to_string(), val(1, 0, 9))]));
+    assert!(back.increments[1].extra.is_empty());
+    assert_eq!(back.increments[0].grains[0].extra["grain_leverage"], val(1, 1, 8));
+}
+
+/// `(type, name, dims)` of each variable declared in `schemas/results.cdl`, and its units.
+fn schema() -> Vec<(String, String, Vec<String>, String)> {
+    let cdl = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/schemas/results.cdl")).unwrap();
+    let mut out: Vec<(String, String, Vec<String>, String)> = Vec::new();
+    let mut in_vars = false;
+    for line in cdl.lines() {
+        let t = line.trim();
+        if t.starts_with("variables:") {
+            in_vars = true;
+            continue;
+        }
+        if t.starts_with("//") && t.contains("global attributes") {
+            in_vars = false;
+        }
+        if !in_vars || t.is_empty() || t.starts_with("//") {
+            continue;
+        }
+        if let Some(rest) = t.strip_prefix(|c: char| c.is_ascii_alphabetic()).and(Some(t)) {
+            if let Some((decl, _)) = rest.split_once('(').filter(|_| !rest.contains(':')) {
+                let mut it = decl.split_whitespace();
+                let (ty, name) = (it.next().unwrap().to_string(), it.next().unwrap().to_string());
+                let dims = rest[rest.find('(').unwrap() + 1..rest.find(')').unwrap()].split(',').map(|s| s.trim().to_string()).collect();
+                out.push((ty, name, dims, String::new()));
+            } else if let Some((lhs, rhs)) = rest.split_once(":units = ") {
+                let units = rhs.trim().trim_end_matches(';').trim().trim_matches('"').to_string();
+                if let Some(e) = out.iter_mut().find(|e| e.1 == lhs.trim()) {
+                    e.3 = units;
+                }
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_cdl_schema_describes_the_written_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "r.nc");
+    let mut r = sample(3, &[1]);
+    r.meta.extra_variables.clear();
+    for inc in &mut r.increments {
+        inc.extra.clear();
+        inc.grains.iter_mut().for_each(|g| g.extra.clear());
+        inc.contacts.iter_mut().for_each(|c| c.extra.clear());
+    }
+    write_results(&p, &r).unwrap();
+    let f = ::netcdf::open(&p).unwrap();
+    let cdl = schema();
+    let ty = |v: &::netcdf::Variable| {
+        use ::netcdf::types::{FloatType, IntType, NcVariableType as T};
+        match v.vartype() {
+            T::Float(FloatType::F64) => "double",
+            T::Int(IntType::I64) => "int64",
+            T::Int(IntType::I32) => "int",
+            T::Int(IntType::I8) => "byte",
+            T::String => "string",
+            _ => "?",
+        }
+    };
+    let file: Vec<(String, String, Vec<String>, String)> = f
+        .variables()
+        .map(|v| {
+            let units = match v.attribute_value("units").unwrap().unwrap() {
+                ::netcdf::AttributeValue::Str(s) => s,
+                o => panic!("{o:?}"),
+            };
+            (ty(&v).to_string(), v.name(), v.dimensions().iter().map(|d| d.name()).collect(), units)
+        })
+        .collect();
+    assert_eq!(cdl, file, "schemas/results.cdl and the written file disagree");
+}

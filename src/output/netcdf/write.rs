@@ -72,6 +72,7 @@ pub(crate) fn is_name(s: &str) -> bool {
 /// [`ResultsFile::from_increments`]); otherwise an [`NetcdfError::Invalid`] says what is wrong.
 pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
     validate(path, r)?;
+    super::quiet_hdf5();
     let tmp = temp_path_for(path);
     let _ = std::fs::remove_file(&tmp);
     let res = (|| {
