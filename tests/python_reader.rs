@@ -9,13 +9,18 @@ use std::path::Path;
 use std::process::Command;
 
 use grainforce::output::netcdf::{
-    write_results, ContactKey, ContactRecordOut, GrainRecord, IncrementRecord, ResultsFile, ResultsMeta,
+    write_results, ContactKey, ContactRecordOut, GrainRecord, IncrementRecord, ResultsFile,
+    ResultsMeta,
 };
 use grainforce::tensor::{Mat3, Vec3};
 use serde_json::{json, Value};
 
 fn python_ok() -> bool {
-    Command::new("python3").args(["-c", "import xarray, netCDF4"]).output().map(|o| o.status.success()).unwrap_or(false)
+    Command::new("python3")
+        .args(["-c", "import xarray, netCDF4"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false)
 }
 
 /// Three increments of a small 3D packing: grains 1–4 (4 only from increment 2), contacts 1-2,
@@ -28,9 +33,11 @@ fn results() -> ResultsFile {
         let mut inc = IncrementRecord::new(100 + k);
         let s = -1.0e6 * k as f64;
         inc.applied_load = Some(250.0 * k as f64);
-        inc.macro_stress_applied = (k != 2).then(|| Mat3::from_diagonal(&Vec3::new(0.3 * s, 0.3 * s, s)));
+        inc.macro_stress_applied =
+            (k != 2).then(|| Mat3::from_diagonal(&Vec3::new(0.3 * s, 0.3 * s, s)));
         inc.macro_stress_measured = Mat3::from_diagonal(&Vec3::new(0.31 * s, 0.29 * s, 1.02 * s));
-        inc.macro_stress_reconstructed = Mat3::from_diagonal(&Vec3::new(0.3 * s, 0.3 * s, 0.99 * s));
+        inc.macro_stress_reconstructed =
+            Mat3::from_diagonal(&Vec3::new(0.3 * s, 0.3 * s, 0.99 * s));
         inc.n_grains = 3 + (k > 1) as i64;
         inc.n_contacts = 3 + (k > 1) as i64;
         inc.n_unknowns = 7 + 3 * (k > 1) as i64;
@@ -38,20 +45,36 @@ fn results() -> ResultsFile {
         inc.rank = inc.n_unknowns;
         inc.relative_residual = 1e-3 / k as f64;
         for g in 1..=(3 + (k > 1) as i64) {
-            let mut r = GrainRecord::new(g, Vec3::new(g as f64 * 1e-3, 0.0, k as f64 * 1e-4), 4.0e-9);
-            r.stress_measured = (g != 2 || k != 1).then(|| Mat3::from_diagonal(&Vec3::new(1.0, 2.0, s + g as f64)));
+            let mut r =
+                GrainRecord::new(g, Vec3::new(g as f64 * 1e-3, 0.0, k as f64 * 1e-4), 4.0e-9);
+            r.stress_measured =
+                (g != 2 || k != 1).then(|| Mat3::from_diagonal(&Vec3::new(1.0, 2.0, s + g as f64)));
             r.stress_reconstructed = Some(Mat3::from_diagonal(&Vec3::new(1.5, 2.5, s - g as f64)));
             r.misfit = Some(0.5 * g as f64);
             r.flagged = Some(g == 3);
             inc.grains.push(r);
         }
-        let mut keys = vec![ContactKey::grains(1, 2), ContactKey::grains(2, 3), ContactKey::boundary(1, "zmax")];
+        let mut keys = vec![
+            ContactKey::grains(1, 2),
+            ContactKey::grains(2, 3),
+            ContactKey::boundary(1, "zmax"),
+        ];
         if k > 1 {
             keys.push(ContactKey::grains(1, 4));
         }
         for (c, key) in keys.into_iter().enumerate() {
-            let f = Vec3::new(0.5 * c as f64, -0.25 * k as f64, -10.0 * (c + 1) as f64 * k as f64);
-            inc.contacts.push(ContactRecordOut::new(key, Vec3::new(c as f64 * 1e-3, 1e-3, 2e-3), Vec3::z(), Some(f), None));
+            let f = Vec3::new(
+                0.5 * c as f64,
+                -0.25 * k as f64,
+                -10.0 * (c + 1) as f64 * k as f64,
+            );
+            inc.contacts.push(ContactRecordOut::new(
+                key,
+                Vec3::new(c as f64 * 1e-3, 1e-3, 2e-3),
+                Vec3::z(),
+                Some(f),
+                None,
+            ));
         }
         incs.push(inc);
     }
@@ -61,7 +84,12 @@ fn results() -> ResultsFile {
 const XYZ: [&str; 3] = ["x", "y", "z"];
 
 fn expected(r: &ResultsFile, plot: &Path) -> Value {
-    let (ni, ng, nc, d) = (r.increments.len(), r.grain_ids.len(), r.contacts.len(), r.dim);
+    let (ni, ng, nc, d) = (
+        r.increments.len(),
+        r.grain_ids.len(),
+        r.contacts.len(),
+        r.dim,
+    );
     // Independent of the writer: the names, dimensions and units the issue asks for.
     let spec: &[(&str, &[&str], &str)] = &[
         ("increment", &["increment"], "1"),
@@ -71,18 +99,34 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
         ("contact_grain_b", &["contact"], "1"),
         ("contact_boundary", &["contact"], "1"),
         ("contact_force", &["increment", "contact", "component"], "N"),
-        ("contact_force_std", &["increment", "contact", "component"], "N"),
+        (
+            "contact_force_std",
+            &["increment", "contact", "component"],
+            "N",
+        ),
         ("contact_normal_force", &["increment", "contact"], "N"),
         ("contact_tangential_force", &["increment", "contact"], "N"),
         ("contact_point", &["increment", "contact", "component"], "m"),
         ("grain_centroid", &["increment", "grain", "component"], "m"),
         ("grain_volume", &["increment", "grain"], "m3"),
-        ("grain_stress_measured", &["increment", "grain", "row", "col"], "Pa"),
-        ("grain_stress_reconstructed", &["increment", "grain", "row", "col"], "Pa"),
+        (
+            "grain_stress_measured",
+            &["increment", "grain", "row", "col"],
+            "Pa",
+        ),
+        (
+            "grain_stress_reconstructed",
+            &["increment", "grain", "row", "col"],
+            "Pa",
+        ),
         ("grain_misfit", &["increment", "grain"], "1"),
         ("grain_flagged", &["increment", "grain"], "1"),
         ("macro_stress_measured", &["increment", "row", "col"], "Pa"),
-        ("macro_stress_reconstructed", &["increment", "row", "col"], "Pa"),
+        (
+            "macro_stress_reconstructed",
+            &["increment", "row", "col"],
+            "Pa",
+        ),
         ("macro_stress_applied", &["increment", "row", "col"], "Pa"),
         ("n_grains", &["increment"], "1"),
         ("n_contacts", &["increment"], "1"),
@@ -102,7 +146,10 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
         .iter()
         .map(|(n, dims, u)| {
             let shape: Vec<usize> = dims.iter().map(|x| len(x)).collect();
-            (n.to_string(), json!({"dims": dims, "shape": shape, "units": u}))
+            (
+                n.to_string(),
+                json!({"dims": dims, "shape": shape, "units": u}),
+            )
         })
         .collect();
     let num = |x: f64| if x.is_nan() { Value::Null } else { json!(x) };
@@ -122,9 +169,13 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
         for &g in &r.grain_ids {
             let rec = inc.grains.iter().find(|x| x.id == g);
             let sel = json!({"increment": inc.id, "grain": g, "row": "z", "col": "z"});
-            let zz = rec.and_then(|x| x.stress_measured).map_or(f64::NAN, |m| m[(2, 2)]);
+            let zz = rec
+                .and_then(|x| x.stress_measured)
+                .map_or(f64::NAN, |m| m[(2, 2)]);
             values.push(json!({"variable": "grain_stress_measured", "sel": sel, "value": num(zz)}));
-            let fl = rec.and_then(|x| x.flagged).map_or(f64::NAN, |b| b as u8 as f64);
+            let fl = rec
+                .and_then(|x| x.flagged)
+                .map_or(f64::NAN, |b| b as u8 as f64);
             values.push(json!({"variable": "grain_flagged", "sel": {"increment": inc.id, "grain": g}, "value": num(fl)}));
             let v = rec.map_or(f64::NAN, |x| x.volume);
             values.push(json!({"variable": "grain_volume", "sel": {"increment": inc.id, "grain": g}, "value": num(v)}));
@@ -139,7 +190,15 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
             values.push(json!({"variable": "contact_normal_force", "sel": {"increment": inc.id, "contact": key.to_string()}, "value": num(fnorm)}));
         }
     }
-    let f = |k: usize, key: &ContactKey, i: usize| r.increments[k].contacts.iter().find(|c| &c.key == key).unwrap().force.unwrap()[i];
+    let f = |k: usize, key: &ContactKey, i: usize| {
+        r.increments[k]
+            .contacts
+            .iter()
+            .find(|c| &c.key == key)
+            .unwrap()
+            .force
+            .unwrap()[i]
+    };
     let contacts = json!([
         {"a": 1, "b": 2, "variable": "contact_force", "increment": 102, "component": "z", "value": f(1, &ContactKey::grains(1, 2), 2), "reversed": 0},
         {"a": 2, "b": 1, "variable": "contact_force", "increment": 102, "component": "z", "value": -f(1, &ContactKey::grains(1, 2), 2), "reversed": 1},
@@ -172,9 +231,13 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
 fn xarray_reads_what_rust_wrote() {
     if !python_ok() {
         if std::env::var_os("CI").is_some() {
-            panic!("python3 with xarray and netCDF4 is required in CI (pip install xarray netCDF4)");
+            panic!(
+                "python3 with xarray and netCDF4 is required in CI (pip install xarray netCDF4)"
+            );
         }
-        eprintln!("skipping xarray_reads_what_rust_wrote: python3 -c 'import xarray, netCDF4' failed");
+        eprintln!(
+            "skipping xarray_reads_what_rust_wrote: python3 -c 'import xarray, netCDF4' failed"
+        );
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -183,20 +246,51 @@ fn xarray_reads_what_rust_wrote() {
     let png = dir.path().join("macro.png");
     let r = results();
     write_results(&nc, &r).unwrap();
-    std::fs::write(&js, serde_json::to_string_pretty(&expected(&r, &png)).unwrap()).unwrap();
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/python/grainforce_results.py");
-    let out = Command::new("python3").arg(script).arg("--check").arg(&nc).arg(&js).output().unwrap();
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success(), "the Python reader disagrees with the Rust writer:\n{text}");
+    std::fs::write(
+        &js,
+        serde_json::to_string_pretty(&expected(&r, &png)).unwrap(),
+    )
+    .unwrap();
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/examples/python/grainforce_results.py"
+    );
+    let out = Command::new("python3")
+        .arg(script)
+        .arg("--check")
+        .arg(&nc)
+        .arg(&js)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        out.status.success(),
+        "the Python reader disagrees with the Rust writer:\n{text}"
+    );
     assert!(text.contains("0 failure(s)"), "{text}");
     // The check must have looked at something: a wrong expectation fails.
     let mut bad = expected(&r, &png);
     bad["values"][0]["value"] = json!(-1.0);
     bad["variables"]["contact_force"]["units"] = json!("kN");
     std::fs::write(&js, serde_json::to_string(&bad).unwrap()).unwrap();
-    let out = Command::new("python3").arg(script).arg("--check").arg(&nc).arg(&js).output().unwrap();
+    let out = Command::new("python3")
+        .arg(script)
+        .arg("--check")
+        .arg(&nc)
+        .arg(&js)
+        .output()
+        .unwrap();
     let text = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && text.contains("contact_force: units") && text.contains("applied_load"), "{text}");
+    assert!(
+        !out.status.success()
+            && text.contains("contact_force: units")
+            && text.contains("applied_load"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -211,7 +305,14 @@ fn ncdump_reads_the_header_if_installed() {
     write_results(&nc, &results()).unwrap();
     let out = Command::new("ncdump").arg("-h").arg(&nc).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(text.contains("double contact_force(increment, contact, component)"), "{text}");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains("double contact_force(increment, contact, component)"),
+        "{text}"
+    );
     assert!(text.contains("increment = UNLIMITED"), "{text}");
 }

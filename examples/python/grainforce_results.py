@@ -136,19 +136,27 @@ def plot_macro(ds, out_png, component=("z", "z")):
     rec = _component(ds["macro_stress_reconstructed"], component).values
     meas = _component(ds["macro_stress_measured"], component).values
     applied = _component(ds["macro_stress_applied"], component).values
-    if np.isfinite(applied).any():
-        x, xlabel = applied, f"applied stress σ_{component[0]}{component[1]} (Pa)"
-    elif "applied_load" in ds and np.isfinite(ds["applied_load"].values).any():
-        x, xlabel = ds["applied_load"].values, "applied load (N)"
-    else:
+    load = ds["applied_load"].values if "applied_load" in ds else np.full(rec.shape, np.nan)
+    # Against the applied stress where it is known for at least as many increments as the load.
+    n_stress, n_load = int(np.isfinite(applied).sum()), int(np.isfinite(load).sum())
+    if n_stress == 0 and n_load == 0:
         print("grainforce_results: no applied stress or load in the file; no plot written", file=sys.stderr)
         return False
+    against_stress = n_stress >= n_load
+    if against_stress:
+        x, xlabel = applied, f"applied stress σ_{component[0]}{component[1]} (Pa)"
+    else:
+        x, xlabel = load, "applied load (N)"
+    shown = np.isfinite(x)
+    if shown.sum() < x.size:
+        print(f"grainforce_results: {x.size - shown.sum()} increment(s) without an applied value not plotted", file=sys.stderr)
+    x, rec, meas = x[shown], rec[shown], meas[shown]
     order = np.argsort(x)
     fig, ax = plt.subplots(figsize=(5, 4))
     ax.plot(x[order], rec[order], "o-", label="reconstructed (forces, Eq. 12)")
     ax.plot(x[order], meas[order], "s--", label="measured (grain stresses, Eq. 11)")
-    if np.isfinite(applied).any():
-        lim = [np.nanmin(applied), np.nanmax(applied)]
+    if against_stress:
+        lim = [np.min(x), np.max(x)]
         ax.plot(lim, lim, "k:", lw=1, label="equal to applied")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"⟨σ_{component[0]}{component[1]}⟩ (Pa, tension positive)")

@@ -16,7 +16,10 @@ use super::{read_results, IncrementRecord, NetcdfError, ResultsFile};
 /// attributes but `history`) to the one a single run over all increments writes.
 pub fn merge(parts: &[PathBuf]) -> Result<ResultsFile, NetcdfError> {
     let Some(first_path) = parts.first() else {
-        return Err(NetcdfError::Invalid { path: PathBuf::from(crate::error::GENERATED), message: "no part files to merge".into() });
+        return Err(NetcdfError::Invalid {
+            path: PathBuf::from(crate::error::GENERATED),
+            message: "no part files to merge".into(),
+        });
     };
     let mut out = read_results(first_path)?;
     let mut histories: Vec<String> = vec![out.meta.history.clone()];
@@ -26,9 +29,17 @@ pub fn merge(parts: &[PathBuf]) -> Result<ResultsFile, NetcdfError> {
     }
     for path in &parts[1..] {
         let part = read_results(path)?;
-        let conflict = |message: String| NetcdfError::Merge { path: path.clone(), message };
+        let conflict = |message: String| NetcdfError::Merge {
+            path: path.clone(),
+            message,
+        };
         if part.dim != out.dim {
-            return Err(conflict(format!("spatial dimension {} but {} has {}", part.dim, first_path.display(), out.dim)));
+            return Err(conflict(format!(
+                "spatial dimension {} but {} has {}",
+                part.dim,
+                first_path.display(),
+                out.dim
+            )));
         }
         let (a, b) = (&out.meta, &part.meta);
         let fields: [(&str, bool); 8] = [
@@ -36,9 +47,15 @@ pub fn merge(parts: &[PathBuf]) -> Result<ResultsFile, NetcdfError> {
             ("campaign", a.campaign == b.campaign),
             ("source", a.source == b.source),
             ("sign_conventions", a.conventions == b.conventions),
-            ("solver settings (solver_* attributes)", a.solver_settings == b.solver_settings),
+            (
+                "solver settings (solver_* attributes)",
+                a.solver_settings == b.solver_settings,
+            ),
             ("grain_flagged:flag_rule", a.flag_rule == b.flag_rule),
-            ("status:flag_values/flag_meanings", a.status_meanings == b.status_meanings),
+            (
+                "status:flag_values/flag_meanings",
+                a.status_meanings == b.status_meanings,
+            ),
             ("extra variables", a.extra_variables == b.extra_variables),
         ];
         if let Some((what, _)) = fields.iter().find(|(_, same)| !same) {
@@ -53,7 +70,11 @@ pub fn merge(parts: &[PathBuf]) -> Result<ResultsFile, NetcdfError> {
             match by_id.get(&inc.id) {
                 Some((earlier, from)) => {
                     if !earlier.content_eq(&inc, out.dim) {
-                        return Err(conflict(format!("increment {} differs from the one in {}", inc.id, from.display())));
+                        return Err(conflict(format!(
+                            "increment {} differs from the one in {}",
+                            inc.id,
+                            from.display()
+                        )));
                     }
                 }
                 None => {

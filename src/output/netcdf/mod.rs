@@ -142,11 +142,19 @@ pub struct ContactKey {
 impl ContactKey {
     /// A grain–grain contact.
     pub fn grains(a: i64, b: i64) -> Self {
-        ContactKey { grain_a: a, grain_b: Some(b), boundary: None }
+        ContactKey {
+            grain_a: a,
+            grain_b: Some(b),
+            boundary: None,
+        }
     }
     /// A grain–boundary contact.
     pub fn boundary(a: i64, name: impl Into<String>) -> Self {
-        ContactKey { grain_a: a, grain_b: None, boundary: Some(name.into()) }
+        ContactKey {
+            grain_a: a,
+            grain_b: None,
+            boundary: Some(name.into()),
+        }
     }
     /// Exactly one partner, and a boundary name that is not empty.
     fn is_valid(&self) -> bool {
@@ -157,7 +165,12 @@ impl ContactKey {
         }
     }
     fn sort_key(&self) -> (i64, bool, i64, &str) {
-        (self.grain_a, self.grain_b.is_none(), self.grain_b.unwrap_or(0), self.boundary.as_deref().unwrap_or(""))
+        (
+            self.grain_a,
+            self.grain_b.is_none(),
+            self.grain_b.unwrap_or(0),
+            self.boundary.as_deref().unwrap_or(""),
+        )
     }
 }
 
@@ -250,7 +263,11 @@ pub struct ResultsMeta {
 impl ResultsMeta {
     /// Metadata with grainforce's `source`, [`SIGN_CONVENTIONS`], [`default_status_meanings`], no
     /// solver settings, no flag rule and no extra variables.
-    pub fn new(title: impl Into<String>, campaign: impl Into<String>, history: impl Into<String>) -> Self {
+    pub fn new(
+        title: impl Into<String>,
+        campaign: impl Into<String>,
+        history: impl Into<String>,
+    ) -> Self {
         ResultsMeta {
             title: title.into(),
             campaign: campaign.into(),
@@ -326,10 +343,25 @@ pub struct ContactRecordOut {
 impl ContactRecordOut {
     /// A record whose normal and tangential forces are computed from `force`:
     /// fn = −f · n (positive in compression), ft = |f − (f · n) n|.
-    pub fn new(key: ContactKey, point: Vec3, normal: Vec3, force: Option<Vec3>, force_std: Option<Vec3>) -> Self {
+    pub fn new(
+        key: ContactKey,
+        point: Vec3,
+        normal: Vec3,
+        force: Option<Vec3>,
+        force_std: Option<Vec3>,
+    ) -> Self {
         let normal_force = force.map(|f| -f.dot(&normal));
         let tangential_force = force.map(|f| (f - normal * f.dot(&normal)).norm());
-        ContactRecordOut { key, point, normal, force, force_std, normal_force, tangential_force, extra: BTreeMap::new() }
+        ContactRecordOut {
+            key,
+            point,
+            normal,
+            force,
+            force_std,
+            normal_force,
+            tangential_force,
+            extra: BTreeMap::new(),
+        }
     }
 }
 
@@ -432,15 +464,28 @@ pub(crate) fn quiet_hdf5() {
 }
 
 fn invalid(path: &std::path::Path, message: impl Into<String>) -> NetcdfError {
-    NetcdfError::Invalid { path: path.to_path_buf(), message: message.into() }
+    NetcdfError::Invalid {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
 }
 
 impl ResultsFile {
     /// Builds the canonical file from increments: sorts increments by id and records within each,
     /// and takes the union of grains and contacts. Errors on a dimension other than 2 or 3, on two
     /// increments with the same id, and on a grain or contact twice in one increment.
-    pub fn from_increments(meta: ResultsMeta, dim: usize, increments: Vec<IncrementRecord>) -> Result<Self, NetcdfError> {
-        let mut r = ResultsFile { meta, dim, grain_ids: Vec::new(), contacts: Vec::new(), increments };
+    pub fn from_increments(
+        meta: ResultsMeta,
+        dim: usize,
+        increments: Vec<IncrementRecord>,
+    ) -> Result<Self, NetcdfError> {
+        let mut r = ResultsFile {
+            meta,
+            dim,
+            grain_ids: Vec::new(),
+            contacts: Vec::new(),
+            increments,
+        };
         r.normalise()?;
         Ok(r)
     }
@@ -451,7 +496,10 @@ impl ResultsFile {
     pub fn normalise(&mut self) -> Result<(), NetcdfError> {
         let gen = std::path::Path::new(crate::error::GENERATED);
         if self.dim != 2 && self.dim != 3 {
-            return Err(invalid(gen, format!("dimension must be 2 or 3, found {}", self.dim)));
+            return Err(invalid(
+                gen,
+                format!("dimension must be 2 or 3, found {}", self.dim),
+            ));
         }
         self.increments.sort_by_key(|i| i.id);
         if let Some(w) = self.increments.windows(2).find(|w| w[0].id == w[1].id) {
@@ -460,14 +508,21 @@ impl ResultsFile {
         for inc in &mut self.increments {
             inc.grains.sort_by_key(|g| g.id);
             if let Some(w) = inc.grains.windows(2).find(|w| w[0].id == w[1].id) {
-                return Err(invalid(gen, format!("increment {}: grain {} appears twice", inc.id, w[0].id)));
+                return Err(invalid(
+                    gen,
+                    format!("increment {}: grain {} appears twice", inc.id, w[0].id),
+                ));
             }
             inc.contacts.sort_by(|a, b| a.key.cmp(&b.key));
             if let Some(w) = inc.contacts.windows(2).find(|w| w[0].key == w[1].key) {
-                return Err(invalid(gen, format!("increment {}: contact {} appears twice", inc.id, w[0].key)));
+                return Err(invalid(
+                    gen,
+                    format!("increment {}: contact {} appears twice", inc.id, w[0].key),
+                ));
             }
             self.grain_ids.extend(inc.grains.iter().map(|g| g.id));
-            self.contacts.extend(inc.contacts.iter().map(|c| c.key.clone()));
+            self.contacts
+                .extend(inc.contacts.iter().map(|c| c.key.clone()));
         }
         self.grain_ids.sort_unstable();
         self.grain_ids.dedup();
@@ -478,17 +533,28 @@ impl ResultsFile {
 
     /// Grain id → index along the `grain` dimension.
     pub fn grain_index(&self) -> HashMap<i64, usize> {
-        self.grain_ids.iter().enumerate().map(|(i, &g)| (g, i)).collect()
+        self.grain_ids
+            .iter()
+            .enumerate()
+            .map(|(i, &g)| (g, i))
+            .collect()
     }
 
     /// Contact → index along the `contact` dimension.
     pub fn contact_index(&self) -> HashMap<&ContactKey, usize> {
-        self.contacts.iter().enumerate().map(|(i, c)| (c, i)).collect()
+        self.contacts
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (c, i))
+            .collect()
     }
 
     /// The increment with id `id`.
     pub fn increment(&self, id: i64) -> Option<&IncrementRecord> {
-        self.increments.binary_search_by_key(&id, |i| i.id).ok().map(|k| &self.increments[k])
+        self.increments
+            .binary_search_by_key(&id, |i| i.id)
+            .ok()
+            .map(|k| &self.increments[k])
     }
 
     /// The ids of the increments held.
@@ -512,7 +578,11 @@ impl ResultsFile {
             && self.grain_ids == other.grain_ids
             && self.contacts == other.contacts
             && self.increments.len() == other.increments.len()
-            && self.increments.iter().zip(&other.increments).all(|(x, y)| x.content_eq(y, self.dim))
+            && self
+                .increments
+                .iter()
+                .zip(&other.increments)
+                .all(|(x, y)| x.content_eq(y, self.dim))
     }
 }
 
@@ -542,7 +612,10 @@ fn ov_eq(a: &Option<Vec3>, b: &Option<Vec3>, d: usize) -> bool {
 }
 fn extra_eq(a: &BTreeMap<String, f64>, b: &BTreeMap<String, f64>) -> bool {
     let strip = |m: &BTreeMap<String, f64>| {
-        m.iter().filter(|(_, v)| !v.is_nan()).map(|(k, v)| (k.clone(), *v)).collect::<Vec<_>>()
+        m.iter()
+            .filter(|(_, v)| !v.is_nan())
+            .map(|(k, v)| (k.clone(), *v))
+            .collect::<Vec<_>>()
     };
     strip(a) == strip(b)
 }
@@ -555,12 +628,29 @@ impl IncrementRecord {
             && of_eq(self.applied_load, o.applied_load)
             && self.status == o.status
             && self.message == o.message
-            && (self.n_grains, self.n_contacts, self.n_unknowns, self.n_equations, self.rank, self.n_flagged)
-                == (o.n_grains, o.n_contacts, o.n_unknowns, o.n_equations, o.rank, o.n_flagged)
+            && (
+                self.n_grains,
+                self.n_contacts,
+                self.n_unknowns,
+                self.n_equations,
+                self.rank,
+                self.n_flagged,
+            ) == (
+                o.n_grains,
+                o.n_contacts,
+                o.n_unknowns,
+                o.n_equations,
+                o.rank,
+                o.n_flagged,
+            )
             && f_eq(self.relative_residual, o.relative_residual)
             && of_eq(self.condition_estimate, o.condition_estimate)
             && m_eq(&self.macro_stress_measured, &o.macro_stress_measured, d)
-            && m_eq(&self.macro_stress_reconstructed, &o.macro_stress_reconstructed, d)
+            && m_eq(
+                &self.macro_stress_reconstructed,
+                &o.macro_stress_reconstructed,
+                d,
+            )
             && om_eq(&self.macro_stress_applied, &o.macro_stress_applied, d)
             && extra_eq(&self.extra, &o.extra)
             && self.grains.len() == o.grains.len()

@@ -8,8 +8,8 @@ use ::netcdf::{AttributeValue, File, NcTypeDescriptor};
 
 use super::write::{nc, EXTRA_ATTR};
 use super::{
-    ContactKey, ContactRecordOut, ExtraKind, ExtraVariable, GrainRecord, IncrementRecord, NetcdfError, ResultsFile,
-    ResultsMeta, FORMAT,
+    ContactKey, ContactRecordOut, ExtraKind, ExtraVariable, GrainRecord, IncrementRecord,
+    NetcdfError, ResultsFile, ResultsMeta, FORMAT,
 };
 use crate::tensor::{Mat3, Vec3};
 
@@ -20,7 +20,9 @@ use crate::tensor::{Mat3, Vec3};
 /// file, a missing variable, a variable with the wrong dimensions, an unreadable value.
 pub fn read_results(path: &Path) -> Result<ResultsFile, NetcdfError> {
     super::quiet_hdf5();
-    let file = nc(path, ::netcdf::open(path), || "cannot open as netCDF".into())?;
+    let file = nc(path, ::netcdf::open(path), || {
+        "cannot open as netCDF".into()
+    })?;
     let r = Reader { path, file: &file };
     r.read()
 }
@@ -33,7 +35,11 @@ struct Reader<'a> {
 fn layout(path: &Path, variable: &str, message: impl Into<String>) -> NetcdfError {
     NetcdfError::Layout {
         path: path.to_path_buf(),
-        variable: if variable.is_empty() { None } else { Some(variable.to_string()) },
+        variable: if variable.is_empty() {
+            None
+        } else {
+            Some(variable.to_string())
+        },
         message: message.into(),
     }
 }
@@ -42,57 +48,100 @@ impl Reader<'_> {
     fn global_value(&self, name: &str) -> Result<Option<AttributeValue>, NetcdfError> {
         match self.file.attribute(name) {
             None => Ok(None),
-            Some(a) => nc(self.path, a.value(), || format!("global attribute '{name}'")).map(Some),
+            Some(a) => nc(self.path, a.value(), || {
+                format!("global attribute '{name}'")
+            })
+            .map(Some),
         }
     }
 
     fn global_str(&self, name: &str) -> Result<String, NetcdfError> {
         match self.global_value(name)? {
             Some(AttributeValue::Str(s)) => Ok(s),
-            Some(other) => Err(layout(self.path, "", format!("global attribute '{name}' should be text, found {other:?}"))),
-            None => Err(layout(self.path, "", format!("missing global attribute '{name}'"))),
+            Some(other) => Err(layout(
+                self.path,
+                "",
+                format!("global attribute '{name}' should be text, found {other:?}"),
+            )),
+            None => Err(layout(
+                self.path,
+                "",
+                format!("missing global attribute '{name}'"),
+            )),
         }
     }
 
     fn dim_len(&self, name: &str) -> Result<usize, NetcdfError> {
-        self.file.dimension_len(name).ok_or_else(|| layout(self.path, "", format!("missing dimension '{name}'")))
+        self.file
+            .dimension_len(name)
+            .ok_or_else(|| layout(self.path, "", format!("missing dimension '{name}'")))
     }
 
     fn var(&self, name: &str, dims: &[&str]) -> Result<::netcdf::Variable<'_>, NetcdfError> {
-        let v = self.file.variable(name).ok_or_else(|| layout(self.path, name, "missing"))?;
+        let v = self
+            .file
+            .variable(name)
+            .ok_or_else(|| layout(self.path, name, "missing"))?;
         let found: Vec<String> = v.dimensions().iter().map(|d| d.name()).collect();
         if found != dims {
             return Err(layout(
                 self.path,
                 name,
-                format!("expected dimensions ({}), found ({})", dims.join(", "), found.join(", ")),
+                format!(
+                    "expected dimensions ({}), found ({})",
+                    dims.join(", "),
+                    found.join(", ")
+                ),
             ));
         }
         Ok(v)
     }
 
-    fn var_str_attr(&self, v: &::netcdf::Variable<'_>, name: &str, attr: &str) -> Result<Option<String>, NetcdfError> {
+    fn var_str_attr(
+        &self,
+        v: &::netcdf::Variable<'_>,
+        name: &str,
+        attr: &str,
+    ) -> Result<Option<String>, NetcdfError> {
         match v.attribute(attr) {
             None => Ok(None),
-            Some(a) => match nc(self.path, a.value(), || format!("variable '{name}': attribute '{attr}'"))? {
+            Some(a) => match nc(self.path, a.value(), || {
+                format!("variable '{name}': attribute '{attr}'")
+            })? {
                 AttributeValue::Str(s) => Ok(Some(s)),
-                other => Err(layout(self.path, name, format!("attribute '{attr}' should be text, found {other:?}"))),
+                other => Err(layout(
+                    self.path,
+                    name,
+                    format!("attribute '{attr}' should be text, found {other:?}"),
+                )),
             },
         }
     }
 
     /// All values of a numeric variable with dimensions `dims`, C order.
-    fn values<T: NcTypeDescriptor + Copy>(&self, name: &str, dims: &[&str]) -> Result<Vec<T>, NetcdfError> {
+    fn values<T: NcTypeDescriptor + Copy>(
+        &self,
+        name: &str,
+        dims: &[&str],
+    ) -> Result<Vec<T>, NetcdfError> {
         let v = self.var(name, dims)?;
         if v.len() == 0 {
             return Ok(Vec::new());
         }
-        nc(self.path, v.get_values::<T, _>(..), || format!("variable '{name}': read values"))
+        nc(self.path, v.get_values::<T, _>(..), || {
+            format!("variable '{name}': read values")
+        })
     }
 
     fn strings(&self, name: &str, dim: &str) -> Result<Vec<String>, NetcdfError> {
         let v = self.var(name, &[dim])?;
-        (0..v.len()).map(|i| nc(self.path, v.get_string([i]), || format!("variable '{name}': read value {i}"))).collect()
+        (0..v.len())
+            .map(|i| {
+                nc(self.path, v.get_string([i]), || {
+                    format!("variable '{name}': read value {i}")
+                })
+            })
+            .collect()
     }
 
     fn read(&self) -> Result<ResultsFile, NetcdfError> {
@@ -107,12 +156,24 @@ impl Reader<'_> {
         let d = match self.global_value("spatial_dimension")? {
             Some(AttributeValue::Int(2)) => 2,
             Some(AttributeValue::Int(3)) => 3,
-            other => return Err(layout(path, "", format!("global attribute 'spatial_dimension' should be 2 or 3, found {other:?}"))),
+            other => {
+                return Err(layout(
+                    path,
+                    "",
+                    format!(
+                        "global attribute 'spatial_dimension' should be 2 or 3, found {other:?}"
+                    ),
+                ))
+            }
         };
         for name in ["component", "row", "col"] {
             let n = self.dim_len(name)?;
             if n != d {
-                return Err(layout(path, "", format!("dimension '{name}' has length {n}, expected {d} (spatial_dimension)")));
+                return Err(layout(
+                    path,
+                    "",
+                    format!("dimension '{name}' has length {n}, expected {d} (spatial_dimension)"),
+                ));
             }
         }
         let ni = self.dim_len("increment")?;
@@ -123,33 +184,70 @@ impl Reader<'_> {
         let mut solver_settings = Vec::new();
         for a in self.file.attributes() {
             if let Some(key) = a.name().strip_prefix("solver_") {
-                match nc(path, a.value(), || format!("global attribute '{}'", a.name()))? {
+                match nc(path, a.value(), || {
+                    format!("global attribute '{}'", a.name())
+                })? {
                     AttributeValue::Str(s) => solver_settings.push((key.to_string(), s)),
-                    other => return Err(layout(path, "", format!("global attribute '{}' should be text, found {other:?}", a.name()))),
+                    other => {
+                        return Err(layout(
+                            path,
+                            "",
+                            format!(
+                                "global attribute '{}' should be text, found {other:?}",
+                                a.name()
+                            ),
+                        ))
+                    }
                 }
             }
         }
         let status_var = self.var("status", &["increment"])?;
         let codes: Vec<i32> = match status_var.attribute("flag_values") {
             None => Vec::new(),
-            Some(a) => match nc(path, a.value(), || "variable 'status': attribute 'flag_values'".into())? {
+            Some(a) => match nc(path, a.value(), || {
+                "variable 'status': attribute 'flag_values'".into()
+            })? {
                 AttributeValue::Int(c) => vec![c],
                 AttributeValue::Ints(c) => c,
-                other => return Err(layout(path, "status", format!("attribute 'flag_values' should be int, found {other:?}"))),
+                other => {
+                    return Err(layout(
+                        path,
+                        "status",
+                        format!("attribute 'flag_values' should be int, found {other:?}"),
+                    ))
+                }
             },
         };
-        let meanings = self.var_str_attr(&status_var, "status", "flag_meanings")?.unwrap_or_default();
+        let meanings = self
+            .var_str_attr(&status_var, "status", "flag_meanings")?
+            .unwrap_or_default();
         let meanings: Vec<&str> = meanings.split_whitespace().collect();
         if meanings.len() != codes.len() {
-            return Err(layout(path, "status", format!("{} flag_values but {} flag_meanings", codes.len(), meanings.len())));
+            return Err(layout(
+                path,
+                "status",
+                format!(
+                    "{} flag_values but {} flag_meanings",
+                    codes.len(),
+                    meanings.len()
+                ),
+            ));
         }
-        let status_meanings = codes.into_iter().zip(meanings).map(|(c, m)| (c, m.to_string())).collect();
+        let status_meanings = codes
+            .into_iter()
+            .zip(meanings)
+            .map(|(c, m)| (c, m.to_string()))
+            .collect();
         let flagged_var = self.var("grain_flagged", &["increment", "grain"])?;
-        let flag_rule = self.var_str_attr(&flagged_var, "grain_flagged", "flag_rule")?.unwrap_or_default();
+        let flag_rule = self
+            .var_str_attr(&flagged_var, "grain_flagged", "flag_rule")?
+            .unwrap_or_default();
         let mut extra_variables = Vec::new();
         for v in self.file.variables() {
             let name = v.name();
-            let Some(kind) = self.var_str_attr(&v, &name, EXTRA_ATTR)? else { continue };
+            let Some(kind) = self.var_str_attr(&v, &name, EXTRA_ATTR)? else {
+                continue;
+            };
             let kind = match kind.as_str() {
                 "increment" => ExtraKind::Increment,
                 "grain" => ExtraKind::Grain,
@@ -157,8 +255,15 @@ impl Reader<'_> {
                 other => return Err(layout(path, &name, format!("attribute '{EXTRA_ATTR}' should be increment, grain or contact, found '{other}'"))),
             };
             let units = self.var_str_attr(&v, &name, "units")?.unwrap_or_default();
-            let long_name = self.var_str_attr(&v, &name, "long_name")?.unwrap_or_default();
-            extra_variables.push(ExtraVariable { name, kind, units, long_name });
+            let long_name = self
+                .var_str_attr(&v, &name, "long_name")?
+                .unwrap_or_default();
+            extra_variables.push(ExtraVariable {
+                name,
+                kind,
+                units,
+                long_name,
+            });
         }
         let meta = ResultsMeta {
             title: self.global_str("title")?,
@@ -188,10 +293,18 @@ impl Reader<'_> {
             })
             .collect();
         if let Some(w) = grain_ids.windows(2).find(|w| w[0] >= w[1]) {
-            return Err(layout(path, "grain", format!("ids not strictly increasing at {} then {}", w[0], w[1])));
+            return Err(layout(
+                path,
+                "grain",
+                format!("ids not strictly increasing at {} then {}", w[0], w[1]),
+            ));
         }
         if let Some(w) = contacts.windows(2).find(|w| w[0] >= w[1]) {
-            return Err(layout(path, "contact_grain_a", format!("contacts not strictly increasing at {} then {}", w[0], w[1])));
+            return Err(layout(
+                path,
+                "contact_grain_a",
+                format!("contacts not strictly increasing at {} then {}", w[0], w[1]),
+            ));
         }
 
         // Per increment.
@@ -199,10 +312,17 @@ impl Reader<'_> {
         let applied: Vec<f64> = self.values("applied_load", &inc)?;
         let status: Vec<i32> = self.values("status", &inc)?;
         let messages = self.strings("status_message", "increment")?;
-        let counts: Vec<Vec<i64>> = ["n_grains", "n_contacts", "n_unknowns", "n_equations", "rank", "n_flagged"]
-            .iter()
-            .map(|n| self.values(n, &inc))
-            .collect::<Result<_, _>>()?;
+        let counts: Vec<Vec<i64>> = [
+            "n_grains",
+            "n_contacts",
+            "n_unknowns",
+            "n_equations",
+            "rank",
+            "n_flagged",
+        ]
+        .iter()
+        .map(|n| self.values(n, &inc))
+        .collect::<Result<_, _>>()?;
         let resid: Vec<f64> = self.values("relative_residual", &inc)?;
         let cond: Vec<f64> = self.values("condition_estimate", &inc)?;
         let tens = ["increment", "row", "col"];
@@ -212,7 +332,8 @@ impl Reader<'_> {
 
         let ig = ["increment", "grain"];
         let gpresent: Vec<i8> = self.values("grain_present", &ig)?;
-        let centroid: Vec<f64> = self.values("grain_centroid", &["increment", "grain", "component"])?;
+        let centroid: Vec<f64> =
+            self.values("grain_centroid", &["increment", "grain", "component"])?;
         let volume: Vec<f64> = self.values("grain_volume", &ig)?;
         let gt = ["increment", "grain", "row", "col"];
         let gsm: Vec<f64> = self.values("grain_stress_measured", &gt)?;
@@ -249,13 +370,21 @@ impl Reader<'_> {
         };
 
         if let Some(w) = ids.windows(2).find(|w| w[0] >= w[1]) {
-            return Err(layout(path, "increment", format!("ids not strictly increasing at {} then {}", w[0], w[1])));
+            return Err(layout(
+                path,
+                "increment",
+                format!("ids not strictly increasing at {} then {}", w[0], w[1]),
+            ));
         }
         let present = |v: &[i8], p: usize, name: &str| -> Result<bool, NetcdfError> {
             match v[p] {
                 0 => Ok(false),
                 1 => Ok(true),
-                x => Err(layout(path, name, format!("value {x} at flat index {p}, expected 0 or 1"))),
+                x => Err(layout(
+                    path,
+                    name,
+                    format!("value {x} at flat index {p}, expected 0 or 1"),
+                )),
             }
         };
         let mut increments = Vec::with_capacity(ni);
@@ -293,7 +422,13 @@ impl Reader<'_> {
                         -1 => None,
                         0 => Some(false),
                         1 => Some(true),
-                        x => return Err(layout(path, "grain_flagged", format!("value {x} at flat index {p}, expected 0, 1 or -1 (fill)"))),
+                        x => {
+                            return Err(layout(
+                                path,
+                                "grain_flagged",
+                                format!("value {x} at flat index {p}, expected 0, 1 or -1 (fill)"),
+                            ))
+                        }
                     },
                     extra: extra_of(ExtraKind::Grain, p),
                 });
@@ -317,7 +452,13 @@ impl Reader<'_> {
             }
             increments.push(rec);
         }
-        Ok(ResultsFile { meta, dim: d, grain_ids, contacts, increments })
+        Ok(ResultsFile {
+            meta,
+            dim: d,
+            grain_ids,
+            contacts,
+            increments,
+        })
     }
 }
 

@@ -19,13 +19,35 @@ fn tensor(k: i64, item: i64, base: i64) -> Mat3 {
 }
 
 fn meta() -> ResultsMeta {
-    let mut m = ResultsMeta::new("Test campaign results", "beads-2026", "grainforce solve campaign.toml");
-    m.solver_settings = vec![("method".into(), "equilibrium_exact".into()), ("alpha".into(), "0.5".into())];
+    let mut m = ResultsMeta::new(
+        "Test campaign results",
+        "beads-2026",
+        "grainforce solve campaign.toml",
+    );
+    m.solver_settings = vec![
+        ("method".into(), "equilibrium_exact".into()),
+        ("alpha".into(), "0.5".into()),
+    ];
     m.flag_rule = "misfit > 3 (median absolute deviation)".into();
     m.extra_variables = vec![
-        ExtraVariable { name: "chi2".into(), kind: ExtraKind::Increment, units: "1".into(), long_name: "chi-squared".into() },
-        ExtraVariable { name: "grain_leverage".into(), kind: ExtraKind::Grain, units: "1".into(), long_name: "leverage".into() },
-        ExtraVariable { name: "contact_z".into(), kind: ExtraKind::Contact, units: "1".into(), long_name: "z-score".into() },
+        ExtraVariable {
+            name: "chi2".into(),
+            kind: ExtraKind::Increment,
+            units: "1".into(),
+            long_name: "chi-squared".into(),
+        },
+        ExtraVariable {
+            name: "grain_leverage".into(),
+            kind: ExtraKind::Grain,
+            units: "1".into(),
+            long_name: "leverage".into(),
+        },
+        ExtraVariable {
+            name: "contact_z".into(),
+            kind: ExtraKind::Contact,
+            units: "1".into(),
+            long_name: "z-score".into(),
+        },
     ];
     m
 }
@@ -34,11 +56,18 @@ fn meta() -> ResultsMeta {
 /// grain 5 only exists from increment 2 on, grain 3 has no measurement in increment 1, and the
 /// contacts change.
 fn increment(k: i64, dim: usize) -> IncrementRecord {
-    let z = |v: Vec3| if dim == 2 { Vec3::new(v.x, v.y, 0.0) } else { v };
+    let z = |v: Vec3| {
+        if dim == 2 {
+            Vec3::new(v.x, v.y, 0.0)
+        } else {
+            v
+        }
+    };
     let zm = |m: Mat3| {
         if dim == 2 {
             let mut o = Mat3::zeros();
-            o.fixed_view_mut::<2, 2>(0, 0).copy_from(&m.fixed_view::<2, 2>(0, 0));
+            o.fixed_view_mut::<2, 2>(0, 0)
+                .copy_from(&m.fixed_view::<2, 2>(0, 0));
             o
         } else {
             m
@@ -46,8 +75,16 @@ fn increment(k: i64, dim: usize) -> IncrementRecord {
     };
     let mut inc = IncrementRecord::new(k * 10);
     inc.applied_load = if k == 1 { None } else { Some(val(k, 0, 1)) };
-    inc.status = if k == 3 { status::RANK_DEFICIENT } else { status::OK };
-    inc.message = if k == 3 { "2 contacts span the null space of K".into() } else { String::new() };
+    inc.status = if k == 3 {
+        status::RANK_DEFICIENT
+    } else {
+        status::OK
+    };
+    inc.message = if k == 3 {
+        "2 contacts span the null space of K".into()
+    } else {
+        String::new()
+    };
     inc.n_grains = 4 + (k >= 2) as i64;
     inc.n_contacts = 5;
     inc.n_unknowns = 13 + k;
@@ -62,9 +99,17 @@ fn increment(k: i64, dim: usize) -> IncrementRecord {
     if k != 2 {
         inc.extra.insert("chi2".into(), val(k, 0, 9));
     }
-    let grains: Vec<i64> = if k >= 2 { vec![5, 1, 2, 3, 4] } else { vec![4, 3, 2, 1] };
+    let grains: Vec<i64> = if k >= 2 {
+        vec![5, 1, 2, 3, 4]
+    } else {
+        vec![4, 3, 2, 1]
+    };
     for g in grains {
-        let mut r = GrainRecord::new(g, z(Vec3::new(val(k, g, 0), val(k, g, 1), val(k, g, 2))), 1e-9 * g as f64);
+        let mut r = GrainRecord::new(
+            g,
+            z(Vec3::new(val(k, g, 0), val(k, g, 1), val(k, g, 2))),
+            1e-9 * g as f64,
+        );
         r.stress_measured = (!(k == 1 && g == 3)).then(|| zm(tensor(k, g, 3)));
         r.stress_reconstructed = Some(zm(tensor(k, g, 13)));
         r.misfit = (g != 4).then_some(val(k, g, 7) / 100.0);
@@ -78,14 +123,30 @@ fn increment(k: i64, dim: usize) -> IncrementRecord {
         }
         inc.grains.push(r);
     }
-    let mut keys = vec![ContactKey::grains(1, 2), ContactKey::grains(2, 3), ContactKey::boundary(1, "zmax"), ContactKey::boundary(3, "xmin")];
-    keys.push(if k >= 2 { ContactKey::grains(1, 5) } else { ContactKey::grains(3, 4) });
+    let mut keys = vec![
+        ContactKey::grains(1, 2),
+        ContactKey::grains(2, 3),
+        ContactKey::boundary(1, "zmax"),
+        ContactKey::boundary(3, "xmin"),
+    ];
+    keys.push(if k >= 2 {
+        ContactKey::grains(1, 5)
+    } else {
+        ContactKey::grains(3, 4)
+    });
     for (c, key) in keys.into_iter().enumerate() {
         let c = c as i64 + 100;
         let n = z(Vec3::new(0.6, 0.8, 0.0));
-        let f = (!(k == 3 && c == 101)).then(|| z(Vec3::new(val(k, c, 0), val(k, c, 1), val(k, c, 2))));
+        let f =
+            (!(k == 3 && c == 101)).then(|| z(Vec3::new(val(k, c, 0), val(k, c, 1), val(k, c, 2))));
         let std = (c % 2 == 0).then(|| z(Vec3::new(0.5, 0.25, 0.125)));
-        let mut r = ContactRecordOut::new(key, z(Vec3::new(val(k, c, 3), val(k, c, 4), val(k, c, 5))), n, f, std);
+        let mut r = ContactRecordOut::new(
+            key,
+            z(Vec3::new(val(k, c, 3), val(k, c, 4), val(k, c, 5))),
+            n,
+            f,
+            std,
+        );
         if c == 102 {
             r.extra.insert("contact_z".into(), val(k, c, 6));
         }
@@ -95,7 +156,8 @@ fn increment(k: i64, dim: usize) -> IncrementRecord {
 }
 
 fn sample(dim: usize, ks: &[i64]) -> ResultsFile {
-    ResultsFile::from_increments(meta(), dim, ks.iter().map(|&k| increment(k, dim)).collect()).unwrap()
+    ResultsFile::from_increments(meta(), dim, ks.iter().map(|&k| increment(k, dim)).collect())
+        .unwrap()
 }
 
 fn tmp(dir: &tempfile::TempDir, name: &str) -> PathBuf {
@@ -109,14 +171,22 @@ fn from_increments_builds_sorted_unions() {
     assert_eq!(r.grain_ids, vec![1, 2, 3, 4, 5]);
     let labels: Vec<String> = r.contacts.iter().map(|c| c.to_string()).collect();
     assert_eq!(labels, ["1-2", "1-5", "1-zmax", "2-3", "3-4", "3-xmin"]);
-    assert_eq!(r.increments[0].grains.iter().map(|g| g.id).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
+    assert_eq!(
+        r.increments[0]
+            .grains
+            .iter()
+            .map(|g| g.id)
+            .collect::<Vec<_>>(),
+        vec![1, 2, 3, 4]
+    );
     assert_eq!(r.contact_index()[&ContactKey::boundary(3, "xmin")], 5);
     assert_eq!(r.grain_index()[&4], 3);
 }
 
 #[test]
 fn from_increments_rejects_duplicates() {
-    let e = ResultsFile::from_increments(meta(), 3, vec![increment(1, 3), increment(1, 3)]).unwrap_err();
+    let e = ResultsFile::from_increments(meta(), 3, vec![increment(1, 3), increment(1, 3)])
+        .unwrap_err();
     assert!(e.to_string().contains("increment 10 appears twice"), "{e}");
     let mut inc = increment(1, 3);
     inc.grains.push(inc.grains[0].clone());
@@ -129,7 +199,13 @@ fn from_increments_rejects_duplicates() {
 #[test]
 fn normal_and_tangential_force_from_force() {
     // f = (-3, 4, 0) on a contact with n = x: fn = 3 (compression), ft = 4.
-    let r = ContactRecordOut::new(ContactKey::grains(1, 2), Vec3::zeros(), Vec3::x(), Some(Vec3::new(-3.0, 4.0, 0.0)), None);
+    let r = ContactRecordOut::new(
+        ContactKey::grains(1, 2),
+        Vec3::zeros(),
+        Vec3::x(),
+        Some(Vec3::new(-3.0, 4.0, 0.0)),
+        None,
+    );
     assert_eq!(r.normal_force, Some(3.0));
     assert_eq!(r.tangential_force, Some(4.0));
 }
@@ -141,7 +217,10 @@ fn round_trip_3d_is_exact() {
     let r = sample(3, &[1, 2, 3]);
     write_results(&p, &r).unwrap();
     let back = read_results(&p).unwrap();
-    assert!(back.same_content(&r), "round trip differs:\n{back:#?}\nvs\n{r:#?}");
+    assert!(
+        back.same_content(&r),
+        "round trip differs:\n{back:#?}\nvs\n{r:#?}"
+    );
     // The parts without NaN compare equal with the derived PartialEq too.
     assert_eq!(back.meta, r.meta);
     assert_eq!(back.grain_ids, r.grain_ids);
@@ -155,11 +234,20 @@ fn round_trip_3d_is_exact() {
     assert!(back.increments[0].grains[2].stress_measured.is_none());
     assert_eq!(back.increments[0].grains[1].flagged, None);
     assert_eq!(back.increments[0].grains[0].flagged, Some(true));
-    assert!(back.increments[2].contacts.iter().find(|c| c.key == ContactKey::grains(2, 3)).unwrap().force.is_none());
+    assert!(back.increments[2]
+        .contacts
+        .iter()
+        .find(|c| c.key == ContactKey::grains(2, 3))
+        .unwrap()
+        .force
+        .is_none());
     // Grain 5 is absent from increment 10 and present in 20.
     assert!(back.increments[0].grains.iter().all(|g| g.id != 5));
     assert!(back.increments[1].grains.iter().any(|g| g.id == 5));
-    assert_eq!(back.increments[2].message, "2 contacts span the null space of K");
+    assert_eq!(
+        back.increments[2].message,
+        "2 contacts span the null space of K"
+    );
 }
 
 #[test]
@@ -173,7 +261,9 @@ fn same_content_sees_a_single_changed_value() {
     s.meta.history.push('x');
     assert!(!s.same_content(&r) && s.same_data(&r));
     let mut s = r.clone();
-    s.increments[0].grains[0].extra.insert("grain_leverage".into(), 1.0);
+    s.increments[0].grains[0]
+        .extra
+        .insert("grain_leverage".into(), 1.0);
     assert!(!s.same_content(&r));
 }
 
@@ -188,7 +278,10 @@ fn round_trip_2d_stores_only_plane_components() {
     assert!(back.same_content(&r));
     let f = ::netcdf::open(&p).unwrap();
     assert_eq!(f.dimension_len("component"), Some(2));
-    assert_eq!(f.variable("grain_stress_measured").unwrap().len(), 3 * 5 * 4);
+    assert_eq!(
+        f.variable("grain_stress_measured").unwrap().len(),
+        3 * 5 * 4
+    );
     // A 2D record with NaN in its (unstored) z entries still round-trips: only x, y count.
     let mut r = sample(2, &[1]);
     r.increments[0].macro_stress_measured[(2, 2)] = f64::NAN;
@@ -232,8 +325,18 @@ fn every_variable_has_units_and_long_name_and_floats_a_nan_fill() {
             assert!(fill.is_some_and(f64::is_nan), "{name} fill {fill:?}");
         }
     }
-    assert_eq!(n, write::BUILTIN_NAMES.len() - 1 + 3, "every built-in name but the contact dimension, plus 3 extras");
-    let units = |v: &str| match f.variable(v).unwrap().attribute_value("units").unwrap().unwrap() {
+    assert_eq!(
+        n,
+        write::BUILTIN_NAMES.len() - 1 + 3,
+        "every built-in name but the contact dimension, plus 3 extras"
+    );
+    let units = |v: &str| match f
+        .variable(v)
+        .unwrap()
+        .attribute_value("units")
+        .unwrap()
+        .unwrap()
+    {
         ::netcdf::AttributeValue::Str(s) => s,
         o => panic!("{o:?}"),
     };
@@ -250,7 +353,10 @@ fn writing_twice_gives_identical_bytes() {
     let r = sample(3, &[1, 2, 3]);
     write_results(&a, &r).unwrap();
     write_results(&b, &r).unwrap();
-    assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "two writes of the same results differ");
+    assert!(
+        std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(),
+        "two writes of the same results differ"
+    );
 }
 
 /// Every variable of `a` and `b`: same names, dimensions, type, attributes (but `history`) and
@@ -258,7 +364,10 @@ fn writing_twice_gives_identical_bytes() {
 fn assert_same_file_content(a: &Path, b: &Path) {
     let (fa, fb) = (::netcdf::open(a).unwrap(), ::netcdf::open(b).unwrap());
     let attrs = |f: &::netcdf::File| -> Vec<(String, String)> {
-        f.attributes().filter(|x| x.name() != "history").map(|x| (x.name().to_string(), format!("{:?}", x.value().unwrap()))).collect()
+        f.attributes()
+            .filter(|x| x.name() != "history")
+            .map(|x| (x.name().to_string(), format!("{:?}", x.value().unwrap())))
+            .collect()
     };
     assert_eq!(attrs(&fa), attrs(&fb));
     let names = |f: &::netcdf::File| f.variables().map(|v| v.name()).collect::<Vec<_>>();
@@ -266,17 +375,34 @@ fn assert_same_file_content(a: &Path, b: &Path) {
     for va in fa.variables() {
         let name = va.name();
         let vb = fb.variable(&name).unwrap();
-        let dims = |v: &::netcdf::Variable| v.dimensions().iter().map(|d| (d.name(), d.len())).collect::<Vec<_>>();
+        let dims = |v: &::netcdf::Variable| {
+            v.dimensions()
+                .iter()
+                .map(|d| (d.name(), d.len()))
+                .collect::<Vec<_>>()
+        };
         assert_eq!(dims(&va), dims(&vb), "{name}");
         assert_eq!(va.vartype(), vb.vartype(), "{name}");
-        let at = |v: &::netcdf::Variable| v.attributes().map(|x| (x.name().to_string(), format!("{:?}", x.value().unwrap()))).collect::<Vec<_>>();
+        let at = |v: &::netcdf::Variable| {
+            v.attributes()
+                .map(|x| (x.name().to_string(), format!("{:?}", x.value().unwrap())))
+                .collect::<Vec<_>>()
+        };
         assert_eq!(at(&va), at(&vb), "{name}");
         if va.vartype() == ::netcdf::types::NcVariableType::String {
             for i in 0..va.len() {
-                assert_eq!(va.get_string([i]).unwrap(), vb.get_string([i]).unwrap(), "{name}[{i}]");
+                assert_eq!(
+                    va.get_string([i]).unwrap(),
+                    vb.get_string([i]).unwrap(),
+                    "{name}[{i}]"
+                );
             }
         } else if va.len() > 0 {
-            assert_eq!(va.get_raw_values(..).unwrap(), vb.get_raw_values(..).unwrap(), "{name}");
+            assert_eq!(
+                va.get_raw_values(..).unwrap(),
+                vb.get_raw_values(..).unwrap(),
+                "{name}"
+            );
         }
     }
 }
@@ -298,7 +424,10 @@ fn merge_of_parts_equals_the_single_run() {
     // Listed in the other order: the result does not depend on it, but for history.
     let m = merge(&[p2.clone(), p1.clone()]).unwrap();
     assert!(m.same_data(&sample(3, &[1, 2, 3])));
-    assert_eq!(m.meta.history, "grainforce solve --shard 2/2\ngrainforce solve --shard 1/2");
+    assert_eq!(
+        m.meta.history,
+        "grainforce solve --shard 2/2\ngrainforce solve --shard 1/2"
+    );
     let merged = tmp(&dir, "merged.nc");
     write_results(&merged, &m).unwrap();
     assert_same_file_content(&single, &merged);
@@ -313,11 +442,17 @@ fn merge_detects_conflicts_and_names_the_files() {
     s2.increments[0].grains[1].volume *= 2.0;
     write_results(&p2, &s2).unwrap();
     let e = merge(&[p1.clone(), p2.clone()]).unwrap_err().to_string();
-    assert!(e.contains("part2.nc") && e.contains("increment 20") && e.contains("part1.nc"), "{e}");
+    assert!(
+        e.contains("part2.nc") && e.contains("increment 20") && e.contains("part1.nc"),
+        "{e}"
+    );
 
     write_results(&p2, &sample(2, &[3])).unwrap();
     let e = merge(&[p1.clone(), p2.clone()]).unwrap_err().to_string();
-    assert!(e.contains("part2.nc") && e.contains("spatial dimension"), "{e}");
+    assert!(
+        e.contains("part2.nc") && e.contains("spatial dimension"),
+        "{e}"
+    );
 
     let mut s2 = sample(3, &[3]);
     s2.meta.source = "grainforce 0.0.9".into();
@@ -333,7 +468,9 @@ fn merge_detects_conflicts_and_names_the_files() {
 
     assert!(merge(&[]).is_err());
     // A single part merges to itself.
-    assert!(merge(&[p1.clone()]).unwrap().same_content(&read_results(&p1).unwrap()));
+    assert!(merge(&[p1.clone()])
+        .unwrap()
+        .same_content(&read_results(&p1).unwrap()));
 }
 
 #[test]
@@ -364,7 +501,11 @@ fn writer_rejects_inconsistent_results() {
     r.meta.solver_settings.push(("bad key".into(), "1".into()));
     check(&r, "solver setting name 'bad key'");
     let mut r = sample(3, &[1]);
-    r.contacts[0] = ContactKey { grain_a: 1, grain_b: Some(2), boundary: Some("zmax".into()) };
+    r.contacts[0] = ContactKey {
+        grain_a: 1,
+        grain_b: Some(2),
+        boundary: Some("zmax".into()),
+    };
     check(&r, "exactly one of grain_b");
 }
 
@@ -379,9 +520,14 @@ fn failed_write_keeps_the_old_file_and_leaves_no_temporary() {
     let e = write_results(&p, &bad).unwrap_err().to_string();
     assert!(e.contains("r.nc") && e.contains("status_message"), "{e}");
     assert!(read_results(&p).unwrap().same_content(&r));
-    let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(names.len(), 1, "{names:?}");
-    let e = write_results(&dir.path().join("no/such/dir/r.nc"), &r).unwrap_err().to_string();
+    let e = write_results(&dir.path().join("no/such/dir/r.nc"), &r)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("no/such/dir/r.nc"), "{e}");
 }
 
@@ -392,7 +538,9 @@ fn reader_errors_name_the_file_and_variable() {
     std::fs::write(&txt, "not netcdf\n").unwrap();
     let e = read_results(&txt).unwrap_err().to_string();
     assert!(e.contains("notes.nc") && e.contains("cannot open"), "{e}");
-    let e = read_results(&tmp(&dir, "missing.nc")).unwrap_err().to_string();
+    let e = read_results(&tmp(&dir, "missing.nc"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("missing.nc"), "{e}");
 
     // A netCDF file that is not ours.
@@ -402,7 +550,10 @@ fn reader_errors_name_the_file_and_variable() {
         f.add_dimension("x", 2).unwrap();
     }
     let e = read_results(&other).unwrap_err().to_string();
-    assert!(e.contains("other.nc") && e.contains("not a grainforce results file"), "{e}");
+    assert!(
+        e.contains("other.nc") && e.contains("not a grainforce results file"),
+        "{e}"
+    );
 
     // Ours but damaged: a variable with the wrong dimensions, a missing variable.
     let p2 = tmp(&dir, "r2.nc");
@@ -410,27 +561,45 @@ fn reader_errors_name_the_file_and_variable() {
         let mut f = ::netcdf::create_with(&p2, ::netcdf::Options::NETCDF4).unwrap();
         f.add_attribute("grainforce_format", FORMAT).unwrap();
         f.add_attribute("spatial_dimension", 3i32).unwrap();
-        for (d, n) in [("component", 3), ("row", 3), ("col", 3), ("grain", 1), ("contact", 1)] {
+        for (d, n) in [
+            ("component", 3),
+            ("row", 3),
+            ("col", 3),
+            ("grain", 1),
+            ("contact", 1),
+        ] {
             f.add_dimension(d, n).unwrap();
         }
         f.add_unlimited_dimension("increment").unwrap();
         f.add_variable::<i32>("status", &["grain"]).unwrap();
     }
     let e = read_results(&p2).unwrap_err().to_string();
-    assert!(e.contains("r2.nc: variable 'status': expected dimensions (increment), found (grain)"), "{e}");
+    assert!(
+        e.contains("r2.nc: variable 'status': expected dimensions (increment), found (grain)"),
+        "{e}"
+    );
     let p3 = tmp(&dir, "r3.nc");
     {
         let mut f = ::netcdf::create_with(&p3, ::netcdf::Options::NETCDF4).unwrap();
         f.add_attribute("grainforce_format", FORMAT).unwrap();
         f.add_attribute("spatial_dimension", 3i32).unwrap();
-        for (d, n) in [("component", 3), ("row", 3), ("col", 3), ("grain", 1), ("contact", 1)] {
+        for (d, n) in [
+            ("component", 3),
+            ("row", 3),
+            ("col", 3),
+            ("grain", 1),
+            ("contact", 1),
+        ] {
             f.add_dimension(d, n).unwrap();
         }
         f.add_unlimited_dimension("increment").unwrap();
         f.add_variable::<i32>("status", &["increment"]).unwrap();
     }
     let e = read_results(&p3).unwrap_err().to_string();
-    assert!(e.contains("r3.nc: variable 'grain_flagged': missing"), "{e}");
+    assert!(
+        e.contains("r3.nc: variable 'grain_flagged': missing"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -441,14 +610,21 @@ fn extras_round_trip_in_declaration_order() {
     write_results(&p, &r).unwrap();
     let back = read_results(&p).unwrap();
     assert_eq!(back.meta.extra_variables, r.meta.extra_variables);
-    assert_eq!(back.increments[0].extra, BTreeMap::from([("chi2".to_string(), val(1, 0, 9))]));
+    assert_eq!(
+        back.increments[0].extra,
+        BTreeMap::from([("chi2".to_string(), val(1, 0, 9))])
+    );
     assert!(back.increments[1].extra.is_empty());
-    assert_eq!(back.increments[0].grains[0].extra["grain_leverage"], val(1, 1, 8));
+    assert_eq!(
+        back.increments[0].grains[0].extra["grain_leverage"],
+        val(1, 1, 8)
+    );
 }
 
 /// `(type, name, dims)` of each variable declared in `schemas/results.cdl`, and its units.
 fn schema() -> Vec<(String, String, Vec<String>, String)> {
-    let cdl = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/schemas/results.cdl")).unwrap();
+    let cdl = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/schemas/results.cdl"))
+        .unwrap();
     let mut out: Vec<(String, String, Vec<String>, String)> = Vec::new();
     let mut in_vars = false;
     for line in cdl.lines() {
@@ -463,14 +639,28 @@ fn schema() -> Vec<(String, String, Vec<String>, String)> {
         if !in_vars || t.is_empty() || t.starts_with("//") {
             continue;
         }
-        if let Some(rest) = t.strip_prefix(|c: char| c.is_ascii_alphabetic()).and(Some(t)) {
+        if let Some(rest) = t
+            .strip_prefix(|c: char| c.is_ascii_alphabetic())
+            .and(Some(t))
+        {
             if let Some((decl, _)) = rest.split_once('(').filter(|_| !rest.contains(':')) {
                 let mut it = decl.split_whitespace();
-                let (ty, name) = (it.next().unwrap().to_string(), it.next().unwrap().to_string());
-                let dims = rest[rest.find('(').unwrap() + 1..rest.find(')').unwrap()].split(',').map(|s| s.trim().to_string()).collect();
+                let (ty, name) = (
+                    it.next().unwrap().to_string(),
+                    it.next().unwrap().to_string(),
+                );
+                let dims = rest[rest.find('(').unwrap() + 1..rest.find(')').unwrap()]
+                    .split(',')
+                    .map(|s| s.trim().to_string())
+                    .collect();
                 out.push((ty, name, dims, String::new()));
             } else if let Some((lhs, rhs)) = rest.split_once(":units = ") {
-                let units = rhs.trim().trim_end_matches(';').trim().trim_matches('"').to_string();
+                let units = rhs
+                    .trim()
+                    .trim_end_matches(';')
+                    .trim()
+                    .trim_matches('"')
+                    .to_string();
                 if let Some(e) = out.iter_mut().find(|e| e.1 == lhs.trim()) {
                     e.3 = units;
                 }
@@ -512,8 +702,16 @@ fn the_cdl_schema_describes_the_written_file() {
                 ::netcdf::AttributeValue::Str(s) => s,
                 o => panic!("{o:?}"),
             };
-            (ty(&v).to_string(), v.name(), v.dimensions().iter().map(|d| d.name()).collect(), units)
+            (
+                ty(&v).to_string(),
+                v.name(),
+                v.dimensions().iter().map(|d| d.name()).collect(),
+                units,
+            )
         })
         .collect();
-    assert_eq!(cdl, file, "schemas/results.cdl and the written file disagree");
+    assert_eq!(
+        cdl, file,
+        "schemas/results.cdl and the written file disagree"
+    );
 }
