@@ -455,6 +455,24 @@ pub struct ResultsFile {
     pub increments: Vec<IncrementRecord>,
 }
 
+/// An `NC_STRING` element as the C library passes it, so that string variables are written and
+/// read in one call (the `netcdf` crate's own type for this is private).
+#[derive(Clone, Copy)]
+#[repr(transparent)]
+pub(crate) struct NcStr(pub(crate) *mut std::ffi::c_char);
+
+// SAFETY: `NcStr` is a single `char *`, the layout netCDF uses for NC_STRING values.
+unsafe impl ::netcdf::NcTypeDescriptor for NcStr {
+    fn type_descriptor() -> ::netcdf::types::NcVariableType {
+        ::netcdf::types::NcVariableType::String
+    }
+}
+
+extern "C" {
+    /// Frees strings that netCDF allocated on a get (libnetcdf, linked by `netcdf-sys`).
+    fn nc_free_string(len: usize, data: *mut *mut std::ffi::c_char) -> std::ffi::c_int;
+}
+
 /// HDF5 prints its error stack to stderr on every failed lookup (netCDF probes attributes that
 /// usually do not exist, e.g. `_QuantizeBitGroomNumberOfSignificantDigits`), and its
 /// "automatic printing" setting is per thread: netCDF turns it off only in the thread that first
@@ -529,6 +547,21 @@ impl ResultsFile {
         self.contacts.sort();
         self.contacts.dedup();
         Ok(())
+    }
+
+    /// Adds increments (e.g. those computed on `--resume` after reading the part file already
+    /// done) and brings the whole into canonical form. An id already present is an error.
+    pub fn add_increments(&mut self, increments: Vec<IncrementRecord>) -> Result<(), NetcdfError> {
+        for inc in &increments {
+            if self.increment(inc.id).is_some() {
+                return Err(invalid(
+                    std::path::Path::new(crate::error::GENERATED),
+                    format!("increment {} is already in the results", inc.id),
+                ));
+            }
+        }
+        self.increments.extend(increments);
+        self.normalise()
     }
 
     /// Grain id → index along the `grain` dimension.

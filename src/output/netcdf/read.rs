@@ -8,7 +8,7 @@ use ::netcdf::{AttributeValue, File, NcTypeDescriptor};
 
 use super::write::{nc, EXTRA_ATTR};
 use super::{
-    ContactKey, ContactRecordOut, ExtraKind, ExtraVariable, GrainRecord, IncrementRecord,
+    ContactKey, ContactRecordOut, ExtraKind, ExtraVariable, GrainRecord, IncrementRecord, NcStr,
     NetcdfError, ResultsFile, ResultsMeta, FORMAT,
 };
 use crate::tensor::{Mat3, Vec3};
@@ -135,13 +135,28 @@ impl Reader<'_> {
 
     fn strings(&self, name: &str, dim: &str) -> Result<Vec<String>, NetcdfError> {
         let v = self.var(name, &[dim])?;
-        (0..v.len())
-            .map(|i| {
-                nc(self.path, v.get_string([i]), || {
-                    format!("variable '{name}': read value {i}")
-                })
+        if v.len() == 0 {
+            return Ok(Vec::new());
+        }
+        let mut ptrs: Vec<NcStr> = nc(self.path, v.get_values::<NcStr, _>(..), || {
+            format!("variable '{name}': read values")
+        })?;
+        let out = ptrs
+            .iter()
+            .map(|p| {
+                if p.0.is_null() {
+                    String::new()
+                } else {
+                    // SAFETY: netCDF returns NUL-terminated strings it allocated.
+                    unsafe { std::ffi::CStr::from_ptr(p.0) }
+                        .to_string_lossy()
+                        .into_owned()
+                }
             })
-            .collect()
+            .collect();
+        // SAFETY: the pointers came from netCDF's get and are freed once, here.
+        unsafe { super::nc_free_string(ptrs.len(), ptrs.as_mut_ptr().cast()) };
+        Ok(out)
     }
 
     fn read(&self) -> Result<ResultsFile, NetcdfError> {

@@ -715,3 +715,70 @@ fn the_cdl_schema_describes_the_written_file() {
         "schemas/results.cdl and the written file disagree"
     );
 }
+
+#[test]
+fn resume_adds_increments_to_a_read_part() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "part.nc");
+    write_results(&p, &sample(3, &[1, 3])).unwrap();
+    let mut r = read_results(&p).unwrap();
+    let done = r.increment_ids();
+    assert_eq!(done, vec![10, 30]);
+    r.add_increments(vec![increment(2, 3)]).unwrap();
+    assert!(r.same_content(&sample(3, &[1, 2, 3])));
+    let e = r
+        .add_increments(vec![increment(2, 3)])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("increment 20 is already"), "{e}");
+}
+
+/// A campaign of realistic size: 50 increments of 3000 grains and 9000 contacts. Timing only;
+/// run with `cargo test --lib large_campaign -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn large_campaign_timing() {
+    let (ng, nc, ni) = (3000i64, 9000i64, 50i64);
+    let incs = (0..ni)
+        .map(|k| {
+            let mut inc = IncrementRecord::new(k);
+            inc.macro_stress_measured = tensor(k, 0, 0);
+            inc.macro_stress_reconstructed = tensor(k, 0, 1);
+            for g in 0..ng {
+                let mut r =
+                    GrainRecord::new(g, Vec3::new(val(k, g, 0), val(k, g, 1), val(k, g, 2)), 1e-9);
+                r.stress_measured = Some(tensor(k, g, 3));
+                r.stress_reconstructed = Some(tensor(k, g, 4));
+                inc.grains.push(r);
+            }
+            for c in 0..nc {
+                // 1 % of the contacts change at every increment.
+                let key =
+                    ContactKey::grains(c % ng, ng + c + if c % 100 == 0 { k * nc } else { 0 });
+                let f = Vec3::new(val(k, c, 0), val(k, c, 1), val(k, c, 2));
+                inc.contacts
+                    .push(ContactRecordOut::new(key, f, Vec3::z(), Some(f), None));
+            }
+            inc
+        })
+        .collect();
+    let r = ResultsFile::from_increments(meta(), 3, incs).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "big.nc");
+    let t = std::time::Instant::now();
+    write_results(&p, &r).unwrap();
+    let tw = t.elapsed();
+    let t = std::time::Instant::now();
+    let back = read_results(&p).unwrap();
+    let tr = t.elapsed();
+    assert!(back.same_content(&r));
+    eprintln!(
+        "{} increments, {} grains, {} contacts (union): write {:.2?}, read {:.2?}, {:.1} MB",
+        ni,
+        r.grain_ids.len(),
+        r.contacts.len(),
+        tw,
+        tr,
+        std::fs::metadata(&p).unwrap().len() as f64 / 1e6
+    );
+}

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use ::netcdf::{AttributeValue, FileMut, NcTypeDescriptor};
 
-use super::{invalid, ExtraKind, NetcdfError, ResultsFile, FORMAT};
+use super::{invalid, ExtraKind, NcStr, NetcdfError, ResultsFile, FORMAT};
 use crate::output::atomic::{finish_atomic, temp_path_for};
 use crate::tensor::{Mat3, Vec3};
 
@@ -347,11 +347,24 @@ impl Writer<'_> {
             ctx("define")
         })?;
         put_attrs(path, name, &mut var, a)?;
-        for (i, s) in data.iter().enumerate() {
-            nc(path, var.put_string(s, [i]), || {
-                ctx(&format!("write value {i}"))
-            })?;
+        if data.is_empty() {
+            return Ok(());
         }
+        // One call for the whole variable: one `put_string` per element costs an HDF5 heap
+        // update each (seconds for ten thousand contacts).
+        let owned: Vec<std::ffi::CString> = data
+            .iter()
+            .map(|s| std::ffi::CString::new(s.as_str()))
+            .collect::<Result<_, _>>()
+            .map_err(|e| NetcdfError::Library {
+                path: path.to_path_buf(),
+                context: ctx("write values"),
+                source: ::netcdf::Error::NulError(e),
+            })?;
+        let ptrs: Vec<NcStr> = owned.iter().map(|c| NcStr(c.as_ptr().cast_mut())).collect();
+        nc(path, var.put_values(&ptrs, [0..ptrs.len()]), || {
+            ctx("write values")
+        })?;
         Ok(())
     }
 
