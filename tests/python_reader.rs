@@ -23,9 +23,13 @@ fn python_ok() -> bool {
         .unwrap_or(false)
 }
 
-/// Three increments of a small 3D packing: grains 1–4 (4 only from increment 2), contacts 1-2,
+/// Three increments of a small packing (2D or 3D): grains 1–4 (4 only from increment 2), contacts 1-2,
 /// 2-3, 1-zmax, and 1-4 from increment 2; values generated so that each is distinct.
-fn results() -> ResultsFile {
+fn results(dim: usize) -> ResultsFile {
+    // In 2D the z components are not stored: make them zero.
+    let v = |x: f64, y: f64, z: f64| Vec3::new(x, y, if dim == 2 { 0.0 } else { z });
+    let diag = |x: f64, y: f64, z: f64| Mat3::from_diagonal(&v(x, y, z));
+    let normal = if dim == 2 { Vec3::y() } else { Vec3::z() };
     let mut meta = ResultsMeta::new("python reader test", "beads-py", "cargo test python_reader");
     meta.flag_rule = "misfit > 3".into();
     let mut incs = Vec::new();
@@ -33,11 +37,9 @@ fn results() -> ResultsFile {
         let mut inc = IncrementRecord::new(100 + k);
         let s = -1.0e6 * k as f64;
         inc.applied_load = Some(250.0 * k as f64);
-        inc.macro_stress_applied =
-            (k != 2).then(|| Mat3::from_diagonal(&Vec3::new(0.3 * s, 0.3 * s, s)));
-        inc.macro_stress_measured = Mat3::from_diagonal(&Vec3::new(0.31 * s, 0.29 * s, 1.02 * s));
-        inc.macro_stress_reconstructed =
-            Mat3::from_diagonal(&Vec3::new(0.3 * s, 0.3 * s, 0.99 * s));
+        inc.macro_stress_applied = (k != 2).then(|| diag(0.3 * s, 0.3 * s, s));
+        inc.macro_stress_measured = diag(0.31 * s, 0.29 * s, 1.02 * s);
+        inc.macro_stress_reconstructed = diag(0.3 * s, 0.3 * s, 0.99 * s);
         inc.n_grains = 3 + (k > 1) as i64;
         inc.n_contacts = 3 + (k > 1) as i64;
         inc.n_unknowns = 7 + 3 * (k > 1) as i64;
@@ -45,11 +47,9 @@ fn results() -> ResultsFile {
         inc.rank = inc.n_unknowns;
         inc.relative_residual = 1e-3 / k as f64;
         for g in 1..=(3 + (k > 1) as i64) {
-            let mut r =
-                GrainRecord::new(g, Vec3::new(g as f64 * 1e-3, 0.0, k as f64 * 1e-4), 4.0e-9);
-            r.stress_measured =
-                (g != 2 || k != 1).then(|| Mat3::from_diagonal(&Vec3::new(1.0, 2.0, s + g as f64)));
-            r.stress_reconstructed = Some(Mat3::from_diagonal(&Vec3::new(1.5, 2.5, s - g as f64)));
+            let mut r = GrainRecord::new(g, v(g as f64 * 1e-3, 0.0, k as f64 * 1e-4), 4.0e-9);
+            r.stress_measured = (g != 2 || k != 1).then(|| diag(1.0, 2.0, s + g as f64));
+            r.stress_reconstructed = Some(diag(1.5, 2.5, s - g as f64));
             r.misfit = Some(0.5 * g as f64);
             r.flagged = Some(g == 3);
             inc.grains.push(r);
@@ -63,22 +63,22 @@ fn results() -> ResultsFile {
             keys.push(ContactKey::grains(1, 4));
         }
         for (c, key) in keys.into_iter().enumerate() {
-            let f = Vec3::new(
+            let f = v(
                 0.5 * c as f64,
                 -0.25 * k as f64,
                 -10.0 * (c + 1) as f64 * k as f64,
             );
             inc.contacts.push(ContactRecordOut::new(
                 key,
-                Vec3::new(c as f64 * 1e-3, 1e-3, 2e-3),
-                Vec3::z(),
+                v(c as f64 * 1e-3, 1e-3, 2e-3),
+                normal,
                 Some(f),
                 None,
             ));
         }
         incs.push(inc);
     }
-    ResultsFile::from_increments(meta, 3, incs).unwrap()
+    ResultsFile::from_increments(meta, dim, incs).unwrap()
 }
 
 const XYZ: [&str; 3] = ["x", "y", "z"];
@@ -158,8 +158,8 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
         values.push(json!({"variable": "applied_load", "sel": {"increment": inc.id}, "value": num(inc.applied_load.unwrap_or(f64::NAN))}));
         values.push(json!({"variable": "relative_residual", "sel": {"increment": inc.id}, "value": inc.relative_residual}));
         values.push(json!({"variable": "n_unknowns", "sel": {"increment": inc.id}, "value": inc.n_unknowns}));
-        for (i, ri) in XYZ.iter().enumerate() {
-            for (j, cj) in XYZ.iter().enumerate() {
+        for (i, ri) in XYZ[..d].iter().enumerate() {
+            for (j, cj) in XYZ[..d].iter().enumerate() {
                 let sel = json!({"increment": inc.id, "row": ri, "col": cj});
                 values.push(json!({"variable": "macro_stress_measured", "sel": sel, "value": inc.macro_stress_measured[(i, j)]}));
                 values.push(json!({"variable": "macro_stress_reconstructed", "sel": sel, "value": inc.macro_stress_reconstructed[(i, j)]}));
@@ -168,10 +168,11 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
         }
         for &g in &r.grain_ids {
             let rec = inc.grains.iter().find(|x| x.id == g);
-            let sel = json!({"increment": inc.id, "grain": g, "row": "z", "col": "z"});
+            let sel =
+                json!({"increment": inc.id, "grain": g, "row": XYZ[d - 1], "col": XYZ[d - 1]});
             let zz = rec
                 .and_then(|x| x.stress_measured)
-                .map_or(f64::NAN, |m| m[(2, 2)]);
+                .map_or(f64::NAN, |m| m[(d - 1, d - 1)]);
             values.push(json!({"variable": "grain_stress_measured", "sel": sel, "value": num(zz)}));
             let fl = rec
                 .and_then(|x| x.flagged)
@@ -182,7 +183,7 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
         }
         for key in &r.contacts {
             let rec = inc.contacts.iter().find(|x| &x.key == key);
-            for (i, c) in XYZ.iter().enumerate() {
+            for (i, c) in XYZ[..d].iter().enumerate() {
                 let f = rec.and_then(|x| x.force).map_or(f64::NAN, |f| f[i]);
                 values.push(json!({"variable": "contact_force", "sel": {"increment": inc.id, "contact": key.to_string(), "component": c}, "value": num(f)}));
             }
@@ -200,8 +201,8 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
             .unwrap()[i]
     };
     let contacts = json!([
-        {"a": 1, "b": 2, "variable": "contact_force", "increment": 102, "component": "z", "value": f(1, &ContactKey::grains(1, 2), 2), "reversed": 0},
-        {"a": 2, "b": 1, "variable": "contact_force", "increment": 102, "component": "z", "value": -f(1, &ContactKey::grains(1, 2), 2), "reversed": 1},
+        {"a": 1, "b": 2, "variable": "contact_force", "increment": 102, "component": XYZ[d - 1], "value": f(1, &ContactKey::grains(1, 2), d - 1), "reversed": 0},
+        {"a": 2, "b": 1, "variable": "contact_force", "increment": 102, "component": XYZ[d - 1], "value": -f(1, &ContactKey::grains(1, 2), d - 1), "reversed": 1},
         {"a": 1, "b": "zmax", "variable": "contact_force", "increment": 103, "component": "y", "value": f(2, &ContactKey::boundary(1, "zmax"), 1), "reversed": 0},
         {"a": 4, "b": 1, "variable": "contact_force", "increment": 101, "component": "x", "value": Value::Null, "reversed": 1},
     ]);
@@ -240,57 +241,55 @@ fn xarray_reads_what_rust_wrote() {
         );
         return;
     }
-    let dir = tempfile::tempdir().unwrap();
-    let nc = dir.path().join("results.nc");
-    let js = dir.path().join("expected.json");
-    let png = dir.path().join("macro.png");
-    let r = results();
-    write_results(&nc, &r).unwrap();
-    std::fs::write(
-        &js,
-        serde_json::to_string_pretty(&expected(&r, &png)).unwrap(),
-    )
-    .unwrap();
     let script = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/examples/python/grainforce_results.py"
     );
-    let out = Command::new("python3")
-        .arg(script)
-        .arg("--check")
-        .arg(&nc)
-        .arg(&js)
-        .output()
+    let check = |nc: &Path, js: &Path| {
+        let out = Command::new("python3")
+            .arg(script)
+            .arg("--check")
+            .arg(nc)
+            .arg(js)
+            .output()
+            .unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        (out.status.success(), text)
+    };
+    let dir = tempfile::tempdir().unwrap();
+    for dim in [3, 2] {
+        let nc = dir.path().join(format!("results{dim}d.nc"));
+        let js = dir.path().join(format!("expected{dim}d.json"));
+        let png = dir.path().join(format!("macro{dim}d.png"));
+        let r = results(dim);
+        write_results(&nc, &r).unwrap();
+        std::fs::write(
+            &js,
+            serde_json::to_string_pretty(&expected(&r, &png)).unwrap(),
+        )
         .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(
-        out.status.success(),
-        "the Python reader disagrees with the Rust writer:\n{text}"
-    );
-    assert!(text.contains("0 failure(s)"), "{text}");
-    // The check must have looked at something: a wrong expectation fails.
-    let mut bad = expected(&r, &png);
-    bad["values"][0]["value"] = json!(-1.0);
-    bad["variables"]["contact_force"]["units"] = json!("kN");
-    std::fs::write(&js, serde_json::to_string(&bad).unwrap()).unwrap();
-    let out = Command::new("python3")
-        .arg(script)
-        .arg("--check")
-        .arg(&nc)
-        .arg(&js)
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success()
-            && text.contains("contact_force: units")
-            && text.contains("applied_load"),
-        "{text}"
-    );
+        let (ok, text) = check(&nc, &js);
+        assert!(
+            ok && text.contains("0 failure(s)"),
+            "{dim}D: the Python reader disagrees with the Rust writer:\n{text}"
+        );
+        if dim == 3 {
+            // The check must look at something: wrong expectations fail.
+            let mut bad = expected(&r, &png);
+            bad["values"][0]["value"] = json!(-1.0);
+            bad["variables"]["contact_force"]["units"] = json!("kN");
+            std::fs::write(&js, serde_json::to_string(&bad).unwrap()).unwrap();
+            let (ok, text) = check(&nc, &js);
+            assert!(
+                !ok && text.contains("contact_force: units") && text.contains("applied_load"),
+                "{text}"
+            );
+        }
+    }
 }
 
 #[test]
@@ -302,7 +301,7 @@ fn ncdump_reads_the_header_if_installed() {
     let _ = probe;
     let dir = tempfile::tempdir().unwrap();
     let nc = dir.path().join("results.nc");
-    write_results(&nc, &results()).unwrap();
+    write_results(&nc, &results(3)).unwrap();
     let out = Command::new("ncdump").arg("-h").arg(&nc).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(

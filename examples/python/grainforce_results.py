@@ -14,7 +14,7 @@ Library use::
     c = gr.contact(ds, 12, 40)                     # contact 12-40 over all increments
     w = gr.contact(ds, 12, "zmax")                 # grain 12 on boundary zmax
     ds.contact_force.sel(contact="12-40", component="z")
-    gr.plot_macro(ds, "macro.png", component=("z", "z"))
+    gr.plot_macro(ds, "macro.png")                 # ⟨σ_zz⟩ (⟨σ_yy⟩ in 2D) vs applied
 
 Command line::
 
@@ -118,9 +118,12 @@ def _component(ds_var, component):
     return ds_var.sel(row=r, col=k)
 
 
-def plot_macro(ds, out_png, component=("z", "z")):
+def plot_macro(ds, out_png, component=None):
     """Plot the reconstructed and measured macroscopic stress ⟨σ⟩ (one component, Pa) against the
     applied stress (where known) or the applied load; writes ``out_png``.
+
+    ``component`` is a (row, col) pair of labels, by default the last axis: ("z", "z") in 3D,
+    ("y", "y") in 2D.
 
     Returns True if the plot was written, False (with a note on stderr) if matplotlib is missing
     or there is nothing to plot against.
@@ -133,6 +136,9 @@ def plot_macro(ds, out_png, component=("z", "z")):
     except ImportError:
         print("grainforce_results: matplotlib is not installed; no plot written", file=sys.stderr)
         return False
+    if component is None:
+        last = str(ds["row"].values[-1])
+        component = (last, last)
     rec = _component(ds["macro_stress_reconstructed"], component).values
     meas = _component(ds["macro_stress_measured"], component).values
     applied = _component(ds["macro_stress_applied"], component).values
@@ -258,7 +264,7 @@ def main(argv):
         _summary(argv[2])
         return 0
     if len(argv) in (4, 6) and argv[1] == "plot":
-        comp = ("z", "z")
+        comp = None
         if len(argv) == 6 and argv[4] == "--component" and len(argv[5]) == 2:
             comp = (argv[5][0], argv[5][1])
         return 0 if plot_macro(open_results(argv[2]), argv[3], comp) else 1

@@ -468,7 +468,7 @@ fn merge_detects_conflicts_and_names_the_files() {
 
     assert!(merge(&[]).is_err());
     // A single part merges to itself.
-    assert!(merge(&[p1.clone()])
+    assert!(merge(std::slice::from_ref(&p1))
         .unwrap()
         .same_content(&read_results(&p1).unwrap()));
 }

@@ -362,7 +362,7 @@ impl Writer<'_> {
                 source: ::netcdf::Error::NulError(e),
             })?;
         let ptrs: Vec<NcStr> = owned.iter().map(|c| NcStr(c.as_ptr().cast_mut())).collect();
-        nc(path, var.put_values(&ptrs, [0..ptrs.len()]), || {
+        nc(path, var.put_values(&ptrs, 0..ptrs.len()), || {
             ctx("write values")
         })?;
         Ok(())
