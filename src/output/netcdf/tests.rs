@@ -483,6 +483,9 @@ fn writer_rejects_inconsistent_results() {
         assert!(!p.exists());
     };
     let mut r = sample(3, &[1]);
+    r.increments[0].status = 17;
+    check(&r, "status 17 has no meaning");
+    let mut r = sample(3, &[1]);
     r.grain_ids.swap(0, 1);
     check(&r, "grain ids not strictly increasing");
     let mut r = sample(3, &[1]);

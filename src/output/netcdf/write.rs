@@ -184,6 +184,13 @@ fn validate(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
     let gi = r.grain_index();
     let ci = r.contact_index();
     for inc in &r.increments {
+        if !m.status_meanings.is_empty() && !m.status_meanings.iter().any(|(c, _)| *c == inc.status)
+        {
+            return bad(format!(
+                "increment {}: status {} has no meaning in meta.status_meanings (the file's flag_values)",
+                inc.id, inc.status
+            ));
+        }
         if let Some(k) = inc
             .extra
             .keys()
