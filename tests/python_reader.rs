@@ -71,7 +71,7 @@ fn results(dim: usize) -> ResultsFile {
             inc.contacts.push(ContactRecordOut::new(
                 key,
                 v(c as f64 * 1e-3, 1e-3, 2e-3),
-                normal,
+                Some(normal),
                 Some(f),
                 None,
             ));
@@ -107,6 +107,7 @@ fn expected(r: &ResultsFile, plot: &Path) -> Value {
         ("contact_normal_force", &["increment", "contact"], "N"),
         ("contact_tangential_force", &["increment", "contact"], "N"),
         ("contact_point", &["increment", "contact", "component"], "m"),
+        ("contact_area", &["increment", "contact"], "m2"),
         ("grain_centroid", &["increment", "grain", "component"], "m"),
         ("grain_volume", &["increment", "grain"], "m3"),
         (

@@ -156,6 +156,16 @@ impl ContactKey {
             boundary: Some(name.into()),
         }
     }
+    /// The key of `contact` of `fabric`, by grain ids and boundary name.
+    pub fn of(fabric: &crate::fabric::Fabric, contact: &crate::fabric::Contact) -> Self {
+        let a = fabric.grains[contact.a].id.0;
+        match contact.b {
+            crate::fabric::Partner::Grain(b) => ContactKey::grains(a, fabric.grains[b].id.0),
+            crate::fabric::Partner::Boundary(k) => {
+                ContactKey::boundary(a, fabric.boundaries[k].name.clone())
+            }
+        }
+    }
     /// Exactly one partner, and a boundary name that is not empty.
     fn is_valid(&self) -> bool {
         match (&self.grain_b, &self.boundary) {
@@ -304,6 +314,10 @@ pub struct GrainRecord {
 }
 
 impl GrainRecord {
+    /// A record with the geometry of `grain` of a fabric and nothing else known.
+    pub fn of(grain: &crate::fabric::Grain) -> Self {
+        GrainRecord::new(grain.id.0, grain.centroid, grain.volume)
+    }
     /// A record with only the geometry known.
     pub fn new(id: i64, centroid: Vec3, volume: f64) -> Self {
         GrainRecord {
@@ -326,8 +340,10 @@ pub struct ContactRecordOut {
     pub key: ContactKey,
     /// Contact point x_α, m.
     pub point: Vec3,
-    /// Unit normal n_α from `grain_a` towards `grain_b` (into the boundary).
-    pub normal: Vec3,
+    /// Unit normal n_α from `grain_a` towards `grain_b` (into the boundary), where known.
+    pub normal: Option<Vec3>,
+    /// Contact area, m², where known (from the CT interface).
+    pub area: Option<f64>,
     /// f_α, the force on `grain_a` from `grain_b`/the boundary, N.
     pub force: Option<Vec3>,
     /// Standard deviation of each component of f_α, N.
@@ -341,27 +357,52 @@ pub struct ContactRecordOut {
 }
 
 impl ContactRecordOut {
-    /// A record whose normal and tangential forces are computed from `force`:
-    /// fn = −f · n (positive in compression), ft = |f − (f · n) n|.
+    /// A record whose normal and tangential forces are computed from `force` and `normal`
+    /// (both needed): fn = −f · n (positive in compression), ft = |f − (f · n) n|. No area.
     pub fn new(
         key: ContactKey,
         point: Vec3,
-        normal: Vec3,
+        normal: Option<Vec3>,
         force: Option<Vec3>,
         force_std: Option<Vec3>,
     ) -> Self {
-        let normal_force = force.map(|f| -f.dot(&normal));
-        let tangential_force = force.map(|f| (f - normal * f.dot(&normal)).norm());
+        let both = force.zip(normal);
+        let normal_force = both.map(|(f, n)| -f.dot(&n));
+        let tangential_force = both.map(|(f, n)| (f - n * f.dot(&n)).norm());
         ContactRecordOut {
             key,
             point,
             normal,
+            area: None,
             force,
             force_std,
             normal_force,
             tangential_force,
             extra: BTreeMap::new(),
         }
+    }
+}
+
+impl ContactRecordOut {
+    /// The record of `contact` of `fabric` with the solved `force` (on `grain_a`, N) and its
+    /// standard deviations: point, area and normal from the fabric (a boundary contact without a
+    /// normal of its own takes the boundary's, as [`Fabric::normal`](crate::fabric::Fabric::normal)
+    /// does), fn and ft computed as in [`ContactRecordOut::new`].
+    pub fn from_fabric(
+        fabric: &crate::fabric::Fabric,
+        contact: &crate::fabric::Contact,
+        force: Option<Vec3>,
+        force_std: Option<Vec3>,
+    ) -> Self {
+        let mut r = ContactRecordOut::new(
+            ContactKey::of(fabric, contact),
+            contact.point,
+            fabric.normal(contact),
+            force,
+            force_std,
+        );
+        r.area = contact.area;
+        r
     }
 }
 
@@ -701,7 +742,8 @@ impl IncrementRecord {
             && self.contacts.iter().zip(&o.contacts).all(|(a, b)| {
                 a.key == b.key
                     && v_eq(&a.point, &b.point, d)
-                    && v_eq(&a.normal, &b.normal, d)
+                    && ov_eq(&a.normal, &b.normal, d)
+                    && of_eq(a.area, b.area)
                     && ov_eq(&a.force, &b.force, d)
                     && ov_eq(&a.force_std, &b.force_std, d)
                     && of_eq(a.normal_force, b.normal_force)

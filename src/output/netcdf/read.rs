@@ -361,6 +361,7 @@ impl Reader<'_> {
         let cpresent: Vec<i8> = self.values("contact_present", &ic)?;
         let point: Vec<f64> = self.values("contact_point", &icc)?;
         let normal: Vec<f64> = self.values("contact_normal", &icc)?;
+        let area: Vec<f64> = self.values("contact_area", &ic)?;
         let force: Vec<f64> = self.values("contact_force", &icc)?;
         let fstd: Vec<f64> = self.values("contact_force_std", &icc)?;
         let fnorm: Vec<f64> = self.values("contact_normal_force", &ic)?;
@@ -457,7 +458,8 @@ impl Reader<'_> {
                 rec.contacts.push(ContactRecordOut {
                     key: key.clone(),
                     point: vec(&point[s.clone()]),
-                    normal: vec(&normal[s.clone()]),
+                    normal: opt_vec(&normal[s.clone()]),
+                    area: opt(area[p]),
                     force: opt_vec(&force[s.clone()]),
                     force_std: opt_vec(&fstd[s]),
                     normal_force: opt(fnorm[p]),

@@ -136,7 +136,7 @@ fn increment(k: i64, dim: usize) -> IncrementRecord {
     });
     for (c, key) in keys.into_iter().enumerate() {
         let c = c as i64 + 100;
-        let n = z(Vec3::new(0.6, 0.8, 0.0));
+        let n = (c != 103).then(|| z(Vec3::new(0.6, 0.8, 0.0)));
         let f =
             (!(k == 3 && c == 101)).then(|| z(Vec3::new(val(k, c, 0), val(k, c, 1), val(k, c, 2))));
         let std = (c % 2 == 0).then(|| z(Vec3::new(0.5, 0.25, 0.125)));
@@ -147,6 +147,7 @@ fn increment(k: i64, dim: usize) -> IncrementRecord {
             f,
             std,
         );
+        r.area = (c % 2 == 1).then_some(val(k, c, 7) * 1e-9);
         if c == 102 {
             r.extra.insert("contact_z".into(), val(k, c, 6));
         }
@@ -202,12 +203,73 @@ fn normal_and_tangential_force_from_force() {
     let r = ContactRecordOut::new(
         ContactKey::grains(1, 2),
         Vec3::zeros(),
-        Vec3::x(),
+        Some(Vec3::x()),
         Some(Vec3::new(-3.0, 4.0, 0.0)),
         None,
     );
     assert_eq!(r.normal_force, Some(3.0));
     assert_eq!(r.tangential_force, Some(4.0));
+}
+
+#[test]
+fn records_from_a_fabric_use_ids_names_and_the_boundary_normal() {
+    use crate::fabric::{
+        Boundary, ContactId, ContactRecord, Dim, Fabric, FabricSources, Grain, GrainId, PartnerRef,
+    };
+    let grain = |id: i64, x: f64| Grain {
+        id: GrainId(id),
+        centroid: Vec3::new(x, 0.0, 0.0),
+        volume: 1e-9,
+    };
+    let contact = |id: i64, a: i64, b: PartnerRef, normal: Option<Vec3>| ContactRecord {
+        id: ContactId(id),
+        grain_a: GrainId(a),
+        grain_b: b,
+        point: Vec3::new(0.5e-3, 0.0, 0.0),
+        normal,
+        area: Some(2e-8),
+        prescribed: [None; 3],
+        line: None,
+    };
+    let wall = Boundary {
+        name: "zmax".into(),
+        normal: Vec3::z(),
+        smooth: true,
+        total_force: None,
+        area: None,
+    };
+    let fabric = Fabric::new(
+        Dim::Three,
+        vec![grain(40, 1e-3), grain(12, 0.0)],
+        vec![
+            contact(1, 12, PartnerRef::Grain(GrainId(40)), Some(Vec3::x())),
+            contact(2, 40, PartnerRef::Boundary("zmax".into()), None),
+        ],
+        vec![wall],
+        &FabricSources::default(),
+    )
+    .unwrap();
+    let f = Some(Vec3::new(-2.0, 0.0, -5.0));
+    let a = ContactRecordOut::from_fabric(&fabric, &fabric.contacts[0], f, None);
+    assert_eq!(a.key, ContactKey::grains(12, 40));
+    assert_eq!(
+        (a.normal_force, a.tangential_force, a.area),
+        (Some(2.0), Some(5.0), Some(2e-8))
+    );
+    let b = ContactRecordOut::from_fabric(&fabric, &fabric.contacts[1], f, None);
+    assert_eq!(b.key, ContactKey::boundary(40, "zmax"));
+    assert_eq!(b.key.to_string(), "40-zmax");
+    assert_eq!(
+        (b.normal, b.normal_force, b.tangential_force),
+        (Some(Vec3::z()), Some(5.0), Some(2.0))
+    );
+}
+
+#[test]
+fn no_normal_no_normal_force() {
+    let f = Some(Vec3::new(-3.0, 4.0, 0.0));
+    let r = ContactRecordOut::new(ContactKey::grains(1, 2), Vec3::zeros(), None, f, None);
+    assert_eq!((r.normal_force, r.tangential_force), (None, None));
 }
 
 #[test]
@@ -759,8 +821,13 @@ fn large_campaign_timing() {
                 let key =
                     ContactKey::grains(c % ng, ng + c + if c % 100 == 0 { k * nc } else { 0 });
                 let f = Vec3::new(val(k, c, 0), val(k, c, 1), val(k, c, 2));
-                inc.contacts
-                    .push(ContactRecordOut::new(key, f, Vec3::z(), Some(f), None));
+                inc.contacts.push(ContactRecordOut::new(
+                    key,
+                    f,
+                    Some(Vec3::z()),
+                    Some(f),
+                    None,
+                ));
             }
             inc
         })

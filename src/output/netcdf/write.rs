@@ -50,6 +50,7 @@ pub(crate) const BUILTIN_NAMES: &[&str] = &[
     "contact_present",
     "contact_point",
     "contact_normal",
+    "contact_area",
     "contact_force",
     "contact_force_std",
     "contact_normal_force",
@@ -721,6 +722,7 @@ impl Writer<'_> {
         let mut normal = vec![f64::NAN; ni * nk * d];
         let mut force = vec![f64::NAN; ni * nk * d];
         let mut fstd = vec![f64::NAN; ni * nk * d];
+        let mut area = vec![f64::NAN; ni * nk];
         let mut fnorm = vec![f64::NAN; ni * nk];
         let mut ftan = vec![f64::NAN; ni * nk];
         for (k, inc) in r.increments.iter().enumerate() {
@@ -729,7 +731,8 @@ impl Writer<'_> {
                 present[p] = 1;
                 let s = p * d..(p + 1) * d;
                 put_vec(&mut point[s.clone()], Some(&c.point));
-                put_vec(&mut normal[s.clone()], Some(&c.normal));
+                put_vec(&mut normal[s.clone()], c.normal.as_ref());
+                area[p] = c.area.unwrap_or(f64::NAN);
                 put_vec(&mut force[s.clone()], c.force.as_ref());
                 put_vec(&mut fstd[s], c.force_std.as_ref());
                 fnorm[p] = c.normal_force.unwrap_or(f64::NAN);
@@ -764,6 +767,16 @@ impl Writer<'_> {
                 "unit contact normal from grain_a towards grain_b or into the boundary",
             ),
             &normal,
+        )?;
+        self.f64s(
+            "contact_area",
+            &ic,
+            &[ni, nk],
+            attrs(
+                "m2",
+                "contact area (from the CT interface); NaN where unknown",
+            ),
+            &area,
         )?;
         self.f64s(
             "contact_force",
