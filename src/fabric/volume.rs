@@ -1,1 +1,0 @@
-//! Fabric from labelled X-ray CT volumes (TIFF and HDF5): grains, contacts, normals, platens.
