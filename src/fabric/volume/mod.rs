@@ -133,7 +133,7 @@ impl VolumeParams {
             platen_labels: Vec::new(),
             domain_boundaries: Vec::new(),
             exclude_cut: false,
-            normal_ball: 0.5,
+            normal_ball: 0.75,
             normal_ball_min_voxels: 3.0,
             slab: 16,
         }
