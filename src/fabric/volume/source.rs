@@ -211,10 +211,6 @@ pub fn probe_tiff(path: &Path) -> Result<([usize; 3], LabelType), InputError> {
     let mut d = open_decoder(path)?;
     let (w, h) = d.dimensions().map_err(|e| tiff_err(path, Some(0), 1, e))?;
     let ct = d.colortype().map_err(|e| tiff_err(path, Some(0), 1, e))?;
-    let fmt = d.find_tag_unsigned::<u16>(Tag::SampleFormat).map_err(|e| tiff_err(path, Some(0), 1, e))?.unwrap_or(1);
-    if fmt == 3 {
-        return Err(InputError::new(InputErrorKind::Format, path, not_integer("floating point")));
-    }
     let ty = match ct {
         tiff::ColorType::Gray(8) => LabelType::U8,
         tiff::ColorType::Gray(16) => LabelType::U16,
@@ -227,6 +223,10 @@ pub fn probe_tiff(path: &Path) -> Result<([usize; 3], LabelType), InputError> {
             ))
         }
     };
+    let fmt = d.find_tag_unsigned_vec::<u16>(Tag::SampleFormat).map_err(|e| tiff_err(path, Some(0), 1, e))?.unwrap_or_default();
+    if fmt.first() == Some(&3) {
+        return Err(InputError::new(InputErrorKind::Format, path, not_integer("floating point")));
+    }
     let mut nz = 1;
     while d.more_images() {
         d.next_image().map_err(|e| tiff_err(path, Some(nz), nz + 1, e))?;
