@@ -224,3 +224,44 @@ fn bad_volumes_are_named() {
     let m = input_err(extract_fabric(&path, &p, &no_progress));
     assert!(m.contains("pore space"), "{m}");
 }
+
+/// LZW (with horizontal predictor), PackBits, Deflate and BigTIFF, written by the `tiff` crate:
+/// the decoder paths tifffile does not exercise without imagecodecs.
+#[test]
+fn compressed_and_bigtiff_pages_decode_identically() {
+    use tiff::encoder::{colortype::Gray16, Compression, DeflateLevel, TiffEncoder};
+    use tiff::tags::Predictor;
+    let d = tempfile::tempdir().unwrap();
+    let s = phantom::random_packing(10, 5.0, 0.1, 28.0, 0.06, 5);
+    let shape = [28, 28, 28];
+    let vol = phantom::voxelise::<u16>(&s, shape);
+    let p = params();
+    let want = extract_fabric_from_volume(&vol, Path::new("mem"), &p, &no_progress).unwrap();
+    let n2 = 28 * 28;
+    let write = |name: &str, c: Compression, pred: Predictor, big: bool| -> PathBuf {
+        let path = d.path().join(name);
+        let f = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+        if big {
+            let mut e = TiffEncoder::new_big(f).unwrap().with_compression(c).with_predictor(pred);
+            for k in 0..28 {
+                e.write_image::<Gray16>(28, 28, &vol.data[k * n2..(k + 1) * n2]).unwrap();
+            }
+        } else {
+            let mut e = TiffEncoder::new(f).unwrap().with_compression(c).with_predictor(pred);
+            for k in 0..28 {
+                e.write_image::<Gray16>(28, 28, &vol.data[k * n2..(k + 1) * n2]).unwrap();
+            }
+        }
+        path
+    };
+    for (name, c, pred, big) in [
+        ("lzw.tif", Compression::Lzw, Predictor::Horizontal, false),
+        ("packbits.tif", Compression::Packbits, Predictor::None, false),
+        ("deflate_big.tif", Compression::Deflate(DeflateLevel::Balanced), Predictor::None, true),
+    ] {
+        let path = write(name, c, pred, big);
+        let f = extract_fabric(&path, &p, &no_progress).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(f.grains, want.grains, "{name}");
+        assert_eq!(f.contacts, want.contacts, "{name}");
+    }
+}

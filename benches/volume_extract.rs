@@ -1,0 +1,50 @@
+//! Benchmark: the whole fabric extraction (both passes) from a generated 16-bit phantom TIFF.
+//!
+//! `cargo bench --bench volume_extract` — 512³ voxels, ~10k grains. Environment:
+//! `GRAINFORCE_BENCH_N` (side, default 512), `GRAINFORCE_BENCH_DIR` (where the TIFF is written,
+//! default a temporary directory; the file is reused if it exists), `GRAINFORCE_BENCH_THREADS`.
+//! Prints voxels per second and the process's peak resident memory (VmHWM).
+
+use std::time::Instant;
+
+use grainforce::fabric::volume::{extract_fabric, phantom, VolumeParams};
+
+fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+fn main() {
+    let n: usize = std::env::var("GRAINFORCE_BENCH_N").ok().and_then(|v| v.parse().ok()).unwrap_or(512);
+    let threads: usize = std::env::var("GRAINFORCE_BENCH_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = std::env::var("GRAINFORCE_BENCH_DIR").map(std::path::PathBuf::from).unwrap_or_else(|_| tmp.path().to_path_buf());
+    // ~10k grains at 512³: 22 per side, spacing ≈ 23.3 voxels, radius 3% above half the spacing.
+    let m = ((n as f64 / 512.0) * 22.0).round() as usize;
+    let a = n as f64 / m as f64;
+    let path = dir.join(format!("phantom_{n}.tif"));
+    if !path.exists() {
+        let t = Instant::now();
+        let s = phantom::jittered_lattice(m, a, 0.515 * a, 0.02, 0.4, 1);
+        phantom::write_tiff_u16(&path, &s, [n, n, n]).unwrap();
+        eprintln!("wrote {} ({} spheres) in {:.1} s", path.display(), s.len(), t.elapsed().as_secs_f64());
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+    let p = VolumeParams::new(6.5e-6);
+    for run in 0..2 {
+        let t = Instant::now();
+        let f = pool.install(|| extract_fabric(&path, &p, &|_, _| {})).unwrap();
+        let s = t.elapsed().as_secs_f64();
+        let vox = (n * n * n) as f64;
+        println!(
+            "run {run}: {n}^3 voxels, {} grains, {} contacts, {threads} threads: {s:.2} s, {:.0} M voxels/s (both passes), peak RSS {:.0} MB",
+            f.grains.len(),
+            f.contacts.len(),
+            vox / s / 1e6,
+            peak_rss_mb()
+        );
+    }
+}
