@@ -17,6 +17,17 @@ fn peak_rss_mb() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// User + system CPU seconds of this process so far (from /proc/self/stat, 100 ticks a second).
+fn cpu_seconds() -> f64 {
+    std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| {
+            let after = s.rsplit_once(')')?.1.split_whitespace().collect::<Vec<_>>();
+            Some((after[11].parse::<f64>().ok()? + after[12].parse::<f64>().ok()?) / 100.0)
+        })
+        .unwrap_or(f64::NAN)
+}
+
 fn main() {
     let n: usize = std::env::var("GRAINFORCE_BENCH_N").ok().and_then(|v| v.parse().ok()).unwrap_or(512);
     let threads: usize = std::env::var("GRAINFORCE_BENCH_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
@@ -32,18 +43,36 @@ fn main() {
         phantom::write_tiff_u16(&path, &s, [n, n, n]).unwrap();
         eprintln!("wrote {} ({} spheres) in {:.1} s", path.display(), s.len(), t.elapsed().as_secs_f64());
     }
+    {
+        // Reading alone (decode of every page), for comparison.
+        use grainforce::fabric::volume::source::{probe_tiff, SliceReader, TiffReader};
+        let t = Instant::now();
+        let (shape, _) = probe_tiff(&path).unwrap();
+        let mut r = TiffReader::<u16>::open(&path, shape).unwrap();
+        let mut sum = 0u64;
+        while let Some(s) = r.next_slice().unwrap() {
+            sum += s[0] as u64;
+        }
+        let s = t.elapsed().as_secs_f64();
+        println!("read only: {s:.2} s, {:.0} M voxels/s ({sum})", (n * n * n) as f64 / s / 1e6);
+    }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let p = VolumeParams::new(6.5e-6);
     for run in 0..2 {
         let t = Instant::now();
+        let c0 = cpu_seconds();
         let f = pool.install(|| extract_fabric(&path, &p, &|_, _| {})).unwrap();
         let s = t.elapsed().as_secs_f64();
+        let cpu = cpu_seconds() - c0;
         let vox = (n * n * n) as f64;
+        // On a shared machine the wall time includes waiting for a core: the CPU time says what
+        // `threads` dedicated cores would do.
         println!(
-            "run {run}: {n}^3 voxels, {} grains, {} contacts, {threads} threads: {s:.2} s, {:.0} M voxels/s (both passes), peak RSS {:.0} MB",
+            "run {run}: {n}^3 voxels, {} grains, {} contacts, {threads} threads: wall {s:.2} s = {:.0} M voxels/s; CPU {cpu:.2} s = {:.0} M voxels/s per {threads} dedicated cores; peak RSS {:.0} MB",
             f.grains.len(),
             f.contacts.len(),
             vox / s / 1e6,
+            vox / (cpu / threads as f64) / 1e6,
             peak_rss_mb()
         );
     }

@@ -332,3 +332,30 @@ fn explore_ball() {
         }
     }
 }
+
+#[test]
+fn faces_parse_and_point_outward() {
+    use std::str::FromStr;
+    for f in Face::ALL {
+        assert_eq!(Face::from_str(f.name()).unwrap(), f);
+        let n = f.normal();
+        assert_eq!(n.norm(), 1.0);
+        // xmin points to −x, xmax to +x, …
+        assert_eq!(n[f.index() / 2], if f.index() % 2 == 0 { -1.0 } else { 1.0 });
+    }
+    assert_eq!(Face::from_str(" ZMax ").unwrap(), Face::ZMax);
+    assert!(Face::from_str("top").unwrap_err().contains("xmin"));
+}
+
+#[test]
+fn phantom_truth_matches_closed_forms() {
+    // Two equal spheres of radius 10 overlapping by 2: plane midway, disc radius² = 10² − 9².
+    let s = phantom::two_spheres(40, 10.0, 10.0, 2.0, Vec3::x(), Vec3::zeros());
+    let (g, c) = phantom::truth(&s);
+    assert!((c[0].area - std::f64::consts::PI * 19.0).abs() < 1e-9);
+    assert!((c[0].point - (s[0].centre + Vec3::x() * 9.0)).norm() < 1e-12);
+    // Cap of height 1: V = π (3·10 − 1)/3.
+    let v = 4.0 / 3.0 * std::f64::consts::PI * 1000.0 - std::f64::consts::PI * 29.0 / 3.0;
+    assert!((g[0].volume - v).abs() < 1e-9);
+    assert!(g[0].centroid.x < s[0].centre.x, "the cut side loses mass");
+}

@@ -217,6 +217,10 @@ pub fn scan_slice<T: Label>(cur: &[T], next: Option<&[T]>, k: usize, shape: [usi
         while i0 < nx {
             let l = row[i0];
             let mut i1 = i0 + 1;
+            // Skip whole blocks of 16 equal labels with a branch-free test, then finish singly.
+            while i1 + 16 <= nx && row[i1..i1 + 16].iter().fold(true, |e, &x| e & (x == l)) {
+                i1 += 16;
+            }
             while i1 < nx && row[i1] == l {
                 i1 += 1;
             }
@@ -269,9 +273,18 @@ pub fn scan_slice<T: Label>(cur: &[T], next: Option<&[T]>, k: usize, shape: [usi
 #[inline]
 fn cross_faces<T: Label>(r0: &[T], r1: &[T], axis: usize, cy: i64, cz: i64, acc: &mut Pass1) {
     let zero = T::default();
-    for (i, (&a, &b)) in r0.iter().zip(r1).enumerate() {
-        if a != b && a != zero && b != zero {
-            acc.pair_face(a.get(), b.get(), axis, [2 * i as i64, cy, cz]);
+    // Faces between two different grains are rare (most neighbours are equal, or one is pore):
+    // test blocks of 32 without branches (the compiler vectorises this), then look closer.
+    const B: usize = 32;
+    for (c, (b0, b1)) in r0.chunks(B).zip(r1.chunks(B)).enumerate() {
+        let hit = b0.iter().zip(b1).fold(false, |h, (&a, &b)| h | ((a != b) & (a != zero) & (b != zero)));
+        if !hit {
+            continue;
+        }
+        for (t, (&a, &b)) in b0.iter().zip(b1).enumerate() {
+            if a != b && a != zero && b != zero {
+                acc.pair_face(a.get(), b.get(), axis, [2 * (c * B + t) as i64, cy, cz]);
+            }
         }
     }
 }
@@ -419,6 +432,10 @@ pub fn scan_pass2<T: Label>(reader: &mut dyn SliceReader<T>, balls: &[Ball], sla
                     .map(|&bi| {
                         let b = &balls[bi as usize];
                         let mut acc = BallSums::default();
+                        // Labels come from this volume, so they fit its type.
+                        let (Some(la), Some(lb)) = (T::from_u32(b.labels[0]), T::from_u32(b.labels[1])) else {
+                            return (bi, acc);
+                        };
                         let dz = k as f64 - b.centre[2];
                         let r2 = b.radius * b.radius - dz * dz;
                         if r2 < 0.0 {
@@ -439,20 +456,21 @@ pub fn scan_pass2<T: Label>(reader: &mut dyn SliceReader<T>, balls: &[Ball], sla
                             if i1 < i0 as i64 {
                                 continue;
                             }
-                            let row = &sl[j as usize * nx..(j as usize + 1) * nx];
-                            for (i, &l) in row.iter().enumerate().take(i1 as usize + 1).skip(i0) {
-                                let l = l.get();
-                                let side = if l == b.labels[0] {
-                                    0
-                                } else if l == b.labels[1] {
-                                    1
-                                } else {
-                                    continue;
-                                };
-                                acc.n[side] += 1;
-                                acc.s[side][0] += i as u64;
-                                acc.s[side][1] += j as u64;
-                                acc.s[side][2] += k as u64;
+                            let row = &sl[j as usize * nx + i0..j as usize * nx + i1 as usize + 1];
+                            // Branch-free counts and Σ i of each label along the row.
+                            let (mut na, mut nb, mut sa, mut sb) = (0u64, 0u64, 0u64, 0u64);
+                            for (t, &l) in row.iter().enumerate() {
+                                let (ma, mb) = ((l == la) as u64, (l == lb) as u64);
+                                na += ma;
+                                nb += mb;
+                                sa += ma * t as u64;
+                                sb += mb * t as u64;
+                            }
+                            for (side, n, si) in [(0, na, sa), (1, nb, sb)] {
+                                acc.n[side] += n;
+                                acc.s[side][0] += si + n * i0 as u64;
+                                acc.s[side][1] += n * j as u64;
+                                acc.s[side][2] += n * k as u64;
                             }
                         }
                         (bi, acc)

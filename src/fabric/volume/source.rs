@@ -19,6 +19,8 @@ use hdf5_metno as hdf5;
 pub trait Label: Copy + Eq + Ord + Default + Send + Sync + std::fmt::Debug + 'static {
     /// The label as u32.
     fn get(self) -> u32;
+    /// `v` in this type, if it fits.
+    fn from_u32(v: u32) -> Option<Self>;
     /// Converts a decoded TIFF page into labels of this type, or says why it cannot.
     fn from_tiff(r: DecodingResult) -> Result<Vec<Self>, String>;
 }
@@ -63,6 +65,9 @@ impl Label for u8 {
     fn get(self) -> u32 {
         self as u32
     }
+    fn from_u32(v: u32) -> Option<u8> {
+        u8::try_from(v).ok()
+    }
     fn from_tiff(r: DecodingResult) -> Result<Vec<u8>, String> {
         float_check(&r)?;
         match r {
@@ -77,6 +82,9 @@ impl Label for u16 {
     fn get(self) -> u32 {
         self as u32
     }
+    fn from_u32(v: u32) -> Option<u16> {
+        u16::try_from(v).ok()
+    }
     fn from_tiff(r: DecodingResult) -> Result<Vec<u16>, String> {
         float_check(&r)?;
         match r {
@@ -90,6 +98,9 @@ impl Label for u16 {
 impl Label for u32 {
     fn get(self) -> u32 {
         self
+    }
+    fn from_u32(v: u32) -> Option<u32> {
+        Some(v)
     }
     fn from_tiff(r: DecodingResult) -> Result<Vec<u32>, String> {
         float_check(&r)?;
@@ -200,7 +211,9 @@ fn tiff_err(path: &Path, page: Option<usize>, nz: usize, e: impl std::fmt::Displ
 
 fn open_decoder(path: &Path) -> Result<Decoder<BufReader<File>>, InputError> {
     let f = File::open(path).map_err(|e| InputError::io(path, &e))?;
-    Decoder::new(BufReader::with_capacity(1 << 20, f))
+    // A small buffer: page data (larger) is then read straight into the decoder's buffer, one
+    // copy fewer; only the directories go through this one.
+    Decoder::new(BufReader::with_capacity(64 << 10, f))
         .map(|d| d.with_limits(Limits::unlimited()))
         .map_err(|e| tiff_err(path, None, 0, e))
 }
