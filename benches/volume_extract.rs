@@ -34,7 +34,8 @@ fn main() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = std::env::var("GRAINFORCE_BENCH_DIR").map(std::path::PathBuf::from).unwrap_or_else(|_| tmp.path().to_path_buf());
     // ~10k grains at 512³: 22 per side, spacing ≈ 23.3 voxels, radius 3% above half the spacing.
-    let m = ((n as f64 / 512.0) * 22.0).round() as usize;
+    // At most 40³ = 64000 grains: the labels must fit in 16 bits.
+    let m = (((n as f64 / 512.0) * 22.0).round() as usize).min(40);
     let a = n as f64 / m as f64;
     let path = dir.join(format!("phantom_{n}.tif"));
     if !path.exists() {

@@ -1,6 +1,6 @@
 //! Fabric extraction from analytic phantoms whose grains and contacts are known exactly.
 
-use grainforce::fabric::volume::phantom::{self, Sphere};
+use grainforce::fabric::volume::phantom;
 use grainforce::fabric::volume::source::LabelVolume;
 use grainforce::fabric::volume::{extract_fabric_from_volume, Face, VolumeFabric, VolumeParams, VolumePartner};
 use grainforce::tensor::Vec3;
@@ -216,8 +216,8 @@ fn cuboids_give_exact_moments_area_and_normal() {
     // A box of a × b × c: M = diag(a², b², c²) V / 12.
     let vb = 60.0 * h.powi(3);
     let expect = [25.0, 16.0, 9.0].map(|s: f64| s * h * h * vb / 12.0);
-    for d in 0..3 {
-        assert!((g.second_moment[(d, d)] - expect[d]).abs() < 1e-12 * expect[d], "M[{d}{d}] {} vs {}", g.second_moment[(d, d)], expect[d]);
+    for (d, e) in expect.iter().enumerate() {
+        assert!((g.second_moment[(d, d)] - e).abs() < 1e-12 * e, "M[{d}{d}] {} vs {e}", g.second_moment[(d, d)]);
     }
     assert!(g.second_moment[(0, 1)].abs() < 1e-40);
     let (ival, ivec) = g.principal_axes();

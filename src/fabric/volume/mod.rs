@@ -340,7 +340,7 @@ fn run<T: Label>(reader: &mut dyn SliceReader<T>, params: &VolumeParams, progres
     let shape = reader.shape();
     let file = reader.file().to_path_buf();
     let nz = shape[0];
-    if shape.iter().any(|&n| n == 0) {
+    if shape.contains(&0) {
         return Err(InputError::new(InputErrorKind::Format, &file, format!("the volume is empty (shape z, y, x = {shape:?})")).into());
     }
     if shape.iter().any(|&n| n as u64 >= (1 << 31)) {

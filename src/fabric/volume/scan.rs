@@ -184,8 +184,8 @@ impl Pass1 {
         let (a, b, sign) = if lo_side < hi_side { (lo_side, hi_side, 1) } else { (hi_side, lo_side, -1) };
         let e = self.pairs.entry(((a as u64) << 32) | b as u64).or_default();
         e.n += 1;
-        for d in 0..3 {
-            e.s2[d] += c2[d];
+        for (s, c) in e.s2.iter_mut().zip(c2) {
+            *s += c;
         }
         e.o[axis] += sign;
     }
@@ -195,8 +195,8 @@ impl Pass1 {
         // `len` faces starting at c2, consecutive along `run_axis` (2 half-units apart).
         let e = self.faces.entry(((label as u64) << 3) | face as u64).or_default();
         e.n += len;
-        for d in 0..3 {
-            e.s2[d] += c2[d] * len as i64;
+        for (s, c) in e.s2.iter_mut().zip(c2) {
+            *s += c * len as i64;
         }
         let l = len as i64;
         e.s2[run_axis] += l * (l - 1); // Σ_{t<l} 2t
