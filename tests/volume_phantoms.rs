@@ -311,6 +311,10 @@ fn min_area_drops_small_contacts() {
     assert_eq!(f.info.small_contacts_dropped, 1);
 }
 
+/// The study behind the default ball radius (`normal_ball` = 0.75 of the smaller grain's
+/// equivalent radius): max and mean normal error on two spheres for several ball sizes. Run with
+/// `cargo test --test volume_phantoms explore_ball -- --ignored --nocapture`. Larger balls are
+/// better for spheres and less local for angular grains; the assertion keeps that trend honest.
 #[test]
 #[ignore]
 fn explore_ball() {
@@ -329,6 +333,9 @@ fn explore_ball() {
                 }
             }
             println!("fac {fac} R {r}: max {w:.2} mean {m:.2}");
+            if fac == 0.75 && r == 10.0 {
+                assert!(w < 1.5, "default ball at R = 10: {w}°");
+            }
         }
     }
 }
