@@ -4,6 +4,7 @@
 //! over a threshold); 2 the command could not start (bad arguments, unreadable or malformed input).
 //! Errors are printed once, as `error: …` with their cause chain.
 
+mod fabric;
 mod solve;
 mod stress;
 
@@ -35,6 +36,57 @@ pub enum Command {
     Solve(SolveArgs),
     /// Turn a 3DXRD grain file into per-grain stresses (and strains) to check before solving.
     Stress(StressArgs),
+    /// Extract the fabric (grains, contacts, normals, platen contacts) from a labelled CT volume.
+    Fabric(FabricArgs),
+}
+
+/// Output format of `grainforce fabric`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FabricFormat {
+    /// grains.csv and contacts.csv in the output directory.
+    Csv,
+    /// One HDF5 file, fabric.h5, in the output directory.
+    H5,
+}
+
+/// `grainforce fabric`.
+#[derive(Debug, clap::Args)]
+pub struct FabricArgs {
+    /// Labelled volume: multi-page TIFF (8/16/32-bit unsigned) or HDF5 (with --dataset); axis
+    /// order z, y, x (x fastest), 0 = pore space.
+    #[arg(value_name = "LABELS")]
+    pub labels: PathBuf,
+    /// Path of the dataset inside an HDF5 file, e.g. /labels.
+    #[arg(long, value_name = "PATH")]
+    pub dataset: Option<String>,
+    /// Voxel size with its unit, e.g. 6.5um, 1e-5m, 0.0065mm.
+    #[arg(long, value_name = "LENGTH")]
+    pub voxel_size: String,
+    /// Position (m) of the centre of voxel (0, 0, 0), as x,y,z.
+    #[arg(long, value_name = "X,Y,Z")]
+    pub origin: Option<String>,
+    /// A face of the imaged domain that is a boundary: FACE=NAME with FACE one of xmin, xmax,
+    /// ymin, ymax, zmin, zmax (repeatable).
+    #[arg(long, value_name = "FACE=NAME")]
+    pub boundary: Vec<String>,
+    /// A label that is a platen, not a grain: LABEL=NAME (repeatable), e.g. 1=zmax.
+    #[arg(long, value_name = "LABEL=NAME")]
+    pub platen: Vec<String>,
+    /// Ignore contacts with fewer shared voxel faces than this (segmentation noise).
+    #[arg(long, value_name = "FACES", default_value_t = 1)]
+    pub min_area: u64,
+    /// Leave out grains cut by the field of view (they cannot be balanced).
+    #[arg(long)]
+    pub exclude_cut: bool,
+    /// Output format.
+    #[arg(long, value_enum, default_value = "csv")]
+    pub format: FabricFormat,
+    /// Output directory.
+    #[arg(short, long, value_name = "DIR")]
+    pub output: PathBuf,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
 }
 
 /// Format of a diffraction grain file.
@@ -227,6 +279,7 @@ pub fn run(args: Args) -> i32 {
     let result = match args.command {
         Command::Solve(a) => solve::run(a),
         Command::Stress(a) => stress::run(a),
+        Command::Fabric(a) => fabric::run(a),
     };
     match result {
         Ok(code) => code,
