@@ -1,1 +1,0 @@
-//! Generated packings with exactly known, statically admissible force networks.

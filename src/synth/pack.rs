@@ -1,0 +1,286 @@
+//! Random polydisperse packings relaxed by FIRE on the harmonic overlap energy, with a cell list.
+
+use rand::Rng;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::{GeoContact, Side, SynthError, SynthParams};
+use crate::fabric::Dim;
+use crate::tensor::Vec3;
+
+/// ChaCha stream of the packing draws (noise and corruption use others).
+pub(crate) const STREAM_PACKING: u64 = 1;
+
+/// A relaxed packing, in metres.
+#[derive(Debug, Clone)]
+pub(crate) struct Packing {
+    pub centres: Vec<Vec3>,
+    pub radii: Vec<f64>,
+    pub lo: Vec3,
+    pub hi: Vec3,
+}
+
+/// A uniform grid of cells of side ≥ the largest interaction distance, grains sorted by cell
+/// (counting sort: O(N)).
+struct Cells {
+    n: [usize; 3],
+    size: f64,
+    start: Vec<usize>,
+    order: Vec<usize>,
+}
+
+impl Cells {
+    fn build(x: &[Vec3], nd: usize, box_len: &Vec3, size: f64) -> Cells {
+        let mut n = [1usize; 3];
+        for k in 0..nd {
+            n[k] = ((box_len[k] / size).floor() as usize).max(1);
+        }
+        let size_k = [box_len[0] / n[0] as f64, box_len[1] / n[1] as f64, box_len[2] / n[2] as f64];
+        let total = n[0] * n[1] * n[2];
+        let cell_of = |p: &Vec3| -> usize {
+            let mut idx = [0usize; 3];
+            for k in 0..nd {
+                let c = (p[k] / size_k[k]).floor();
+                idx[k] = if c < 0.0 { 0 } else { (c as usize).min(n[k] - 1) };
+            }
+            (idx[2] * n[1] + idx[1]) * n[0] + idx[0]
+        };
+        let cell: Vec<usize> = x.iter().map(cell_of).collect();
+        let mut start = vec![0usize; total + 1];
+        for &c in &cell {
+            start[c + 1] += 1;
+        }
+        for i in 0..total {
+            start[i + 1] += start[i];
+        }
+        let mut fill = start.clone();
+        let mut order = vec![0usize; x.len()];
+        for (i, &c) in cell.iter().enumerate() {
+            order[fill[c]] = i;
+            fill[c] += 1;
+        }
+        Cells { n, size: size_k[0].min(size_k[1]).min(if nd == 3 { size_k[2] } else { f64::INFINITY }), start, order }
+    }
+
+    /// Calls `f(j)` for every grain in the cells around `p` (the 3^nd block).
+    fn for_neighbours(&self, p: &Vec3, nd: usize, box_len: &Vec3, mut f: impl FnMut(usize)) {
+        let mut idx = [0i64; 3];
+        for k in 0..nd {
+            let s = box_len[k] / self.n[k] as f64;
+            idx[k] = ((p[k] / s).floor() as i64).clamp(0, self.n[k] as i64 - 1);
+        }
+        let (zr, n2) = if nd == 3 { (-1i64..=1, self.n[2] as i64) } else { (0i64..=0, 1) };
+        for dz in zr {
+            let cz = idx[2] + dz;
+            if cz < 0 || cz >= n2 {
+                continue;
+            }
+            for dy in -1i64..=1 {
+                let cy = idx[1] + dy;
+                if cy < 0 || cy >= self.n[1] as i64 {
+                    continue;
+                }
+                for dx in -1i64..=1 {
+                    let cx = idx[0] + dx;
+                    if cx < 0 || cx >= self.n[0] as i64 {
+                        continue;
+                    }
+                    let c = ((cz as usize * self.n[1]) + cy as usize) * self.n[0] + cx as usize;
+                    for &j in &self.order[self.start[c]..self.start[c + 1]] {
+                        f(j);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Net overlap force on every grain: `F_i = Σ_j δ_ij n_ji + walls`, `δ = r_i + r_j − d` (unit
+/// stiffness; lengths in mean radii). The box is `[0, L]`.
+fn overlap_forces(x: &[Vec3], r: &[f64], nd: usize, box_len: &Vec3, cells: &Cells, out: &mut [Vec3]) {
+    out.par_iter_mut().enumerate().for_each(|(i, fi)| {
+        let mut f = Vec3::zeros();
+        let xi = x[i];
+        cells.for_neighbours(&xi, nd, box_len, |j| {
+            if j == i {
+                return;
+            }
+            let d = xi - x[j];
+            let d2 = d.norm_squared();
+            let s = r[i] + r[j];
+            if d2 < s * s && d2 > 0.0 {
+                let dist = d2.sqrt();
+                f += d * ((s - dist) / dist);
+            }
+        });
+        for k in 0..nd {
+            let lo = r[i] - xi[k];
+            if lo > 0.0 {
+                f[k] += lo;
+            }
+            let hi = xi[k] + r[i] - box_len[k];
+            if hi > 0.0 {
+                f[k] -= hi;
+            }
+        }
+        *fi = f;
+    });
+}
+
+/// Order-fixed sum (deterministic whatever the thread count).
+fn det_sum(v: impl Iterator<Item = f64>) -> f64 {
+    v.fold(0.0, |a, b| a + b)
+}
+
+/// Random radii and centres, then FIRE relaxation (Bitzek et al. 2006) of `½ Σ δ²`.
+pub(crate) fn pack(p: &SynthParams) -> Result<Packing, SynthError> {
+    let nd = p.dim.n();
+    let n = p.n_grains;
+    let mut rng = ChaCha8Rng::seed_from_u64(p.seed);
+    rng.set_stream(STREAM_PACKING);
+    // Radii uniform in [rmin, rmax] with mean 1 (units of the mean radius).
+    let rmin = 2.0 / (1.0 + p.polydispersity);
+    let rmax = p.polydispersity * rmin;
+    let r: Vec<f64> = (0..n).map(|_| rmin + (rmax - rmin) * rng.random::<f64>()).collect();
+    let phi = p.packing_fraction.unwrap_or(match p.dim {
+        Dim::Two => 0.88,
+        Dim::Three => 0.70,
+    });
+    let solid: f64 = match p.dim {
+        Dim::Two => r.iter().map(|r| std::f64::consts::PI * r * r).sum(),
+        Dim::Three => r.iter().map(|r| 4.0 / 3.0 * std::f64::consts::PI * r * r * r).sum(),
+    };
+    let side = (solid / phi).powf(1.0 / nd as f64);
+    if side < 2.0 * rmax {
+        return Err(super::param("n_grains", format!("{n} grains make a box smaller than the largest grain")));
+    }
+    let mut box_len = Vec3::zeros();
+    for k in 0..nd {
+        box_len[k] = side;
+    }
+    let mut x: Vec<Vec3> = (0..n)
+        .map(|i| {
+            let mut c = Vec3::zeros();
+            for k in 0..nd {
+                c[k] = r[i] + (side - 2.0 * r[i]) * rng.random::<f64>();
+            }
+            c
+        })
+        .collect();
+
+    // FIRE with unit masses and unit stiffness: the stable step is ~ 2/sqrt(Z), dt_max below it.
+    let (dt_max, n_min, f_inc, f_dec, alpha0, f_alpha): (f64, usize, f64, f64, f64, f64) = (0.2, 5, 1.1, 0.5, 0.1, 0.99);
+    let mut dt: f64 = 0.02;
+    let mut alpha = alpha0;
+    let mut since_neg = 0usize;
+    let mut v = vec![Vec3::zeros(); n];
+    let mut f = vec![Vec3::zeros(); n];
+    // Stop when every net force is below 1e-9 mean radii of overlap: the packing is then in
+    // force balance far beyond what the contact detection (gap_tol ~ 1e-3) can resolve.
+    let ftol = 1e-9;
+    let mut iters = 0;
+    for _ in 0..p.relax_iterations {
+        iters += 1;
+        let cells = Cells::build(&x, nd, &box_len, 2.0 * rmax);
+        debug_assert!(cells.size >= 2.0 * rmax * (1.0 - 1e-12));
+        overlap_forces(&x, &r, nd, &box_len, &cells, &mut f);
+        let fmax = f.iter().map(|f| f.norm()).fold(0.0, f64::max);
+        if fmax < ftol {
+            break;
+        }
+        let power = det_sum(f.iter().zip(&v).map(|(f, v)| f.dot(v)));
+        if power > 0.0 {
+            let vn = det_sum(v.iter().map(|v| v.norm_squared())).sqrt();
+            let fnorm = det_sum(f.iter().map(|f| f.norm_squared())).sqrt();
+            let mix = alpha * vn / fnorm;
+            v.par_iter_mut().zip(f.par_iter()).for_each(|(v, f)| *v = *v * (1.0 - alpha) + f * mix);
+            since_neg += 1;
+            if since_neg > n_min {
+                dt = (dt * f_inc).min(dt_max);
+                alpha *= f_alpha;
+            }
+        } else {
+            v.iter_mut().for_each(|v| *v = Vec3::zeros());
+            dt *= f_dec;
+            alpha = alpha0;
+            since_neg = 0;
+        }
+        // Semi-implicit Euler; a step never moves a grain by more than 0.1 radius (the first
+        // steps, from random centres, have huge overlaps).
+        let max_step = 0.1 * rmin;
+        x.par_iter_mut().zip(v.par_iter_mut()).zip(f.par_iter()).for_each(|((x, v), f)| {
+            *v += f * dt;
+            let mut dx = *v * dt;
+            let l = dx.norm();
+            if l > max_step {
+                dx *= max_step / l;
+                *v *= max_step / l;
+            }
+            *x += dx;
+        });
+    }
+    if std::env::var("SYNTH_DEBUG").is_ok() {
+        let fmax = f.iter().map(|f| f.norm()).fold(0.0, f64::max);
+        eprintln!("relax: {iters} iterations, fmax {fmax:e}, dt {dt}");
+    }
+    let s = p.mean_radius;
+    Ok(Packing {
+        centres: x.iter().map(|c| c * s).collect(),
+        radii: r.iter().map(|r| r * s).collect(),
+        lo: Vec3::zeros(),
+        hi: box_len * s,
+    })
+}
+
+/// Contacts of a packing: grain pairs with `d < (r_a + r_b)(1 + gap_tol)` (a = lower index) and
+/// grains within `r (1 + gap_tol)` of a wall. Ordered by grain a, then partner (grains first, in
+/// index order, then walls), so the output is deterministic.
+pub(crate) fn detect_contacts(dim: Dim, p: &Packing, gap_tol: f64) -> Vec<GeoContact> {
+    let nd = dim.n();
+    let n = p.radii.len();
+    let rmax = p.radii.iter().copied().fold(0.0, f64::max);
+    let box_len = p.hi - p.lo;
+    let local: Vec<Vec3> = p.centres.iter().map(|c| c - p.lo).collect();
+    let cells = Cells::build(&local, nd, &box_len, 2.0 * rmax * (1.0 + gap_tol));
+    let per_grain: Vec<Vec<GeoContact>> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let mut out = Vec::new();
+            let xi = p.centres[i];
+            let ri = p.radii[i];
+            let mut partners = Vec::new();
+            cells.for_neighbours(&local[i], nd, &box_len, |j| {
+                if j > i {
+                    let d = p.centres[j] - xi;
+                    let reach = (ri + p.radii[j]) * (1.0 + gap_tol);
+                    if d.norm_squared() < reach * reach {
+                        partners.push(j);
+                    }
+                }
+            });
+            partners.sort_unstable();
+            for j in partners {
+                let d = p.centres[j] - xi;
+                let dist = d.norm();
+                let normal = d / dist;
+                let point = xi + d * (ri / (ri + p.radii[j]));
+                out.push(GeoContact { a: i, b: Side::Grain(j), point, normal });
+            }
+            for k in 0..nd {
+                for (w, upper) in [(2 * k, false), (2 * k + 1, true)] {
+                    let gap = if upper { p.hi[k] - xi[k] } else { xi[k] - p.lo[k] };
+                    if gap < ri * (1.0 + gap_tol) {
+                        let mut normal = Vec3::zeros();
+                        normal[k] = if upper { 1.0 } else { -1.0 };
+                        let mut point = xi;
+                        point[k] = if upper { p.hi[k] } else { p.lo[k] };
+                        out.push(GeoContact { a: i, b: Side::Wall(w), point, normal });
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    per_grain.into_iter().flatten().collect()
+}
