@@ -83,7 +83,7 @@ pub struct SynthParams {
     pub noise: Option<Noise>,
     /// Corrupted grains, if any.
     pub corrupt: Option<Corruption>,
-    /// Solid fraction of the box before relaxation; `None` = 0.70 (3D) or 0.88 (2D), slightly above
+    /// Solid fraction of the box before relaxation; `None` = 0.65 (3D) or 0.85 (2D), slightly above
     /// jamming so that the relaxed packing keeps small overlaps.
     pub packing_fraction: Option<f64>,
     /// Relative gap below which two grains (or a grain and a wall) are in contact:

@@ -96,11 +96,23 @@ impl Cells {
     }
 }
 
+/// Per-grain results of [`overlap_forces`].
+#[derive(Clone, Copy, Default)]
+struct GrainForce {
+    /// Net overlap force.
+    f: Vec3,
+    /// Force magnitude the grain exerts on the walls of each axis (both walls).
+    wall: [f64; 3],
+    /// Sum of the grain–grain overlaps of pairs (i, j > i), and their number.
+    overlap: f64,
+    pairs: u32,
+}
+
 /// Net overlap force on every grain: `F_i = Σ_j δ_ij n_ji + walls`, `δ = r_i + r_j − d` (unit
 /// stiffness; lengths in mean radii). The box is `[0, L]`.
-fn overlap_forces(x: &[Vec3], r: &[f64], nd: usize, box_len: &Vec3, cells: &Cells, out: &mut [Vec3]) {
-    out.par_iter_mut().enumerate().for_each(|(i, fi)| {
-        let mut f = Vec3::zeros();
+fn overlap_forces(x: &[Vec3], r: &[f64], nd: usize, box_len: &Vec3, cells: &Cells, out: &mut [GrainForce]) {
+    out.par_iter_mut().enumerate().for_each(|(i, gi)| {
+        let mut g = GrainForce::default();
         let xi = x[i];
         cells.for_neighbours(&xi, nd, box_len, |j| {
             if j == i {
@@ -111,20 +123,26 @@ fn overlap_forces(x: &[Vec3], r: &[f64], nd: usize, box_len: &Vec3, cells: &Cell
             let s = r[i] + r[j];
             if d2 < s * s && d2 > 0.0 {
                 let dist = d2.sqrt();
-                f += d * ((s - dist) / dist);
+                g.f += d * ((s - dist) / dist);
+                if j > i {
+                    g.overlap += s - dist;
+                    g.pairs += 1;
+                }
             }
         });
         for k in 0..nd {
             let lo = r[i] - xi[k];
             if lo > 0.0 {
-                f[k] += lo;
+                g.f[k] += lo;
+                g.wall[k] += lo;
             }
             let hi = xi[k] + r[i] - box_len[k];
             if hi > 0.0 {
-                f[k] -= hi;
+                g.f[k] -= hi;
+                g.wall[k] += hi;
             }
         }
-        *fi = f;
+        *gi = g;
     });
 }
 
@@ -144,8 +162,8 @@ pub(crate) fn pack(p: &SynthParams) -> Result<Packing, SynthError> {
     let rmax = p.polydispersity * rmin;
     let r: Vec<f64> = (0..n).map(|_| rmin + (rmax - rmin) * rng.random::<f64>()).collect();
     let phi = p.packing_fraction.unwrap_or(match p.dim {
-        Dim::Two => 0.88,
-        Dim::Three => 0.70,
+        Dim::Two => 0.85,
+        Dim::Three => 0.65,
     });
     let solid: f64 = match p.dim {
         Dim::Two => r.iter().map(|r| std::f64::consts::PI * r * r).sum(),
@@ -175,19 +193,66 @@ pub(crate) fn pack(p: &SynthParams) -> Result<Packing, SynthError> {
     let mut alpha = alpha0;
     let mut since_neg = 0usize;
     let mut v = vec![Vec3::zeros(); n];
+    let mut gf = vec![GrainForce::default(); n];
     let mut f = vec![Vec3::zeros(); n];
-    // Stop when every net force is below 1e-9 mean radii of overlap: the packing is then in
-    // force balance far beyond what the contact detection (gap_tol ~ 1e-3) can resolve.
-    let ftol = 1e-9;
+    // Target wall pressures ∝ |σ_kk|: the box's aspect ratio follows the wall pressures (at fixed
+    // volume) until their ratios are those of the boundary stress, so that the relaxed packing is
+    // itself an equilibrium under (a multiple of) σ; a frictionless network for σ then exists.
+    let smax = (0..nd).map(|k| p.boundary_stress[(k, k)].abs()).fold(0.0, f64::max);
+    let target: Vec<f64> = (0..nd).map(|k| p.boundary_stress[(k, k)].abs().max(1e-3 * smax)).collect();
+    // Only frictionless exact networks need it: with friction the cone leaves ample room, and a
+    // moving box slows the relaxation down (the barostat stops at 2 % or at half the steps).
+    let mut anisotropic = smax > 0.0 && p.friction == 0.0 && p.admissibility == super::Admissibility::Exact;
+    let baro_steps = p.relax_iterations / 2;
+    let mut log_rho = [0.0f64; 3];
+    // Stop when every net force is below 1e-7 mean radii of overlap: the packing is then in
+    // force balance far beyond what the contact detection (gap_tol ~ 1e-3) can resolve (the
+    // forces themselves come from the network solve, not from the overlaps).
+    let ftol = 1e-7;
     let mut iters = 0;
     for _ in 0..p.relax_iterations {
         iters += 1;
         let cells = Cells::build(&x, nd, &box_len, 2.0 * rmax);
         debug_assert!(cells.size >= 2.0 * rmax * (1.0 - 1e-12));
-        overlap_forces(&x, &r, nd, &box_len, &cells, &mut f);
+        overlap_forces(&x, &r, nd, &box_len, &cells, &mut gf);
+        f.iter_mut().zip(&gf).for_each(|(f, g)| *f = g.f);
         let fmax = f.iter().map(|f| f.norm()).fold(0.0, f64::max);
-        if fmax < ftol {
+        // Wall pressure of each axis relative to its target, in logarithms.
+        let mut balanced = true;
+        let mut walls_loaded = true;
+        if anisotropic {
+            for k in 0..nd {
+                let w = det_sum(gf.iter().map(|g| g.wall[k]));
+                let area: f64 = (0..nd).filter(|&q| q != k).map(|q| box_len[q]).product();
+                walls_loaded &= w > 0.0;
+                log_rho[k] = (w / (2.0 * area) / target[k]).max(1e-300).ln();
+            }
+            let mean = log_rho[..nd].iter().sum::<f64>() / nd as f64;
+            for v in log_rho[..nd].iter_mut() {
+                *v -= mean;
+            }
+            balanced = walls_loaded && log_rho[..nd].iter().all(|v| v.abs() < 0.01);
+            if balanced || iters > baro_steps {
+                anisotropic = false;
+            }
+        }
+        if fmax < ftol && balanced {
             break;
+        }
+        if anisotropic && walls_loaded {
+            // d ln L_k = κ (ln ρ_k − mean): a relative length change ε moves the overlaps by
+            // ~ε L, i.e. the pressure by ~ε L/δ̄, so the gain is scaled by δ̄/L to stay stable (and kept low, so the box stays near cubic: a
+            // frictionless packing yields before it reaches a large stress ratio; the extra contacts
+            // within gap_tol give the cone program the rest).
+            let ov = det_sum(gf.iter().map(|g| g.overlap));
+            let np = gf.iter().map(|g| g.pairs as usize).sum::<usize>().max(1);
+            let mean_ov = (ov / np as f64).max(1e-6);
+            for k in 0..nd {
+                let step = (0.03 * mean_ov / box_len[k] * log_rho[k]).clamp(-1e-4, 1e-4);
+                let factor = step.exp();
+                box_len[k] *= factor;
+                x.par_iter_mut().for_each(|x| x[k] *= factor);
+            }
         }
         let power = det_sum(f.iter().zip(&v).map(|(f, v)| f.dot(v)));
         if power > 0.0 {
@@ -222,7 +287,7 @@ pub(crate) fn pack(p: &SynthParams) -> Result<Packing, SynthError> {
     }
     if std::env::var("SYNTH_DEBUG").is_ok() {
         let fmax = f.iter().map(|f| f.norm()).fold(0.0, f64::max);
-        eprintln!("relax: {iters} iterations, fmax {fmax:e}, dt {dt}");
+        eprintln!("relax: {iters} iterations, fmax {fmax:e}, dt {dt}, log rho {log_rho:?}, box {box_len:?}");
     }
     let s = p.mean_radius;
     Ok(Packing {
