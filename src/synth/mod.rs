@@ -15,6 +15,7 @@
 //! 1. radii uniform in `[r_min, r_max]`, `r_max/r_min` = [`SynthParams::polydispersity`], mean
 //!    [`SynthParams::mean_radius`]; a cubic (square) box for the packing fraction
 //!    [`SynthParams::packing_fraction`] (above jamming), random centres;
+//!    (a packing whose cone program is infeasible is redrawn, up to [`MAX_ATTEMPTS`] times);
 //! 2. relaxation of the harmonic overlap energy `½ Σ δ²` (grain–grain and grain–wall overlaps)
 //!    with FIRE and a cell list (O(N) per step), until the net forces are small or
 //!    [`SynthParams::relax_iterations`] is reached;
@@ -212,16 +213,30 @@ pub(crate) fn box_walls(dim: Dim, lo: &Vec3, hi: &Vec3, thickness: f64) -> Vec<W
 pub fn generate(p: &SynthParams) -> Result<Synthetic, SynthError> {
     validate(p)?;
     let nd = p.dim.n();
-    let packing = pack::pack(p)?;
-    let contacts = pack::detect_contacts(p.dim, &packing, p.gap_tol);
-    let walls = box_walls(p.dim, &packing.lo, &packing.hi, p.thickness);
-    let volumes: Vec<f64> = packing.radii.iter().map(|&r| grain_volume(p.dim, r, p.thickness)).collect();
-    let forces = network::forces(p, &packing, &contacts, &walls)?;
-    let mut syn = assemble(p.dim, &packing.centres, &volumes, &contacts, &walls, forces, packing.lo, packing.hi, p.thickness)?;
-    debug_assert_eq!(syn.true_stress.len(), packing.radii.len());
-    perturb::apply(p, &mut syn, nd)?;
-    Ok(syn)
+    // A small packing may be unable to carry σ inside the cone (e.g. frictionless under a large
+    // stress ratio): then a new packing is drawn from the next stream of the same seed, so the
+    // output stays a function of the seed.
+    let mut last = None;
+    for attempt in 0..MAX_ATTEMPTS {
+        let packing = pack::pack(p, attempt)?;
+        let contacts = pack::detect_contacts(p.dim, &packing, p.gap_tol);
+        let walls = box_walls(p.dim, &packing.lo, &packing.hi, p.thickness);
+        match network::forces(p, &packing, &contacts, &walls) {
+            Ok(forces) => {
+                let volumes: Vec<f64> = packing.radii.iter().map(|&r| grain_volume(p.dim, r, p.thickness)).collect();
+                let mut syn = assemble(p.dim, &packing.centres, &volumes, &contacts, &walls, forces, packing.lo, packing.hi, p.thickness)?;
+                perturb::apply(p, &mut syn, nd)?;
+                return Ok(syn);
+            }
+            Err(SynthError::Infeasible(msg)) => last = Some(msg),
+            Err(e) => return Err(e),
+        }
+    }
+    Err(SynthError::Infeasible(format!("{} (after {MAX_ATTEMPTS} packings)", last.unwrap_or_default())))
 }
+
+/// Packings drawn before [`generate`] gives up on an infeasible cone program.
+pub const MAX_ATTEMPTS: u64 = 6;
 
 fn validate(p: &SynthParams) -> Result<(), SynthError> {
     if p.n_grains < 2 {

@@ -152,11 +152,11 @@ fn det_sum(v: impl Iterator<Item = f64>) -> f64 {
 }
 
 /// Random radii and centres, then FIRE relaxation (Bitzek et al. 2006) of `½ Σ δ²`.
-pub(crate) fn pack(p: &SynthParams) -> Result<Packing, SynthError> {
+pub(crate) fn pack(p: &SynthParams, attempt: u64) -> Result<Packing, SynthError> {
     let nd = p.dim.n();
     let n = p.n_grains;
     let mut rng = ChaCha8Rng::seed_from_u64(p.seed);
-    rng.set_stream(STREAM_PACKING);
+    rng.set_stream(STREAM_PACKING + 16 * attempt);
     // Radii uniform in [rmin, rmax] with mean 1 (units of the mean radius).
     let rmin = 2.0 / (1.0 + p.polydispersity);
     let rmax = p.polydispersity * rmin;
