@@ -258,9 +258,10 @@ fn exact(p: &SynthParams, eq: &Equilibrium, g: &[f64], contacts: &[GeoContact]) 
     let q: Vec<f64> = g.iter().map(|v| -v).collect();
     let settings = DefaultSettings::<f64> {
         verbose: false,
-        tol_gap_abs: 1e-10,
-        tol_gap_rel: 1e-10,
-        tol_feas: 1e-10,
+        // The projection removes the residual afterwards: the default accuracy is enough.
+        tol_gap_abs: 1e-8,
+        tol_gap_rel: 1e-8,
+        tol_feas: 1e-8,
         max_iter: 200,
         ..Default::default()
     };

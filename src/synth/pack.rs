@@ -25,7 +25,6 @@ pub(crate) struct Packing {
 /// (counting sort: O(N)).
 struct Cells {
     n: [usize; 3],
-    size: f64,
     start: Vec<usize>,
     order: Vec<usize>,
 }
@@ -60,7 +59,7 @@ impl Cells {
             order[fill[c]] = i;
             fill[c] += 1;
         }
-        Cells { n, size: size_k[0].min(size_k[1]).min(if nd == 3 { size_k[2] } else { f64::INFINITY }), start, order }
+        Cells { n, start, order }
     }
 
     /// Calls `f(j)` for every grain in the cells around `p` (the 3^nd block).
@@ -108,16 +107,57 @@ struct GrainForce {
     pairs: u32,
 }
 
+/// Verlet neighbour list: for each grain, the grains within `r_i + r_j + skin` when it was built
+/// (both directions, so each grain's force is computed independently, in parallel).
+struct Neighbours {
+    start: Vec<usize>,
+    idx: Vec<usize>,
+    /// Positions at build time.
+    x0: Vec<Vec3>,
+}
+
+impl Neighbours {
+    fn build(x: &[Vec3], r: &[f64], nd: usize, box_len: &Vec3, rmax: f64, skin: f64) -> Neighbours {
+        let cells = Cells::build(x, nd, box_len, 2.0 * rmax + skin);
+        let lists: Vec<Vec<usize>> = (0..x.len())
+            .into_par_iter()
+            .map(|i| {
+                let mut l = Vec::new();
+                cells.for_neighbours(&x[i], nd, box_len, |j| {
+                    let reach = r[i] + r[j] + skin;
+                    if j != i && (x[i] - x[j]).norm_squared() < reach * reach {
+                        l.push(j);
+                    }
+                });
+                l.sort_unstable();
+                l
+            })
+            .collect();
+        let mut start = Vec::with_capacity(x.len() + 1);
+        start.push(0);
+        let mut idx = Vec::new();
+        for l in lists {
+            idx.extend_from_slice(&l);
+            start.push(idx.len());
+        }
+        Neighbours { start, idx, x0: x.to_vec() }
+    }
+
+    /// Whether some grain moved by more than half the skin since the build (then a pair may
+    /// have come into contact unseen).
+    fn stale(&self, x: &[Vec3], skin: f64) -> bool {
+        let lim = 0.25 * skin * skin;
+        x.par_iter().zip(self.x0.par_iter()).any(|(a, b)| (a - b).norm_squared() > lim)
+    }
+}
+
 /// Net overlap force on every grain: `F_i = Σ_j δ_ij n_ji + walls`, `δ = r_i + r_j − d` (unit
 /// stiffness; lengths in mean radii). The box is `[0, L]`.
-fn overlap_forces(x: &[Vec3], r: &[f64], nd: usize, box_len: &Vec3, cells: &Cells, out: &mut [GrainForce]) {
+fn overlap_forces(x: &[Vec3], r: &[f64], nd: usize, box_len: &Vec3, nb: &Neighbours, out: &mut [GrainForce]) {
     out.par_iter_mut().enumerate().for_each(|(i, gi)| {
         let mut g = GrainForce::default();
         let xi = x[i];
-        cells.for_neighbours(&xi, nd, box_len, |j| {
-            if j == i {
-                return;
-            }
+        for &j in &nb.idx[nb.start[i]..nb.start[i + 1]] {
             let d = xi - x[j];
             let d2 = d.norm_squared();
             let s = r[i] + r[j];
@@ -129,7 +169,7 @@ fn overlap_forces(x: &[Vec3], r: &[f64], nd: usize, box_len: &Vec3, cells: &Cell
                     g.pairs += 1;
                 }
             }
-        });
+        }
         for k in 0..nd {
             let lo = r[i] - xi[k];
             if lo > 0.0 {
@@ -210,11 +250,14 @@ pub(crate) fn pack(p: &SynthParams, attempt: u64) -> Result<Packing, SynthError>
     // forces themselves come from the network solve, not from the overlaps).
     let ftol = 1e-7;
     let mut iters = 0;
+    let skin = 0.2 * rmin;
+    let mut nb = Neighbours::build(&x, &r, nd, &box_len, rmax, skin);
     for _ in 0..p.relax_iterations {
         iters += 1;
-        let cells = Cells::build(&x, nd, &box_len, 2.0 * rmax);
-        debug_assert!(cells.size >= 2.0 * rmax * (1.0 - 1e-12));
-        overlap_forces(&x, &r, nd, &box_len, &cells, &mut gf);
+        if nb.stale(&x, skin) {
+            nb = Neighbours::build(&x, &r, nd, &box_len, rmax, skin);
+        }
+        overlap_forces(&x, &r, nd, &box_len, &nb, &mut gf);
         f.iter_mut().zip(&gf).for_each(|(f, g)| *f = g.f);
         let fmax = f.iter().map(|f| f.norm()).fold(0.0, f64::max);
         // Wall pressure of each axis relative to its target, in logarithms.
