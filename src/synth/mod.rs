@@ -14,11 +14,14 @@
 //! Steps of [`generate`]:
 //! 1. radii uniform in `[r_min, r_max]`, `r_max/r_min` = [`SynthParams::polydispersity`], mean
 //!    [`SynthParams::mean_radius`]; a cubic (square) box for the packing fraction
-//!    [`SynthParams::packing_fraction`] (above jamming), random centres;
-//!    (a packing whose cone program is infeasible is redrawn, up to [`MAX_ATTEMPTS`] times);
+//!    [`SynthParams::packing_fraction`] (above jamming), random centres (a packing whose cone
+//!    program is infeasible is redrawn from the next stream, up to [`MAX_ATTEMPTS`] times);
 //! 2. relaxation of the harmonic overlap energy `½ Σ δ²` (grain–grain and grain–wall overlaps)
-//!    with FIRE and a cell list (O(N) per step), until the net forces are small or
-//!    [`SynthParams::relax_iterations`] is reached;
+//!    with FIRE and Verlet neighbour lists built from a cell list (O(N) per step), until the net
+//!    forces are below 1e-7 mean radii of overlap or [`SynthParams::relax_iterations`] is
+//!    reached; for frictionless exact networks the box's aspect ratio first follows the wall
+//!    pressures (at fixed volume) towards the ratios of σ, since a frictionless packing prepared
+//!    isotropically often cannot carry an anisotropic stress at all;
 //! 3. contacts: pairs with `|c_b − c_a| < (r_a + r_b)(1 + gap_tol)`, grains closer than
 //!    `r (1 + gap_tol)` to a wall; grain–grain contact point on the centre line at
 //!    `r_a/(r_a + r_b)` of the distance, normal from a to b; wall contacts on the wall plane with
@@ -27,8 +30,15 @@
 //!    surface per contact, made exactly admissible by a second-order cone program (clarabel) or
 //!    only projected onto the equilibrium constraints; in both cases the final forces are the
 //!    minimal-norm correction onto the equilibrium constraints (force and moment balance of every
-//!    grain, wall totals `σ · n_w · A_w`), solved by Jacobi-preconditioned conjugate gradients on
-//!    `K Kᵀ y = r` to round-off.
+//!    grain, wall totals `σ · n_w · A_w`): `Δx = K_Fᵀ y` with `K_F K_Fᵀ y = r`, solved by
+//!    row-scaled CGLS with iterative refinement to round-off (matrix-free, O(nnz K) per
+//!    iteration: no factorisation, so it scales to 10⁶ grains). In the exact case contacts at the
+//!    cone's apex are fixed at zero, and the cones are checked again after the projection.
+//!
+//! The projection uses CGLS rather than a sparse Cholesky factorisation of `K Kᵀ` (faer) because
+//! `K Kᵀ` is singular (a grain with one contact has 6 rows and 3 unknowns; rattlers have empty
+//! rows) and its fill-in grows fast for 3D packings; CGLS needs neither a regularisation nor
+//! memory beyond `K`.
 
 mod lattice;
 mod network;
