@@ -86,7 +86,8 @@ pub struct SynthParams {
     /// forces only).
     pub friction: f64,
     /// The boundary stress σ (Pa, tension positive). The walls are smooth, so it must be diagonal
-    /// in the box axes; `Exact` needs it compressive (negative diagonal).
+    /// in the box axes; `Exact` needs it compressive (negative diagonal). In 2D its z row and
+    /// column are ignored.
     pub boundary_stress: Mat3,
     /// Exact (SOCP) or equilibrium-only forces.
     pub admissibility: Admissibility,
@@ -222,6 +223,7 @@ pub(crate) fn box_walls(dim: Dim, lo: &Vec3, hi: &Vec3, thickness: f64) -> Vec<W
 /// Generates a random packing with a known admissible force network (see the module docs).
 pub fn generate(p: &SynthParams) -> Result<Synthetic, SynthError> {
     validate(p)?;
+    let p = &SynthParams { boundary_stress: plane_stress(p.dim, &p.boundary_stress), ..p.clone() };
     let nd = p.dim.n();
     // A small packing may be unable to carry σ inside the cone (e.g. frictionless under a large
     // stress ratio): then a new packing is drawn from the next stream of the same seed, so the
@@ -275,7 +277,7 @@ fn validate(p: &SynthParams) -> Result<(), SynthError> {
             return Err(param("packing_fraction", format!("{phi} must be in (0, 1)")));
         }
     }
-    let s = &p.boundary_stress;
+    let s = &plane_stress(p.dim, &p.boundary_stress);
     if !s.iter().all(|v| v.is_finite()) {
         return Err(param("boundary_stress", "has a non-finite component"));
     }
@@ -288,9 +290,6 @@ fn validate(p: &SynthParams) -> Result<(), SynthError> {
             }
         }
     }
-    if p.dim == Dim::Two && s[(2, 2)] != 0.0 {
-        return Err(param("boundary_stress", format!("σ_zz = {} Pa in 2D: plane problems have no z stress", s[(2, 2)])));
-    }
     for i in 0..nd {
         if p.admissibility == Admissibility::Exact && !(s[(i, i)] < 0.0) {
             return Err(param("boundary_stress", format!("σ_{0}{0} = {1} Pa: an exact (compressive) network needs compressive (negative) normal stresses on every wall", i + 1, s[(i, i)])));
@@ -300,6 +299,18 @@ fn validate(p: &SynthParams) -> Result<(), SynthError> {
         return Err(param("boundary_stress", "is zero: give the stress the walls carry"));
     }
     Ok(())
+}
+
+/// In 2D only the in-plane components of σ act (the z row and column are dropped).
+fn plane_stress(dim: Dim, s: &Mat3) -> Mat3 {
+    let mut s = *s;
+    if dim == Dim::Two {
+        for k in 0..3 {
+            s[(2, k)] = 0.0;
+            s[(k, 2)] = 0.0;
+        }
+    }
+    s
 }
 
 /// Grain volume: `4/3 π r³` (3D) or `π r² t` (2D).

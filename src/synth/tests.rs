@@ -455,7 +455,7 @@ fn bad_parameters_are_reported() {
         (SynthParams { friction: f64::NAN, ..ok.clone() }, "friction"),
         (SynthParams { boundary_stress: Mat3::from_diagonal(&Vec3::new(-1e5, 1e5, -1e5)), ..ok.clone() }, "boundary_stress"),
         (SynthParams { boundary_stress: crate::tensor::sym_from_voigt([-1e5, -1e5, -1e5, 0.0, 0.0, 2e4]), ..ok.clone() }, "boundary_stress"),
-        (SynthParams { boundary_stress: Mat3::from_diagonal(&Vec3::new(-1e5, -1e5, -1e5)), ..params(Dim::Two, 50, 0.5) }, "boundary_stress"),
+        (SynthParams { boundary_stress: Mat3::from_diagonal(&Vec3::new(-1e5, 0.0, -1e5)), ..params(Dim::Two, 50, 0.5) }, "boundary_stress"),
         (SynthParams { packing_fraction: Some(1.2), ..ok.clone() }, "packing_fraction"),
         (SynthParams { cone_margin: 0.0, ..ok.clone() }, "cone_margin"),
     ];
@@ -468,6 +468,10 @@ fn bad_parameters_are_reported() {
             other => panic!("{name}: expected a parameter error, got {other:?}"),
         }
     }
+    // In 2D σ_zz is ignored: the default (3D) stress works.
+    let p2 = SynthParams { dim: Dim::Two, n_grains: 50, ..Default::default() };
+    let s2 = generate(&p2).unwrap();
+    assert!(s2.true_stress.iter().all(|t| t.0[(2, 2)] == 0.0));
     // Tensile stresses are fine when only equilibrium is asked for.
     let p = SynthParams { admissibility: Admissibility::EquilibriumOnly, boundary_stress: Mat3::from_diagonal(&Vec3::new(-1e5, 1e5, -1e5)), ..ok };
     assert!(generate(&p).is_ok());
