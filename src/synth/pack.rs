@@ -245,9 +245,6 @@ pub(crate) fn pack(p: &SynthParams, attempt: u64) -> Result<Packing, SynthError>
     let mut anisotropic = smax > 0.0 && p.friction == 0.0 && p.admissibility == super::Admissibility::Exact;
     let baro_steps = p.relax_iterations / 2;
     let mut log_rho = [0.0f64; 3];
-    // Stop when every net force is below 1e-7 mean radii of overlap: the packing is then in
-    // force balance far beyond what the contact detection (gap_tol ~ 1e-3) can resolve (the
-    // forces themselves come from the network solve, not from the overlaps).
     let ftol = 1e-7;
     let mut iters = 0;
     let skin = 0.2 * rmin;
@@ -279,7 +276,19 @@ pub(crate) fn pack(p: &SynthParams, attempt: u64) -> Result<Packing, SynthError>
                 anisotropic = false;
             }
         }
-        if fmax < ftol && balanced {
+        // Converged when every net force is below 1e-7 mean radii, or below 1e-3 of the mean
+        // overlap, or the mean net force below 1 % of it: the network's forces come from the
+        // network solve, not from the overlaps, so the geometry only needs small overlaps; large
+        // packings keep creeping by small rearrangements long after that (10⁴ grains: 1 % at
+        // ~3·10³ steps, still not 0.1 % everywhere at 2·10⁴).
+        let ov = det_sum(gf.iter().map(|g| g.overlap));
+        let np = gf.iter().map(|g| g.pairs as usize).sum::<usize>().max(1);
+        let mean_ov = ov / np as f64;
+        let fmean = det_sum(f.iter().map(|f| f.norm())) / n as f64;
+        if iters % 1000 == 0 && std::env::var("SYNTH_DEBUG").is_ok() {
+            eprintln!("  {iters}: fmax {fmax:e} fmean {fmean:e} overlap {mean_ov:e} dt {dt}");
+        }
+        if (fmax < ftol || fmax < 1e-3 * mean_ov || fmean < 1e-2 * mean_ov) && balanced {
             break;
         }
         if anisotropic && walls_loaded {
@@ -287,9 +296,7 @@ pub(crate) fn pack(p: &SynthParams, attempt: u64) -> Result<Packing, SynthError>
             // ~ε L, i.e. the pressure by ~ε L/δ̄, so the gain is scaled by δ̄/L to stay stable (and kept low, so the box stays near cubic: a
             // frictionless packing yields before it reaches a large stress ratio; the extra contacts
             // within gap_tol give the cone program the rest).
-            let ov = det_sum(gf.iter().map(|g| g.overlap));
-            let np = gf.iter().map(|g| g.pairs as usize).sum::<usize>().max(1);
-            let mean_ov = (ov / np as f64).max(1e-6);
+            let mean_ov = mean_ov.max(1e-6);
             for k in 0..nd {
                 let step = (0.03 * mean_ov / box_len[k] * log_rho[k]).clamp(-1e-4, 1e-4);
                 let factor = step.exp();
@@ -330,6 +337,7 @@ pub(crate) fn pack(p: &SynthParams, attempt: u64) -> Result<Packing, SynthError>
     }
     if std::env::var("SYNTH_DEBUG").is_ok() {
         let fmax = f.iter().map(|f| f.norm()).fold(0.0, f64::max);
+        eprintln!("relax: {iters} iterations, fmax {fmax:e}, mean overlap {:e}, dt {dt}", det_sum(gf.iter().map(|g| g.overlap)) / gf.iter().map(|g| g.pairs as f64).sum::<f64>());
         eprintln!("relax: {iters} iterations, fmax {fmax:e}, dt {dt}, log rho {log_rho:?}, box {box_len:?}");
     }
     let s = p.mean_radius;
