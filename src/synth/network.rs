@@ -275,11 +275,6 @@ fn exact(p: &SynthParams, eq: &Equilibrium, g: &[f64], contacts: &[GeoContact]) 
         )));
     }
     let mut x = solver.solution.x.clone();
-    if std::env::var("SYNTH_DEBUG").is_ok() {
-        let kx = eq.apply(&x);
-        let r = eq.rhs.iter().zip(&kx).map(|(b, k)| (b - k).abs()).fold(0.0, f64::max);
-        eprintln!("socp: {status:?} iters {} time {} residual {r:e} nvars {nv} neq {n_eq}", solver.info.iterations, solver.solution.solve_time);
-    }
     // Contacts left at the cone's apex are set exactly to zero and kept there, so the projection
     // cannot push them out of the cone; then any contact the projection pushed out is fixed at
     // zero too and the projection repeated.
@@ -329,10 +324,11 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 }
 
 /// Minimal-norm correction onto `K x = rhs`, moving only the `free` variables:
-/// `x ← x + K_Fᵀ y` with `K_F K_Fᵀ y = rhs − K x`, solved by Jacobi-preconditioned conjugate
-/// gradients (the system is singular where rows are dependent, e.g. a grain with one contact, but
-/// consistent, and CG stays in the range), with iterative refinement on the true residual until it
-/// is at round-off.
+/// `x ← x + Δ`, `Δ = argmin ‖Δ‖ subject to K_F Δ = rhs − K x`, i.e. `Δ = K_Fᵀ y` with
+/// `K_F K_Fᵀ y = rhs − K x`, found by CGLS on the row-scaled least-squares problem (rows are
+/// dependent where a grain has fewer unknowns than rows, e.g. one contact; CGLS from zero stays in
+/// range(K_Fᵀ) and so gives the minimal-norm correction), with iterative refinement on the true
+/// residual until it is at round-off.
 pub(crate) fn project(eq: &Equilibrium, mut x: Vec<f64>, free: &[bool]) -> Result<Vec<f64>, SynthError> {
     let nv = eq.n_vars();
     let nr = eq.n_rows;
@@ -385,9 +381,6 @@ pub(crate) fn project(eq: &Equilibrium, mut x: Vec<f64>, free: &[bool]) -> Resul
             break;
         }
         best = rn;
-        if std::env::var("SYNTH_DEBUG").is_ok() {
-            eprintln!("project: residual {rn:e}");
-        }
         // CGLS on the row-scaled least-squares problem min ‖D^{-1/2}(K_F Δ − res)‖ from Δ = 0:
         // its iterates stay in range(K_Fᵀ), so it converges to the minimal-norm correction, and
         // unlike CG on K_F K_Fᵀ it does not blow up on the tiny inconsistency left where

@@ -241,7 +241,7 @@ pub(crate) fn pack(p: &SynthParams, attempt: u64) -> Result<Packing, SynthError>
     let smax = (0..nd).map(|k| p.boundary_stress[(k, k)].abs()).fold(0.0, f64::max);
     let target: Vec<f64> = (0..nd).map(|k| p.boundary_stress[(k, k)].abs().max(1e-3 * smax)).collect();
     // Only frictionless exact networks need it: with friction the cone leaves ample room, and a
-    // moving box slows the relaxation down (the barostat stops at 2 % or at half the steps).
+    // moving box slows the relaxation down (the barostat stops at 1 % or at half the steps).
     let mut anisotropic = smax > 0.0 && p.friction == 0.0 && p.admissibility == super::Admissibility::Exact;
     let baro_steps = p.relax_iterations / 2;
     let mut log_rho = [0.0f64; 3];
@@ -285,9 +285,6 @@ pub(crate) fn pack(p: &SynthParams, attempt: u64) -> Result<Packing, SynthError>
         let np = gf.iter().map(|g| g.pairs as usize).sum::<usize>().max(1);
         let mean_ov = ov / np as f64;
         let fmean = det_sum(f.iter().map(|f| f.norm())) / n as f64;
-        if iters % 1000 == 0 && std::env::var("SYNTH_DEBUG").is_ok() {
-            eprintln!("  {iters}: fmax {fmax:e} fmean {fmean:e} overlap {mean_ov:e} dt {dt}");
-        }
         if (fmax < ftol || fmax < 1e-3 * mean_ov || fmean < 1e-2 * mean_ov) && balanced {
             break;
         }
@@ -334,11 +331,6 @@ pub(crate) fn pack(p: &SynthParams, attempt: u64) -> Result<Packing, SynthError>
             }
             *x += dx;
         });
-    }
-    if std::env::var("SYNTH_DEBUG").is_ok() {
-        let fmax = f.iter().map(|f| f.norm()).fold(0.0, f64::max);
-        eprintln!("relax: {iters} iterations, fmax {fmax:e}, mean overlap {:e}, dt {dt}", det_sum(gf.iter().map(|g| g.overlap)) / gf.iter().map(|g| g.pairs as f64).sum::<f64>());
-        eprintln!("relax: {iters} iterations, fmax {fmax:e}, dt {dt}, log rho {log_rho:?}, box {box_len:?}");
     }
     let s = p.mean_radius;
     Ok(Packing {
