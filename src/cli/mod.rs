@@ -4,9 +4,12 @@
 //! over a threshold); 2 the command could not start (bad arguments, unreadable or malformed input).
 //! Errors are printed once, as `error: …` with their cause chain.
 
+mod bench;
+mod demo;
 mod fabric;
 mod solve;
 mod stress;
+mod synth;
 
 use std::path::PathBuf;
 
@@ -38,6 +41,96 @@ pub enum Command {
     Stress(StressArgs),
     /// Extract the fabric (grains, contacts, normals, platen contacts) from a labelled CT volume.
     Fabric(FabricArgs),
+    /// Generate a packing with an exactly known force network, as tables (ground truth).
+    Synth(SynthArgs),
+    /// Generate a small synthetic loading sequence, solve it, and show how well it is recovered.
+    Demo(DemoArgs),
+    /// Time generation, assembly and solves on generated 3D packings (performance, not a test).
+    Bench(BenchArgs),
+}
+
+/// `grainforce synth`.
+#[derive(Debug, clap::Args)]
+pub struct SynthArgs {
+    /// Spatial dimensions: 2 (discs) or 3 (spheres).
+    #[arg(long, default_value_t = 3)]
+    pub dim: usize,
+    /// Number of grains.
+    #[arg(long, default_value_t = 500)]
+    pub grains: usize,
+    /// Seed of every random draw (the output is a function of it).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Friction coefficient of the cone the network lies in (0: frictionless).
+    #[arg(long, default_value_t = 0.5)]
+    pub friction: f64,
+    /// Principal boundary stresses along x,y(,z), Pa, tension positive.
+    #[arg(long, value_name = "SXX,SYY[,SZZ]", default_value = "-1e5,-1.6e5,-1e5", allow_hyphen_values = true)]
+    pub stress: String,
+    /// Radius ratio r_max / r_min.
+    #[arg(long, default_value_t = 2.0)]
+    pub polydispersity: f64,
+    /// Mean grain radius, m.
+    #[arg(long, value_name = "METRES", default_value_t = 0.5e-3)]
+    pub mean_radius: f64,
+    /// Gaussian noise on every stress component, as a fraction of the mean grain stress.
+    #[arg(long, value_name = "FRACTION")]
+    pub noise: Option<f64>,
+    /// Number of grains whose stress is corrupted (multiplied by --corrupt-factor).
+    #[arg(long, default_value_t = 0)]
+    pub corrupt: usize,
+    /// Factor applied to the corrupted grains' stresses.
+    #[arg(long, default_value_t = 3.0)]
+    pub corrupt_factor: f64,
+    /// Only force and moment balance (fast, for large sizes): not guaranteed compressive.
+    #[arg(long)]
+    pub equilibrium_only: bool,
+    /// Output directory: grains.csv, contacts.csv, stress.csv, boundaries.toml, forces_true.csv.
+    #[arg(short, long, value_name = "DIR")]
+    pub output: PathBuf,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+/// `grainforce demo`.
+#[derive(Debug, clap::Args)]
+pub struct DemoArgs {
+    /// Directory to write the demo campaign into (default: ./grainforce-demo).
+    #[arg(value_name = "DIR")]
+    pub dir: Option<PathBuf>,
+    /// Number of grains.
+    #[arg(long, default_value_t = 2000)]
+    pub grains: usize,
+    /// Number of load increments.
+    #[arg(long, default_value_t = 8)]
+    pub increments: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+/// `grainforce bench`.
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// Packing sizes (grains).
+    #[arg(long, value_delimiter = ',', default_values_t = vec![1000, 10_000, 100_000])]
+    pub sizes: Vec<usize>,
+    /// Also run 1,000,000 grains.
+    #[arg(long)]
+    pub million: bool,
+    /// Also time the sparse QR reference.
+    #[arg(long)]
+    pub qr: bool,
+    /// Skip the rank and condition analysis.
+    #[arg(long)]
+    pub skip_rank: bool,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
 }
 
 /// Output format of `grainforce fabric`.
@@ -280,6 +373,9 @@ pub fn run(args: Args) -> i32 {
         Command::Solve(a) => solve::run(a),
         Command::Stress(a) => stress::run(a),
         Command::Fabric(a) => fabric::run(a),
+        Command::Synth(a) => synth::run(a),
+        Command::Demo(a) => demo::run(a),
+        Command::Bench(a) => bench::run(a),
     };
     match result {
         Ok(code) => code,

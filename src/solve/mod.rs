@@ -17,6 +17,7 @@
 
 pub mod conic;
 pub mod dense;
+pub mod ordering;
 pub mod sparse;
 
 use std::fmt;
@@ -234,9 +235,15 @@ pub struct NormalSystem {
 impl NormalSystem {
     /// Forms `W K` and factorises its normal matrix.
     pub fn new(sys: &System, w: &[f64]) -> NormalSystem {
+        Self::with_ordering(sys, w, None)
+    }
+
+    /// As [`NormalSystem::new`], with a fill-reducing permutation of the unknowns (e.g.
+    /// [`ordering::nested_dissection`]; `None`: AMD).
+    pub fn with_ordering(sys: &System, w: &[f64], perm: Option<&[usize]>) -> NormalSystem {
         let kw = weighted(sys, w);
         let h = normal_upper(kw.as_ref(), None, 0.0);
-        let factor = Factor::llt(h.as_ref());
+        let factor = Factor::llt_ordered(h.as_ref(), perm);
         NormalSystem { kw, w: w.to_vec(), factor }
     }
 

@@ -125,15 +125,33 @@ pub struct NotPositive {
 }
 
 impl Factor {
-    /// Symbolic analysis (AMD ordering) of the upper triangle of `h`.
-    pub fn analyse(h: SparseColMatRef<'_, usize, f64>) -> SymbolicCholesky<usize> {
-        factorize_symbolic_cholesky(h.symbolic(), Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default())
+    /// Symbolic analysis of the upper triangle of `h`: with the given fill-reducing permutation
+    /// (`perm[new] = old`), or AMD.
+    pub fn analyse(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> SymbolicCholesky<usize> {
+        let inv: Vec<usize>;
+        let ord = match perm {
+            Some(fwd) => {
+                let mut v = vec![0usize; fwd.len()];
+                for (new, &old) in fwd.iter().enumerate() {
+                    v[old] = new;
+                }
+                inv = v;
+                SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(fwd, &inv, fwd.len()))
+            }
+            None => SymmetricOrdering::Amd,
+        };
+        factorize_symbolic_cholesky(h.symbolic(), Side::Upper, ord, CholeskySymbolicParams::default())
             .expect("symbolic Cholesky analysis of a valid sparse matrix")
     }
 
-    /// `LLᵀ` of the symmetric positive definite matrix whose upper triangle is `h`.
+    /// `LLᵀ` of the symmetric positive definite matrix whose upper triangle is `h` (AMD ordering).
     pub fn llt(h: SparseColMatRef<'_, usize, f64>) -> Result<Factor, NotPositive> {
-        let symbolic = Self::analyse(h);
+        Self::llt_ordered(h, None)
+    }
+
+    /// `LLᵀ` with a given fill-reducing permutation (`perm[new] = old`), or AMD.
+    pub fn llt_ordered(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> Result<Factor, NotPositive> {
+        let symbolic = Self::analyse(h, perm);
         let mut values = vec![0.0; symbolic.len_val()];
         let par = Par::Seq;
         let mut mem = MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()));
@@ -157,7 +175,7 @@ impl Factor {
     /// expected sign of pivot i (+1 for primal, −1 for dual variables). Pivots of the wrong sign or
     /// smaller than `eps` are replaced by `±delta`.
     pub fn ldlt(h: SparseColMatRef<'_, usize, f64>, signs: &[i8], eps: f64, delta: f64) -> Factor {
-        let symbolic = Self::analyse(h);
+        let symbolic = Self::analyse(h, None);
         let mut values = vec![0.0; symbolic.len_val()];
         let par = Par::Seq;
         let mut mem = MemBuffer::new(symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default()));

@@ -46,7 +46,7 @@ mod pack;
 mod perturb;
 
 pub use lattice::{simple_cubic_3d, square_lattice_2d};
-pub use perturb::{CorruptCount, Corruption, CorruptionMode, Noise, NoiseStd};
+pub use perturb::{perturb_stresses, CorruptCount, Corruption, CorruptionMode, Noise, NoiseStd};
 
 use crate::error::InputError;
 use crate::fabric::{Boundary, ContactId, ContactRecord, Dim, Fabric, FabricSources, Grain, GrainId, GrainStresses, PartnerRef};

@@ -171,3 +171,13 @@ pub(crate) fn apply(p: &SynthParams, syn: &mut Synthetic, nd: usize) -> Result<(
     syn.corrupted = corrupted;
     Ok(())
 }
+
+/// New noisy (and corrupted) stresses for an already generated `syn`, drawn from `noise_seed`
+/// instead of the packing's seed: the same fabric and true forces with a fresh measurement, for
+/// Monte-Carlo studies. `p` supplies the noise and corruption settings.
+pub fn perturb_stresses(syn: &Synthetic, p: &SynthParams, noise_seed: u64) -> Result<crate::fabric::GrainStresses, SynthError> {
+    let mut s = syn.clone();
+    let q = SynthParams { seed: noise_seed, ..p.clone() };
+    apply(&q, &mut s, syn.fabric.dim.n())?;
+    Ok(s.stresses)
+}
