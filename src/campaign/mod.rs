@@ -2,3 +2,4 @@
 //! (the `solve` command, and each increment of a `run`).
 
 pub mod increment;
+pub mod manifest;

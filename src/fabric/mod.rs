@@ -8,6 +8,7 @@
 //! `grain_b` (for a boundary contact: from the grain into the wall, i.e. along the boundary's
 //! outward normal). Label ids ([`GrainId`]) are kept apart from dense indices (`usize`).
 
+pub mod h5tables;
 pub mod tables;
 pub mod volume;
 
