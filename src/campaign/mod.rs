@@ -3,3 +3,4 @@
 
 pub mod increment;
 pub mod manifest;
+pub mod load;

@@ -1,0 +1,312 @@
+//! Loading one increment of a manifest: its fabric, and its grain stresses from a stress table or
+//! from a 3DXRD grain file matched to the CT grains.
+//!
+//! For a strain file ([`StressSpec::Strain`]) the steps are: read it with
+//! [`crate::strain::read_strain`] and the manifest's quality filters; compute each grain's stress
+//! with the material in the diffraction sample frame ([`crate::strain::stress_table`]); map the
+//! grain positions into the CT frame with the frame transform (given, or fitted with
+//! [`fit_transform_global`] / [`fit_transform`]) and pair them one-to-one with the CT grains
+//! ([`match_grains`]); rotate each paired stress into the CT frame,
+//!
+//! ```text
+//! σ_ct = R σ_dif Rᵀ
+//! ```
+//!
+//! which is the stress Hooke's law gives for the strain and orientation rotated into the CT frame
+//! (`ε_ct = R ε_dif Rᵀ`, `U_ct = R U_dif`: `U_ct C:(U_ctᵀ ε_ct U_ct) U_ctᵀ = R σ_dif Rᵀ`). A CT grain
+//! without a partner keeps its equilibrium rows and has no stress rows.
+
+use std::path::Path;
+
+use crate::error::{InputError, InputErrorKind};
+use crate::fabric::{h5tables, tables, Dim, Fabric, GrainId, GrainStresses};
+use crate::strain::matching::{
+    fit_transform, fit_transform_global, match_grains, FitReport, FrameTransformSpec, MatchPoint, MatchReport, RigidTransform, Side,
+};
+use crate::strain::{stress_table, ReadOptions, StrainFormat};
+use crate::tensor::{sym, Mat3, Stress};
+
+use super::manifest::{FabricSpec, IncrementSpec, Manifest, StressSpec};
+
+/// An increment's inputs, loaded and validated.
+#[derive(Debug, Clone)]
+pub struct LoadedIncrement {
+    /// The increment's id.
+    pub id: i64,
+    /// The fabric, with the manifest's boundaries (their `total_force` from `boundary_force`).
+    pub fabric: Fabric,
+    /// The measured stresses, aligned with `fabric.grains`, Pa, CT frame.
+    pub stresses: GrainStresses,
+    /// What was read and how it was matched.
+    pub report: LoadReport,
+}
+
+/// What loading an increment found.
+#[derive(Debug, Clone, Default)]
+pub struct LoadReport {
+    /// Where the stresses came from, for messages ("stress table …", "hexrd strain file …").
+    pub stress_source: String,
+    /// Diffraction grains accepted by the quality filters (strain files only).
+    pub diffraction_grains: usize,
+    /// Diffraction grains rejected by the quality filters: `(id, reason)`.
+    pub rejected: Vec<(i64, String)>,
+    /// The matching of diffraction to CT grains (strain files only).
+    pub matching: Option<MatchingOutcome>,
+}
+
+/// How diffraction grains were paired with CT grains.
+#[derive(Debug, Clone)]
+pub struct MatchingOutcome {
+    /// The transform used, diffraction → CT.
+    pub transform: RigidTransform,
+    /// The fit that estimated it, where `frame_transform = "fit"`.
+    pub fit: Option<FitReport>,
+    /// Paired by id (a strain table without positions) rather than by position.
+    pub by_id: bool,
+    /// The matcher's report (indices into the CT grains and the accepted diffraction grains with
+    /// a position).
+    pub report: MatchReport,
+    /// Number of pairs.
+    pub pairs: usize,
+    /// CT grains left without a measurement.
+    pub unmatched_ct: Vec<GrainId>,
+    /// Diffraction grains without a CT partner (their stress is not used).
+    pub unmatched_dif: Vec<i64>,
+    /// Diffraction grains without a position (cannot be matched).
+    pub no_position: Vec<i64>,
+    /// Ambiguous matches, described ("diffraction grain 12: CT grains 40 (3.1e-5 m), 41 (3.5e-5 m)").
+    pub ambiguous: Vec<String>,
+}
+
+/// An error at `key` of increment `inc` in the manifest.
+fn at_key(m: &Manifest, inc: &IncrementSpec, kind: InputErrorKind, key: &str, msg: String) -> InputError {
+    let e = InputError::new(kind, &m.path, format!("increment {}: {msg}", inc.id)).in_column(key);
+    match inc.line_of(key) {
+        Some(l) => e.at_line(l),
+        None => e,
+    }
+}
+
+/// A missing input file is reported at the manifest line that names it.
+fn need_file(m: &Manifest, inc: &IncrementSpec, key: &str, path: &Path) -> Result<(), InputError> {
+    if path.is_file() {
+        return Ok(());
+    }
+    let what = if path.exists() { "is not a file" } else { "does not exist" };
+    Err(at_key(m, inc, InputErrorKind::Io, key, format!("{key} file {} {what}", path.display())))
+}
+
+/// Loads the fabric and stresses of `inc` (no solve).
+pub fn load_increment(m: &Manifest, inc: &IncrementSpec) -> Result<LoadedIncrement, InputError> {
+    // The manifest's boundaries, with this increment's known totals.
+    let mut boundaries = m.boundaries.clone();
+    for (name, f) in &inc.boundary_force {
+        let b = boundaries.iter_mut().find(|b| &b.name == name).ok_or_else(|| {
+            at_key(m, inc, InputErrorKind::Reference, "boundary_force", format!("boundary_force names '{name}', which is not a declared [[boundary]]"))
+        })?;
+        b.total_force = Some(*f);
+    }
+    let fabric = match &inc.fabric {
+        FabricSpec::Tables { grains, contacts } => {
+            need_file(m, inc, "grains", grains)?;
+            need_file(m, inc, "contacts", contacts)?;
+            tables::read_increment(grains, contacts, None, boundaries, &m.path, m.dim, &m.units)?.0
+        }
+        FabricSpec::Hdf5 { path } => {
+            need_file(m, inc, "fabric", path)?;
+            h5tables::read_h5_fabric(path, m.dim, &m.units, boundaries, &m.path)?
+        }
+        FabricSpec::Volume { labels, .. } => {
+            need_file(m, inc, "labels", labels)?;
+            return Err(at_key(
+                m,
+                inc,
+                InputErrorKind::Format,
+                "labels",
+                format!("a labelled volume ({}) as the fabric is not supported yet: extract the tables with `grainforce fabric` and give grains and contacts", labels.display()),
+            ));
+        }
+    };
+    let mut report = LoadReport::default();
+    let stresses = match &inc.stress {
+        StressSpec::None => {
+            report.stress_source = "none".into();
+            GrainStresses::none(fabric.grains.len())
+        }
+        StressSpec::Table(p) => {
+            need_file(m, inc, "stress", p)?;
+            report.stress_source = format!("stress table {}", p.display());
+            if h5tables::is_h5(p) {
+                h5tables::read_h5_stress(p, &fabric, &m.units)?
+            } else {
+                tables::read_stress(p, &fabric, &m.units)?
+            }
+        }
+        StressSpec::Strain { path, format, strain_std } => {
+            need_file(m, inc, "strain", path)?;
+            report.stress_source = format!("{format} strain file {}", path.display());
+            strains_to_stresses(m, inc, &fabric, path, *format, *strain_std, &mut report)?
+        }
+    };
+    Ok(LoadedIncrement { id: inc.id, fabric, stresses, report })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn strains_to_stresses(
+    m: &Manifest,
+    inc: &IncrementSpec,
+    fabric: &Fabric,
+    path: &Path,
+    format: StrainFormat,
+    strain_std: Option<f64>,
+    report: &mut LoadReport,
+) -> Result<GrainStresses, InputError> {
+    let material = m
+        .material
+        .as_ref()
+        .ok_or_else(|| at_key(m, inc, InputErrorKind::Format, "strain", "gives strains: a [material] table is needed".into()))?;
+    let options = ReadOptions {
+        length_unit: Some(m.units.length),
+        filter: m.quality,
+        dim: if format == StrainFormat::Table { m.dim } else { Dim::Three },
+        ..ReadOptions::for_material(material)
+    };
+    let table = stress_table(path, format, material, &options)?;
+    report.diffraction_grains = table.rows.len();
+    report.rejected = table.rejected.clone();
+
+    let spec = inc.frame_transform.as_ref().or(m.matching.frame_transform.as_ref()).ok_or_else(|| {
+        at_key(m, inc, InputErrorKind::Format, "strain", "gives strains: set [matching] frame_transform (a table with rotation and translation, or \"fit\")".into())
+    })?;
+    let ft_key = if inc.frame_transform.is_some() { "frame_transform" } else { "strain" };
+    let ft_line = if inc.frame_transform.is_some() { inc.line_of("frame_transform") } else { None };
+    let merr = |e: crate::strain::matching::MatchError| {
+        let mut x = e.to_input_error(&m.path, ft_line.or(inc.line_of("strain")), ft_key);
+        x.message = format!("increment {}: frame transform: {}", inc.id, x.message);
+        x
+    };
+
+    let ct: Vec<MatchPoint> = fabric
+        .grains
+        .iter()
+        .map(|g| MatchPoint {
+            id: g.id.0,
+            position: g.centroid,
+            size: (fabric.dim == Dim::Three).then(|| (3.0 * g.volume / (4.0 * std::f64::consts::PI)).cbrt()),
+        })
+        .collect();
+    let located: Vec<usize> = (0..table.rows.len()).filter(|&i| table.rows[i].grain.position_known).collect();
+    let no_position: Vec<i64> = table.rows.iter().filter(|r| !r.grain.position_known).map(|r| r.grain.id).collect();
+    let by_id = located.is_empty() && !table.rows.is_empty();
+
+    let (transform, fit, match_report, dif_rows): (RigidTransform, Option<FitReport>, MatchReport, Vec<usize>) = if by_id {
+        // A strain table without positions is keyed by CT label: pair by id, rotate by R.
+        let transform = match spec {
+            FrameTransformSpec::Given(s) => s.to_transform(m.units.length()).map_err(merr)?,
+            FrameTransformSpec::Fit { .. } => {
+                return Err(at_key(m, inc, InputErrorKind::Format, ft_key, "the frame transform cannot be fitted: the strain file gives no grain positions".into()));
+            }
+        };
+        let rows: Vec<usize> = (0..table.rows.len()).collect();
+        let mut r = MatchReport {
+            pairs: Vec::new(),
+            unmatched_ct: Vec::new(),
+            unmatched_dif: Vec::new(),
+            ambiguous: Vec::new(),
+            rms_distance: None,
+            size_rejected: 0,
+            greedy_components: 0,
+        };
+        let mut taken = vec![false; fabric.grains.len()];
+        for (di, row) in table.rows.iter().enumerate() {
+            match fabric.grain_index(GrainId(row.grain.id)) {
+                Some(ci) if !taken[ci] => {
+                    taken[ci] = true;
+                    r.pairs.push((ci, di, 0.0));
+                }
+                _ => r.unmatched_dif.push(di),
+            }
+        }
+        r.pairs.sort_by_key(|p| p.0);
+        r.unmatched_ct = (0..fabric.grains.len()).filter(|&i| !taken[i]).collect();
+        (transform, None, r, rows)
+    } else {
+        let mut dif: Vec<MatchPoint> = located.iter().map(|&i| MatchPoint { id: table.rows[i].grain.id, position: table.rows[i].grain.position, size: None }).collect();
+        let (transform, fit) = match spec {
+            FrameTransformSpec::Given(s) => (s.to_transform(m.units.length()).map_err(merr)?, None),
+            FrameTransformSpec::Fit { initial } => {
+                if fabric.dim == Dim::Two {
+                    return Err(at_key(m, inc, InputErrorKind::Format, ft_key, "fitting the frame transform is not supported for a 2D campaign: give it".into()));
+                }
+                let fr = match initial {
+                    Some(s) => fit_transform(&ct, &dif, &s.to_transform_or_identity(m.units.length()).map_err(merr)?, &m.matching.fit),
+                    None => fit_transform_global(&ct, &dif, &m.matching.fit),
+                }
+                .map_err(merr)?;
+                (fr.transform, Some(fr))
+            }
+        };
+        let r = if fabric.dim == Dim::Two {
+            // Map into the CT plane first and drop the out-of-plane coordinate.
+            for p in &mut dif {
+                p.position = transform.apply(&p.position);
+                p.position.z = 0.0;
+            }
+            match_grains(&ct, &dif, &RigidTransform::identity(), &m.matching.params)
+        } else {
+            match_grains(&ct, &dif, &transform, &m.matching.params)
+        };
+        (transform, fit, r, located)
+    };
+
+    let default_std = strain_std.or(m.strain_std);
+    let rot = transform.rotation;
+    let mut out = GrainStresses::none(fabric.grains.len());
+    for &(ci, di, _) in &match_report.pairs {
+        let row = &table.rows[dif_rows[di]];
+        let mut s: Mat3 = sym(&(rot * row.stress.0 * rot.transpose()));
+        if fabric.dim == Dim::Two {
+            for k in 0..3 {
+                s[(2, k)] = 0.0;
+                s[(k, 2)] = 0.0;
+            }
+        }
+        out.stress[ci] = Some(Stress(s));
+        out.std[ci] = row.stress_std.or(default_std.map(|e| material.stress_std(e)));
+    }
+    let dif_id = |di: usize| table.rows[dif_rows[di]].grain.id;
+    let ambiguous = match_report
+        .ambiguous
+        .iter()
+        .map(|a| match a.side {
+            Side::Diffraction => format!(
+                "diffraction grain {}: CT grains {} ({:.3e} m) and {} ({:.3e} m)",
+                dif_id(a.index),
+                fabric.grains[a.candidates[0].0].id,
+                a.candidates[0].1,
+                fabric.grains[a.candidates[1].0].id,
+                a.candidates[1].1
+            ),
+            Side::Ct => format!(
+                "CT grain {}: diffraction grains {} ({:.3e} m) and {} ({:.3e} m)",
+                fabric.grains[a.index].id,
+                dif_id(a.candidates[0].0),
+                a.candidates[0].1,
+                dif_id(a.candidates[1].0),
+                a.candidates[1].1
+            ),
+        })
+        .collect();
+    report.matching = Some(MatchingOutcome {
+        transform,
+        fit,
+        by_id,
+        pairs: match_report.pairs.len(),
+        unmatched_ct: match_report.unmatched_ct.iter().map(|&i| fabric.grains[i].id).collect(),
+        unmatched_dif: match_report.unmatched_dif.iter().map(|&i| dif_id(i)).collect(),
+        no_position,
+        ambiguous,
+        report: match_report,
+    });
+    Ok(out)
+}
