@@ -4,3 +4,4 @@
 pub mod increment;
 pub mod manifest;
 pub mod load;
+pub mod check;
