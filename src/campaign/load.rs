@@ -23,7 +23,7 @@ use crate::fabric::{h5tables, tables, Dim, Fabric, GrainId, GrainStresses};
 use crate::strain::matching::{
     fit_transform, fit_transform_global, match_grains, FitReport, FrameTransformSpec, MatchPoint, MatchReport, RigidTransform, Side,
 };
-use crate::strain::{stress_table, ReadOptions, StrainFormat};
+use crate::strain::{stress_table, QualityFilter, ReadOptions, StrainFormat};
 use crate::tensor::{sym, Mat3, Stress};
 
 use super::manifest::{FabricSpec, IncrementSpec, Manifest, StressSpec};
@@ -151,6 +151,19 @@ pub fn load_increment(m: &Manifest, inc: &IncrementSpec) -> Result<LoadedIncreme
     Ok(LoadedIncrement { id: inc.id, fabric, stresses, report })
 }
 
+/// The campaign's quality filters restricted to what `format` can give (HEXRD: completeness and
+/// χ²; ImageD11: npks; MIDAS: completeness as `Confidence`; tables: none), so that one `[quality]`
+/// table serves a campaign mixing formats. A file of a format that can give a quantity but does
+/// not is still an error ([`crate::strain::apply_filter`]).
+pub fn filter_for(format: StrainFormat, q: &QualityFilter) -> QualityFilter {
+    match format {
+        StrainFormat::Hexrd => QualityFilter { min_npks: None, ..*q },
+        StrainFormat::Imaged11 => QualityFilter { min_npks: q.min_npks, ..QualityFilter::default() },
+        StrainFormat::Midas => QualityFilter { min_completeness: q.min_completeness, ..QualityFilter::default() },
+        StrainFormat::Table => QualityFilter::default(),
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn strains_to_stresses(
     m: &Manifest,
@@ -167,7 +180,7 @@ fn strains_to_stresses(
         .ok_or_else(|| at_key(m, inc, InputErrorKind::Format, "strain", "gives strains: a [material] table is needed".into()))?;
     let options = ReadOptions {
         length_unit: Some(m.units.length),
-        filter: m.quality,
+        filter: filter_for(format, &m.quality),
         dim: if format == StrainFormat::Table { m.dim } else { Dim::Three },
         ..ReadOptions::for_material(material)
     };

@@ -524,20 +524,20 @@ impl Manifest {
                     None => "lsq".to_string(),
                     Some(m) => m,
                 };
-                if let Some(f) = s.friction {
-                    if method != "conic" {
-                        return Err(e("friction", format!("friction applies to method = \"conic\", not \"{method}\"")));
-                    }
-                    if !(f.is_finite() && f >= 0.0) {
-                        return Err(e("friction", format!("friction = {f}: a Coulomb coefficient is ≥ 0")));
-                    }
-                }
                 let method = match method.as_str() {
                     "lsq" | "least-squares" => Method::LeastSquares,
                     "equilibrium" => Method::Equilibrium,
                     "conic" => Method::Conic { friction: s.friction },
                     other => return Err(e("method", format!("unknown method '{other}': expected \"lsq\", \"equilibrium\" or \"conic\""))),
                 };
+                if let Some(f) = s.friction {
+                    if !matches!(method, Method::Conic { .. }) {
+                        return Err(e("friction", format!("friction applies to method = \"conic\", not \"{method}\"")));
+                    }
+                    if !(f.is_finite() && f >= 0.0) {
+                        return Err(e("friction", format!("friction = {f}: a Coulomb coefficient is ≥ 0")));
+                    }
+                }
                 let tikhonov = match s.tikhonov {
                     None => 0.0,
                     Some(_) if !matches!(method, Method::Conic { .. }) => return Err(e("tikhonov", "tikhonov applies to method = \"conic\" only".into())),
@@ -745,9 +745,9 @@ impl Manifest {
 }
 
 fn push_unique(out: &mut Vec<IncrementSpec>, seen: &mut HashMap<i64, Option<usize>>, spec: IncrementSpec, cx: &Ctx, sec: &str, k: usize) -> Result<(), InputError> {
-    if let Some(prev) = seen.insert(spec.id, spec.line) {
+    let key = if sec == "increment" { "id" } else { "ids" };
+    if let Some(prev) = seen.insert(spec.id, spec.line_of(key)) {
         let prev = prev.map(|l| format!(" (first on line {l})")).unwrap_or_default();
-        let key = if sec == "increment" { "id" } else { "ids" };
         return Err(cx.err(InputErrorKind::Duplicate, sec, k, key, format!("increment {} appears twice{prev}: increment ids must be unique", spec.id)));
     }
     out.push(spec);

@@ -1,0 +1,709 @@
+//! The campaign manifest (issue 3): parsing, the pattern form, malformed keys with their lines,
+//! a fixture campaign with one increment per strain format (HEXRD, ImageD11, MIDAS) whose files
+//! are generated here from known strains and orientations in a rotated diffraction frame, the
+//! HDF5 tables, and `check`.
+//!
+//! The fixture `tests/data/campaign-3dxrd/` is written by [`write_fixture`]; regenerate it with
+//! `GRAINFORCE_REGENERATE=1 cargo test --test manifest_campaign`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use grainforce::campaign::check::{check, WarningKind};
+use grainforce::campaign::load::load_increment;
+use grainforce::campaign::manifest::{FabricSpec, Manifest, StressSpec};
+use grainforce::constitutive::Material;
+use grainforce::error::InputErrorKind;
+use grainforce::fabric::h5tables::{read_h5_fabric, read_h5_stress, write_h5_tables};
+use grainforce::fabric::{tables, Boundary, Dim, GrainId};
+use grainforce::solve::Method;
+use grainforce::strain::StrainFormat;
+use grainforce::tensor::{Mat3, Stress, Vec3};
+use grainforce::units::InputUnits;
+use nalgebra::Rotation3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    if let Some(d) = p.parent() {
+        std::fs::create_dir_all(d).unwrap();
+    }
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+// ------------------------------------------------------------------ the issue's example
+
+const ISSUE_EXAMPLE: &str = r#"[campaign]
+name = "triax-07"
+dimensions = 3
+length_unit = "mm"        # of every position/length in the input files
+stress_unit = "MPa"       # of stresses, stiffnesses and applied_stress
+force_unit = "N"          # of forces and applied_load
+
+[material]                # only needed where increments give strains (keys as in `grainforce stress`)
+model = "crystal"
+preset = "alpha-quartz"
+crystal_frame = "hexrd"
+
+[[boundary]]
+name = "zmax"             # the name used in contacts.csv
+normal = [0.0, 0.0, 1.0]  # outward
+smooth = true
+area = 20.5               # length_unit squared, optional
+
+[[increment]]
+id = 0
+grains = "inc000/grains.csv"
+contacts = "inc000/contacts.csv"
+stress = "inc000/stress.csv"              # or: strain = "inc000/grains.out", strain_format = "hexrd"
+volume = 1030.0                            # optional: specimen volume for ⟨σ⟩ (Eq. 11), length_unit³
+applied_load = 812.0                       # optional, force_unit (load cell)
+applied_stress = [[0,0,0],[0,0,0],[0,0,-2.1]]   # optional, stress_unit
+boundary_force = { zmax = [0.0, 0.0, -812.0] }  # optional known totals, force_unit
+"#;
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-12 * a.abs().max(b.abs())
+}
+
+#[test]
+fn the_issue_example_verbatim() {
+    let p = Path::new("/data/triax/campaign.toml");
+    let m = Manifest::from_toml(p, ISSUE_EXAMPLE).unwrap();
+    assert_eq!(m.name, "triax-07");
+    assert_eq!(m.dim, Dim::Three);
+    assert_eq!(m.material.as_ref().unwrap().preset, Some("alpha-quartz"));
+    assert_eq!(m.boundaries.len(), 1);
+    assert!(close(m.boundaries[0].area.unwrap(), 20.5e-6));
+    assert!(m.boundaries[0].smooth);
+    assert_eq!(m.solver.method, Method::LeastSquares);
+    let inc = &m.increments[0];
+    assert_eq!(inc.id, 0);
+    assert_eq!(inc.line, Some(19));
+    assert_eq!(inc.line_of("stress"), Some(23));
+    assert_eq!(
+        inc.fabric,
+        FabricSpec::Tables { grains: PathBuf::from("/data/triax/inc000/grains.csv"), contacts: PathBuf::from("/data/triax/inc000/contacts.csv") }
+    );
+    assert_eq!(inc.stress, StressSpec::Table(PathBuf::from("/data/triax/inc000/stress.csv")));
+    assert!(close(inc.volume.unwrap(), 1030.0e-9));
+    assert_eq!(inc.applied_load, Some(812.0));
+    let s = inc.applied_stress.unwrap();
+    assert!(close(s[(2, 2)], -2.1e6) && s[(0, 0)] == 0.0);
+    assert_eq!(inc.boundary_force, vec![("zmax".to_string(), Vec3::new(0.0, 0.0, -812.0))]);
+}
+
+// ------------------------------------------------------------------ pattern form
+
+const HEAD: &str = "[campaign]\nname = \"p\"\ndimensions = 3\nlength_unit = \"um\"\nstress_unit = \"kPa\"\nforce_unit = \"mN\"\n";
+
+#[test]
+fn pattern_form_expands_ranges_and_lists() {
+    let text = format!(
+        "{HEAD}\n[[increments]]\nids = \"0..=2\"\ngrains = \"scan_{{id:03}}/grains.csv\"\ncontacts = \"scan_{{id:03}}/contacts.csv\"\nstress = \"scan_{{id}}/stress.csv\"\nvolume = 2.0\n\n[[increments]]\nids = [10, 20]\nfabric = \"h5/{{id:04}}.h5\"\n\n[[increments]]\nids = \"30..40:5\"\nfabric = \"f{{id}}.h5\"\n"
+    );
+    let m = Manifest::from_toml(Path::new("c/campaign.toml"), &text).unwrap();
+    let ids: Vec<i64> = m.increments.iter().map(|i| i.id).collect();
+    assert_eq!(ids, vec![0, 1, 2, 10, 20, 30, 35]);
+    match &m.increments[2].fabric {
+        FabricSpec::Tables { grains, .. } => assert_eq!(grains, &PathBuf::from("c/scan_002/grains.csv")),
+        f => panic!("{f:?}"),
+    }
+    assert_eq!(m.increments[2].stress, StressSpec::Table(PathBuf::from("c/scan_2/stress.csv")));
+    assert!(close(m.increments[1].volume.unwrap(), 2.0e-18));
+    assert_eq!(m.increments[4].fabric, FabricSpec::Hdf5 { path: PathBuf::from("c/h5/0020.h5") });
+    assert_eq!(m.increments[3].line, Some(15));
+
+    // An explicit increment colliding with a pattern's id.
+    let dup = format!("{HEAD}\n[[increment]]\nid = 1\nfabric = \"a.h5\"\n\n[[increments]]\nids = \"0..=3\"\nfabric = \"f{{id}}.h5\"\n");
+    let e = Manifest::from_toml(Path::new("c.toml"), &dup).unwrap_err();
+    assert_eq!(e.kind, InputErrorKind::Duplicate);
+    assert_eq!(e.line, Some(13), "{e}");
+    assert!(e.to_string().contains("increment 1 appears twice (first on line 9)"), "{e}");
+}
+
+// ------------------------------------------------------------------ malformed keys
+
+/// A valid manifest exercising every table; each case below breaks one key.
+const FULL: &str = r#"[campaign]
+name = "full"
+dimensions = 3
+length_unit = "mm"
+stress_unit = "MPa"
+force_unit = "N"
+strain_std = 1e-5
+
+[material]
+preset = "silicon"
+
+[[boundary]]
+name = "zmax"
+normal = [0.0, 0.0, 1.0]
+smooth = true
+
+[solver]
+method = "conic"
+friction = 0.5
+tikhonov = 1e-6
+
+[diagnostics]
+flag_outliers = true
+outlier_threshold = 3.0
+
+[quality]
+min_completeness = 0.8
+max_chi2 = 0.01
+min_npks = 20
+
+[matching]
+tolerance = 0.05
+use_size = false
+frame_transform = { rotation_vector_deg = [0.0, 0.0, 90.0], translation = [1.0, 0.0, 0.0] }
+
+[[increment]]
+id = 0
+grains = "g.csv"
+contacts = "c.csv"
+strain = "grains.out"
+strain_format = "hexrd"
+volume = 10.0
+boundary_force = { zmax = [0.0, 0.0, -1.0] }
+
+[[increment]]
+id = 1
+labels = "labels.h5"
+labels_dataset = "/labels"
+voxel_size = "6.5um"
+origin = [0.0, 0.0, 0.0]
+stress = "s.csv"
+"#;
+
+#[test]
+fn full_manifest_reads() {
+    let m = Manifest::from_toml(Path::new("full.toml"), FULL).unwrap();
+    assert_eq!(m.solver.method, Method::Conic { friction: Some(0.5) });
+    assert_eq!(m.solver.tikhonov, 1e-6);
+    assert!(m.diagnostics.flag_outliers && m.diagnostics.outlier_threshold == 3.0);
+    assert_eq!(m.quality.min_npks, Some(20));
+    assert!(close(m.matching.params.tolerance, 5e-5));
+    assert_eq!(m.strain_std, Some(1e-5));
+    assert!(matches!(m.increments[0].stress, StressSpec::Strain { format: StrainFormat::Hexrd, .. }));
+    match &m.increments[1].fabric {
+        FabricSpec::Volume { dataset, voxel_size, .. } => {
+            assert_eq!(dataset.as_deref(), Some("/labels"));
+            assert!(close(*voxel_size, 6.5e-6));
+        }
+        f => panic!("{f:?}"),
+    }
+}
+
+#[test]
+fn every_malformed_key_is_located() {
+    // (text to replace, replacement, expected line, part of the message)
+    let cases: &[(&str, &str, usize, &str)] = &[
+        ("dimensions = 3", "dimensions = 4", 3, "expected 2 or 3"),
+        ("dimensions = 3", "dimensions = \"3\"", 3, "invalid type"),
+        ("length_unit = \"mm\"", "length_unit = \"inch\"", 4, "unknown length unit 'inch'"),
+        ("stress_unit = \"MPa\"\n", "", 1, "stress_unit is required"),
+        ("force_unit = \"N\"", "force_unit = \"lbf\"", 6, "unknown force unit"),
+        ("strain_std = 1e-5", "strain_std = -1e-5", 7, "must be positive"),
+        ("strain_std = 1e-5", "strain_sd = 1e-5", 7, "unknown field `strain_sd`"),
+        ("strain_std = 1e-5", "strain_std = 1e-5\nthickness = 1.0", 8, "2D campaign"),
+        ("preset = \"silicon\"", "preset = \"unobtainium\"", 10, "unknown preset"),
+        ("preset = \"silicon\"", "preset = \"silicon\"\nyoungs_modulus = 3.0", 11, "cannot be combined"),
+        ("normal = [0.0, 0.0, 1.0]", "normal = [0.0, 1.0]", 14, "expected 3"),
+        ("normal = [0.0, 0.0, 1.0]", "normal = [0.0, 0.0, 2.0]", 14, "length 2"),
+        ("smooth = true\n\n[solver]", "smooth = true\nsmoth = 1\n\n[solver]", 16, "unknown field `smoth`"),
+        ("method = \"conic\"", "method = \"simplex\"", 18, "unknown method 'simplex'"),
+        ("method = \"conic\"", "method = \"lsq\"", 19, "friction applies to method = \"conic\""),
+        ("outlier_threshold = 3.0", "outlier_threshold = 0.0", 24, "must be positive"),
+        ("min_completeness = 0.8", "min_completeness = 80", 27, "between 0 and 1"),
+        ("min_npks = 20", "min_npks = -2", 29, "a count"),
+        ("tolerance = 0.05", "tolerance = -0.05", 32, "must be positive"),
+        ("[0.0, 0.0, 90.0], translation = [1.0, 0.0, 0.0]", "[0.0, 0.0, 90.0] ", 34, "missing `translation"),
+        ("rotation_vector_deg = [0.0, 0.0, 90.0]", "rotation = [[1,0,0],[0,1,0],[0,0,-1]]", 34, "reflection"),
+        ("id = 0\n", "", 36, "no `id`"),
+        ("grains = \"g.csv\"\n", "", 38, "gives contacts"),
+        ("strain_format = \"hexrd\"", "strain_format = \"xrd\"", 41, "unknown strain format 'xrd'"),
+        ("strain_format = \"hexrd\"\n", "", 40, "strain needs strain_format"),
+        ("volume = 10.0", "volume = 0.0", 42, "must be positive"),
+        ("zmax = [0.0, 0.0, -1.0]", "zmin = [0.0, 0.0, -1.0]", 43, "not a declared [[boundary]] (declared: zmax)"),
+        ("zmax = [0.0, 0.0, -1.0]", "zmax = [0.0, -1.0]", 43, "2 components, expected 3"),
+        ("volume = 10.0", "volume = 10.0\napplied_stress = [[1, 0], [0, 1]]", 43, "2×2, expected 3×3"),
+        ("volume = 10.0", "volume = 10.0\napplied_stress = [[1, 2, 0], [0, 1, 0], [0, 0, 1]]", 43, "not symmetric"),
+        ("id = 1", "id = 0", 46, "increment 0 appears twice (first on line 37)"),
+        ("voxel_size = \"6.5um\"", "voxel_size = \"6.5 furlong\"", 49, "cannot read the length"),
+        ("voxel_size = \"6.5um\"\n", "", 47, "needs voxel_size"),
+        ("stress = \"s.csv\"", "stress = \"s.csv\"\nstrain = \"x.out\"", 52, "not both"),
+        ("[[increment]]\nid = 1", "[[increment]]\nid = 1\nids = [2]", 47, "belongs in a pattern"),
+    ];
+    for (from, to, line, needle) in cases {
+        assert!(FULL.contains(from), "case text '{from}' not in the manifest");
+        let text = FULL.replacen(from, to, 1);
+        let e = match Manifest::from_toml(Path::new("full.toml"), &text) {
+            Ok(_) => panic!("'{from}' → '{to}' was accepted"),
+            Err(e) => e,
+        };
+        let msg = e.to_string();
+        assert!(msg.starts_with("full.toml:"), "{msg}");
+        assert!(msg.contains(needle), "'{from}' → '{to}': message '{msg}' lacks '{needle}'");
+        assert_eq!(e.line, Some(*line), "'{from}' → '{to}': {msg}");
+    }
+    // Strains without a material, tolerance or transform.
+    for (from, needle) in [
+        ("[material]\npreset = \"silicon\"\n", "a [material] table is needed"),
+        ("tolerance = 0.05\n", "set [matching] tolerance"),
+        ("frame_transform = { rotation_vector_deg = [0.0, 0.0, 90.0], translation = [1.0, 0.0, 0.0] }\n", "set [matching] frame_transform"),
+    ] {
+        let e = Manifest::from_toml(Path::new("full.toml"), &FULL.replacen(from, "", 1)).unwrap_err();
+        assert!(e.to_string().contains(needle), "{e}");
+        assert_eq!(e.column.as_deref(), Some("strain"), "{e}");
+        assert!(e.line.is_some(), "{e}");
+    }
+}
+
+// ------------------------------------------------------------------ the fixture campaign
+
+/// The fixture's directory.
+fn fixture_dir() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/campaign-3dxrd"))
+}
+
+/// The true diffraction → CT transform of the fixture (mm).
+fn truth_transform() -> (Mat3, Vec3) {
+    let r = Rotation3::new(Vec3::new(10.0, -20.0, 30.0) * (std::f64::consts::PI / 180.0)).into_inner();
+    (r, Vec3::new(0.5, -0.25, 1.0))
+}
+
+/// One generated grain: CT centroid (mm), and per increment the diffraction strain (dif frame)
+/// and orientation (crystal → dif sample).
+struct Gen {
+    centroids: Vec<Vec3>,
+    strain: Vec<Vec<Mat3>>,
+    orient: Vec<Vec<Mat3>>,
+}
+
+const NX: usize = 3;
+const NY: usize = 3;
+const NZ: usize = 2;
+
+fn generate() -> Gen {
+    let mut rng = ChaCha8Rng::seed_from_u64(2024);
+    let mut centroids = Vec::new();
+    for k in 0..NZ {
+        for j in 0..NY {
+            for i in 0..NX {
+                let jit = Vec3::new(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1));
+                centroids.push(Vec3::new(i as f64, j as f64, k as f64) + jit);
+            }
+        }
+    }
+    let n = centroids.len();
+    let mut strain = vec![Vec::new(); 3];
+    let mut orient = vec![Vec::new(); 3];
+    for inc in 0..3 {
+        for _ in 0..n {
+            let v: [f64; 6] = std::array::from_fn(|_| rng.random_range(-2e-4..2e-4));
+            strain[inc].push(grainforce::tensor::sym_from_voigt(v));
+            let w = Vec3::new(rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5));
+            orient[inc].push(Rotation3::new(w).into_inner());
+        }
+    }
+    Gen { centroids, strain, orient }
+}
+
+fn f(x: f64) -> String {
+    format!("{x:?}")
+}
+
+/// The fixture's manifest.
+const FIXTURE_MANIFEST: &str = r#"# A campaign of 3 increments, one per 3DXRD format, on an 18-grain fabric; generated (with the
+# truth it is checked against) by tests/manifest_campaign.rs. Diffraction frame → CT frame:
+# rotation vector (10, -20, 30)°, translation (0.5, -0.25, 1.0) mm.
+[campaign]
+name = "three-formats"
+dimensions = 3
+length_unit = "mm"
+stress_unit = "MPa"
+force_unit = "N"
+strain_std = 1e-5
+
+[material]
+preset = "silicon"
+
+[[boundary]]
+name = "zmin"
+normal = [0.0, 0.0, -1.0]
+smooth = true
+
+[[boundary]]
+name = "zmax"
+normal = [0.0, 0.0, 1.0]
+smooth = true
+area = 9.0
+
+[quality]
+min_completeness = 0.5
+min_npks = 10
+
+[matching]
+tolerance = 0.2
+frame_transform = { rotation_vector_deg = [10.0, -20.0, 30.0], translation = [0.5, -0.25, 1.0] }
+
+[[increment]]
+id = 0
+grains = "fabric/grains.csv"
+contacts = "fabric/contacts.csv"
+strain = "inc000/grains.out"
+strain_format = "hexrd"
+volume = 18.0
+applied_load = 100.0
+boundary_force = { zmax = [0.0, 0.0, -100.0], zmin = [0.0, 0.0, 100.0] }
+
+[[increment]]
+id = 1
+grains = "fabric/grains.csv"
+contacts = "fabric/contacts.csv"
+strain = "inc001/grains.map"
+strain_format = "imaged11"
+
+[[increment]]
+id = 2
+grains = "fabric/grains.csv"
+contacts = "fabric/contacts.csv"
+strain = "inc002/Grains.csv"
+strain_format = "midas"
+# Fitted from a start 1-2° and 30 µm off.
+frame_transform = { fit = true, rotation_vector_deg = [11.0, -19.0, 31.0], translation = [0.52, -0.27, 1.01] }
+"#;
+
+/// The grain index left out of the MIDAS file, rejected in HEXRD (completeness) and ImageD11 (npks).
+const MIDAS_MISSING: usize = 4;
+const HEXRD_REJECTED: usize = 7;
+const IMAGED11_REJECTED: usize = 11;
+
+/// Writes the fixture campaign into `dir`.
+fn write_fixture(dir: &Path) {
+    let g = generate();
+    let (r, t) = truth_transform();
+    let n = g.centroids.len();
+    // Fabric: the jittered grid, face neighbours in contact at the midpoint, and each bottom
+    // (top) grain on the zmin (zmax) platen.
+    let mut grains = String::from("grain,x,y,z,volume\n");
+    for (i, c) in g.centroids.iter().enumerate() {
+        grains += &format!("{},{},{},{},0.4\n", i + 1, f(c.x), f(c.y), f(c.z));
+    }
+    let mut contacts = String::from("contact,grain_a,grain_b,x,y,z\n");
+    let idx = |i: usize, j: usize, k: usize| i + NX * (j + NY * k);
+    let mut cid = 0;
+    for k in 0..NZ {
+        for j in 0..NY {
+            for i in 0..NX {
+                let a = idx(i, j, k);
+                for (di, dj, dk) in [(1, 0, 0), (0, 1, 0), (0, 0, 1)] {
+                    let (ii, jj, kk) = (i + di, j + dj, k + dk);
+                    if ii < NX && jj < NY && kk < NZ {
+                        let b = idx(ii, jj, kk);
+                        let p = (g.centroids[a] + g.centroids[b]) * 0.5;
+                        cid += 1;
+                        contacts += &format!("{cid},{},{},{},{},{}\n", a + 1, b + 1, f(p.x), f(p.y), f(p.z));
+                    }
+                }
+                if k == 0 || k == NZ - 1 {
+                    let (name, z) = if k == 0 { ("zmin", -0.5) } else { ("zmax", NZ as f64 - 0.5) };
+                    let c = g.centroids[a];
+                    cid += 1;
+                    contacts += &format!("{cid},{},{name},{},{},{}\n", a + 1, f(c.x), f(c.y), f(z));
+                }
+            }
+        }
+    }
+    write(dir, "campaign.toml", FIXTURE_MANIFEST);
+    write(dir, "fabric/grains.csv", &grains);
+    write(dir, "fabric/contacts.csv", &contacts);
+    // Diffraction positions: x_dif = Rᵀ (x_ct − t), mm.
+    let dif_pos: Vec<Vec3> = g.centroids.iter().map(|c| r.transpose() * (c - t)).collect();
+
+    // HEXRD grains.out: ln V and V⁻¹ of V = I + ε (Biot), exp_map_c of U; plus one grain far from
+    // every CT grain.
+    let mut hx = String::from("# grain ID\tcompleteness\tchi^2\texp_map_c[0]\texp_map_c[1]\texp_map_c[2]\tt_vec_c[0]\tt_vec_c[1]\tt_vec_c[2]\tinv(V_s)[0,0]\tinv(V_s)[1,1]\tinv(V_s)[2,2]\tinv(V_s)[1,2]*sqrt(2)\tinv(V_s)[0,2]*sqrt(2)\tinv(V_s)[0,1]*sqrt(2)\tln(V_s)[0,0]\tln(V_s)[1,1]\tln(V_s)[2,2]\tln(V_s)[1,2]\tln(V_s)[0,2]\tln(V_s)[0,1]\n");
+    let hexrd_row = |id: usize, compl: f64, pos: &Vec3, eps: &Mat3, u: &Mat3| -> String {
+        let v = Mat3::identity() + eps;
+        let ln_v = grainforce::constitutive::spectral(&v, f64::ln);
+        let inv_v = v.try_inverse().unwrap();
+        let w = Rotation3::from_matrix(u).scaled_axis();
+        let s2 = std::f64::consts::SQRT_2;
+        let vals = [
+            compl,
+            1e-3,
+            w.x,
+            w.y,
+            w.z,
+            pos.x,
+            pos.y,
+            pos.z,
+            inv_v[(0, 0)],
+            inv_v[(1, 1)],
+            inv_v[(2, 2)],
+            inv_v[(1, 2)] * s2,
+            inv_v[(0, 2)] * s2,
+            inv_v[(0, 1)] * s2,
+            ln_v[(0, 0)],
+            ln_v[(1, 1)],
+            ln_v[(2, 2)],
+            ln_v[(1, 2)],
+            ln_v[(0, 2)],
+            ln_v[(0, 1)],
+        ];
+        format!("{id}\t{}\n", vals.iter().map(|x| f(*x)).collect::<Vec<_>>().join("\t"))
+    };
+    for i in 0..n {
+        let compl = if i == HEXRD_REJECTED { 0.3 } else { 0.95 };
+        hx += &hexrd_row(100 + i, compl, &dif_pos[i], &g.strain[0][i], &g.orient[0][i]);
+    }
+    hx += &hexrd_row(999, 0.9, &Vec3::new(40.0, 40.0, 40.0), &Mat3::zeros(), &Mat3::identity());
+    write(dir, "inc000/grains.out", &hx);
+
+    // ImageD11 .map: UBI = a Uᵀ V (rows: the real-space a, b, c in the sample frame, Å),
+    // translation in mm (the declared length unit), npks.
+    let a = 5.4310;
+    let mut map = String::new();
+    for i in 0..n {
+        let v = Mat3::identity() + g.strain[1][i];
+        let ubi = g.orient[1][i].transpose() * v * a;
+        let npks = if i == IMAGED11_REJECTED { 5 } else { 120 };
+        map += &format!("#translation: {} {} {}\n#npks {npks}\n#UBI:\n", f(dif_pos[i].x), f(dif_pos[i].y), f(dif_pos[i].z));
+        for row in 0..3 {
+            map += &format!("{} {} {}\n", f(ubi[(row, 0)]), f(ubi[(row, 1)]), f(ubi[(row, 2)]));
+        }
+        map += "\n";
+    }
+    write(dir, "inc001/grains.map", &map);
+
+    // MIDAS Grains.csv: O (row-major), X Y Z in µm, eKen × 10⁶; one grain missing.
+    let mut names = vec!["GrainID".to_string()];
+    names.extend(["O11", "O12", "O13", "O21", "O22", "O23", "O31", "O32", "O33", "X", "Y", "Z"].map(String::from));
+    names.extend(["eKen11", "eKen12", "eKen13", "eKen21", "eKen22", "eKen23", "eKen31", "eKen32", "eKen33", "Confidence"].map(String::from));
+    let mut md = format!("%NumGrains {}\n%{}\t\n", n - 1, names.join("\t"));
+    for i in (0..n).filter(|&i| i != MIDAS_MISSING) {
+        let u = &g.orient[2][i];
+        let e = &g.strain[2][i];
+        let mut vals: Vec<String> = vec![(200 + i).to_string()];
+        vals.extend((0..9).map(|k| f(u[(k / 3, k % 3)])));
+        vals.extend((0..3).map(|k| f(dif_pos[i][k] * 1e3)));
+        vals.extend((0..9).map(|k| f(e[(k / 3, k % 3)] * 1e6)));
+        vals.push("0.9".into());
+        md += &format!("{}\t\n", vals.join("\t"));
+    }
+    write(dir, "inc002/Grains.csv", &md);
+}
+
+/// The truth: `σ_ct = C(ε_ct, U_ct)` with the strain and orientation rotated into the CT frame
+/// (`ε_ct = R ε Rᵀ`, `U_ct = R U`) — a different route from the loader's `R σ_dif Rᵀ`.
+fn truth_stress(material: &Material, eps: &Mat3, u: &Mat3) -> Mat3 {
+    let (r, _) = truth_transform();
+    material.stress(&(r * eps * r.transpose()), Some(&(r * u))).unwrap().0
+}
+
+fn ensure_fixture() -> PathBuf {
+    let dir = fixture_dir();
+    if std::env::var("GRAINFORCE_REGENERATE").is_ok() || !dir.join("campaign.toml").exists() {
+        write_fixture(&dir);
+    }
+    dir
+}
+
+#[test]
+fn fixture_campaign_loads_the_true_stresses_in_the_ct_frame() {
+    let dir = ensure_fixture();
+    let m = Manifest::read(&dir.join("campaign.toml")).unwrap();
+    assert_eq!(m.increments.len(), 3);
+    let material = m.material.clone().unwrap();
+    let g = generate();
+    let n = g.centroids.len();
+    let (r, t) = truth_transform();
+    let std_expected = material.stress_std(1e-5);
+    for (k, inc) in m.increments.iter().enumerate() {
+        let li = load_increment(&m, inc).unwrap();
+        assert_eq!(li.fabric.grains.len(), n);
+        let unmeasured = [HEXRD_REJECTED, IMAGED11_REJECTED, MIDAS_MISSING][k];
+        let mut worst: f64 = 0.0;
+        for i in 0..n {
+            let got = li.stresses.stress[i];
+            if i == unmeasured {
+                assert!(got.is_none(), "increment {k}: grain {} should be unmeasured", i + 1);
+                continue;
+            }
+            let truth = truth_stress(&material, &g.strain[k][i], &g.orient[k][i]);
+            let got = got.unwrap_or_else(|| panic!("increment {k}: grain {} unmeasured", i + 1)).0;
+            worst = worst.max((got - truth).amax() / truth.amax());
+            assert_eq!(li.stresses.std[i], Some(std_expected));
+        }
+        assert!(worst < 1e-9, "increment {k}: worst relative stress error {worst:e}");
+        let mo = li.report.matching.as_ref().unwrap();
+        assert_eq!(mo.unmatched_ct, vec![GrainId(unmeasured as i64 + 1)], "increment {k}");
+        assert!(mo.ambiguous.is_empty());
+        // The rotation matters: without it the stresses would be those of the diffraction frame.
+        let i0 = (unmeasured + 1) % n;
+        let dif_frame = material.stress(&g.strain[k][i0], Some(&g.orient[k][i0])).unwrap().0;
+        assert!((li.stresses.stress[i0].unwrap().0 - dif_frame).amax() > 1e-2 * dif_frame.amax());
+        match k {
+            0 => {
+                assert_eq!(mo.unmatched_dif, vec![999]);
+                assert_eq!(li.report.rejected, vec![(100 + HEXRD_REJECTED as i64, "completeness 0.3 < 0.5".to_string())]);
+                let zmax = li.fabric.boundaries.iter().find(|b| b.name == "zmax").unwrap();
+                assert_eq!(zmax.total_force, Some(Vec3::new(0.0, 0.0, -100.0)));
+            }
+            1 => {
+                assert_eq!(li.report.rejected.len(), 1);
+                assert_eq!(li.report.rejected[0].0, IMAGED11_REJECTED as i64);
+            }
+            _ => {
+                let fit = mo.fit.as_ref().expect("fitted");
+                assert!(fit.residual_rms < 1e-12, "{}", fit.residual_rms);
+                assert!((mo.transform.rotation - r).amax() < 1e-10);
+                assert!((mo.transform.translation - t * 1e-3).amax() < 1e-13);
+            }
+        }
+    }
+}
+
+#[test]
+fn check_validates_the_fixture_campaign() {
+    let dir = ensure_fixture();
+    let rep = check(&dir.join("campaign.toml")).unwrap();
+    let text = rep.render();
+    assert_eq!(rep.exit_code(), 0, "{text}");
+    assert_eq!(rep.increments.len(), 3);
+    let st = rep.increments[0].result.as_ref().unwrap();
+    assert_eq!(st.counts.grains, 18);
+    assert_eq!(st.counts.measured, 17);
+    assert_eq!(st.counts.contacts, 33 + 18);
+    assert_eq!(st.counts.boundary_contacts, 18);
+    assert_eq!(st.counts.rattlers, 0);
+    assert!(st.few_contacts.is_empty());
+    let kinds: Vec<WarningKind> = st.warnings.iter().map(|w| w.kind).collect();
+    assert_eq!(kinds, vec![WarningKind::UnmatchedDiffraction, WarningKind::UnmeasuredCt, WarningKind::Rejected], "{text}");
+    assert_eq!(st.volume.unwrap().1, "given");
+    for needle in ["increment 0 (line 34): ok", "hexrd strain file", "17 pairs by position", "unmatched diffraction grains: 999", "2.83 (uniqueness bound N_sd+1 = 4)", "fitted: residual RMS", "3 increments, 3 ok, 0 with errors"] {
+        assert!(text.contains(needle), "'{needle}' not in\n{text}");
+    }
+}
+
+// ------------------------------------------------------------------ errors at load
+
+#[test]
+fn missing_and_bad_files_are_named_with_the_manifest_line() {
+    let d = tempfile::tempdir().unwrap();
+    write_fixture(d.path());
+    let mp = d.path().join("campaign.toml");
+    std::fs::remove_file(d.path().join("inc001/grains.map")).unwrap();
+    // Increment 2: a bad row in the contacts table.
+    let text = FIXTURE_MANIFEST.replacen("contacts = \"fabric/contacts.csv\"\nstrain = \"inc002", "contacts = \"fabric/bad.csv\"\nstrain = \"inc002", 1);
+    std::fs::write(&mp, &text).unwrap();
+    write(d.path(), "fabric/bad.csv", "contact,grain_a,grain_b,x,y,z\n1,1,2,0,0,0\n2,1,77,0,0,0\n");
+    let rep = check(&mp).unwrap();
+    assert_eq!(rep.exit_code(), 1);
+    assert!(rep.increments[0].result.is_ok());
+    let e1 = rep.increments[1].result.as_ref().unwrap_err();
+    assert_eq!(e1.file, mp);
+    assert_eq!(e1.line, Some(48), "{e1}");
+    assert_eq!(e1.kind, InputErrorKind::Io);
+    assert!(e1.to_string().contains("strain file") && e1.to_string().contains("inc001/grains.map does not exist"), "{e1}");
+    let e2 = rep.increments[2].result.as_ref().unwrap_err();
+    assert!(e2.file.ends_with("fabric/bad.csv"), "{e2}");
+    assert_eq!(e2.line, Some(3), "{e2}");
+    assert!(e2.to_string().contains("grain 77"), "{e2}");
+    let text = rep.render();
+    assert!(text.contains("3 increments, 1 ok, 2 with errors"), "{text}");
+    // An unreadable manifest is the error of check itself.
+    std::fs::write(&mp, "[campaign]\nname = 3\n").unwrap();
+    let e = check(&mp).unwrap_err();
+    assert_eq!(e.line, Some(2), "{e}");
+    // A labelled volume is reported as not supported yet, at its line.
+    let vol = FIXTURE_MANIFEST.replacen("grains = \"fabric/grains.csv\"\ncontacts = \"fabric/contacts.csv\"\nstrain = \"inc001", "labels = \"fabric/grains.csv\"\nvoxel_size = \"6.5um\"\nstrain = \"inc001", 1);
+    std::fs::write(&mp, &vol).unwrap();
+    std::fs::write(d.path().join("inc001/grains.map"), "").unwrap();
+    let rep = check(&mp).unwrap();
+    let e = rep.increments[1].result.as_ref().unwrap_err();
+    assert!(e.to_string().contains("not supported yet"), "{e}");
+    assert_eq!(e.line, Some(46), "{e}");
+}
+
+// ------------------------------------------------------------------ HDF5 tables
+
+#[test]
+fn hdf5_tables_round_trip_and_locate_errors() {
+    let dir = ensure_fixture();
+    let units = InputUnits { length: grainforce::units::LengthUnit::Mm, ..InputUnits::default() };
+    let bounds = vec![
+        Boundary { name: "zmin".into(), normal: -Vec3::z(), smooth: true, total_force: None, area: None },
+        Boundary { name: "zmax".into(), normal: Vec3::z(), smooth: false, total_force: Some(Vec3::new(0.0, 0.0, -1.0)), area: Some(2.0) },
+    ];
+    let (mut fabric, _) =
+        tables::read_increment(&dir.join("fabric/grains.csv"), &dir.join("fabric/contacts.csv"), None, bounds.clone(), Path::new("b"), Dim::Three, &units).unwrap();
+    // Exercise the optional columns: a normal, an area and a prescribed component on some contacts.
+    fabric.contacts[0].normal = Some(Vec3::x());
+    fabric.contacts[1].area = Some(1e-8);
+    fabric.contacts[2].prescribed = [Some(1.5), None, None];
+    let n = fabric.grains.len();
+    let stresses = grainforce::fabric::GrainStresses {
+        stress: (0..n).map(|i| (i % 3 != 0).then(|| Stress::from_voigt([i as f64, -1.0, 2.0, 0.5, -0.25, 3.0]))).collect(),
+        std: (0..n).map(|i| (i % 2 == 0).then_some(1e3)).collect(),
+    };
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("fabric.h5");
+    write_h5_tables(&p, &fabric, Some(&stresses)).unwrap();
+    let si = InputUnits::default();
+    let back = read_h5_fabric(&p, Dim::Three, &si, bounds.clone(), Path::new("b")).unwrap();
+    assert_eq!(back, fabric);
+    let st = read_h5_stress(&p, &back, &si).unwrap();
+    assert_eq!(st.stress, stresses.stress);
+    assert_eq!(st.std, stresses.std.iter().zip(&stresses.stress).map(|(s, x)| if x.is_some() { *s } else { None }).collect::<Vec<_>>());
+
+    // Declared units that disagree with the file's attributes.
+    let e = read_h5_fabric(&p, Dim::Three, &units, bounds.clone(), Path::new("b")).unwrap_err();
+    assert!(e.to_string().contains("column '@length_unit'") && e.to_string().contains("\"m\" but the manifest declares \"mm\""), "{e}");
+    // A 2D reading of a 3D file names the unknown dataset.
+    let e = read_h5_fabric(&p, Dim::Two, &si, vec![], Path::new("b")).unwrap_err();
+    assert!(e.to_string().contains("fabric.h5: column 'grains/z': unknown dataset 'z'"), "{e}");
+
+    // Malformed files: a NaN volume, columns of different lengths, a missing group.
+    let bad = d.path().join("bad.h5");
+    {
+        let fl = hdf5_metno::File::create(&bad).unwrap();
+        let g = fl.create_group("grains").unwrap();
+        g.new_dataset::<i64>().shape(2).create("grain").unwrap().write_raw(&[1i64, 2]).unwrap();
+        for c in ["x", "y", "z"] {
+            g.new_dataset::<f64>().shape(2).create(c).unwrap().write_raw(&[0.0, 1.0]).unwrap();
+        }
+        g.new_dataset::<f64>().shape(2).create("volume").unwrap().write_raw(&[1.0, f64::NAN]).unwrap();
+    }
+    let e = read_h5_fabric(&bad, Dim::Three, &si, vec![], Path::new("b")).unwrap_err();
+    assert!(e.to_string().contains("bad.h5: column 'grains/volume[1]'"), "{e}");
+    {
+        let fl = hdf5_metno::File::open_rw(&bad).unwrap();
+        let g = fl.group("grains").unwrap();
+        g.unlink("volume").unwrap();
+        g.new_dataset::<f64>().shape(3).create("volume").unwrap().write_raw(&[1.0, 1.0, 1.0]).unwrap();
+    }
+    let e = read_h5_fabric(&bad, Dim::Three, &si, vec![], Path::new("b")).unwrap_err();
+    assert!(e.to_string().contains("must have the same length"), "{e}");
+    let empty = d.path().join("empty.h5");
+    hdf5_metno::File::create(&empty).unwrap();
+    let e = read_h5_fabric(&empty, Dim::Three, &si, vec![], Path::new("b")).unwrap_err();
+    assert!(e.to_string().contains("no group '/grains'"), "{e}");
+
+    // Through a manifest: fabric = "….h5" and stress = "….h5".
+    let mtext = format!(
+        "[campaign]\nname = \"h5\"\ndimensions = 3\nlength_unit = \"m\"\nstress_unit = \"Pa\"\nforce_unit = \"N\"\n\n[[boundary]]\nname = \"zmin\"\nnormal = [0, 0, -1]\nsmooth = true\n\n[[boundary]]\nname = \"zmax\"\nnormal = [0, 0, 1]\nsmooth = false\narea = 2.0\n\n[[increment]]\nid = 3\nfabric = \"fabric.h5\"\nstress = \"fabric.h5\"\nboundary_force = {{ zmax = [0, 0, -1] }}\n"
+    );
+    let mp = write(d.path(), "campaign.toml", &mtext);
+    let m = Manifest::read(&mp).unwrap();
+    let li = load_increment(&m, &m.increments[0]).unwrap();
+    assert_eq!(li.fabric, fabric);
+    assert_eq!(li.stresses.stress, stresses.stress);
+    let _ = BTreeMap::<i32, i32>::new();
+}
