@@ -707,3 +707,21 @@ fn hdf5_tables_round_trip_and_locate_errors() {
     assert_eq!(li.stresses.stress, stresses.stress);
     let _ = BTreeMap::<i32, i32>::new();
 }
+
+#[test]
+fn the_documented_example_reads() {
+    let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/manifest.md")).unwrap();
+    let start = doc.find("```toml\n").unwrap() + 8;
+    let end = start + doc[start..].find("```").unwrap();
+    let m = Manifest::from_toml(Path::new("docs/campaign.toml"), &doc[start..end]).unwrap();
+    assert_eq!(m.increments.len(), 100);
+    assert_eq!(m.solver.method, Method::Conic { friction: Some(0.5) });
+    assert_eq!(m.matching.fit.min_inliers, 6);
+    match &m.increments[7].stress {
+        StressSpec::Strain { path, format, .. } => {
+            assert_eq!(path, &PathBuf::from("docs/scan_007/grains.out"));
+            assert_eq!(*format, StrainFormat::Hexrd);
+        }
+        s => panic!("{s:?}"),
+    }
+}
