@@ -122,6 +122,23 @@ fn pattern_form_expands_ranges_and_lists() {
     assert_eq!(e.kind, InputErrorKind::Duplicate);
     assert_eq!(e.line, Some(13), "{e}");
     assert!(e.to_string().contains("increment 1 appears twice (first on line 9)"), "{e}");
+
+    // 2D: boundary normals, boundary forces and applied stresses have 2 components.
+    let two = "[campaign]\nname = \"d\"\ndimensions = 2\nlength_unit = \"m\"\nstress_unit = \"Pa\"\nforce_unit = \"N\"\nthickness = 0.01\n\n[[boundary]]\nname = \"top\"\nnormal = [0, 1]\n\n[[increment]]\nid = 0\nfabric = \"f.h5\"\napplied_stress = [[1, 0], [0, 2]]\nboundary_force = { top = [0, -1] }\n";
+    let m = Manifest::from_toml(Path::new("d.toml"), two).unwrap();
+    assert_eq!(m.dim, Dim::Two);
+    assert_eq!(m.thickness, Some(0.01));
+    assert_eq!(m.increments[0].applied_stress.unwrap()[(1, 1)], 2.0);
+    assert_eq!(m.increments[0].boundary_force[0].1, Vec3::new(0.0, -1.0, 0.0));
+    for (from, to, line, needle) in [
+        ("normal = [0, 1]", "normal = [0, 0, 1]", 11, "3 components, expected 2"),
+        ("[[1, 0], [0, 2]]", "[[1, 0, 0], [0, 2, 0], [0, 0, 0]]", 16, "3×3, expected 2×2"),
+        ("top = [0, -1]", "top = [0, -1, 0]", 17, "3 components, expected 2"),
+    ] {
+        let e = Manifest::from_toml(Path::new("d.toml"), &two.replacen(from, to, 1)).unwrap_err();
+        assert!(e.to_string().contains(needle), "{e}");
+        assert_eq!(e.line, Some(line), "{e}");
+    }
 }
 
 // ------------------------------------------------------------------ malformed keys

@@ -99,7 +99,7 @@ impl Default for DiagnosticsSettings {
 }
 
 /// `[matching]`, in SI.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct MatchingSettings {
     /// Pairing parameters (tolerance in m).
     pub params: MatchParams,
@@ -111,11 +111,6 @@ pub struct MatchingSettings {
     pub fit: FitParams,
 }
 
-impl Default for MatchingSettings {
-    fn default() -> Self {
-        MatchingSettings { params: MatchParams::default(), tolerance_given: false, frame_transform: None, fit: FitParams::default() }
-    }
-}
 
 /// Where an increment's fabric comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -640,7 +635,7 @@ impl Manifest {
                     fp.outlier_k = v;
                 }
                 if let Some(v) = f.max_distance {
-                    if !(v > 0.0) {
+                    if v.is_nan() || v <= 0.0 {
                         return Err(e("max_distance", format!("max_distance = {v} must be positive (length_unit)")));
                     }
                     fp.max_distance = v * units.length();
@@ -691,7 +686,7 @@ impl Manifest {
         }
 
         // Strains need a material, a tolerance and a frame transform.
-        for (k, inc) in increments.iter().enumerate() {
+        for inc in &increments {
             if let StressSpec::Strain { .. } = inc.stress {
                 let at = |msg: String| {
                     let e = InputError::new(InputErrorKind::Format, path, msg).in_column("strain");
@@ -712,7 +707,6 @@ impl Manifest {
                         inc.id
                     )));
                 }
-                let _ = k;
             }
         }
 
