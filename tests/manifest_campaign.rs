@@ -742,3 +742,10 @@ fn the_documented_example_reads() {
         s => panic!("{s:?}"),
     }
 }
+
+/// Prints the check report of the fixture (`cargo test --test manifest_campaign show_check -- --ignored --nocapture`).
+#[test]
+#[ignore]
+fn show_check() {
+    println!("{}", check(&ensure_fixture().join("campaign.toml")).unwrap().render());
+}

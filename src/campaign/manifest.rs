@@ -115,8 +115,7 @@ pub struct MatchingSettings {
 /// Where an increment's fabric comes from.
 #[derive(Debug, Clone, PartialEq)]
 pub enum FabricSpec {
-    /// `grains.csv` and `contacts.csv` (either may be a `.h5` tables file, see
-    /// [`crate::fabric::h5tables`]).
+    /// `grains.csv` and `contacts.csv`.
     Tables {
         /// The grains table.
         grains: PathBuf,
