@@ -2,3 +2,6 @@
 //! (the `solve` command, and each increment of a `run`).
 
 pub mod increment;
+pub mod manifest;
+pub mod load;
+pub mod check;
