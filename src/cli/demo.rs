@@ -9,7 +9,7 @@ use super::synth::write_tables;
 use super::{CliError, DemoArgs, EXIT_FAILED, EXIT_OK};
 use crate::campaign::increment::{process, VolumeSpec};
 use crate::solve::{Method, SolveParams};
-use crate::synth::{generate, CorruptCount, Corruption, CorruptionMode, Noise, NoiseStd, SynthParams};
+use crate::synth::{generate, Admissibility, CorruptCount, Corruption, CorruptionMode, Noise, NoiseStd, SynthParams};
 use crate::tensor::{Mat3, Vec3};
 
 /// Axial (y) stress of increment k, Pa: a rising deviatoric load on a 100 kPa confinement.
@@ -33,6 +33,10 @@ pub(super) fn run(a: DemoArgs) -> Result<i32, CliError> {
                 friction: 0.5,
                 boundary_stress: Mat3::from_diagonal(&Vec3::new(-1e5, axial(k), -1e5)),
                 noise: Some(Noise { std: NoiseStd::Relative(1e-3) }),
+                // Exact force and moment balance without the cone program (which takes a minute
+                // at this size): a few contacts of the generated network may pull.
+                admissibility: Admissibility::EquilibriumOnly,
+                relax_iterations: 1500,
                 corrupt: Some(Corruption { grains: CorruptCount::Count(3), mode: CorruptionMode::Scale { factor: 3.0 } }),
                 ..SynthParams::default()
             };

@@ -5,6 +5,7 @@
 //! Errors are printed once, as `error: …` with their cause chain.
 
 mod bench;
+mod check;
 mod demo;
 mod fabric;
 mod solve;
@@ -37,6 +38,8 @@ pub struct Args {
 pub enum Command {
     /// Solve one increment from its tables and write the contact forces.
     Solve(SolveArgs),
+    /// Validate a campaign manifest and every increment's inputs without solving.
+    Check(CheckArgs),
     /// Turn a 3DXRD grain file into per-grain stresses (and strains) to check before solving.
     Stress(StressArgs),
     /// Extract the fabric (grains, contacts, normals, platen contacts) from a labelled CT volume.
@@ -47,6 +50,14 @@ pub enum Command {
     Demo(DemoArgs),
     /// Time generation, assembly and solves on generated 3D packings (performance, not a test).
     Bench(BenchArgs),
+}
+
+/// `grainforce check`.
+#[derive(Debug, clap::Args)]
+pub struct CheckArgs {
+    /// The campaign manifest (campaign.toml).
+    #[arg(value_name = "MANIFEST")]
+    pub manifest: PathBuf,
 }
 
 /// `grainforce synth`.
@@ -371,6 +382,7 @@ pub struct SolveArgs {
 pub fn run(args: Args) -> i32 {
     let result = match args.command {
         Command::Solve(a) => solve::run(a),
+        Command::Check(a) => check::run(a),
         Command::Stress(a) => stress::run(a),
         Command::Fabric(a) => fabric::run(a),
         Command::Synth(a) => synth::run(a),

@@ -6,28 +6,37 @@ use crate::common::*;
 use grainforce::assemble::{assemble, AssembleParams};
 use grainforce::fabric::Dim;
 use grainforce::solve::{solve, Backend, Method, SolveParams, Weighting};
-use grainforce::synth::{generate, Noise, NoiseStd, SynthParams};
+use grainforce::synth::{generate, Admissibility, Noise, NoiseStd, SynthParams};
 
 fn params(dim: Dim, n: usize, friction: f64, seed: u64) -> SynthParams {
     SynthParams { dim, n_grains: n, friction, seed, ..SynthParams::default() }
 }
 
+/// Large packings: equilibrium-only networks (exact balance, not all compressive) and a shorter
+/// relaxation, so that the test stays fast; the least-squares estimators do not need admissibility.
+fn large(dim: Dim, n: usize, seed: u64) -> SynthParams {
+    SynthParams { admissibility: Admissibility::EquilibriumOnly, relax_iterations: 1500, ..params(dim, n, 0.5, seed) }
+}
+
 #[test]
 fn noise_free_networks_are_recovered_by_every_estimator() {
+    // Admissible networks (compressive, inside the cone): every estimator, the conic one included.
+    // Equilibrium-only networks of up to 5,000 grains: the least-squares estimators.
     let cases = [
-        (Dim::Two, 10, 0.0),
-        (Dim::Two, 200, 0.5),
-        (Dim::Three, 10, 0.5),
-        (Dim::Three, 300, 0.0),
-        (Dim::Three, 1000, 0.5),
-        (Dim::Two, 5000, 0.3),
-        (Dim::Three, 5000, 0.5),
+        (Dim::Two, 10, 0.0, true),
+        (Dim::Two, 150, 0.5, true),
+        (Dim::Three, 10, 0.5, true),
+        (Dim::Three, 150, 0.0, true),
+        (Dim::Three, 300, 0.5, true),
+        (Dim::Two, 5000, 0.5, false),
+        (Dim::Three, 5000, 0.5, false),
     ];
-    for (dim, n, mu) in cases {
-        let syn = generate(&params(dim, n, mu, 7)).unwrap();
+    for (dim, n, mu, exact) in cases {
+        let p = if exact { params(dim, n, mu, 7) } else { large(dim, n, 7) };
+        let syn = generate(&p).unwrap();
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
         let mut methods = vec![(Method::LeastSquares, Backend::Normal), (Method::Equilibrium, Backend::Normal)];
-        if n <= 1000 {
+        if exact {
             methods.push((Method::LeastSquares, Backend::Qr));
             methods.push((Method::Conic { friction: Some(mu) }, Backend::Normal));
         }
@@ -51,8 +60,8 @@ fn error_at(syn: &grainforce::synth::Synthetic, s: f64, reps: u64, method: Metho
     for r in 0..reps {
         let mut p = params(syn.fabric.dim, syn.fabric.grains.len(), 0.5, 11);
         p.noise = Some(Noise { std: NoiseStd::Relative(s) });
-        p.seed = 11; // same fabric and truth...
-        let noisy = grainforce::synth::perturb_stresses(syn, &p, 1000 + r).unwrap(); // ...new noise
+        // The same fabric and true forces, a new noise draw.
+        let noisy = grainforce::synth::perturb_stresses(syn, &p, 1000 + r).unwrap();
         let sys = assemble(&syn.fabric, &noisy, &AssembleParams::default());
         let sol = solve(&sys, &syn.fabric, &SolveParams { method, weighting: Weighting::Unit, ..Default::default() }).unwrap();
         acc += rms_rel_error(&sol.forces, &syn.true_forces);
@@ -62,7 +71,7 @@ fn error_at(syn: &grainforce::synth::Synthetic, s: f64, reps: u64, method: Metho
 
 #[test]
 fn force_error_grows_linearly_with_noise() {
-    let syn = generate(&params(Dim::Three, 400, 0.5, 11)).unwrap();
+    let syn = generate(&large(Dim::Three, 400, 11)).unwrap();
     let levels = [1e-4, 3e-4, 1e-3, 3e-3, 1e-2];
     let errs: Vec<f64> = levels.iter().map(|&s| error_at(&syn, s, 4, Method::LeastSquares)).collect();
     // Least-squares fit of log(err) = a + b log(s): slope 1 for a linear estimator.
@@ -79,7 +88,7 @@ fn force_error_grows_linearly_with_noise() {
 
 #[test]
 fn exact_equilibrium_is_no_worse_than_least_squares_over_monte_carlo() {
-    let syn = generate(&params(Dim::Three, 300, 0.5, 13)).unwrap();
+    let syn = generate(&large(Dim::Three, 300, 13)).unwrap();
     let reps = 40;
     let lsq = error_at(&syn, 1e-2, reps, Method::LeastSquares);
     let eq = error_at(&syn, 1e-2, reps, Method::Equilibrium);

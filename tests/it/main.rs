@@ -5,3 +5,4 @@ mod common;
 mod dem;
 mod paper;
 mod cli_solve;
+mod generated;
