@@ -141,6 +141,8 @@ pub fn read_imaged11_map(path: &Path, options: &ReadOptions) -> Result<Vec<Diffr
                     for k in 0..3 {
                         v[k] = number(path, line, "translation", f[k])?;
                     }
+                    // A translation without a declared unit is reported here, on its line.
+                    need_unit(path, options).map_err(|e| e.at_line(line).in_column("translation"))?;
                     p.translation = Some((Vec3::new(v[0], v[1], v[2]), line));
                 }
                 "npks" => {
