@@ -374,7 +374,31 @@ impl BoundarySpec {
 pub fn read_boundaries(path: &Path, dim: Dim, units: &InputUnits) -> Result<Vec<Boundary>, InputError> {
     let text = std::fs::read_to_string(path).map_err(|e| InputError::io(path, &e))?;
     let file: BoundariesFile = toml::from_str(&text).map_err(|e| toml_error(path, &text, &e))?;
-    file.boundary.iter().map(|b| b.to_boundary(dim, units, path)).collect()
+    file.boundary
+        .iter()
+        .enumerate()
+        .map(|(k, b)| {
+            b.to_boundary(dim, units, path).map_err(|e| match e.column.as_deref().and_then(|key| boundary_key_line(&text, k, key)) {
+                Some(l) => e.at_line(l),
+                None => e,
+            })
+        })
+        .collect()
+}
+
+/// The 1-based line where `key` is set in the `k`-th `[[boundary]]` table of `text`, so that a
+/// wrong vector length is reported on its line (serde does not keep spans past parsing).
+fn boundary_key_line(text: &str, k: usize, key: &str) -> Option<usize> {
+    let mut block = None;
+    for (i, l) in text.lines().enumerate() {
+        let t = l.trim_start();
+        if t.starts_with("[[boundary]]") {
+            block = Some(block.map_or(0, |b| b + 1));
+        } else if block == Some(k) && t.strip_prefix(key).is_some_and(|r| r.trim_start().starts_with('=')) {
+            return Some(i + 1);
+        }
+    }
+    None
 }
 
 /// A TOML error with its line.
