@@ -163,6 +163,11 @@ pub enum PartnerRef {
 /// Tolerance on |n| − 1 above which a normal is rejected rather than renormalised.
 pub const NORMAL_TOLERANCE: f64 = 1e-3;
 
+/// Largest |coordinate| (m) accepted for a centroid or contact point. A specimen 10⁶ km across is
+/// a unit error or corruption, and coordinates near f64::MAX overflow when the solver squares
+/// them (the normal matrix KᵀK becomes infinite and its factorisation panicked).
+pub const MAX_COORDINATE: f64 = 1e9;
+
 /// The fabric of one increment, validated: ids unique, references resolved, volumes positive,
 /// normals unit.
 #[derive(Debug, Clone, PartialEq)]
@@ -213,6 +218,13 @@ impl Fabric {
             }
             if !g.centroid.iter().all(|v| v.is_finite()) {
                 return Err(err(InputErrorKind::Value, "x", format!("grain {} has a non-finite centroid", g.id)));
+            }
+            if let Some(k) = g.centroid.iter().position(|v| v.abs() > MAX_COORDINATE) {
+                return Err(err(
+                    InputErrorKind::Physics,
+                    ["x", "y", "z"][k],
+                    format!("grain {} has a centroid coordinate of {:e} m, beyond ±{MAX_COORDINATE:e} m: check the length unit", g.id, g.centroid[k]),
+                ));
             }
             if dim == Dim::Two && g.centroid.z != 0.0 {
                 return Err(err(InputErrorKind::Value, "z", format!("grain {} has z = {} in a 2D fabric", g.id, g.centroid.z)));
@@ -295,6 +307,13 @@ impl Fabric {
             };
             if !c.point.iter().all(|v| v.is_finite()) {
                 return Err(err(InputErrorKind::Value, "x", format!("contact {} has a non-finite contact point", c.id)));
+            }
+            if let Some(k) = c.point.iter().position(|v| v.abs() > MAX_COORDINATE) {
+                return Err(err(
+                    InputErrorKind::Physics,
+                    ["x", "y", "z"][k],
+                    format!("contact {} has a point coordinate of {:e} m, beyond ±{MAX_COORDINATE:e} m: check the length unit", c.id, c.point[k]),
+                ));
             }
             if dim == Dim::Two && c.point.z != 0.0 {
                 return Err(err(InputErrorKind::Value, "z", format!("contact {} has z = {} in a 2D fabric", c.id, c.point.z)));
