@@ -276,6 +276,9 @@ pub fn read_contacts(path: &Path, dim: Dim, units: &InputUnits) -> Result<Vec<Co
     Ok(out)
 }
 
+/// The range of a grain stress's standard deviation accepted by [`read_stress`] (Pa).
+pub const STD_RANGE: (f64, f64) = (1e-30, 1e30);
+
 /// Reads `stress.csv` and aligns it with the grains of `fabric`. Grains absent from the table
 /// have no measurement (they keep their equilibrium rows). A stress row for a grain that is not
 /// in the fabric is an error naming it. Returns the stresses and the ids of table rows, in order.
@@ -308,10 +311,24 @@ pub fn read_stress(path: &Path, fabric: &Fabric, units: &InputUnits) -> Result<G
             ]),
             Dim::Two => Stress::from_voigt_2d([r.f64("sxx")? * s, r.f64("syy")? * s, r.f64("sxy")? * s]),
         };
+        // A value finite in the declared unit can overflow in Pa (1e308 MPa).
+        let cols: &[&str] = if dim == Dim::Three { &["sxx", "syy", "szz", "syz", "sxz", "sxy"] } else { &["sxx", "syy", "sxy"] };
+        if let Some(c) = cols.iter().find(|c| r.f64(c).is_ok_and(|v| !(v * s).is_finite())) {
+            return Err(r.error(InputErrorKind::Value, c, format!("'{}' overflows when converted to Pa", r.text(c))));
+        }
         let std = r.opt_f64("std")?.map(|v| v * s);
         if let Some(sd) = std {
             if sd <= 0.0 {
                 return Err(r.error(InputErrorKind::Value, "std", format!("standard deviation {sd} must be positive")));
+            }
+            // The weights are ratios of stds and are squared in the normal equations: stds
+            // 1e300 apart overflowed them (and the solver's factorisation panicked).
+            if !(STD_RANGE.0..=STD_RANGE.1).contains(&sd) {
+                return Err(r.error(
+                    InputErrorKind::Physics,
+                    "std",
+                    format!("standard deviation {sd:e} Pa is outside [{:e}, {:e}] Pa: check the stress unit", STD_RANGE.0, STD_RANGE.1),
+                ));
             }
         }
         out.stress[gi] = Some(st);
