@@ -646,7 +646,44 @@ fn mutations_change_the_input() {
 // Regression inputs: panics found by fuzzing, named after what broke
 // ---------------------------------------------------------------------------------------------
 
-// (added below as they are found)
+// Found by hand-fuzzing the binary with the hostile numbers of [`HOSTILE`]: values finite in
+// the file but near f64::MAX made the normal matrix infinite, and `grainforce solve` panicked
+// in `solve::analyse` ("a positive shift makes the normal matrix definite") with exit 101.
+// Fixed at the input edge (fabric::MAX_COORDINATE, tables::STD_RANGE, overflow on conversion).
+
+fn regression(k: usize, text: &str, needle: &str) {
+    let d = tempfile::tempdir().unwrap();
+    let mut files: [Option<&[u8]>; 4] = [None; 4];
+    files[k] = Some(text.as_bytes());
+    for method in ["lsq", "equilibrium", "conic"] {
+        let (code, err) = solve_with(d.path(), files, &["--method", method, "--stress-unit", "MPa"]);
+        assert_eq!(code, Some(2), "--method {method}: {err}");
+        assert!(err.contains(needle), "--method {method}: stderr lacks '{needle}': {err}");
+    }
+}
+
+#[test]
+fn regression_solve_panicked_on_a_centroid_of_1e308() {
+    regression(0, "grain,x,y,z,volume\n1,0,0,0,1\n2,1e308,0,0,1\n", "grains.csv:3: column 'x': grain 2 has a centroid coordinate of 1e308 m");
+}
+
+#[test]
+fn regression_solve_panicked_on_a_contact_point_of_1e308() {
+    let c = "contact,grain_a,grain_b,x,y,z,nx,ny,nz\n1,1,2,0.5,0,0,1,0,0\n2,1,top,-0.5,0,0,-1,0,0\n3,2,top,1e308,0,0,1,0,0\n";
+    regression(1, c, "contacts.csv:4: column 'x': contact 3 has a point coordinate of 1e308 m");
+}
+
+#[test]
+fn regression_solve_panicked_on_stds_1e308_apart() {
+    let s = "grain,sxx,syy,szz,syz,sxz,sxy,std\n1,-1,0,0,0,0,0,1e302\n2,-1,0,0,0,0,0,1\n";
+    regression(2, s, "stress.csv:2: column 'std': standard deviation 1e308 Pa is outside");
+}
+
+#[test]
+fn regression_stress_in_mpa_overflowing_pa_was_accepted_as_infinite() {
+    let s = "grain,sxx,syy,szz,syz,sxz,sxy\n1,-1,0,0,0,0,0\n2,-1,0,0,0,1e308,0\n";
+    regression(2, s, "stress.csv:3: column 'sxz': '1e308' overflows when converted to Pa");
+}
 
 // ---------------------------------------------------------------------------------------------
 // The binary
@@ -719,7 +756,7 @@ fn binary_rejects_malformed_inputs_with_exit_2() {
 /// an input error (exit 2) names the file.
 #[test]
 fn binary_never_panics_on_mutated_inputs() {
-    let n: usize = std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).map(|c: usize| (c / 8).max(12)).unwrap_or(12);
+    let n: usize = std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).map(|c: usize| (c / 8).max(24)).unwrap_or(24);
     let d = tempfile::tempdir().unwrap();
     let mut runner = proptest::test_runner::TestRunner::new(cases(n as u32));
     let strat = (0usize..4, proptest::collection::vec(mutation(), 1..4));
