@@ -257,7 +257,8 @@ impl NormalSystem {
             Err(_) => {
                 // Only reachable when the rank analysis was skipped on a deficient system: a tiny
                 // shift gives a minimum-norm-like answer rather than a crash.
-                shifted = Factor::llt(normal_upper(kw.as_ref(), None, 1e-12).as_ref()).expect("shifted normal matrix is definite");
+                let scale = power_iteration(kw, 10).max(f64::MIN_POSITIVE);
+                shifted = Factor::llt(normal_upper(kw.as_ref(), None, 1e-12 * scale).as_ref()).expect("a relative shift makes a finite normal matrix definite");
                 &shifted
             }
         };
@@ -433,6 +434,9 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
     if c.unknowns > c.equations {
         return Err(SolveError::Underdetermined { unknowns: c.unknowns, equations: c.equations, ratio: c.contacts_per_grain(), bound: c.bound() });
     }
+    if let Some(row) = first_non_finite(sys) {
+        return Err(SolveError::NonFinite { row });
+    }
     let w = row_weights(sys, params.weighting);
     let normal = (!params.skip_analysis || (params.method == Method::LeastSquares && params.backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
     let rank = if params.skip_analysis {
@@ -464,6 +468,15 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         }
     };
     Ok(finish(sys, &w, x, rank, iterations, conic_status, params.method))
+}
+
+/// The first row of `K` or `b` with a non-finite value.
+fn first_non_finite(sys: &System) -> Option<usize> {
+    if let Some(i) = sys.b.iter().position(|v| !v.is_finite()) {
+        return Some(i);
+    }
+    let k = sys.k.as_ref();
+    k.val().iter().position(|v| !v.is_finite()).map(|p| k.symbolic().row_idx()[p])
 }
 
 /// Residual measures and forces of a scaled solution.
