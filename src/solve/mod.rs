@@ -196,6 +196,12 @@ pub enum SolveError {
         first: String,
     },
     /// The dense path was asked for a system too large for it.
+    /// The system contains NaN or infinite values (input beyond the range of f64 after scaling).
+    #[error("the assembled system has non-finite values (row {row}): check the input magnitudes and units")]
+    NonFinite {
+        /// The first non-finite row.
+        row: usize,
+    },
     #[error("the dense SVD path is for small systems ({unknowns} unknowns > {limit}); use the sparse backends")]
     TooLargeForDense {
         /// Unknowns.
