@@ -195,13 +195,13 @@ pub enum SolveError {
         /// The first.
         first: String,
     },
-    /// The dense path was asked for a system too large for it.
     /// The system contains NaN or infinite values (input beyond the range of f64 after scaling).
     #[error("the assembled system has non-finite values (row {row}): check the input magnitudes and units")]
     NonFinite {
         /// The first non-finite row.
         row: usize,
     },
+    /// The dense path was asked for a system too large for it.
     #[error("the dense SVD path is for small systems ({unknowns} unknowns > {limit}); use the sparse backends")]
     TooLargeForDense {
         /// Unknowns.
