@@ -639,14 +639,13 @@ fn missing_and_bad_files_are_named_with_the_manifest_line() {
     std::fs::write(&mp, "[campaign]\nname = 3\n").unwrap();
     let e = check(&mp).unwrap_err();
     assert_eq!(e.line, Some(2), "{e}");
-    // A labelled volume is reported as not supported yet, at its line.
+    // A labelled volume that is not an image is rejected naming the file.
     let vol = FIXTURE_MANIFEST.replacen("grains = \"fabric/grains.csv\"\ncontacts = \"fabric/contacts.csv\"\nstrain = \"inc001", "labels = \"fabric/grains.csv\"\nvoxel_size = \"6.5um\"\nstrain = \"inc001", 1);
     std::fs::write(&mp, &vol).unwrap();
     std::fs::write(d.path().join("inc001/grains.map"), "").unwrap();
     let rep = check(&mp).unwrap();
     let e = rep.increments[1].result.as_ref().unwrap_err();
-    assert!(e.to_string().contains("not supported yet"), "{e}");
-    assert_eq!(e.line, Some(46), "{e}");
+    assert!(e.file.ends_with("fabric/grains.csv"), "{e}");
 }
 
 // ------------------------------------------------------------------ HDF5 tables

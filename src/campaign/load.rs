@@ -116,15 +116,29 @@ pub fn load_increment(m: &Manifest, inc: &IncrementSpec) -> Result<LoadedIncreme
             need_file(m, inc, "fabric", path)?;
             h5tables::read_h5_fabric(path, m.dim, &m.units, boundaries, &m.path)?
         }
-        FabricSpec::Volume { labels, .. } => {
+        FabricSpec::Volume { labels, dataset, voxel_size, origin } => {
             need_file(m, inc, "labels", labels)?;
-            return Err(at_key(
-                m,
-                inc,
-                InputErrorKind::Format,
-                "labels",
-                format!("a labelled volume ({}) as the fabric is not supported yet: extract the tables with `grainforce fabric` and give grains and contacts", labels.display()),
-            ));
+            // Each declared boundary with an axis-aligned outward normal is that face of the imaged
+            // domain (outward −x: xmin, …): the grains touching the face touch the boundary.
+            let mut p = crate::fabric::volume::VolumeParams::new(*voxel_size);
+            p.origin = *origin;
+            p.dataset = dataset.clone();
+            for b in &boundaries {
+                let face = ["xmin", "xmax", "ymin", "ymax", "zmin", "zmax"].iter().enumerate().find(|(k, _)| {
+                    let mut n = crate::tensor::Vec3::zeros();
+                    n[k / 2] = if k % 2 == 0 { -1.0 } else { 1.0 };
+                    (b.normal - n).norm() < 1e-9
+                });
+                if let Some((_, name)) = face {
+                    let f: crate::fabric::volume::Face = name.parse().expect("a face name");
+                    p.domain_boundaries.push((f, b.name.clone()));
+                }
+            }
+            let vf = crate::fabric::volume::extract_fabric(labels, &p, &|_, _| {}).map_err(|e| match e {
+                crate::fabric::volume::VolumeError::Input(e) => e,
+                crate::fabric::volume::VolumeError::Write(w) => InputError::new(InputErrorKind::Io, labels, w.to_string()),
+            })?;
+            vf.to_fabric(m.dim, boundaries)?
         }
     };
     let mut report = LoadReport::default();
