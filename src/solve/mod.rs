@@ -600,7 +600,7 @@ mod tests {
     use super::*;
     use crate::assemble::{assemble, AssembleParams};
     use crate::fabric::{Boundary, ContactId, ContactRecord, Dim, FabricSources, Grain, GrainId, GrainStresses, PartnerRef};
-    use crate::tensor::{Stress, Mat3};
+    use crate::tensor::Stress;
     use rand::{Rng, SeedableRng};
 
     /// A jittered simple-cubic lattice of spheres with lattice-neighbour contacts and six smooth
@@ -700,19 +700,7 @@ mod tests {
             z.iter_mut().zip(&r).for_each(|(a, d)| *a += d);
         }
         let forces = sys.forces(&z[..n]);
-        (forces.clone(), GrainStresses::from_stresses(eq5(fabric, &forces)))
-    }
-
-    /// Eq. 5: σ̄_p = (1/V_p) Σ_α s_pα sym(f_α ⊗ l_pα).
-    pub(crate) fn eq5(fabric: &Fabric, forces: &[Vec3]) -> Vec<Stress> {
-        let mut m = vec![Mat3::zeros(); fabric.grains.len()];
-        for (c, f) in fabric.contacts.iter().zip(forces) {
-            m[c.a] += f * (c.point - fabric.grains[c.a].centroid).transpose();
-            if let crate::fabric::Partner::Grain(b) = c.b {
-                m[b] -= f * (c.point - fabric.grains[b].centroid).transpose();
-            }
-        }
-        m.iter().zip(&fabric.grains).map(|(m, g)| Stress(crate::tensor::sym(m) / g.volume)).collect()
+        (forces.clone(), GrainStresses::from_stresses(crate::diagnostics::grain_stress_reconstructed(fabric, &forces)))
     }
 
     fn max_rel_error(a: &[Vec3], b: &[Vec3]) -> f64 {

@@ -40,7 +40,8 @@ fn noise_free_networks_are_recovered_by_every_estimator() {
             methods.push((Method::LeastSquares, Backend::Qr));
             methods.push((Method::Conic { friction: Some(mu) }, Backend::Normal));
         }
-        if n <= 300 {
+        if n <= 150 {
+            // nalgebra's dense SVD is cubic: the cross-check stays on small systems.
             methods.push((Method::LeastSquares, Backend::DenseSvd));
         }
         for (method, backend) in methods {
