@@ -6,6 +6,11 @@
 //! contacts at the median of their longest extent; every grain with contacts on both sides
 //! sends its contacts on the smaller side into the separator; order the two halves recursively,
 //! then the separator. The result is a permutation of the unknowns (contacts kept together).
+//!
+//! Status: experimental, not used by default. On a jittered cubic lattice of 2,744 grains
+//! (26k unknowns) it gave nnz(L) = 17.7 M against AMD's 13.4 M (and the inverse permutation
+//! 85 M, which confirms the convention `perm[new] = old`): these separators are too thick (every
+//! contact of a straddling grain). Kept for the performance work of issue 8.
 
 use crate::assemble::System;
 use crate::fabric::{Fabric, Partner};
