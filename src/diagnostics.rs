@@ -234,3 +234,18 @@ pub fn relative_difference(a: &Mat3, b: &Mat3) -> Option<f64> {
     }
     (any && den > 0.0).then(|| (num / den).sqrt())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn relative_difference_skips_unknown_components() {
+        let b = Mat3::new(2.0, f64::NAN, 0.0, f64::NAN, -1.0, 0.0, 0.0, 0.0, 0.0);
+        let a = Mat3::new(2.0, 5.0, 0.0, 5.0, -2.0, 0.0, 0.0, 0.0, 0.0);
+        // Only xx, yy (and the zero entries) compare: |(0, −1)| / |(2, −1)| = 1/√5.
+        let d = relative_difference(&a, &b).unwrap();
+        assert!((d - 1.0 / 5f64.sqrt()).abs() < 1e-15, "{d}");
+        assert!(relative_difference(&a, &Mat3::from_element(f64::NAN)).is_none());
+    }
+}

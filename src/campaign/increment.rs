@@ -10,7 +10,7 @@ use crate::error::InputError;
 use crate::fabric::tables;
 use crate::fabric::{Dim, Fabric, GrainStresses};
 use crate::solve::{solve, Solution, SolveError, SolveParams};
-use crate::tensor::{Mat3, Stress, Vec3};
+use crate::tensor::{Mat3, Stress};
 use crate::units::InputUnits;
 
 /// The input files of one increment, with their declared units.
@@ -253,20 +253,4 @@ impl Summary {
         }
         s
     }
-}
-
-/// The force of each contact, for writers: `(f, fn, ft)` with NaN where there is no normal.
-pub fn force_components(fabric: &Fabric, forces: &[Vec3]) -> Vec<(Vec3, f64, f64)> {
-    fabric
-        .contacts
-        .iter()
-        .zip(forces)
-        .map(|(c, f)| match fabric.normal(c) {
-            Some(n) => {
-                let (a, b) = crate::output::csv::normal_tangential(f, &n);
-                (*f, a, b)
-            }
-            None => (*f, f64::NAN, f64::NAN),
-        })
-        .collect()
 }

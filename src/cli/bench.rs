@@ -45,7 +45,7 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         let t_asm = t.elapsed().as_secs_f64();
         let w = row_weights(&sys, Weighting::Unit);
         let t = Instant::now();
-        let rank = if a.skip_rank { None } else { Some(analyse(&sys, &syn.fabric, &w, 1e8)) };
+        let rank = if a.skip_rank { None } else { Some(analyse(&sys, &w, 1e8)) };
         let t_rank = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let (x, _) = lsq_normal(&sys, &w);

@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use super::{Boundary, ContactId, ContactRecord, Dim, Fabric, FabricSources, Grain, GrainId, GrainStresses, Partner, PartnerRef};
+use super::{Boundary, ContactId, ContactRecord, Dim, Fabric, FabricSources, Grain, GrainId, GrainStresses, PartnerRef};
 use crate::error::{InputError, InputErrorKind};
 use crate::output::atomic::{write_atomic, WriteError};
 use crate::tensor::{Stress, Vec3};
@@ -583,11 +583,6 @@ fn opt(w: &mut dyn Write, v: Option<f64>) -> io::Result<()> {
         Some(x) => write!(w, ",{x}"),
         None => write!(w, ","),
     }
-}
-
-/// Whether a contact is on a boundary (for writers that need the partner kind).
-pub fn is_boundary(p: &Partner) -> bool {
-    matches!(p, Partner::Boundary(_))
 }
 
 #[cfg(test)]

@@ -293,12 +293,12 @@ impl NormalSystem {
 /// Rank and condition of the weighted K: Cholesky of `KᵀW²K`, inverse and power iteration for
 /// the extreme eigenvalues, and, if the columns are dependent, subspace iteration for the null
 /// space (the contacts it touches are reported).
-pub fn analyse(sys: &System, fabric: &Fabric, w: &[f64], limit: f64) -> RankReport {
-    analyse_normal(sys, fabric, &NormalSystem::new(sys, w), limit)
+pub fn analyse(sys: &System, w: &[f64], limit: f64) -> RankReport {
+    analyse_normal(sys, &NormalSystem::new(sys, w), limit)
 }
 
 /// [`analyse`] on an already factorised [`NormalSystem`].
-pub fn analyse_normal(sys: &System, fabric: &Fabric, ns: &NormalSystem, limit: f64) -> RankReport {
+pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport {
     let n = sys.unknowns.len();
     if n == 0 {
         return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![] };
@@ -357,7 +357,6 @@ pub fn analyse_normal(sys: &System, fabric: &Fabric, ns: &NormalSystem, limit: f
             }
         }
     }
-    let _ = fabric;
     RankReport {
         rank: n - nullity.max(1),
         full_rank: false,
@@ -448,7 +447,7 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
     let rank = if params.skip_analysis {
         None
     } else {
-        let r = analyse_normal(sys, fabric, normal.as_ref().expect("formed for the analysis"), params.rank_condition_limit);
+        let r = analyse_normal(sys, normal.as_ref().expect("formed for the analysis"), params.rank_condition_limit);
         if !r.full_rank {
             let described = r.undetermined.iter().map(|&ci| fabric.describe_contact(ci)).collect();
             return Err(SolveError::RankDeficient { rank: r.rank, unknowns: n, condition: r.condition, undetermined: r.undetermined.clone(), described });
