@@ -62,6 +62,8 @@ pub struct IncrementResult {
     pub macro_reconstructed: Option<Mat3>,
     /// ⟨σ⟩ from the boundary totals and areas, where known.
     pub macro_applied: Option<Mat3>,
+    /// Grains flagged as mis-measured, where flagging ran.
+    pub flagged: Option<Vec<bool>>,
 }
 
 /// An increment could not be processed.
@@ -107,7 +109,7 @@ pub fn process(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vo
     let macro_measured = volume.map(|(v, _)| diagnostics::macro_stress_measured(&fabric, &stresses, v));
     let macro_reconstructed = volume.map(|(v, _)| diagnostics::macro_stress_reconstructed(&fabric, &solution.forces, v));
     let macro_applied = diagnostics::applied_stress_from_boundaries(&fabric);
-    Ok(IncrementResult { counts: sys.counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied })
+    Ok(IncrementResult { counts: sys.counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied, flagged: None })
 }
 
 /// The summary of an increment, as printed and as written to `--summary` JSON.

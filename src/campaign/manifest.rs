@@ -785,7 +785,7 @@ fn check_transform(ft: &FrameTransformSpec, units: &InputUnits, cx: &Ctx, sec: &
 
 /// `ids = [0, 5, 10]`, `"0..=99"` (inclusive), `"0..100"` (exclusive), optionally with a step
 /// `"0..=99:5"`.
-fn parse_ids(v: &toml::Value) -> Result<Vec<i64>, String> {
+pub(crate) fn parse_ids(v: &toml::Value) -> Result<Vec<i64>, String> {
     match v {
         toml::Value::Array(a) => {
             if a.is_empty() {

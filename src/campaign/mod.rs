@@ -5,3 +5,4 @@ pub mod increment;
 pub mod manifest;
 pub mod load;
 pub mod check;
+pub mod run;

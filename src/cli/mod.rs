@@ -8,6 +8,8 @@ mod bench;
 mod check;
 mod demo;
 mod fabric;
+mod merge;
+mod run;
 mod solve;
 mod stress;
 mod synth;
@@ -36,6 +38,10 @@ pub struct Args {
 /// The subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Process a whole campaign (every increment of a manifest) into one netCDF results file.
+    Run(RunArgs),
+    /// Join the part files of a sharded run (`run --shard k/n`) into one results file.
+    Merge(MergeArgs),
     /// Solve one increment from its tables and write the contact forces.
     Solve(SolveArgs),
     /// Validate a campaign manifest and every increment's inputs without solving.
@@ -50,6 +56,114 @@ pub enum Command {
     Demo(DemoArgs),
     /// Time generation, assembly and solves on generated 3D packings (performance, not a test).
     Bench(BenchArgs),
+}
+
+/// `grainforce run`.
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// The campaign manifest (campaign.toml).
+    #[arg(value_name = "MANIFEST")]
+    pub manifest: PathBuf,
+    /// The results file (netCDF-4).
+    #[arg(short, long, value_name = "NC", default_value = "results.nc")]
+    pub output: PathBuf,
+    /// Estimator (default: the manifest's [solver] method, else lsq).
+    #[arg(long, value_enum)]
+    pub method: Option<MethodArg>,
+    /// Coulomb friction coefficient μ for --method conic (omit for no-tension only).
+    #[arg(long, value_name = "MU")]
+    pub friction: Option<f64>,
+    /// Linear-algebra backend of the least-squares solve.
+    #[arg(long, value_enum)]
+    pub backend: Option<BackendArg>,
+    /// Tikhonov regularisation weight (scaled units) for --method conic.
+    #[arg(long, value_name = "TAU")]
+    pub tikhonov: Option<f64>,
+    /// Weigh every equation equally instead of by the measurement uncertainties.
+    #[arg(long)]
+    pub unweighted: bool,
+    /// Flag mis-measured grains and solve again without their stress rows, until no new grain is
+    /// flagged (also `[diagnostics] flag_outliers = true`).
+    #[arg(long)]
+    pub flag_outliers: bool,
+    /// Increments to run, by id: `3..10` (10 excluded), `3..=10`, `0..=99:5`, lists `1,4,7`.
+    #[arg(long, value_name = "IDS")]
+    pub increments: Option<String>,
+    /// Run part k of n (every n-th increment of the selection, starting with the k-th; 1 ≤ k ≤ n),
+    /// e.g. for a Slurm job array; join the parts with `grainforce merge`.
+    #[arg(long, value_name = "K/N")]
+    pub shard: Option<String>,
+    /// Keep the increments already computed (in the checkpoints `<OUTPUT>.parts/` of an
+    /// interrupted run, or in an existing OUTPUT) and compute only the others.
+    #[arg(long)]
+    pub resume: bool,
+    /// Worker threads (default: one per core). Results do not depend on it.
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
+    /// Also write the summary table as JSON.
+    #[arg(long, value_name = "JSON")]
+    pub summary: Option<PathBuf>,
+    /// No progress bar and no summary table; errors only.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+impl RunArgs {
+    /// The solver parameters: the flags over the manifest's `[solver]`; `None` if no flag is given.
+    pub fn solver(&self, defaults: &crate::solve::SolveParams) -> Result<Option<crate::solve::SolveParams>, String> {
+        use crate::solve::{Backend, Method, Weighting};
+        if self.method.is_none() && self.friction.is_none() && self.backend.is_none() && self.tikhonov.is_none() && !self.unweighted {
+            return Ok(None);
+        }
+        let mut p = *defaults;
+        if let Some(m) = self.method {
+            p.method = match m {
+                MethodArg::Lsq => Method::LeastSquares,
+                MethodArg::Equilibrium => Method::Equilibrium,
+                MethodArg::Conic => Method::Conic { friction: None },
+            };
+        }
+        if let Some(mu) = self.friction {
+            if !(mu.is_finite() && mu >= 0.0) {
+                return Err(format!("--friction {mu}: the friction coefficient must be ≥ 0"));
+            }
+            match &mut p.method {
+                Method::Conic { friction } => *friction = Some(mu),
+                _ => return Err("--friction only applies to --method conic".into()),
+            }
+        }
+        if let Some(b) = self.backend {
+            p.backend = match b {
+                BackendArg::Normal => Backend::Normal,
+                BackendArg::Qr => Backend::Qr,
+                BackendArg::Dense => Backend::DenseSvd,
+            };
+        }
+        if let Some(t) = self.tikhonov {
+            if !(t.is_finite() && t >= 0.0) {
+                return Err(format!("--tikhonov {t}: must be ≥ 0"));
+            }
+            p.tikhonov = t;
+        }
+        if self.unweighted {
+            p.weighting = Weighting::Unit;
+        }
+        Ok(Some(p))
+    }
+}
+
+/// `grainforce merge`.
+#[derive(Debug, clap::Args)]
+pub struct MergeArgs {
+    /// The part files (results files of `grainforce run --shard k/n`).
+    #[arg(value_name = "PART", required = true)]
+    pub parts: Vec<PathBuf>,
+    /// The merged results file.
+    #[arg(short, long, value_name = "NC")]
+    pub output: PathBuf,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
 }
 
 /// `grainforce check`.
@@ -381,6 +495,8 @@ pub struct SolveArgs {
 /// Runs the command; returns the process exit code.
 pub fn run(args: Args) -> i32 {
     let result = match args.command {
+        Command::Run(a) => run::run(a),
+        Command::Merge(a) => merge::run(a),
         Command::Solve(a) => solve::run(a),
         Command::Check(a) => check::run(a),
         Command::Stress(a) => stress::run(a),

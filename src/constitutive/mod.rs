@@ -580,6 +580,24 @@ impl Material {
         Ok(Stress(crate::tensor::sym(&(u * sig_c * u.transpose()))))
     }
 
+    /// The inverse of Hooke's law, `ε_s = U (C⁻¹ : (Uᵀ σ_s U)) Uᵀ`: the sample-frame strain (tensor
+    /// shears) that gives `stress_sample` for a grain of orientation `orientation`. Used to write
+    /// synthetic diffraction files whose stresses are known. `C` is positive definite (checked when
+    /// the material is made), so the 6×6 map is invertible; it is formed column by column from
+    /// [`Material::stress`], so whatever convention that uses, this is its exact inverse.
+    pub fn strain_of_stress(&self, stress_sample: &Mat3, orientation: Option<&Mat3>) -> Result<Mat3, StressError> {
+        let mut m = nalgebra::Matrix6::<f64>::zeros();
+        for k in 0..6 {
+            let mut e = [0.0; 6];
+            e[k] = 1.0;
+            let s = self.stress(&crate::tensor::sym_from_voigt(e), orientation)?;
+            m.set_column(k, &nalgebra::Vector6::from(crate::tensor::voigt_of_sym(&s.0)));
+        }
+        let inv = m.try_inverse().expect("a positive definite stiffness is invertible");
+        let e = inv * nalgebra::Vector6::from(crate::tensor::voigt_of_sym(stress_sample));
+        Ok(crate::tensor::sym_from_voigt([e[0], e[1], e[2], e[3], e[4], e[5]]))
+    }
+
     /// The standard deviation of each stress component from that of each strain component,
     /// `std_σ = ‖C‖ std_ε` with `‖C‖` the largest eigenvalue of the Mandel stiffness
     /// ([`Stiffness::norm`]): a conservative bound, exact for the stiffest strain direction and an

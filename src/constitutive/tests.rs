@@ -173,3 +173,17 @@ fn strain_measures_of_a_stretch() {
         assert!((m.stretch_of(&m.of_stretch(&vr)) - vr).amax() < 1e-14, "{m}");
     }
 }
+
+#[test]
+fn strain_of_stress_inverts_hookes_law_for_a_rotated_crystal() {
+    let m = Material::preset("alpha-quartz").unwrap();
+    let u = nalgebra::Rotation3::new(crate::tensor::Vec3::new(0.3, -1.1, 0.7)).into_inner();
+    let eps = crate::tensor::sym_from_voigt([1e-3, -4e-4, 2e-4, 3e-4, -1e-4, 5e-4]);
+    let sig = m.stress(&eps, Some(&u)).unwrap();
+    let back = m.strain_of_stress(&sig.0, Some(&u)).unwrap();
+    assert!((back - eps).amax() < 1e-15, "{}", (back - eps).amax());
+    // Isotropic: uniaxial stress gives ε_xx = σ/E and ε_yy = −νσ/E.
+    let iso = Material::isotropic(70e9, 0.25).unwrap();
+    let e = iso.strain_of_stress(&Mat3::from_diagonal(&crate::tensor::Vec3::new(70e6, 0.0, 0.0)), None).unwrap();
+    assert!((e[(0, 0)] - 1e-3).abs() < 1e-15 && (e[(1, 1)] + 2.5e-4).abs() < 1e-15 && e[(0, 1)].abs() < 1e-18, "{e}");
+}

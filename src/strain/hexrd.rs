@@ -146,3 +146,88 @@ pub fn read_hexrd(path: &Path, options: &ReadOptions) -> Result<Vec<DiffractionG
     }
     Ok(out)
 }
+
+/// One grain of a `grains.out` to write ([`format_grains_out`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct HexrdGrainOut {
+    /// Grain id.
+    pub id: i64,
+    /// Completeness (0–1).
+    pub completeness: f64,
+    /// χ² of the fit.
+    pub chi2: f64,
+    /// Orientation U (crystal → sample, HEXRD crystal frame), a rotation.
+    pub orientation: Mat3,
+    /// Centroid `t_vec_c`, sample frame, **mm**.
+    pub position_mm: Vec3,
+    /// The left stretch V_s (symmetric, positive definite): `I + ε` for a Biot strain ε.
+    pub stretch: Mat3,
+}
+
+/// The text of a HEXRD `grains.out` for `grains`, with HEXRD's header line: per grain `ln(V_s)`
+/// and `inv(V_s)` (off-diagonals × √2) of the stretch, `exp_map_c` of the orientation, in the
+/// column layout that [`read_hexrd`] reads (numbers in shortest round-trip form, so reading
+/// gives back the same values).
+pub fn format_grains_out(grains: &[HexrdGrainOut]) -> String {
+    let mut s = String::from("# ");
+    s += &COLUMNS.join("\t");
+    s.push('\n');
+    let r2 = std::f64::consts::SQRT_2;
+    for g in grains {
+        let ln_v = crate::constitutive::spectral(&g.stretch, f64::ln);
+        let inv_v = crate::constitutive::spectral(&g.stretch, |x| 1.0 / x);
+        let w = Rotation3::from_matrix(&g.orientation).scaled_axis();
+        let vals = [
+            g.completeness,
+            g.chi2,
+            w.x,
+            w.y,
+            w.z,
+            g.position_mm.x,
+            g.position_mm.y,
+            g.position_mm.z,
+            inv_v[(0, 0)],
+            inv_v[(1, 1)],
+            inv_v[(2, 2)],
+            inv_v[(1, 2)] * r2,
+            inv_v[(0, 2)] * r2,
+            inv_v[(0, 1)] * r2,
+            ln_v[(0, 0)],
+            ln_v[(1, 1)],
+            ln_v[(2, 2)],
+            ln_v[(1, 2)],
+            ln_v[(0, 2)],
+            ln_v[(0, 1)],
+        ];
+        s += &g.id.to_string();
+        for v in vals {
+            s += &format!("\t{v:e}");
+        }
+        s.push('\n');
+    }
+    s
+}
+
+#[cfg(test)]
+mod writer_tests {
+    use super::*;
+    use crate::constitutive::Material;
+
+    #[test]
+    fn written_grains_read_back_with_their_strain_orientation_and_position() {
+        let u = Rotation3::new(Vector3::new(0.4, -0.9, 1.3)).into_inner();
+        let eps = sym_from_voigt([1.2e-3, -3e-4, 2e-4, 1e-4, -2e-4, 4e-4]);
+        let g = HexrdGrainOut { id: 17, completeness: 0.93, chi2: 2e-3, orientation: u, position_mm: Vec3::new(0.1, -0.25, 0.75), stretch: Mat3::identity() + eps };
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("grains.out");
+        std::fs::write(&p, format_grains_out(&[g])).unwrap();
+        let m = Material::preset("alpha-quartz").unwrap();
+        let got = read_hexrd(&p, &ReadOptions::for_material(&m)).unwrap();
+        assert_eq!(got.len(), 1);
+        let d = &got[0];
+        assert_eq!(d.id, 17);
+        assert!((d.strain - eps).amax() < 1e-15, "strain {}", (d.strain - eps).amax());
+        assert!((d.orientation.unwrap() - u).amax() < 1e-14);
+        assert!((d.position - Vec3::new(0.1e-3, -0.25e-3, 0.75e-3)).amax() < 1e-18);
+    }
+}

@@ -13,7 +13,7 @@
 //! | [`StrainFormat::Midas`] | `Grains.csv` | `X Y Z`, always µm | `eKen11..33` × 10⁻⁶ (lab frame) | `O11..O33` |
 //! | [`StrainFormat::Table`] | `strain.csv` | optional `x,y,z`, declared unit | `exx..exy` | optional `u11..u33` |
 
-mod hexrd;
+pub mod hexrd;
 mod imaged11;
 pub mod matching;
 mod midas;

@@ -247,6 +247,45 @@ pub fn generate(p: &SynthParams) -> Result<Synthetic, SynthError> {
     Err(SynthError::Infeasible(format!("{} (after {MAX_ATTEMPTS} packings)", last.unwrap_or_default())))
 }
 
+/// A loading sequence on one packing: the packing of [`generate`] (drawn with the first load),
+/// and for each load of `loads` (boundary stress tensors, Pa) the force network that carries it,
+/// with the noise and corruption of `p` drawn from the stream `p.seed + k` for load `k`. The
+/// fabric is the same in every element; only forces and stresses change. A packing that cannot
+/// carry one of the loads inside the cone is replaced by the next stream's, for all loads.
+pub fn generate_loads(p: &SynthParams, loads: &[Mat3]) -> Result<Vec<Synthetic>, SynthError> {
+    let Some(first) = loads.first() else {
+        return Ok(Vec::new());
+    };
+    validate(p)?;
+    let nd = p.dim.n();
+    let mut last = None;
+    'attempt: for attempt in 0..MAX_ATTEMPTS {
+        let p0 = SynthParams { boundary_stress: plane_stress(p.dim, first), ..p.clone() };
+        let packing = pack::pack(&p0, attempt)?;
+        let contacts = pack::detect_contacts(p.dim, &packing, p.gap_tol);
+        let walls = box_walls(p.dim, &packing.lo, &packing.hi, p.thickness);
+        let volumes: Vec<f64> = packing.radii.iter().map(|&r| grain_volume(p.dim, r, p.thickness)).collect();
+        let mut out = Vec::with_capacity(loads.len());
+        for (k, load) in loads.iter().enumerate() {
+            let pk = SynthParams { boundary_stress: plane_stress(p.dim, load), seed: p.seed.wrapping_add(k as u64), ..p.clone() };
+            match network::forces(&pk, &packing, &contacts, &walls) {
+                Ok(forces) => {
+                    let mut syn = assemble(p.dim, &packing.centres, &volumes, &contacts, &walls, forces, packing.lo, packing.hi, p.thickness)?;
+                    perturb::apply(&pk, &mut syn, nd)?;
+                    out.push(syn);
+                }
+                Err(SynthError::Infeasible(msg)) => {
+                    last = Some(msg);
+                    continue 'attempt;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        return Ok(out);
+    }
+    Err(SynthError::Infeasible(format!("{} (after {MAX_ATTEMPTS} packings)", last.unwrap_or_default())))
+}
+
 /// Packings drawn before [`generate`] gives up on an infeasible cone program.
 pub const MAX_ATTEMPTS: u64 = 6;
 

@@ -1,0 +1,661 @@
+//! The time-series driver: every increment of a manifest, in parallel, into one results file.
+//!
+//! [`run_campaign`] selects the increments (`--increments`, `--shard`), loads and solves each one
+//! ([`process_increment`]: inputs → stresses → `K f = b` → forces → diagnostics), turns it into an
+//! [`IncrementRecord`] and writes the records into one netCDF file
+//! ([`crate::output::netcdf::write_results`]).
+//!
+//! Faults: an increment that cannot be read or solved becomes a record with its status code and
+//! the reason (`status`, `status_message`) and the others go on. Nothing half-written is ever
+//! left at the output path: each finished increment is written at once, atomically, as a
+//! one-increment results file into the checkpoint directory `<output>.parts/`; at the end the
+//! records are written to a temporary file that is renamed to the output, and the checkpoints are
+//! removed. A killed run leaves only the checkpoints, and `--resume` ([`RunOptions::resume`])
+//! takes up the increments found there (and in an existing output file) instead of computing them
+//! again; increments whose status is not ok are computed again.
+//!
+//! Every increment is computed sequentially on one thread of the pool (rayon over increments), so
+//! the file does not depend on the number of threads.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use super::increment::{process, IncrementResult, VolumeSpec};
+use super::load::{load_increment, LoadedIncrement};
+use super::manifest::{parse_ids, IncrementSpec, Manifest};
+use crate::diagnostics;
+use crate::error::InputError;
+use crate::output::netcdf::{
+    read_results, status, write_results, ContactRecordOut, GrainRecord, IncrementRecord, NetcdfError, ResultsFile, ResultsMeta,
+};
+use crate::solve::{Method, SolveError, SolveParams};
+
+/// `--shard k/n`: run the increments at positions `k−1, k−1+n, k−1+2n, …` of the selection (k is
+/// 1-based, so that `1/4 … 4/4` are the four parts).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    /// This part, 1 ≤ k ≤ n.
+    pub index: usize,
+    /// Number of parts.
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("--shard '{s}': expected k/n with 1 ≤ k ≤ n, e.g. 2/8 (for a Slurm array numbered from 0 use $((SLURM_ARRAY_TASK_ID+1))/n)");
+        let (k, n) = s.split_once('/').ok_or_else(bad)?;
+        let k: usize = k.trim().parse().map_err(|_| bad())?;
+        let n: usize = n.trim().parse().map_err(|_| bad())?;
+        if n == 0 || k == 0 || k > n {
+            return Err(bad());
+        }
+        Ok(Shard { index: k, count: n })
+    }
+}
+
+/// How to run a campaign.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Solver parameters; `None`: the manifest's `[solver]`.
+    pub solver: Option<SolveParams>,
+    /// Flag mis-measured grains (and re-solve without their stress rows); `None`: the
+    /// manifest's `[diagnostics] flag_outliers`.
+    pub flag_outliers: Option<bool>,
+    /// The increments to run, as ids: a list and ranges with the syntax of the manifest's `ids`
+    /// (`"3..10"` excludes 10, `"3..=10"` includes it, `"0..=99:5"` steps), comma-separated, e.g.
+    /// `"0,4..=6"`. `None`: all.
+    pub increments: Option<String>,
+    /// Run one part of the selection.
+    pub shard: Option<Shard>,
+    /// Reuse the increments already in the checkpoint directory and in an existing output file.
+    pub resume: bool,
+    /// Worker threads (`None`: rayon's default, one per core).
+    pub threads: Option<usize>,
+    /// The `history` attribute (the command line).
+    pub history: String,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions { solver: None, flag_outliers: None, increments: None, shard: None, resume: false, threads: None, history: String::new() }
+    }
+}
+
+/// Why a run could not start or could not write its output.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The manifest or the selection is wrong.
+    #[error(transparent)]
+    Input(#[from] InputError),
+    /// A bad option.
+    #[error("{0}")]
+    Option(String),
+    /// Reading a checkpoint or an existing output for `--resume`, or writing the output.
+    #[error(transparent)]
+    Results(#[from] NetcdfError),
+    /// `--resume` found results made with other settings.
+    #[error("{}: cannot resume: it was written with other settings ({what}); rerun without --resume (the file is then replaced), or with the settings it was made with", path.display())]
+    Incompatible {
+        /// The file.
+        path: PathBuf,
+        /// What differs.
+        what: String,
+    },
+    /// The thread pool.
+    #[error("cannot start {threads} worker threads: {message}")]
+    Threads {
+        /// Requested.
+        threads: usize,
+        /// The error.
+        message: String,
+    },
+    /// Creating or clearing the checkpoint directory.
+    #[error("{}: {message}", path.display())]
+    Io {
+        /// The directory or file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+}
+
+/// The effective settings of a run (options over the manifest's defaults).
+#[derive(Debug, Clone, Copy)]
+pub struct Settings {
+    /// Solver parameters.
+    pub params: SolveParams,
+    /// Flag outliers and re-solve.
+    pub flag_outliers: bool,
+    /// Outlier threshold (robust standard deviations).
+    pub outlier_threshold: f64,
+}
+
+impl Settings {
+    /// Options over the manifest's `[solver]` and `[diagnostics]`.
+    pub fn of(m: &Manifest, opts: &RunOptions) -> Settings {
+        Settings {
+            params: opts.solver.unwrap_or_else(|| m.solver.params()),
+            flag_outliers: opts.flag_outliers.unwrap_or(m.diagnostics.flag_outliers),
+            outlier_threshold: m.diagnostics.outlier_threshold,
+        }
+    }
+
+    /// The `solver_*` global attributes: everything that shapes the numbers in the file.
+    pub fn attributes(&self) -> Vec<(String, String)> {
+        let p = &self.params;
+        let mut v = vec![("method".to_string(), method_name(p.method).to_string())];
+        if let Method::Conic { friction } = p.method {
+            v.push(("friction".into(), friction.map_or("none (no tension only)".into(), |f| format!("{f}"))));
+            v.push(("tikhonov".into(), format!("{}", p.tikhonov)));
+        }
+        v.push(("backend".into(), format!("{:?}", p.backend).to_lowercase()));
+        v.push(("weighting".into(), format!("{:?}", p.weighting).to_lowercase()));
+        v.push(("rank_condition_limit".into(), format!("{:e}", p.rank_condition_limit)));
+        v.push(("flag_outliers".into(), self.flag_outliers.to_string()));
+        if self.flag_outliers {
+            v.push(("outlier_threshold".into(), format!("{}", self.outlier_threshold)));
+        }
+        v
+    }
+}
+
+fn method_name(m: Method) -> &'static str {
+    match m {
+        Method::LeastSquares => "lsq",
+        Method::Equilibrium => "equilibrium",
+        Method::Conic { .. } => "conic",
+    }
+}
+
+/// The file's metadata for a run of `m` with `settings`.
+pub fn results_meta(m: &Manifest, settings: &Settings, history: &str) -> ResultsMeta {
+    let mut meta = ResultsMeta::new(format!("grainforce contact forces: {}", m.name), m.name.clone(), history);
+    meta.solver_settings = settings.attributes();
+    meta.flag_rule = flag_rule(settings);
+    meta
+}
+
+/// The rule by which grains are flagged (the `flag_rule` attribute of `grain_flagged`).
+pub fn flag_rule(settings: &Settings) -> String {
+    if settings.flag_outliers {
+        format!(
+            "grain_misfit > median + {k} * 1.4826 * MAD of the measured grains' misfits, iterated: flagged grains lose their stress rows and the increment is solved again until no new grain is flagged",
+            k = settings.outlier_threshold
+        )
+    } else {
+        "none: flagging not requested (grainforce run --flag-outliers)".into()
+    }
+}
+
+/// One row of the summary table of a run.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RunRow {
+    /// Increment id.
+    pub id: i64,
+    /// Status code ([`status`]).
+    pub status: i32,
+    /// Why it failed, or warnings.
+    pub message: String,
+    /// Grains.
+    pub grains: usize,
+    /// Contacts.
+    pub contacts: usize,
+    /// Unknowns.
+    pub unknowns: usize,
+    /// Numerical rank (where analysed).
+    pub rank: Option<usize>,
+    /// Condition estimate.
+    pub condition: Option<f64>,
+    /// `‖W(Kf − b)‖ / ‖Wb‖`.
+    pub relative_residual: Option<f64>,
+    /// `|⟨σ⟩_reconstructed − ⟨σ⟩_applied| / |⟨σ⟩_applied|` (Frobenius, known components).
+    pub macro_vs_applied: Option<f64>,
+    /// `|⟨σ⟩_reconstructed − ⟨σ⟩_measured| / |⟨σ⟩_measured|`.
+    pub macro_vs_measured: Option<f64>,
+    /// Grains flagged.
+    pub flagged: usize,
+    /// Taken from a checkpoint or an earlier output (`--resume`).
+    pub reused: bool,
+}
+
+impl RunRow {
+    fn of_record(r: &IncrementRecord, reused: bool) -> RunRow {
+        let ok = r.status == status::OK || r.status == status::RANK_DEFICIENT;
+        let rec = r.macro_stress_reconstructed;
+        RunRow {
+            id: r.id,
+            status: r.status,
+            message: r.message.clone(),
+            grains: r.n_grains as usize,
+            contacts: r.n_contacts as usize,
+            unknowns: r.n_unknowns as usize,
+            rank: (ok && r.rank >= 0 && r.n_unknowns > 0).then_some(r.rank as usize),
+            condition: r.condition_estimate,
+            relative_residual: r.relative_residual.is_finite().then_some(r.relative_residual),
+            macro_vs_applied: r.macro_stress_applied.as_ref().and_then(|a| diagnostics::relative_difference(&rec, a)),
+            macro_vs_measured: diagnostics::relative_difference(&rec, &r.macro_stress_measured),
+            flagged: r.n_flagged as usize,
+            reused,
+        }
+    }
+    /// Failed: status other than ok.
+    pub fn failed(&self) -> bool {
+        self.status != status::OK
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    /// The output file.
+    pub output: PathBuf,
+    /// One row per increment run or reused, by id.
+    pub rows: Vec<RunRow>,
+    /// Wall time, s.
+    pub seconds: f64,
+}
+
+impl RunReport {
+    /// Increments whose status is not ok.
+    pub fn failed(&self) -> usize {
+        self.rows.iter().filter(|r| r.failed()).count()
+    }
+
+    /// The one-screen summary table.
+    pub fn table(&self) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let _ = writeln!(s, "  inc   grains contacts  status          rank/unknowns   cond.   rel.resid  |<s>rec-applied|/|applied|  flagged");
+        let _ = writeln!(s, "------ -------- -------- --------------- -------------- -------- --------- ---------------------------  -------");
+        let fmt_o = |v: Option<f64>, prec: usize| v.map_or("—".to_string(), |v| format!("{v:.prec$e}"));
+        for r in &self.rows {
+            let st = status_name(r.status);
+            let st = if r.reused { format!("{st} (resumed)") } else { st.to_string() };
+            let rank = r.rank.map_or("—".to_string(), |k| format!("{k}/{}", r.unknowns));
+            let _ = writeln!(
+                s,
+                "{:>6} {:>8} {:>8} {:<15} {:>14} {:>8} {:>9} {:>27}  {:>7}",
+                r.id,
+                r.grains,
+                r.contacts,
+                st,
+                rank,
+                fmt_o(r.condition, 1),
+                fmt_o(r.relative_residual, 2),
+                fmt_o(r.macro_vs_applied, 2),
+                r.flagged
+            );
+        }
+        for r in self.rows.iter().filter(|r| !r.message.is_empty()) {
+            let _ = writeln!(s, "increment {}: {}", r.id, r.message);
+        }
+        s
+    }
+}
+
+/// The word of a status code.
+pub fn status_name(code: i32) -> &'static str {
+    match code {
+        status::OK => "ok",
+        status::RANK_DEFICIENT => "rank deficient",
+        status::NOT_CONVERGED => "not converged",
+        status::INPUT_ERROR => "input error",
+        status::FAILED => "solve failed",
+        _ => "unknown",
+    }
+}
+
+/// Progress of a run, reported from the worker threads.
+pub trait Progress: Sync {
+    /// The run starts: `total` increments to compute, `reused` taken from checkpoints.
+    fn start(&self, total: usize, reused: usize);
+    /// An increment is done.
+    fn done(&self, row: &RunRow);
+    /// Everything is computed (the output is being written).
+    fn finish(&self);
+}
+
+/// A [`Progress`] that shows nothing.
+pub struct NoProgress;
+
+impl Progress for NoProgress {
+    fn start(&self, _: usize, _: usize) {}
+    fn done(&self, _: &RunRow) {}
+    fn finish(&self) {}
+}
+
+/// The increments of `m` selected by `increments` (ids; see [`RunOptions::increments`]) and
+/// `shard`, in manifest order (by id). A listed id that the manifest lacks is an error; ranges
+/// select the ids they contain.
+pub fn select<'m>(m: &'m Manifest, increments: Option<&str>, shard: Option<Shard>) -> Result<Vec<&'m IncrementSpec>, RunError> {
+    let mut specs: Vec<&IncrementSpec> = m.increments.iter().collect();
+    specs.sort_by_key(|s| s.id);
+    if let Some(sel) = increments {
+        let mut wanted = BTreeSet::new();
+        for item in sel.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            if let Ok(id) = item.parse::<i64>() {
+                if m.increment(id).is_none() {
+                    let have: Vec<String> = specs.iter().map(|s| s.id.to_string()).collect();
+                    return Err(RunError::Option(format!(
+                        "--increments {sel}: {} has no increment {id} (it has {})",
+                        m.path.display(),
+                        abbreviate(&have)
+                    )));
+                }
+                wanted.insert(id);
+            } else {
+                let ids = parse_ids(&toml::Value::String(item.to_string())).map_err(|e| RunError::Option(format!("--increments {sel}: {e}")))?;
+                wanted.extend(ids);
+            }
+        }
+        specs.retain(|s| wanted.contains(&s.id));
+        if specs.is_empty() {
+            return Err(RunError::Option(format!("--increments {sel} selects none of the increments of {}", m.path.display())));
+        }
+    }
+    if let Some(sh) = shard {
+        specs = specs.into_iter().enumerate().filter(|(i, _)| i % sh.count == sh.index - 1).map(|(_, s)| s).collect();
+    }
+    Ok(specs)
+}
+
+fn abbreviate(ids: &[String]) -> String {
+    if ids.len() <= 12 {
+        ids.join(", ")
+    } else {
+        format!("{}, …, {} ({} increments)", ids[..5].join(", "), ids[ids.len() - 3..].join(", "), ids.len())
+    }
+}
+
+/// The checkpoint directory of `output`: `<output>.parts/`.
+pub fn checkpoint_dir(output: &Path) -> PathBuf {
+    let mut name = output.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(".parts");
+    output.with_file_name(name)
+}
+
+fn checkpoint_path(dir: &Path, id: i64) -> PathBuf {
+    dir.join(format!("increment_{id}.nc"))
+}
+
+/// Processes one increment into its record; never fails: a failure is the record's status.
+pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings) -> IncrementRecord {
+    let loaded = match load_increment(m, spec) {
+        Ok(l) => l,
+        Err(e) => return failed_record(spec, status::INPUT_ERROR, e.to_string()),
+    };
+    let vol = VolumeSpec { volume: spec.volume, thickness: m.thickness };
+    let n_grains = loaded.fabric.grains.len();
+    let n_contacts = loaded.fabric.contacts.len();
+    let result = process_loaded(&loaded, settings, &vol);
+    match result {
+        Ok(res) => record_of(spec, &loaded, &res),
+        Err(e) => {
+            let code = match e {
+                SolveError::RankDeficient { .. } => status::RANK_DEFICIENT,
+                SolveError::Conic { .. } => status::NOT_CONVERGED,
+                _ => status::FAILED,
+            };
+            let mut r = failed_record(spec, code, e.to_string());
+            r.n_grains = n_grains as i64;
+            r.n_contacts = n_contacts as i64;
+            if let SolveError::RankDeficient { rank, unknowns, condition, .. } = e {
+                r.rank = rank as i64;
+                r.n_unknowns = unknowns as i64;
+                r.condition_estimate = Some(condition);
+            }
+            r
+        }
+    }
+}
+
+fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) -> Result<IncrementResult, SolveError> {
+    let mut res = process(l.fabric.clone(), l.stresses.clone(), &settings.params, vol)?;
+    if settings.flag_outliers {
+        flag_outliers(&mut res, settings, vol)?;
+    }
+    Ok(res)
+}
+
+/// Iterative flagging: grains whose misfit exceeds `median + k·1.4826·MAD` over the measured
+/// grains lose their stress rows, and the increment is solved again, until no new grain is
+/// flagged (at most 10 rounds, and never more than half of the measured grains).
+fn flag_outliers(res: &mut IncrementResult, settings: &Settings, vol: &VolumeSpec) -> Result<(), SolveError> {
+    let n = res.fabric.grains.len();
+    let original = res.stresses.clone();
+    let mut flagged = vec![false; n];
+    let measured = original.stress.iter().filter(|s| s.is_some()).count();
+    for _round in 0..10 {
+        // Misfits of every measured grain against the current solution (flagged ones included,
+        // so that a grain whose stress the others now predict well is not flagged).
+        let misfit = diagnostics::grain_misfit(&res.fabric, &original, &res.reconstructed);
+        let mut vals: Vec<f64> = misfit.iter().flatten().copied().collect();
+        let Some(med) = crate::fabric::median(&mut vals.clone()) else { break };
+        let mut dev: Vec<f64> = vals.iter_mut().map(|v| (*v - med).abs()).collect();
+        let mad = crate::fabric::median(&mut dev).unwrap_or(0.0);
+        let limit = med + settings.outlier_threshold * 1.4826 * mad;
+        let mut new = Vec::new();
+        for p in 0..n {
+            if let Some(v) = misfit[p] {
+                if !flagged[p] && v > limit && mad > 0.0 {
+                    new.push(p);
+                }
+            }
+        }
+        if new.is_empty() || flagged.iter().filter(|f| **f).count() + new.len() > measured / 2 {
+            break;
+        }
+        for p in new {
+            flagged[p] = true;
+        }
+        let mut st = original.clone();
+        for p in 0..n {
+            if flagged[p] {
+                st.stress[p] = None;
+                st.std[p] = None;
+            }
+        }
+        let mut next = process(res.fabric.clone(), st, &settings.params, vol)?;
+        next.stresses = original.clone();
+        *res = next;
+    }
+    res.misfit = diagnostics::grain_misfit(&res.fabric, &original, &res.reconstructed);
+    res.flagged = Some(flagged);
+    Ok(())
+}
+
+fn failed_record(spec: &IncrementSpec, code: i32, message: String) -> IncrementRecord {
+    let mut r = IncrementRecord::new(spec.id);
+    r.applied_load = spec.applied_load;
+    r.status = code;
+    r.message = message;
+    r.macro_stress_applied = spec.applied_stress;
+    r.rank = -1;
+    r
+}
+
+/// The record of a processed increment.
+pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResult) -> IncrementRecord {
+    let f = &res.fabric;
+    let mut r = IncrementRecord::new(spec.id);
+    r.applied_load = spec.applied_load;
+    r.n_grains = f.grains.len() as i64;
+    r.n_contacts = f.contacts.len() as i64;
+    r.n_unknowns = res.counts.unknowns as i64;
+    r.n_equations = res.counts.equations as i64;
+    match &res.solution.rank {
+        Some(rk) => {
+            r.rank = rk.rank as i64;
+            r.condition_estimate = Some(rk.condition);
+            if !rk.full_rank {
+                r.status = status::RANK_DEFICIENT;
+            }
+        }
+        None => r.rank = -1,
+    }
+    r.relative_residual = res.solution.relative_residual;
+    if let Some((m, _)) = res.macro_measured {
+        r.macro_stress_measured = m;
+    }
+    if let Some(m) = res.macro_reconstructed {
+        r.macro_stress_reconstructed = m;
+    }
+    r.macro_stress_applied = spec.applied_stress.or(res.macro_applied);
+    let flagged = res.flagged.as_ref();
+    r.n_flagged = flagged.map_or(0, |f| f.iter().filter(|x| **x).count() as i64);
+    r.grains = f
+        .grains
+        .iter()
+        .enumerate()
+        .map(|(p, g)| {
+            let mut gr = GrainRecord::of(g);
+            gr.stress_measured = res.stresses.stress[p].map(|s| s.0);
+            gr.stress_reconstructed = Some(res.reconstructed[p].0);
+            gr.misfit = res.misfit[p];
+            gr.flagged = flagged.map(|fl| fl[p]);
+            gr
+        })
+        .collect();
+    r.contacts = f
+        .contacts
+        .iter()
+        .zip(&res.solution.forces)
+        .map(|(c, force)| ContactRecordOut::from_fabric(f, c, Some(*force), None))
+        .collect();
+    let mut warnings = Vec::new();
+    if let Some(mo) = &l.report.matching {
+        if !mo.unmatched_ct.is_empty() {
+            warnings.push(format!("{} CT grain(s) without a diffraction partner (no stress rows)", mo.unmatched_ct.len()));
+        }
+        if !mo.ambiguous.is_empty() {
+            warnings.push(format!("{} ambiguous match(es)", mo.ambiguous.len()));
+        }
+    }
+    if !l.report.rejected.is_empty() {
+        warnings.push(format!("{} diffraction grain(s) rejected by the quality filters", l.report.rejected.len()));
+    }
+    if res.counts.rattlers > 0 {
+        warnings.push(format!("{} rattler(s) (grains without contacts)", res.counts.rattlers));
+    }
+    if r.status == status::RANK_DEFICIENT {
+        warnings.push("rank deficient: some forces are not determined by the data".into());
+    }
+    r.message = warnings.join("; ");
+    r
+}
+
+/// Serialises netCDF/HDF5 use: the C libraries are not thread-safe, and the checkpoints are
+/// written from the worker threads.
+static NETCDF: Mutex<()> = Mutex::new(());
+
+fn with_netcdf<T>(f: impl FnOnce() -> T) -> T {
+    let _g = NETCDF.lock().unwrap_or_else(|p| p.into_inner());
+    f()
+}
+
+/// Runs the campaign `m` into `output`. Returns the report (whose [`RunReport::failed`] counts the
+/// increments that failed; their reasons are in the rows and in the file), or an error if the run
+/// could not start or its output could not be written.
+pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &dyn Progress) -> Result<RunReport, RunError> {
+    let t0 = Instant::now();
+    let specs = select(m, opts.increments.as_deref(), opts.shard)?;
+    let settings = Settings::of(m, opts);
+    let meta = results_meta(m, &settings, &opts.history);
+    let dim = m.dim.n();
+    let dir = checkpoint_dir(output);
+
+    // What is already done.
+    let mut done: Vec<IncrementRecord> = Vec::new();
+    if opts.resume {
+        let wanted: BTreeSet<i64> = specs.iter().map(|s| s.id).collect();
+        let mut sources: Vec<PathBuf> = Vec::new();
+        if output.is_file() {
+            sources.push(output.to_path_buf());
+        }
+        if dir.is_dir() {
+            let mut parts: Vec<PathBuf> = std::fs::read_dir(&dir)
+                .map_err(|e| RunError::Io { path: dir.clone(), message: format!("cannot list the checkpoints: {e}") })?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "nc"))
+                .collect();
+            parts.sort();
+            sources.extend(parts);
+        }
+        for src in sources {
+            let file = with_netcdf(|| read_results(&src))?;
+            check_compatible(&src, &file, &meta, dim)?;
+            for inc in file.increments {
+                // Failed increments are computed again (their input may have been fixed).
+                if inc.status == status::OK && wanted.contains(&inc.id) && !done.iter().any(|d| d.id == inc.id) {
+                    done.push(inc);
+                }
+            }
+        }
+    } else if dir.exists() {
+        // Checkpoints of an earlier, interrupted run: not wanted without --resume.
+        std::fs::remove_dir_all(&dir).map_err(|e| RunError::Io { path: dir.clone(), message: format!("cannot remove the stale checkpoints of an earlier run: {e}") })?;
+    }
+    std::fs::create_dir_all(&dir).map_err(|e| RunError::Io { path: dir.clone(), message: format!("cannot create the checkpoint directory: {e}") })?;
+
+    let todo: Vec<&IncrementSpec> = specs.iter().copied().filter(|s| !done.iter().any(|d| d.id == s.id)).collect();
+    progress.start(todo.len(), done.len());
+    let work = || -> Result<Vec<IncrementRecord>, RunError> {
+        todo.par_iter()
+            .with_max_len(1)
+            .map(|spec| {
+                let rec = process_increment(m, spec, &settings);
+                let one = ResultsFile::from_increments(meta.clone(), dim, vec![rec])?;
+                let path = checkpoint_path(&dir, spec.id);
+                with_netcdf(|| write_results(&path, &one))?;
+                let rec = one.increments.into_iter().next().expect("one increment");
+                progress.done(&RunRow::of_record(&rec, false));
+                Ok(rec)
+            })
+            .collect()
+    };
+    let computed = match opts.threads {
+        Some(t) => rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .map_err(|e| RunError::Threads { threads: t, message: e.to_string() })?
+            .install(work)?,
+        None => work()?,
+    };
+    progress.finish();
+
+    let mut rows: Vec<RunRow> = done.iter().map(|r| RunRow::of_record(r, true)).chain(computed.iter().map(|r| RunRow::of_record(r, false))).collect();
+    rows.sort_by_key(|r| r.id);
+    let mut all = done;
+    all.extend(computed);
+    let file = ResultsFile::from_increments(meta, dim, all)?;
+    with_netcdf(|| write_results(output, &file))?;
+    // The output is in place: the checkpoints are no longer needed.
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(RunReport { output: output.to_path_buf(), rows, seconds: t0.elapsed().as_secs_f64() })
+}
+
+/// `--resume` reuses results only if they were made the same way.
+fn check_compatible(path: &Path, file: &ResultsFile, meta: &ResultsMeta, dim: usize) -> Result<(), RunError> {
+    let incompatible = |what: String| RunError::Incompatible { path: path.to_path_buf(), what };
+    if file.dim != dim {
+        return Err(incompatible(format!("{}D, this campaign is {dim}D", file.dim)));
+    }
+    if file.meta.campaign != meta.campaign {
+        return Err(incompatible(format!("campaign '{}', this one is '{}'", file.meta.campaign, meta.campaign)));
+    }
+    if file.meta.solver_settings != meta.solver_settings {
+        let show = |s: &[(String, String)]| s.iter().map(|(k, v)| format!("{k} = {v}")).collect::<Vec<_>>().join(", ");
+        return Err(incompatible(format!("solver {}; now {}", show(&file.meta.solver_settings), show(&meta.solver_settings))));
+    }
+    let mut a = file.meta.clone();
+    a.history = meta.history.clone();
+    if &a != meta {
+        return Err(incompatible("its global attributes differ (another grainforce version?)".into()));
+    }
+    Ok(())
+}
