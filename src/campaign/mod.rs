@@ -6,3 +6,4 @@ pub mod manifest;
 pub mod load;
 pub mod check;
 pub mod run;
+pub mod demo;

@@ -460,7 +460,11 @@ fn flag_outliers(res: &mut IncrementResult, settings: &Settings, vol: &VolumeSpe
                 st.std[p] = None;
             }
         }
-        let mut next = process(res.fabric.clone(), st, &settings.params, vol)?;
+        // Dropping stress rows keeps the equilibrium rows: the rank analysis of the first solve
+        // stands (a deficiency would show as a failed factorisation, handled by the solver).
+        let params = SolveParams { skip_analysis: true, ..settings.params };
+        let mut next = process(res.fabric.clone(), st, &params, vol)?;
+        next.solution.rank = res.solution.rank.clone();
         next.stresses = original.clone();
         *res = next;
     }

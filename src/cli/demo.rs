@@ -1,104 +1,107 @@
-//! `grainforce demo`: a synthetic loading sequence whose true forces are known, written as tables
-//! and solved, with the error of the recovered forces and the grains that do not fit.
+//! `grainforce demo`: writes the bundled synthetic campaign (HEXRD strain files, CT fabric tables,
+//! manifest; [`crate::campaign::demo`]), runs it like `grainforce run`, and shows how well the
+//! forces are recovered and which grains were flagged.
 
 use std::time::Instant;
 
-use rayon::prelude::*;
-
-use super::synth::write_tables;
-use super::{CliError, DemoArgs, EXIT_FAILED, EXIT_OK};
-use crate::campaign::increment::{process, VolumeSpec};
-use crate::solve::{Method, SolveParams};
-use crate::synth::{generate, Admissibility, CorruptCount, Corruption, CorruptionMode, Noise, NoiseStd, SynthParams};
-use crate::tensor::{Mat3, Vec3};
-
-/// Axial (y) stress of increment k, Pa: a rising deviatoric load on a 100 kPa confinement.
-fn axial(k: usize) -> f64 {
-    -1e5 * (1.0 + 0.15 * k as f64)
-}
+use super::{command_line, CliError, DemoArgs, EXIT_FAILED, EXIT_OK};
+use crate::campaign::demo::{write_demo, DemoParams};
+use crate::campaign::manifest::Manifest;
+use crate::campaign::run::{run_campaign, NoProgress, RunOptions};
+use crate::output::netcdf::read_results;
 
 pub(super) fn run(a: DemoArgs) -> Result<i32, CliError> {
     let t0 = Instant::now();
     let dir = a.dir.clone().unwrap_or_else(|| std::path::PathBuf::from("grainforce-demo"));
-    let n_inc = a.increments;
-    if !a.quiet {
-        println!("grainforce demo: {} grains, {n_inc} load increments, stress noise 0.1 %, 3 mis-measured grains → {}", a.grains, dir.display());
+    let p = DemoParams { grains: a.grains, increments: a.increments, seed: a.seed, strain_noise: a.strain_noise, ..DemoParams::default() };
+    if !(p.strain_noise.is_finite() && p.strain_noise >= 0.0) {
+        return Err(CliError::usage(anyhow::anyhow!("--strain-noise {}: must be ≥ 0", p.strain_noise)));
     }
-    let results: Vec<_> = (0..n_inc)
-        .into_par_iter()
-        .map(|k| {
-            let p = SynthParams {
-                n_grains: a.grains,
-                seed: a.seed,
-                friction: 0.5,
-                boundary_stress: Mat3::from_diagonal(&Vec3::new(-1e5, axial(k), -1e5)),
-                noise: Some(Noise { std: NoiseStd::Relative(1e-3) }),
-                // Exact force and moment balance without the cone program (which takes a minute
-                // at this size): a few contacts of the generated network may pull.
-                admissibility: Admissibility::EquilibriumOnly,
-                relax_iterations: 1500,
-                corrupt: Some(Corruption { grains: CorruptCount::Count(3), mode: CorruptionMode::Scale { factor: 3.0 } }),
-                ..SynthParams::default()
-            };
-            let syn = generate(&p).map_err(|e| format!("increment {k}: {e}"))?;
-            let header = format!("grainforce demo, increment {k}");
-            write_tables(&dir.join(format!("inc{k:03}")), &syn, &header).map_err(|e| format!("{:#}", e.error))?;
-            let vol = VolumeSpec { volume: Some(syn.volume), thickness: None };
-            let res = process(syn.fabric.clone(), syn.stresses.clone(), &SolveParams { method: Method::Equilibrium, ..Default::default() }, &vol)
-                .map_err(|e| format!("increment {k}: {e}"))?;
-            Ok::<_, String>((k, syn, res))
-        })
-        .collect();
-    let mut failed = 0;
-    if !a.quiet {
-        println!("\n inc | grains contacts | rank    cond | rel.resid | σyy applied  reconstr. [kPa] | force error rms | top-misfit grains (true bad: *)");
-        println!("-----+-----------------+--------------+-----------+--------------------------------+-----------------+--------------------------------");
-    }
-    for r in &results {
-        match r {
-            Ok((k, syn, res)) => {
-                let s = res.summary();
-                let num: f64 = res.solution.forces.iter().zip(&syn.true_forces).map(|(a, b)| (a - b).norm_squared()).sum();
-                let den: f64 = syn.true_forces.iter().map(|b| b.norm_squared()).sum();
-                let mut order: Vec<usize> = (0..res.misfit.len()).filter(|&i| res.misfit[i].is_some()).collect();
-                order.sort_by(|&i, &j| res.misfit[j].unwrap().total_cmp(&res.misfit[i].unwrap()));
-                let top: Vec<String> = order
-                    .iter()
-                    .take(5)
-                    .map(|&i| format!("{}{}", syn.fabric.grains[i].id, if syn.corrupted.contains(&i) { "*" } else { "" }))
-                    .collect();
-                let rec = res.macro_reconstructed.map(|m| m[(1, 1)]).unwrap_or(f64::NAN);
-                if !a.quiet {
-                    println!(
-                        " {k:>3} | {:>6} {:>8} | {:>5} {:>6.1e} | {:>9.2e} | {:>11.1} {:>11.1}      | {:>14.2e}  | {}",
-                        s.grains,
-                        s.contacts,
-                        s.rank.unwrap_or(0),
-                        s.condition.unwrap_or(f64::NAN),
-                        s.relative_residual,
-                        axial(*k) / 1e3,
-                        rec / 1e3,
-                        (num / den).sqrt(),
-                        top.join(" ")
-                    );
-                }
-            }
-            Err(e) => {
-                failed += 1;
-                eprintln!("error: {e}");
-            }
-        }
+    if p.grains < 20 || p.increments == 0 {
+        return Err(CliError::usage(anyhow::anyhow!("the demo needs at least 20 grains and 1 increment")));
     }
     if !a.quiet {
         println!(
-            "\nThe tables of every increment are in {}/incNNN/ (forces_true.csv holds the true forces).\n\
-             Solve one yourself: grainforce solve --grains {d}/inc000/grains.csv --contacts {d}/inc000/contacts.csv \
-             --stress {d}/inc000/stress.csv --boundaries {d}/inc000/boundaries.toml -o forces.csv\n\
-             done in {:.1} s",
-            dir.display(),
+            "grainforce demo: {} grains of quartz sand, {} load increments (axial {:.0} → {:.0} MPa at {:.0} MPa confinement),\n\
+             HEXRD strain files with strain noise {:.0e} and 3 mis-measured grains → {}/",
+            p.grains,
+            p.increments,
+            p.axial.0 / 1e6,
+            p.axial.1 / 1e6,
+            p.confining / 1e6,
+            p.strain_noise,
+            dir.display()
+        );
+    }
+    let truth = write_demo(&dir, &p).map_err(CliError::failed)?;
+    let t_gen = t0.elapsed().as_secs_f64();
+    let m = Manifest::read(&truth.manifest).map_err(CliError::failed)?;
+    let output = dir.join("results.nc");
+    let opts = RunOptions { history: command_line(), ..RunOptions::default() };
+    let report = run_campaign(&m, &opts, &output, &NoProgress).map_err(CliError::failed)?;
+    let results = read_results(&output).map_err(CliError::failed)?;
+    if !a.quiet {
+        println!("\ngrainforce run {} -o {}\n", truth.manifest.display(), output.display());
+        print!("{}", report.table());
+        println!("\nAgainst the truth (forces_true.csv):");
+        println!("  inc  axial load [N]  force error (rms, relative)  corr(fn)  flagged grains (* = truly mis-measured)");
+        for inc in &results.increments {
+            let Some(tf) = truth.forces.get(inc.id as usize) else { continue };
+            let (mut num, mut den) = (0.0, 0.0);
+            let mut pairs = Vec::new();
+            for c in &inc.contacts {
+                if let (Some(f), Some(t)) = (c.force, tf.get(&c.key)) {
+                    num += (f - t).norm_squared();
+                    den += t.norm_squared();
+                    if let Some(n) = c.normal {
+                        pairs.push((-f.dot(&n), -t.dot(&n)));
+                    }
+                }
+            }
+            let flagged: Vec<String> = inc
+                .grains
+                .iter()
+                .filter(|g| g.flagged == Some(true))
+                .map(|g| format!("{}{}", g.id, if truth.corrupted.iter().any(|(id, _)| *id == g.id) { "*" } else { "" }))
+                .collect();
+            println!(
+                "  {:>3}  {:>14.1}  {:>27}  {:>8}  {}",
+                inc.id,
+                truth.axial_load.get(inc.id as usize).copied().unwrap_or(f64::NAN),
+                if den > 0.0 { format!("{:.3}", (num / den).sqrt()) } else { "—".into() },
+                correlation(&pairs).map_or("—".into(), |r| format!("{r:.3}")),
+                if flagged.is_empty() { "none".into() } else { flagged.join(" ") }
+            );
+        }
+        println!("\nThe mis-measured grains:");
+        for (id, what) in &truth.corrupted {
+            println!("  grain {id}: {what}");
+        }
+        println!(
+            "\nFiles: {d}/campaign.toml (the manifest), {d}/fabric/ (CT tables), {d}/incNNN/grains.out (HEXRD),\n\
+             {d}/incNNN/forces_true.csv (the truth), {d}/results.nc (netCDF: open with xarray, see examples/python/).\n\
+             Run it yourself: grainforce run {d}/campaign.toml -o results.nc\n\
+             done in {:.1} s (generation {:.1} s)",
             t0.elapsed().as_secs_f64(),
+            t_gen,
             d = dir.display()
         );
     }
-    Ok(if failed > 0 { EXIT_FAILED } else { EXIT_OK })
+    Ok(if report.failed() > 0 { EXIT_FAILED } else { EXIT_OK })
+}
+
+/// Pearson correlation of the pairs.
+fn correlation(p: &[(f64, f64)]) -> Option<f64> {
+    let n = p.len() as f64;
+    if p.len() < 2 {
+        return None;
+    }
+    let (ma, mb) = (p.iter().map(|x| x.0).sum::<f64>() / n, p.iter().map(|x| x.1).sum::<f64>() / n);
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (a, b) in p {
+        sab += (a - ma) * (b - mb);
+        saa += (a - ma).powi(2);
+        sbb += (b - mb).powi(2);
+    }
+    (saa > 0.0 && sbb > 0.0).then(|| sab / (saa * sbb).sqrt())
 }

@@ -233,6 +233,9 @@ pub struct DemoArgs {
     /// Seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Standard deviation of the noise on every strain component of the 3DXRD files.
+    #[arg(long, value_name = "STD", default_value_t = 1e-4)]
+    pub strain_noise: f64,
     /// Print nothing but errors.
     #[arg(short, long)]
     pub quiet: bool,

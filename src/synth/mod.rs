@@ -265,15 +265,23 @@ pub fn generate_loads(p: &SynthParams, loads: &[Mat3]) -> Result<Vec<Synthetic>,
         let contacts = pack::detect_contacts(p.dim, &packing, p.gap_tol);
         let walls = box_walls(p.dim, &packing.lo, &packing.hi, p.thickness);
         let volumes: Vec<f64> = packing.radii.iter().map(|&r| grain_volume(p.dim, r, p.thickness)).collect();
+        // The loads are independent given the packing: in parallel.
+        use rayon::prelude::*;
+        let results: Vec<Result<Synthetic, SynthError>> = loads
+            .par_iter()
+            .enumerate()
+            .map(|(k, load)| {
+                let pk = SynthParams { boundary_stress: plane_stress(p.dim, load), seed: p.seed.wrapping_add(k as u64), ..p.clone() };
+                let forces = network::forces(&pk, &packing, &contacts, &walls)?;
+                let mut syn = assemble(p.dim, &packing.centres, &volumes, &contacts, &walls, forces, packing.lo, packing.hi, p.thickness)?;
+                perturb::apply(&pk, &mut syn, nd)?;
+                Ok(syn)
+            })
+            .collect();
         let mut out = Vec::with_capacity(loads.len());
-        for (k, load) in loads.iter().enumerate() {
-            let pk = SynthParams { boundary_stress: plane_stress(p.dim, load), seed: p.seed.wrapping_add(k as u64), ..p.clone() };
-            match network::forces(&pk, &packing, &contacts, &walls) {
-                Ok(forces) => {
-                    let mut syn = assemble(p.dim, &packing.centres, &volumes, &contacts, &walls, forces, packing.lo, packing.hi, p.thickness)?;
-                    perturb::apply(&pk, &mut syn, nd)?;
-                    out.push(syn);
-                }
+        for r in results {
+            match r {
+                Ok(syn) => out.push(syn),
                 Err(SynthError::Infeasible(msg)) => {
                     last = Some(msg);
                     continue 'attempt;
