@@ -4,5 +4,6 @@
 mod common;
 mod dem;
 mod paper;
+mod campaign_run;
 mod cli_solve;
 mod generated;

@@ -1,0 +1,271 @@
+//! `grainforce run` and `grainforce merge` end to end: generated campaigns (exact forces known)
+//! written as tables and a manifest, run by the binary, checked in the netCDF file.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use grainforce::fabric::{tables, Dim};
+use grainforce::output::netcdf::{read_results, status, ContactKey, ResultsFile};
+use grainforce::synth::{generate_loads, Admissibility, Synthetic, SynthParams};
+use grainforce::tensor::{Mat3, Vec3};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_grainforce"))
+}
+
+fn run(dir: &Path, args: &[&str]) -> Output {
+    bin().current_dir(dir).args(args).output().unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!("{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// A campaign of `loads.len()` increments on one generated packing, with exact grain stresses
+/// (so least squares recovers the true forces): `fabric/grains.csv`, `fabric/contacts.csv`,
+/// `incNNN/stress.csv`, `campaign.toml`. `extra` is appended to the manifest (more increments).
+fn write_campaign(dir: &Path, dim: Dim, grains: usize, loads: &[Mat3], extra: &str) -> Vec<Synthetic> {
+    let p = SynthParams { dim, n_grains: grains, seed: 7, admissibility: Admissibility::EquilibriumOnly, relax_iterations: 1500, ..SynthParams::default() };
+    let seq = generate_loads(&p, loads).unwrap();
+    let f = &seq[0].fabric;
+    std::fs::create_dir_all(dir.join("fabric")).unwrap();
+    tables::write_grains(&dir.join("fabric/grains.csv"), f, "test").unwrap();
+    tables::write_contacts(&dir.join("fabric/contacts.csv"), f, "test").unwrap();
+    let n = dim.n();
+    let v = |x: &Vec3| (0..n).map(|k| format!("{:?}", x[k])).collect::<Vec<_>>().join(", ");
+    let mut m = format!("[campaign]\nname = \"generated\"\ndimensions = {n}\nlength_unit = \"m\"\nstress_unit = \"Pa\"\nforce_unit = \"N\"\n");
+    if dim == Dim::Two {
+        m += &format!("thickness = {:?}\n", p.thickness);
+    }
+    for b in &f.boundaries {
+        m += &format!("\n[[boundary]]\nname = \"{}\"\nnormal = [{}]\nsmooth = true\narea = {:?}\n", b.name, v(&b.normal), b.area.unwrap());
+    }
+    for (k, s) in seq.iter().enumerate() {
+        std::fs::create_dir_all(dir.join(format!("inc{k:03}"))).unwrap();
+        tables::write_stress(&dir.join(format!("inc{k:03}/stress.csv")), &s.fabric, &s.stresses, "test").unwrap();
+        let zmax = s.fabric.boundaries.iter().position(|b| b.name == if n == 3 { "zmax" } else { "ymax" }).unwrap();
+        let load = s.fabric.boundaries[zmax].total_force.unwrap().norm();
+        let totals: Vec<String> = s.fabric.boundaries.iter().map(|b| format!("{} = [{}]", b.name, v(&b.total_force.unwrap()))).collect();
+        m += &format!(
+            "\n[[increment]]\nid = {k}\ngrains = \"fabric/grains.csv\"\ncontacts = \"fabric/contacts.csv\"\nstress = \"inc{k:03}/stress.csv\"\nvolume = {:?}\napplied_load = {load:?}\nboundary_force = {{ {} }}\n",
+            s.volume,
+            totals.join(", ")
+        );
+    }
+    m += extra;
+    std::fs::write(dir.join("campaign.toml"), m).unwrap();
+    seq
+}
+
+fn loads(dim: Dim, k: usize) -> Vec<Mat3> {
+    (0..k)
+        .map(|i| {
+            let a = -1e5 * (1.0 + 0.25 * i as f64);
+            match dim {
+                Dim::Three => Mat3::from_diagonal(&Vec3::new(-1e5, -1e5, a)),
+                Dim::Two => Mat3::from_diagonal(&Vec3::new(-1e5, a, 0.0)),
+            }
+        })
+        .collect()
+}
+
+fn truth_by_key(s: &Synthetic) -> HashMap<ContactKey, Vec3> {
+    s.fabric.contacts.iter().zip(&s.true_forces).map(|(c, f)| (ContactKey::of(&s.fabric, c), *f)).collect()
+}
+
+/// The recovered forces of every increment equal the truth; ids, counts and the macro stress
+/// are those of the generated campaign.
+fn check_against_truth(r: &ResultsFile, seq: &[Synthetic]) {
+    assert_eq!(r.increment_ids(), (0..seq.len() as i64).collect::<Vec<_>>());
+    for (inc, s) in r.increments.iter().zip(seq) {
+        assert_eq!(inc.status, status::OK, "increment {}: {}", inc.id, inc.message);
+        assert_eq!(inc.n_grains as usize, s.fabric.grains.len());
+        assert_eq!(inc.n_contacts as usize, s.fabric.contacts.len());
+        assert_eq!(inc.rank, inc.n_unknowns, "full rank");
+        let truth = truth_by_key(s);
+        let scale = s.true_forces.iter().map(|f| f.norm()).fold(0.0, f64::max);
+        let mut worst = 0.0f64;
+        for c in &inc.contacts {
+            let t = truth[&c.key];
+            worst = worst.max((c.force.unwrap() - t).norm() / scale);
+            let n = c.normal.unwrap();
+            assert!((c.normal_force.unwrap() + t.dot(&n)).abs() <= 1e-7 * scale, "fn positive in compression");
+        }
+        assert!(worst < 1e-7, "increment {}: worst force error {worst:e} of the largest force", inc.id);
+        // Eq. 12 with the recovered forces is Eq. 12 with the true ones; its diagonal is the
+        // boundary stress the packing was loaded with (wall totals over areas). Off-diagonal
+        // terms need not vanish: the wall pressures are not uniform.
+        let d = s.fabric.dim.n();
+        let sig = inc.macro_stress_reconstructed;
+        let exact = grainforce::diagnostics::macro_stress_reconstructed(&s.fabric, &s.true_forces, s.volume);
+        let applied = inc.macro_stress_applied.expect("boundary totals and areas give the applied stress");
+        for i in 0..d {
+            assert!((sig[(i, i)] - applied[(i, i)]).abs() < 1e-6 * applied.norm(), "⟨σ⟩_{i}{i}: {} vs {}", sig[(i, i)], applied[(i, i)]);
+            for j in 0..d {
+                assert!((sig[(i, j)] - exact[(i, j)]).abs() < 1e-7 * exact.norm(), "⟨σ⟩_{i}{j}: {} vs {}", sig[(i, j)], exact[(i, j)]);
+            }
+        }
+        assert!(inc.applied_load.unwrap() > 0.0);
+        assert!(inc.grains.iter().all(|g| g.stress_measured.is_some() && g.stress_reconstructed.is_some()));
+    }
+}
+
+#[test]
+fn run_3d_campaign_recovers_the_true_forces_into_netcdf() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = write_campaign(dir.path(), Dim::Three, 150, &loads(Dim::Three, 3), "");
+    let o = run(dir.path(), &["run", "campaign.toml", "-o", "results.nc", "--summary", "summary.json"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("|<s>rec-applied|/|applied|") && out.contains("results  results.nc"), "{out}");
+    let r = read_results(&dir.path().join("results.nc")).unwrap();
+    assert_eq!(r.dim, 3);
+    check_against_truth(&r, &seq);
+    assert!(r.meta.solver_settings.iter().any(|(k, v)| k == "method" && v == "lsq"));
+    assert!(r.meta.history.contains("run campaign.toml"));
+    // The checkpoints are gone once the output is in place.
+    assert!(!dir.path().join("results.nc.parts").exists());
+    let js: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("summary.json")).unwrap()).unwrap();
+    assert_eq!(js.as_array().unwrap().len(), 3);
+    // Off-diagonal terms of Eq. 12 are not zero under non-uniform wall pressures: a few per cent.
+    let rel = js[0]["macro_vs_applied"].as_f64().unwrap();
+    assert!(rel < 0.05, "{rel}");
+}
+
+#[test]
+fn run_2d_campaign_recovers_the_true_forces_into_netcdf() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = write_campaign(dir.path(), Dim::Two, 120, &loads(Dim::Two, 2), "");
+    let o = run(dir.path(), &["run", "campaign.toml", "-o", "out.nc", "--quiet"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(o.stdout.is_empty(), "--quiet prints nothing: {}", text(&o));
+    let r = read_results(&dir.path().join("out.nc")).unwrap();
+    assert_eq!(r.dim, 2);
+    check_against_truth(&r, &seq);
+}
+
+#[test]
+fn a_broken_increment_is_recorded_and_the_others_finish() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // Increment 10 names a missing file; increment 11 has a NaN in its stress table.
+    let extra = "\n[[increment]]\nid = 10\ngrains = \"fabric/grains.csv\"\ncontacts = \"fabric/contacts.csv\"\nstress = \"missing/stress.csv\"\n\
+                 \n[[increment]]\nid = 11\ngrains = \"fabric/grains.csv\"\ncontacts = \"fabric/contacts.csv\"\nstress = \"bad/stress.csv\"\n";
+    let seq = write_campaign(d, Dim::Three, 100, &loads(Dim::Three, 2), extra);
+    std::fs::create_dir_all(d.join("bad")).unwrap();
+    let good = std::fs::read_to_string(d.join("inc000/stress.csv")).unwrap();
+    let mut lines: Vec<String> = good.lines().map(String::from).collect();
+    let data_line = lines.iter().position(|l| l.starts_with(|c: char| c.is_ascii_digit())).unwrap() + 3;
+    let mut cells: Vec<String> = lines[data_line].split(',').map(String::from).collect();
+    cells[2] = "nan".into();
+    lines[data_line] = cells.join(",");
+    std::fs::write(d.join("bad/stress.csv"), lines.join("\n") + "\n").unwrap();
+
+    let o = run(d, &["run", "campaign.toml", "-o", "results.nc"]);
+    assert_eq!(o.status.code(), Some(1), "something failed: exit 1\n{}", text(&o));
+    let all = text(&o);
+    assert!(all.contains("2 of 4 increment(s) failed"), "{all}");
+    assert!(all.contains("missing/stress.csv"), "the reason names the file: {all}");
+    let r = read_results(&d.join("results.nc")).unwrap();
+    assert_eq!(r.increment_ids(), vec![0, 1, 10, 11]);
+    check_against_truth(&ResultsFile { increments: r.increments[..2].to_vec(), ..r.clone() }, &seq);
+    let i10 = r.increment(10).unwrap();
+    assert_eq!(i10.status, status::INPUT_ERROR);
+    assert!(i10.message.contains("missing/stress.csv") && i10.message.contains("does not exist"), "{}", i10.message);
+    let i11 = r.increment(11).unwrap();
+    assert_eq!(i11.status, status::INPUT_ERROR);
+    // Named with its file and 1-based line.
+    assert!(i11.message.contains(&format!("bad/stress.csv:{}", data_line + 1)), "{}", i11.message);
+}
+
+#[test]
+fn sharded_runs_merged_equal_a_single_run_and_threads_do_not_change_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    write_campaign(d, Dim::Three, 100, &loads(Dim::Three, 5), "");
+    let single = run(d, &["run", "campaign.toml", "-o", "single.nc", "--threads", "1", "-q"]);
+    assert!(single.status.success(), "{}", text(&single));
+    let two = run(d, &["run", "campaign.toml", "-o", "two.nc", "--threads", "2", "-q"]);
+    assert!(two.status.success(), "{}", text(&two));
+    for k in 1..=3 {
+        let o = run(d, &["run", "campaign.toml", "-o", &format!("part{k}.nc"), "--shard", &format!("{k}/3"), "-q"]);
+        assert!(o.status.success(), "{}", text(&o));
+    }
+    let p1 = read_results(&d.join("part1.nc")).unwrap();
+    assert_eq!(p1.increment_ids(), vec![0, 3], "shard 1/3 takes every third increment from the first");
+    let o = run(d, &["merge", "part1.nc", "part2.nc", "part3.nc", "-o", "merged.nc"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let a = read_results(&d.join("single.nc")).unwrap();
+    let b = read_results(&d.join("two.nc")).unwrap();
+    let m = read_results(&d.join("merged.nc")).unwrap();
+    assert!(a.same_data(&b), "--threads 1 and --threads 2 give the same file");
+    assert!(a.same_data(&m), "shards merged give the single run's file");
+    assert!(m.meta.history.contains("--shard 2/3") && m.meta.history.contains("merge part1.nc"), "{}", m.meta.history);
+    // A subset by id: the manifest's range syntax (end excluded).
+    let o = run(d, &["run", "campaign.toml", "-o", "sub.nc", "--increments", "1..3", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(read_results(&d.join("sub.nc")).unwrap().increment_ids(), vec![1, 2]);
+    // Bad selections and shards are usage errors.
+    for args in [&["--increments", "42"][..], &["--shard", "0/3"][..], &["--shard", "4/3"][..], &["--increments", "7..9"][..]] {
+        let o = run(d, &[&["run", "campaign.toml", "-o", "x.nc"][..], args].concat());
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", text(&o));
+        assert!(!d.join("x.nc").exists());
+    }
+}
+
+/// Polls until `dir` holds at least one `.nc` checkpoint.
+fn wait_for_checkpoint(dir: &Path, child: &mut std::process::Child) -> bool {
+    for _ in 0..20_000 {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            if rd.filter_map(Result::ok).any(|e| e.path().extension().is_some_and(|x| x == "nc")) {
+                return true;
+            }
+        }
+        if child.try_wait().unwrap().is_some() {
+            return false;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    false
+}
+
+#[test]
+fn a_killed_run_leaves_no_results_file_and_resume_completes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // Many increments on the same files, one thread: the run takes a while.
+    let extra = "\n[[increments]]\nids = \"100..=199\"\ngrains = \"fabric/grains.csv\"\ncontacts = \"fabric/contacts.csv\"\nstress = \"inc{id:03}/stress.csv\"\n";
+    write_campaign(d, Dim::Three, 200, &loads(Dim::Three, 1), extra);
+    for id in 100..=199 {
+        std::fs::create_dir_all(d.join(format!("inc{id:03}"))).unwrap();
+        std::fs::copy(d.join("inc000/stress.csv"), d.join(format!("inc{id:03}/stress.csv"))).unwrap();
+    }
+    let parts: PathBuf = d.join("results.nc.parts");
+    let mut child = bin().current_dir(d).args(["run", "campaign.toml", "-o", "results.nc", "--threads", "1", "-q"]).spawn().unwrap();
+    assert!(wait_for_checkpoint(&parts, &mut child), "the run wrote a checkpoint before finishing");
+    child.kill().unwrap(); // SIGKILL: no chance to clean up
+    child.wait().unwrap();
+    assert!(!d.join("results.nc").exists(), "a killed run leaves no results file");
+    let done = std::fs::read_dir(&parts).unwrap().filter_map(Result::ok).filter(|e| e.path().extension().is_some_and(|x| x == "nc")).count();
+    assert!(done >= 1 && done < 101, "{done} checkpoints");
+
+    let o = run(d, &["run", "campaign.toml", "-o", "results.nc", "--resume", "--summary", "s.json"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("(resumed)"), "{}", text(&o));
+    let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("s.json")).unwrap()).unwrap();
+    let reused = js.as_array().unwrap().iter().filter(|r| r["reused"] == true).count();
+    assert!(reused >= done.saturating_sub(1) && reused >= 1, "{reused} reused of {done} checkpoints");
+    let resumed = read_results(&d.join("results.nc")).unwrap();
+    assert_eq!(resumed.increments.len(), 101);
+    assert!(!parts.exists());
+    let o = run(d, &["run", "campaign.toml", "-o", "fresh.nc", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let fresh = read_results(&d.join("fresh.nc")).unwrap();
+    assert!(resumed.same_data(&fresh), "resume gives what an uninterrupted run gives");
+
+    // Resuming with other solver settings is refused, naming the file.
+    let o = run(d, &["run", "campaign.toml", "-o", "results.nc", "--resume", "--method", "equilibrium", "-q"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("results.nc: cannot resume"), "{}", text(&o));
+}
