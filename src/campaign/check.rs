@@ -114,40 +114,7 @@ fn check_one(m: &Manifest, inc: &super::manifest::IncrementSpec) -> Result<Incre
         Some(v) => Some((v, "given")),
         None => crate::diagnostics::assembly_volume(f, m.thickness).ok().map(|v| (v, "box bounded by the boundaries")),
     };
-    let mut w = Vec::new();
-    let mut warn = |kind, count: usize, message: String| {
-        if count > 0 {
-            w.push(Warning { kind, count, message });
-        }
-    };
-    warn(WarningKind::Rattlers, counts.rattlers, "rattlers (grains without contact): they keep no equations".into());
-    warn(
-        WarningKind::FewContacts,
-        few.len(),
-        format!("grains with fewer than N_sd + 1 = {need} contacts: their stress can only be partly carried (1 contact: zero; 2: uniaxial{})", if f.dim == Dim::Three { "; 3: planar" } else { "" }),
-    );
-    if counts.contacts_per_grain() > counts.bound() {
-        warn(
-            WarningKind::OverBound,
-            1,
-            format!("N_c/N_p = {:.2} is above the uniqueness bound N_sd + 1 = {}: the forces are not determined by the count alone", counts.contacts_per_grain(), counts.bound()),
-        );
-    }
-    let tol = m.diagnostics.symmetry_tolerance;
-    let asym = li.stresses.stress.iter().flatten().filter(|s| asymmetry(&s.0) > tol).count();
-    warn(WarningKind::Asymmetric, asym, format!("measured stresses asymmetric beyond {tol:e} (relative)"));
-    if let Some(mo) = &li.report.matching {
-        warn(WarningKind::UnmatchedDiffraction, mo.unmatched_dif.len() + mo.no_position.len(), "diffraction grains without a CT partner (their stress is not used)".into());
-        warn(WarningKind::UnmeasuredCt, mo.unmatched_ct.len(), "CT grains without a diffraction partner (equilibrium rows only)".into());
-        warn(WarningKind::Ambiguous, mo.ambiguous.len(), "ambiguous matches".into());
-    }
-    warn(WarningKind::Rejected, li.report.rejected.len(), "diffraction grains rejected by the quality filters".into());
-    if counts.measured == 0 {
-        warn(WarningKind::NothingMeasured, 1, "no grain has a measured stress: only prescribed forces and boundary totals constrain the forces".into());
-    }
-    if volume.is_none() {
-        warn(WarningKind::NoVolume, 1, "no volume given and no box bounded by the boundaries: ⟨σ⟩ (Eq. 11) cannot be computed; give volume".into());
-    }
+    let w = physics_warnings(f, &li.stresses, &counts, Some(&li.report), volume.is_some(), m.diagnostics.symmetry_tolerance);
     Ok(IncrementStats { counts, few_contacts: few, volume, load: li.report, warnings: w })
 }
 
@@ -306,4 +273,56 @@ fn list(ids: &[i64]) -> String {
         out.push(format!("… ({} in all)", ids.len()));
     }
     out.join(", ")
+}
+
+/// The physically suspect features of an increment, each with its count (issue: warnings, not
+/// silence): rattlers, grains with fewer than N_sd + 1 contacts, N_c/N_p above the uniqueness
+/// bound, asymmetric measured stresses, diffraction grains without a CT partner and CT grains
+/// without a measurement, ambiguous matches, rejected diffraction grains, nothing measured, no
+/// volume for ⟨σ⟩. Used by `check`, `solve` and `run`.
+pub fn physics_warnings(
+    f: &crate::fabric::Fabric,
+    stresses: &crate::fabric::GrainStresses,
+    counts: &crate::assemble::Counts,
+    report: Option<&super::load::LoadReport>,
+    volume_known: bool,
+    symmetry_tolerance: f64,
+) -> Vec<Warning> {
+    let need = f.dim.n() + 1;
+    let few = f.contacts_per_grain().iter().filter(|&&n| n > 0 && n < need).count();
+    let mut w = Vec::new();
+    let mut warn = |kind, count: usize, message: String| {
+        if count > 0 {
+            w.push(Warning { kind, count, message });
+        }
+    };
+    warn(WarningKind::Rattlers, counts.rattlers, "rattlers (grains without contact): they keep no equations".into());
+    warn(
+        WarningKind::FewContacts,
+        few,
+        format!("grains with fewer than N_sd + 1 = {need} contacts: their stress can only be partly carried (1 contact: zero; 2: uniaxial{})", if f.dim == Dim::Three { "; 3: planar" } else { "" }),
+    );
+    if counts.contacts_per_grain() > counts.bound() {
+        warn(
+            WarningKind::OverBound,
+            1,
+            format!("N_c/N_p = {:.2} is above the uniqueness bound N_sd + 1 = {}: the forces are not determined by the count alone", counts.contacts_per_grain(), counts.bound()),
+        );
+    }
+    let tol = symmetry_tolerance;
+    let asym = stresses.stress.iter().flatten().filter(|s| asymmetry(&s.0) > tol).count();
+    warn(WarningKind::Asymmetric, asym, format!("measured stresses asymmetric beyond {tol:e} (relative)"));
+    if let Some(mo) = report.and_then(|r| r.matching.as_ref()) {
+        warn(WarningKind::UnmatchedDiffraction, mo.unmatched_dif.len() + mo.no_position.len(), "diffraction grains without a CT partner (their stress is not used)".into());
+        warn(WarningKind::UnmeasuredCt, mo.unmatched_ct.len(), "CT grains without a diffraction partner (equilibrium rows only)".into());
+        warn(WarningKind::Ambiguous, mo.ambiguous.len(), "ambiguous matches".into());
+    }
+    warn(WarningKind::Rejected, report.map_or(0, |r| r.rejected.len()), "diffraction grains rejected by the quality filters".into());
+    if counts.measured == 0 {
+        warn(WarningKind::NothingMeasured, 1, "no grain has a measured stress: only prescribed forces and boundary totals constrain the forces".into());
+    }
+    if !volume_known {
+        warn(WarningKind::NoVolume, 1, "no volume given and no box bounded by the boundaries: ⟨σ⟩ (Eq. 11) cannot be computed; give volume".into());
+    }
+    w
 }

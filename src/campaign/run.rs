@@ -394,7 +394,7 @@ pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings
     let n_contacts = loaded.fabric.contacts.len();
     let result = process_loaded(&loaded, settings, &vol);
     match result {
-        Ok(res) => record_of(spec, &loaded, &res),
+        Ok(res) => record_of(spec, &loaded, &res, m.diagnostics.symmetry_tolerance),
         Err(e) => {
             let code = match e {
                 SolveError::RankDeficient { .. } => status::RANK_DEFICIENT,
@@ -484,7 +484,7 @@ fn failed_record(spec: &IncrementSpec, code: i32, message: String) -> IncrementR
 }
 
 /// The record of a processed increment.
-pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResult) -> IncrementRecord {
+pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResult, symmetry_tolerance: f64) -> IncrementRecord {
     let f = &res.fabric;
     let mut r = IncrementRecord::new(spec.id);
     r.applied_load = spec.applied_load;
@@ -531,21 +531,11 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
         .zip(&res.solution.forces)
         .map(|(c, force)| ContactRecordOut::from_fabric(f, c, Some(*force), None))
         .collect();
-    let mut warnings = Vec::new();
-    if let Some(mo) = &l.report.matching {
-        if !mo.unmatched_ct.is_empty() {
-            warnings.push(format!("{} CT grain(s) without a diffraction partner (no stress rows)", mo.unmatched_ct.len()));
-        }
-        if !mo.ambiguous.is_empty() {
-            warnings.push(format!("{} ambiguous match(es)", mo.ambiguous.len()));
-        }
-    }
-    if !l.report.rejected.is_empty() {
-        warnings.push(format!("{} diffraction grain(s) rejected by the quality filters", l.report.rejected.len()));
-    }
-    if res.counts.rattlers > 0 {
-        warnings.push(format!("{} rattler(s) (grains without contacts)", res.counts.rattlers));
-    }
+    let volume_known = res.volume.is_some();
+    let mut warnings: Vec<String> = super::check::physics_warnings(f, &res.stresses, &res.counts, Some(&l.report), volume_known, symmetry_tolerance)
+        .iter()
+        .map(|w| format!("warning: {} {}", w.count, w.message))
+        .collect();
     if r.status == status::RANK_DEFICIENT {
         warnings.push("rank deficient: some forces are not determined by the data".into());
     }
