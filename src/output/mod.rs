@@ -3,3 +3,6 @@
 pub mod atomic;
 pub mod csv;
 pub mod netcdf;
+pub mod plot;
+pub mod report;
+pub mod vtk;
