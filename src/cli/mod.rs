@@ -11,6 +11,9 @@ mod fabric;
 mod solve;
 mod stress;
 mod synth;
+mod plot;
+mod report;
+mod vtk;
 
 use std::path::PathBuf;
 
@@ -50,6 +53,16 @@ pub enum Command {
     Demo(DemoArgs),
     /// Time generation, assembly and solves on generated 3D packings (performance, not a test).
     Bench(BenchArgs),
+    /// Figures of a results file (SVG and PNG): ⟨σ⟩ over the increments, the force network,
+    /// principal stresses, misfit and normal-force histograms.
+    Plot(PlotArgs),
+    /// The force network of every increment as VTK files (.vtp or .vtu) and a .pvd time series
+    /// for ParaView.
+    #[command(name = "export-vtk")]
+    ExportVtk(ExportVtkArgs),
+    /// Print, per increment, status, counts, residual, macro stresses, flagged grains and every
+    /// extra statistic of a results file.
+    Report(ReportArgs),
 }
 
 /// `grainforce check`.
@@ -378,6 +391,71 @@ pub struct SolveArgs {
     pub quiet: bool,
 }
 
+/// `grainforce plot`.
+#[derive(Debug, clap::Args)]
+pub struct PlotArgs {
+    /// The results file (netCDF) written by `grainforce run`.
+    #[arg(value_name = "RESULTS")]
+    pub results: PathBuf,
+    /// Output directory for the SVG and PNG files (created if needed).
+    #[arg(short, long, value_name = "DIR")]
+    pub output: PathBuf,
+    /// The increment of the network, principal-stress and histogram figures (default: the last
+    /// one with status ok).
+    #[arg(long, value_name = "ID", allow_hyphen_values = true)]
+    pub increment: Option<i64>,
+    /// The plane of the network figures, two of x, y, z (default: xy in 2D, xz in 3D).
+    #[arg(long, value_name = "AB")]
+    pub axes: Option<String>,
+    /// 3D: show only a slab of this thickness about the mid-plane along the third axis, with its
+    /// unit (e.g. 2mm); default: project every grain.
+    #[arg(long, value_name = "LENGTH")]
+    pub slab: Option<String>,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+/// Dataset kind of `grainforce export-vtk`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum VtkFormatArg {
+    /// VTK XML PolyData (.vtp).
+    Vtp,
+    /// VTK XML UnstructuredGrid (.vtu), for readers without PolyData (e.g. meshio).
+    Vtu,
+}
+
+/// `grainforce export-vtk`.
+#[derive(Debug, clap::Args)]
+pub struct ExportVtkArgs {
+    /// The results file (netCDF).
+    #[arg(value_name = "RESULTS")]
+    pub results: PathBuf,
+    /// Output directory (created if needed): increment_ID.vtp per increment and forces.pvd.
+    #[arg(short, long, value_name = "DIR")]
+    pub output: PathBuf,
+    /// Dataset kind.
+    #[arg(long, value_enum, default_value = "vtp")]
+    pub format: VtkFormatArg,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+/// `grainforce report`.
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    /// The results file (netCDF).
+    #[arg(value_name = "RESULTS")]
+    pub results: PathBuf,
+    /// Report only this increment.
+    #[arg(long, value_name = "ID", allow_hyphen_values = true)]
+    pub increment: Option<i64>,
+    /// Machine-readable JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
 /// Runs the command; returns the process exit code.
 pub fn run(args: Args) -> i32 {
     let result = match args.command {
@@ -388,6 +466,9 @@ pub fn run(args: Args) -> i32 {
         Command::Synth(a) => synth::run(a),
         Command::Demo(a) => demo::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Plot(a) => plot::run(a),
+        Command::ExportVtk(a) => vtk::run(a),
+        Command::Report(a) => report::run(a),
     };
     match result {
         Ok(code) => code,
