@@ -358,10 +358,15 @@ print("vtk" if vtk is not None else "xml")
         return;
     }
     let script_vtu = r#"
-import sys, math, meshio, numpy as np
+import sys, math, meshio, numpy as np, xml.etree.ElementTree as ET
 d, expect = sys.argv[1], sys.argv[2]
 for e in expect.split(";"):
     i, npts, ncells, nflag, f0 = e.split()
+    if int(ncells) == 0:
+        # meshio cannot read a grid without cells (an increment that failed): check the XML.
+        p = ET.parse(f"{d}/increment_{i}.vtu").getroot().find("UnstructuredGrid/Piece")
+        assert p.get("NumberOfCells") == "0" and p.get("NumberOfPoints") == npts, (i, p.attrib)
+        continue
     m = meshio.read(f"{d}/increment_{i}.vtu")
     assert m.points.shape == (int(npts), 3), (i, m.points.shape)
     lines = [c for c in m.cells if c.type == "line"]
@@ -370,7 +375,7 @@ for e in expect.split(";"):
     assert m.point_data["stress_reconstructed"].shape == (int(npts), 9)
     assert int((m.point_data["flagged"] == 1).sum()) == int(nflag), i
     if int(ncells) > 0:
-        fn = m.cell_data["normal_force"][0]
+        fn = m.cell_data["normal_force"][0].reshape(-1)
         assert fn.shape == (int(ncells),)
         assert m.cell_data["force"][0].shape == (int(ncells), 3)
         got, want = fn[0], float(f0)
@@ -483,4 +488,23 @@ fn missing_or_malformed_results_file_exits_2_naming_it() {
         }
     }
     assert!(!o.exists(), "nothing is written for an unreadable file");
+}
+
+/// Writes example results, figures and VTK files into `$GRAINFORCE_PICTURES_OUT` to look at
+/// (`cargo test --test pictures -- --ignored`).
+#[test]
+#[ignore]
+fn write_examples() {
+    let Some(out) = std::env::var_os("GRAINFORCE_PICTURES_OUT") else { return };
+    let out = PathBuf::from(out);
+    for (name, dim, n) in [("2d", Dim::Two, 120), ("3d", Dim::Three, 150)] {
+        let d = out.join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        let r = results(dim, n, dim == Dim::Two);
+        let nc = write(&d, &r);
+        ok(&run(&["plot", s(&nc), "-o", s(&d.join("figures"))]));
+        ok(&run(&["export-vtk", s(&nc), "-o", s(&d.join("vtp"))]));
+        ok(&run(&["export-vtk", s(&nc), "-o", s(&d.join("vtu")), "--format", "vtu"]));
+        std::fs::write(d.join("report.txt"), ok(&run(&["report", s(&nc)]))).unwrap();
+    }
 }

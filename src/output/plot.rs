@@ -769,6 +769,22 @@ fn tick_label(v: f64, step: f64) -> String {
     format!("{v:.d$}")
 }
 
+/// `v` with 4 significant digits (for values quoted in titles and legends).
+fn sig(v: f64) -> String {
+    if !v.is_finite() {
+        return "n/a".into();
+    }
+    if v == 0.0 {
+        return "0".into();
+    }
+    let e = v.abs().log10().floor() as i32;
+    if !(-3..5).contains(&e) {
+        return tick_label(v, 1e-9);
+    }
+    let d = (3 - e).max(0) as usize;
+    format!("{v:.d$}")
+}
+
 /// The SI prefix for values of magnitude up to `maxabs`: the divisor and the prefixed unit,
 /// e.g. (1e3, "kPa") for 2.5e4 Pa.
 fn si_scale(maxabs: f64, unit: &str) -> (f64, String) {
@@ -945,7 +961,11 @@ fn macro_figure(results: &ResultsFile, notes: &mut Vec<String>) -> Figure {
         (width / 2.0, 28.0),
         18.0,
         Anchor::Middle,
-        format!("Macroscopic stress ⟨σ⟩ over the {} increments{campaign}", incs.len()),
+        format!(
+            "Macroscopic stress ⟨σ⟩ over the increments ({} of {} solved){campaign}",
+            incs.len() - skipped.len(),
+            incs.len()
+        ),
     );
     // Legend.
     let legend = [
@@ -978,7 +998,7 @@ fn macro_figure(results: &ResultsFile, notes: &mut Vec<String>) -> Figure {
             ylog: false,
         };
         draw_axes(&mut fig, &f, &xlabel, &format!("⟨σ⟩{name} ({su})"), &format!("⟨σ⟩{name}"));
-        for (s, (color, dash, _)) in ys.iter().zip(legend) {
+        for (si, (s, (color, dash, _))) in ys.iter().zip(legend).enumerate().rev() {
             let pts: Vec<Option<(f64, f64)>> = xs
                 .iter()
                 .zip(s)
@@ -993,12 +1013,19 @@ fn macro_figure(results: &ResultsFile, notes: &mut Vec<String>) -> Figure {
                     }
                 }
             }
+            // Reconstructed: hollow and large; measured: filled; applied: small, so that
+            // coinciding values stay visible.
+            let (r, fill, stroke) = match si {
+                0 => (5.5, None, Some((color, 2.0))),
+                1 => (3.5, Some(color), None),
+                _ => (2.0, Some(color), None),
+            };
             for q in pts.iter().flatten() {
                 fig.items.push(Item::Circle {
                     c: *q,
-                    r: 3.5,
-                    fill: Some(color),
-                    stroke: None,
+                    r,
+                    fill,
+                    stroke,
                     class: Some("point"),
                     title: None,
                 });
@@ -1226,7 +1253,7 @@ fn network_figure(results: &ResultsFile, inc: &IncrementRecord, proj: &Proj, not
             (0.8, GREY, true)
         };
         let title = if fnv.is_finite() {
-            format!("contact {label}: fn = {} {fu}", tick_label(fnv / ff, 0.001))
+            format!("contact {label}: fn = {} {fu}", sig(fnv / ff))
         } else {
             format!("contact {label}: no force")
         };
@@ -1326,7 +1353,7 @@ fn principal_figure(results: &ResultsFile, inc: &IncrementRecord, proj: &Proj) -
                 color: if l < 0.0 { BLUE } else { RED },
                 dash: false,
                 class: Some("principal"),
-                title: Some(format!("grain {}: {} {su}", g.id, tick_label(l / sf, 0.001))),
+                title: Some(format!("grain {}: {} {su}", g.id, sig(l / sf))),
             });
         }
     }
@@ -1355,7 +1382,7 @@ fn principal_figure(results: &ResultsFile, inc: &IncrementRecord, proj: &Proj) -
         Anchor::Middle,
         format!(
             "bar length ∝ |principal stress| (longest {} {su}); blue compression, red tension; red circles: {nflag} flagged",
-            tick_label(smax / sf, 0.001)
+            sig(smax / sf)
         ),
     );
     if crosses.is_empty() {
@@ -1418,11 +1445,13 @@ fn histogram_figure(
 ) -> Figure {
     let mut fig = Figure::new(760, 520);
     let vals: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
-    let mut range = finite_range(vals.iter().copied().chain(marks.iter().map(|m| m.0)));
-    if let Some((l, h)) = range {
-        range = Some(if h > l { (l, h) } else { (l - 0.5, h + 0.5) });
-    }
-    let (lo, hi) = range.unwrap_or((0.0, 1.0));
+    // Bins span the values; the frame also shows the marks (a threshold beyond every value).
+    let (lo, hi) = match finite_range(vals.iter().copied()) {
+        Some((l, h)) if h > l => (l, h),
+        Some((l, h)) => (l - 0.5, h + 0.5),
+        None => finite_range(marks.iter().map(|m| m.0)).map(|(l, h)| (l - 0.5, h + 0.5)).unwrap_or((0.0, 1.0)),
+    };
+    let (flo, fhi) = finite_range([lo, hi].into_iter().chain(marks.iter().map(|m| m.0))).unwrap_or((lo, hi));
     let nb = bin_count(vals.len());
     let counts = histogram(&vals, lo, hi, nb);
     let cmax = counts.iter().copied().max().unwrap_or(0).max(1) as f64;
@@ -1432,7 +1461,7 @@ fn histogram_figure(
         y0: 80.0,
         w: 620.0,
         h: 340.0,
-        xr: padded(lo, hi),
+        xr: padded(flo, fhi),
         yr,
         ylog,
     };
@@ -1467,10 +1496,12 @@ fn histogram_figure(
             class: Some("mark"),
             title: None,
         });
+        // Labels near the right edge go to the left of their line.
+        let right = px > f.x0 + 0.75 * f.w;
         fig.items.push(Item::Text {
-            pos: (px + 5.0, f.y0 + 18.0 + 18.0 * k as f64),
+            pos: (if right { px - 5.0 } else { px + 5.0 }, f.y0 + 18.0 + 18.0 * k as f64),
             size: 13.0,
-            anchor: Anchor::Start,
+            anchor: if right { Anchor::End } else { Anchor::Start },
             vertical: false,
             color: *color,
             text: label.clone(),
@@ -1487,7 +1518,7 @@ fn misfit_figure(results: &ResultsFile, inc: &IncrementRecord) -> Figure {
     let nflag = inc.grains.iter().filter(|g| g.flagged == Some(true)).count();
     let rule = &results.meta.flag_rule;
     let marks: Vec<(f64, Rgb, String)> = rule_threshold(rule)
-        .map(|t| vec![(t, RED, format!("threshold {}", tick_label(t, 0.001)))])
+        .map(|t| vec![(t, RED, format!("threshold {}", sig(t)))])
         .unwrap_or_default();
     let subtitle = if rule.is_empty() {
         format!("{} grains with a misfit; no flag rule in the file", vals.iter().filter(|v| v.is_finite()).count())
@@ -1513,7 +1544,7 @@ fn normal_force_figure(inc: &IncrementRecord) -> Figure {
         let (mf, mu) = si_scale(mean, "N");
         (
             fns.iter().map(|v| v / mean).collect::<Vec<_>>(),
-            format!("{} contacts, mean normal force ⟨fn⟩ = {} {mu}", fns.len(), tick_label(mean / mf, 0.001)),
+            format!("{} contacts, mean normal force ⟨fn⟩ = {} {mu}", fns.len(), sig(mean / mf)),
             vec![(1.0, RED, "mean".to_string())],
         )
     } else {
