@@ -1583,9 +1583,11 @@ mod tests {
         let (t, s) = nice_ticks(0.0, 10.0, 5);
         assert_eq!(s, 2.0);
         assert_eq!(t, vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
+        // Range 0.054 / 5 = 0.0108 per tick: the next round step is 0.02.
         let (t, s) = nice_ticks(-0.013, 0.041, 5);
-        assert_eq!(s, 0.01);
-        assert_eq!(t.len(), 5);
+        assert_eq!(s, 0.02);
+        assert_eq!(t.len(), 3);
+        assert!(t.iter().zip([0.0, 0.02, 0.04]).all(|(a, b)| (a - b).abs() < 1e-15), "{t:?}");
         assert!(t.iter().all(|v| (-0.013..=0.041).contains(v)));
     }
 
