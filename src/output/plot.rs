@@ -777,11 +777,13 @@ fn sig(v: f64) -> String {
     if v == 0.0 {
         return "0".into();
     }
-    let e = v.abs().log10().floor() as i32;
-    if !(-3..5).contains(&e) {
+    // The exponent after rounding to 4 digits (99.99996 is 100.0, not 100.00).
+    let e = format!("{v:.3e}");
+    let exp: i32 = e.split_once('e').and_then(|(_, x)| x.parse().ok()).unwrap_or(0);
+    if !(-3..5).contains(&exp) {
         return tick_label(v, 1e-9);
     }
-    let d = (3 - e).max(0) as usize;
+    let d = (3 - exp).max(0) as usize;
     format!("{v:.d$}")
 }
 
@@ -1613,6 +1615,14 @@ mod tests {
         let v = [0.0, 0.1, 0.5, 0.99, 1.0, f64::NAN];
         let c = histogram(&v, 0.0, 1.0, 2);
         assert_eq!(c, vec![2, 3]);
+    }
+
+    #[test]
+    fn four_significant_digits_after_rounding() {
+        assert_eq!(sig(-99.99996), "-100.0");
+        assert_eq!(sig(672.5581), "672.6");
+        assert_eq!(sig(0.0012345), "0.001234");
+        assert_eq!(sig(0.0), "0");
     }
 
     #[test]

@@ -293,11 +293,17 @@ fn g(v: Option<f64>) -> String {
     match v {
         None => "n/a".into(),
         Some(v) if v == 0.0 => "0".into(),
-        Some(v) if (1e-3..1e5).contains(&v.abs()) => {
-            let d = (3 - v.abs().log10().floor() as i32).max(0) as usize;
-            format!("{v:.d$}")
+        Some(v) => {
+            // The exponent after rounding to 4 digits (99.99996 is 100.0, not 100.00).
+            let e = format!("{v:.3e}");
+            let exp: i32 = e.split_once('e').and_then(|(_, x)| x.parse().ok()).unwrap_or(0);
+            if (-3..5).contains(&exp) {
+                let d = (3 - exp).max(0) as usize;
+                format!("{v:.d$}")
+            } else {
+                e
+            }
         }
-        Some(v) => format!("{v:.3e}"),
     }
 }
 
@@ -346,13 +352,13 @@ impl Report {
             let all = m.measured.iter().chain(&m.reconstructed).chain(m.applied.iter().flatten()).flatten();
             let maxabs = all.fold(0.0f64, |a, v| a.max(v.abs()));
             let (f, u) = crate::output::plot::si_scale_pub(maxabs, "Pa");
-            let _ = write!(s, "  macro stress ({u}){:>9}", "");
+            let _ = write!(s, "  {:<25}", format!("macro stress ({u})"));
             for c in &m.components {
                 let _ = write!(s, "{c:>12}");
             }
             let _ = writeln!(s);
             let mut row = |name: &str, v: &[Option<f64>]| {
-                let _ = write!(s, "    {name:<21}");
+                let _ = write!(s, "    {name:<23}");
                 for x in v {
                     let _ = write!(s, "{:>12}", g(x.map(|x| x / f)));
                 }
