@@ -292,8 +292,10 @@ fn increment_report(results: &ResultsFile, inc: &IncrementRecord) -> IncrementRe
 fn g(v: Option<f64>) -> String {
     match v {
         None => "n/a".into(),
-        Some(v) if v == 0.0 => "0".into(),
         Some(v) => {
+            if v == 0.0 {
+                return "0".into();
+            }
             // The exponent after rounding to 4 digits (99.99996 is 100.0, not 100.00).
             let e = format!("{v:.3e}");
             let exp: i32 = e.split_once('e').and_then(|(_, x)| x.parse().ok()).unwrap_or(0);
