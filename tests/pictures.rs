@@ -346,6 +346,10 @@ for e in expect.split(";"):
         rd = vtk.vtkXMLPolyDataReader(); rd.SetFileName(f"{d}/increment_{i}.vtp"); rd.Update()
         pd = rd.GetOutput()
         assert pd.GetNumberOfPoints() == int(npts) and pd.GetNumberOfLines() == int(ncells), (i, pd.GetNumberOfPoints(), pd.GetNumberOfLines())
+        assert pd.GetPointData().GetArray("stress_reconstructed").GetNumberOfComponents() == 9
+        if int(ncells) > 0:
+            got, want = pd.GetCellData().GetArray("normal_force").GetValue(0), float(f0)
+            assert (math.isnan(got) and math.isnan(want)) or got == want, (i, got, want)
 print("vtk" if vtk is not None else "xml")
 "#;
     let out = Command::new("python3").args(["-c", script_vtp, s(&vtp), &expect]).output().unwrap();
