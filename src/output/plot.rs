@@ -1641,6 +1641,57 @@ mod tests {
         assert_eq!(p[1], ((10.0, 0.0), (16.0, 0.0)));
     }
 
+    /// Two grains 1 mm apart on x with a contact of fn = 1 N and a boundary contact of fn = 2 N:
+    /// widths 0.6 + 5.4·|fn|/max|fn| = 3.3 and 6.0 px, colours viridis(fn / 2) (the scale runs
+    /// from min(0, fn) to max fn), and the boundary segment ends at the contact point.
+    #[test]
+    fn network_segments_scale_with_the_normal_force() {
+        use crate::output::netcdf::{ContactKey, ContactRecordOut, ResultsMeta};
+        let mut inc = IncrementRecord::new(1);
+        inc.grains = vec![
+            GrainRecord::new(1, Vec3::new(0.0, 0.0, 0.0), 1e-9),
+            GrainRecord::new(2, Vec3::new(1e-3, 0.0, 0.0), 1e-9),
+        ];
+        let n = Vec3::new(1.0, 0.0, 0.0);
+        // fn = −f·n: a force −fn n on grain_a.
+        inc.contacts = vec![
+            ContactRecordOut::new(ContactKey::grains(1, 2), Vec3::new(0.5e-3, 0.0, 0.0), Some(n), Some(-n), None),
+            ContactRecordOut::new(ContactKey::boundary(2, "xmax"), Vec3::new(1.5e-3, 0.0, 0.0), Some(n), Some(-2.0 * n), None),
+        ];
+        let r = ResultsFile::from_increments(ResultsMeta::new("t", "c", "h"), 2, vec![inc]).unwrap();
+        let inc = &r.increments[0];
+        let proj = Proj { axes: (0, 1), slab: None };
+        let (fig, drawn) = network_figure(&r, inc, &proj, &mut Vec::new());
+        assert_eq!(drawn, 2);
+        let lines: Vec<_> = fig
+            .items
+            .iter()
+            .filter_map(|i| match i {
+                Item::Line { a, b, width, color, class: Some("contact"), .. } => Some((*a, *b, *width, *color)),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(lines.len(), 2);
+        // Weakest first.
+        assert!((lines[0].2 - 3.3).abs() < 1e-12 && (lines[1].2 - 6.0).abs() < 1e-12, "{lines:?}");
+        assert_eq!(lines[0].3, colormap(0.5));
+        assert_eq!(lines[1].3, colormap(1.0));
+        let pl = plane(&r, inc, &proj);
+        assert_eq!(lines[1].0, pl.at(&Vec3::new(1e-3, 0.0, 0.0), (0, 1)));
+        assert_eq!(lines[1].1, pl.at(&Vec3::new(1.5e-3, 0.0, 0.0), (0, 1)));
+        // Equal scales: 1 mm on x is as many pixels as 1 mm on y would be.
+        let f = pl.frame;
+        assert!(((f.px(1.0) - f.px(0.0)) - (f.py(0.0) - f.py(1.0))).abs() < 1e-9);
+    }
+
+    #[test]
+    fn colormap_ends_are_viridis() {
+        assert_eq!(colormap(0.0), Rgb(68, 1, 84));
+        assert_eq!(colormap(1.0), Rgb(253, 231, 37));
+        assert_eq!(colormap(0.5), Rgb(33, 145, 140));
+        assert_eq!(colormap(f64::NAN), Rgb(68, 1, 84));
+    }
+
     #[test]
     fn svg_escapes_text() {
         let mut f = Figure::new(10, 10);
