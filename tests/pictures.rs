@@ -276,6 +276,11 @@ fn plot_unsolved_and_empty_increments_do_not_panic() {
     ok(&run(&["plot", s(&nc), "-o", s(&fig), "--increment", "40"]));
     assert_eq!(count_class(&fig.join("network_40.svg"), "contact"), 0);
     assert!(std::fs::read_to_string(fig.join("misfit_40.svg")).unwrap().contains("no misfit values"));
+    // A plane the 2D file does not have.
+    let bad = run(&["plot", s(&nc), "-o", s(&fig), "--axes", "xz"]);
+    assert_eq!(bad.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("results.nc: cannot draw the plane of axes xz in a 2D results file"), "{err}");
     // An increment that is not there.
     let bad = run(&["plot", s(&nc), "-o", s(&fig), "--increment", "99"]);
     assert_eq!(bad.status.code(), Some(2));

@@ -125,6 +125,9 @@ pub fn plot_results(
             });
         }
     }
+    if opts.slab.is_some() && results.dim == 2 {
+        out.notes.push("--slab applies to 3D results only: the 2D network is drawn whole".into());
+    }
     let inc = match opts.increment {
         Some(id) => Some(results.increment(id).ok_or_else(|| PlotError::NoIncrement {
             path: source.to_path_buf(),
