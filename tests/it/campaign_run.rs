@@ -214,13 +214,15 @@ fn sharded_runs_merged_equal_a_single_run_and_threads_do_not_change_the_file() {
     }
 }
 
-/// Polls until `dir` holds at least one `.nc` checkpoint.
-fn wait_for_checkpoint(dir: &Path, child: &mut std::process::Child) -> bool {
+fn checkpoints(dir: &Path) -> usize {
+    std::fs::read_dir(dir).map(|rd| rd.filter_map(Result::ok).filter(|e| e.path().extension().is_some_and(|x| x == "nc")).count()).unwrap_or(0)
+}
+
+/// Polls until `dir` holds more than `n` `.nc` checkpoints.
+fn wait_for_checkpoint(dir: &Path, n: usize, child: &mut std::process::Child) -> bool {
     for _ in 0..20_000 {
-        if let Ok(rd) = std::fs::read_dir(dir) {
-            if rd.filter_map(Result::ok).any(|e| e.path().extension().is_some_and(|x| x == "nc")) {
-                return true;
-            }
+        if checkpoints(dir) > n {
+            return true;
         }
         if child.try_wait().unwrap().is_some() {
             return false;
@@ -242,20 +244,29 @@ fn a_killed_run_leaves_no_results_file_and_resume_completes_it() {
         std::fs::copy(d.join("inc000/stress.csv"), d.join(format!("inc{id:03}/stress.csv"))).unwrap();
     }
     let parts: PathBuf = d.join("results.nc.parts");
-    let mut child = bin().current_dir(d).args(["run", "campaign.toml", "-o", "results.nc", "--threads", "1", "-q"]).spawn().unwrap();
-    assert!(wait_for_checkpoint(&parts, &mut child), "the run wrote a checkpoint before finishing");
-    child.kill().unwrap(); // SIGKILL: no chance to clean up
-    child.wait().unwrap();
-    assert!(!d.join("results.nc").exists(), "a killed run leaves no results file");
-    let done = std::fs::read_dir(&parts).unwrap().filter_map(Result::ok).filter(|e| e.path().extension().is_some_and(|x| x == "nc")).count();
-    assert!(done >= 1 && done < 101, "{done} checkpoints");
-
+    // Killed twice at different points (the second time while resuming), each time after a few
+    // more increments are done.
+    let mut done = 0;
+    for (round, wait) in [(0, 1), (1, 3)] {
+        let mut args = vec!["run", "campaign.toml", "-o", "results.nc", "--threads", "1", "-q"];
+        if round > 0 {
+            args.push("--resume");
+        }
+        let mut child = bin().current_dir(d).args(&args).spawn().unwrap();
+        assert!(wait_for_checkpoint(&parts, done + wait - 1, &mut child), "round {round}: the run wrote a checkpoint before finishing");
+        child.kill().unwrap(); // SIGKILL: no chance to clean up
+        child.wait().unwrap();
+        assert!(!d.join("results.nc").exists(), "a killed run leaves no results file");
+        let now = checkpoints(&parts);
+        assert!(now >= done + wait && now < 101, "round {round}: {now} checkpoints after {done}");
+        done = now;
+    }
     let o = run(d, &["run", "campaign.toml", "-o", "results.nc", "--resume", "--summary", "s.json"]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("(resumed)"), "{}", text(&o));
     let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("s.json")).unwrap()).unwrap();
     let reused = js.as_array().unwrap().iter().filter(|r| r["reused"] == true).count();
-    assert!(reused >= done.saturating_sub(1) && reused >= 1, "{reused} reused of {done} checkpoints");
+    assert_eq!(reused, done, "every complete checkpoint is reused");
     let resumed = read_results(&d.join("results.nc")).unwrap();
     assert_eq!(resumed.increments.len(), 101);
     assert!(!parts.exists());
@@ -268,4 +279,35 @@ fn a_killed_run_leaves_no_results_file_and_resume_completes_it() {
     let o = run(d, &["run", "campaign.toml", "-o", "results.nc", "--resume", "--method", "equilibrium", "-q"]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(text(&o).contains("results.nc: cannot resume"), "{}", text(&o));
+}
+
+#[test]
+fn a_full_disk_gives_an_error_and_leaves_no_partial_results_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    write_campaign(d, Dim::Three, 150, &loads(Dim::Three, 2), "");
+    // A file-size limit (RLIMIT_FSIZE, 64 blocks) stands in for a full disk: writes beyond it fail
+    // with EFBIG (SIGXFSZ is ignored, so the write returns the error instead of killing us).
+    let cmd = format!("trap '' XFSZ; ulimit -f 64; exec '{}' run campaign.toml -o results.nc -q", env!("CARGO_BIN_EXE_grainforce"));
+    let o = Command::new("sh").current_dir(d).args(["-c", &cmd]).output().unwrap();
+    assert!(!o.status.success(), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("error:") && err.contains(".nc"), "the error names the file: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!d.join("results.nc").exists(), "no results file");
+    let leftovers: Vec<_> = walk(d).into_iter().filter(|p| p.to_string_lossy().ends_with(".tmp")).collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}
+
+fn walk(d: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(d).unwrap().filter_map(Result::ok) {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
 }
