@@ -284,6 +284,8 @@ pub enum BackendArg {
     Qr,
     /// Dense SVD (small systems).
     Dense,
+    /// Preconditioned iterative least squares (large systems).
+    Iterative,
 }
 
 /// Solver options shared by `solve` and `run`.
@@ -332,6 +334,7 @@ impl SolverArgs {
                 BackendArg::Normal => Backend::Normal,
                 BackendArg::Qr => Backend::Qr,
                 BackendArg::Dense => Backend::DenseSvd,
+                BackendArg::Iterative => Backend::Iterative,
             },
             weighting: if self.unweighted { Weighting::Unit } else { Weighting::Measurement },
             tikhonov: self.tikhonov,

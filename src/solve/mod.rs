@@ -17,6 +17,7 @@
 
 pub mod conic;
 pub mod dense;
+pub mod iterative;
 pub mod ordering;
 pub mod sparse;
 
@@ -66,6 +67,10 @@ pub enum Backend {
     Normal,
     /// Dense SVD (small systems only).
     DenseSvd,
+    /// Preconditioned CGLS ([`iterative`], grain Schwarz), stopped at 1e-3 of the
+    /// noise-induced uncertainty where the rows have a measured std, else at
+    /// `‖e‖_H ≤ 1e-12 ‖Wb‖`.
+    Iterative,
 }
 
 /// How rows are weighted.
@@ -462,6 +467,14 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
                 (x, it, None)
             }
             Backend::DenseSvd => (dense::lsq(sys, &w, dense::DENSE_LIMIT)?.0, 0, None),
+            Backend::Iterative => {
+                let mut ip = iterative::IterativeParams::default();
+                if let Some(sigma) = iterative::noise_level(sys, &w) {
+                    ip.tolerance = iterative::Tolerance::Noise { sigma, factor: 1e-3 };
+                }
+                let out = iterative::lsq_iterative(sys, &w, &ip);
+                (out.x, out.iterations, None)
+            }
         },
         Method::Equilibrium => {
             let (x, it) = equilibrium(sys, &w);

@@ -1,0 +1,671 @@
+//! Iterative least squares: preconditioned conjugate gradients on the normal equations (CGLS)
+//! for `min ‖W(Kx − b)‖`, on the scaled system of [`crate::assemble`].
+//!
+//! CGLS never forms `H = KᵀW²K`: each iteration applies `WK` and `(WK)ᵀ` once (O(nnz(K))), with
+//! the residual `r = W(b − Kx)` kept on the rows, which is numerically the stable form of CG on
+//! the normal equations (Björck, *Numerical Methods for Least Squares Problems*, §7.4).
+//!
+//! The preconditioner `M⁻¹ ≈ H⁻¹` exploits the block structure of GEM: every unknown belongs to
+//! one contact, every contact to one or two grains, and every grain's 12 (3D) or 6 (2D) rows
+//! involve only its own contacts.
+//! - [`PreconditionerKind::BlockJacobi`]: `M⁻¹ = Σ_c R_cᵀ H_cc⁻¹ R_c` over contacts (3×3 blocks).
+//! - [`PreconditionerKind::GrainSchwarz`]: additive Schwarz over grains,
+//!   `M⁻¹ = Σ_p R_pᵀ H_pp⁻¹ R_p`, `R_p` the restriction to the unknowns of grain p's contacts
+//!   (≈ 20 in 3D), `H_pp` the principal submatrix of `H` (overlapping: each grain–grain contact
+//!   lies in two blocks). `H_pp` is formed from sparse column dot products of `WK` and factorised
+//!   once (dense Cholesky).
+//!
+//! Stopping: the A-norm of the error `‖x* − x_k‖_H = ‖WK(x* − x_k)‖` is estimated from the CG
+//! coefficients, `‖e_k‖²_H ≈ Σ_{j=k}^{k+d−1} α_j γ_j` with `γ_j = s_jᵀ M⁻¹ s_j` (Hestenes–Stiefel;
+//! Strakoš & Tichý 2002, a lower bound that is tight once convergence is linear). It is compared
+//! with [`Tolerance`]: either relative to `‖Wb‖`, or to the noise-induced uncertainty of the
+//! solution, whose A-norm is `E‖δx‖²_H = σ_w² · rank(P)` for row noise of standard deviation `σ_w`
+//! (`P` the projector on the range of WK; its rank is the number of unknowns): iterating below a
+//! small fraction of it changes nothing a scientist can measure.
+//!
+//! Determinism: mat-vecs are row- or column-wise gathers (each output entry summed in a fixed
+//! order) and dot products are summed over fixed chunks in a fixed order, so the answer is
+//! bit-identical with 1 or 2 (or any number of) rayon threads.
+
+use faer::sparse::SparseColMatRef;
+use rayon::prelude::*;
+
+use crate::assemble::{RowKind, System};
+use crate::solve::sparse::{select_rows, Csr};
+
+/// Chunk length of the deterministic parallel reductions.
+const CHUNK: usize = 4096;
+
+/// Which preconditioner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PreconditionerKind {
+    /// No preconditioning (plain CGLS, as `scipy.sparse.linalg.lsqr`).
+    None,
+    /// 3×3 (2×2, 1×1) blocks of `H` per contact.
+    BlockJacobi,
+    /// Additive Schwarz over grains: each grain's contacts as a block.
+    GrainSchwarz,
+    /// Additive Schwarz over aggregates of grains (a grain and its neighbours, `levels` rings).
+    AggregateSchwarz {
+        /// Rings of neighbours per aggregate (1: a grain and its contacts' partners).
+        levels: usize,
+    },
+}
+
+/// When to stop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Tolerance {
+    /// `‖e‖_H ≤ rtol · ‖Wb‖` (estimated error in the energy norm, relative to the data).
+    Relative(f64),
+    /// `‖e‖_H ≤ factor · σ_w · √n`: a fraction `factor` of the noise-induced uncertainty of the
+    /// solution (`σ_w` the standard deviation of the weighted rows' noise, scaled units; `n` the
+    /// number of unknowns).
+    Noise {
+        /// σ_w (scaled units); see [`noise_level`].
+        sigma: f64,
+        /// The fraction of the statistical uncertainty tolerated (e.g. 1e-3).
+        factor: f64,
+    },
+}
+
+/// Parameters of the iterative solve.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IterativeParams {
+    /// Preconditioner.
+    pub preconditioner: PreconditionerKind,
+    /// Stopping rule.
+    pub tolerance: Tolerance,
+    /// Iteration cap (the answer is returned with `converged = false` when reached).
+    pub max_iterations: usize,
+    /// Delay `d` of the error estimate (iterations summed).
+    pub delay: usize,
+}
+
+impl Default for IterativeParams {
+    /// No preconditioner (measured fastest in time, see `docs/benchmarks.md`),
+    /// `‖e‖_H ≤ 1e-12 ‖Wb‖` (1e-9 relative agreement with the direct answer on the generated
+    /// packings, whose `cond(K)` is ~150), delay 10.
+    fn default() -> Self {
+        IterativeParams { preconditioner: PreconditionerKind::None, tolerance: Tolerance::Relative(1e-12), max_iterations: 20_000, delay: 10 }
+    }
+}
+
+/// What an iterative solve did.
+#[derive(Debug, Clone)]
+pub struct IterativeOutcome {
+    /// Scaled unknowns.
+    pub x: Vec<f64>,
+    /// CG iterations.
+    pub iterations: usize,
+    /// The estimated energy-norm error `‖e‖_H` at the returned iterate (an upper estimate: the
+    /// estimate for the iterate `d` steps before it).
+    pub error_estimate: f64,
+    /// The tolerance it was compared with (absolute, scaled units).
+    pub threshold: f64,
+    /// `‖(WK)ᵀ W(b − Kx)‖ / ‖(WK)ᵀ W b‖` at the returned iterate.
+    pub normal_residual: f64,
+    /// Whether the stopping rule was met before the iteration cap.
+    pub converged: bool,
+}
+
+/// `σ_w` for [`Tolerance::Noise`]: the root mean square of `w_i · std_i` over the rows with a
+/// measured standard deviation (`None` if no row has one). With [`crate::solve::Weighting::Measurement`]
+/// it is the median measured std in scaled units.
+pub fn noise_level(sys: &System, w: &[f64]) -> Option<f64> {
+    let (mut s2, mut n) = (0.0, 0usize);
+    for (s, wi) in sys.row_std.iter().zip(w) {
+        if let Some(s) = s {
+            s2 += (s * wi).powi(2);
+            n += 1;
+        }
+    }
+    (n > 0).then(|| (s2 / n as f64).sqrt())
+}
+
+/// The weighted operator `WK` stored both by columns (for `(WK)ᵀ r`) and by rows (for `WK p`), so
+/// that both products are parallel gathers.
+pub struct WeightedOperator {
+    /// `WK` by columns.
+    pub csc: faer::sparse::SparseColMat<usize, f64>,
+    /// `WK` by rows.
+    pub csr: Csr,
+}
+
+impl WeightedOperator {
+    /// `WK` for the system and weights.
+    pub fn new(sys: &System, w: &[f64]) -> WeightedOperator {
+        let all: Vec<usize> = (0..sys.rows.len()).collect();
+        let csc = select_rows(sys.k.as_ref(), &all, Some(w));
+        let csr = Csr::from_csc(csc.as_ref());
+        WeightedOperator { csc, csr }
+    }
+
+    /// Rows.
+    pub fn nrows(&self) -> usize {
+        self.csc.nrows()
+    }
+
+    /// Columns (unknowns).
+    pub fn ncols(&self) -> usize {
+        self.csc.ncols()
+    }
+
+    /// `y = WK x` (parallel over rows).
+    pub fn apply(&self, x: &[f64], y: &mut [f64]) {
+        let c = &self.csr;
+        y.par_chunks_mut(CHUNK).enumerate().for_each(|(k, ch)| {
+            for (o, yi) in ch.iter_mut().enumerate() {
+                let i = k * CHUNK + o;
+                let mut s = 0.0;
+                for q in c.row_ptr[i]..c.row_ptr[i + 1] {
+                    s += c.val[q] * x[c.col[q]];
+                }
+                *yi = s;
+            }
+        });
+    }
+
+    /// `x = (WK)ᵀ y` (parallel over columns).
+    pub fn apply_t(&self, y: &[f64], x: &mut [f64]) {
+        let a = self.csc.as_ref();
+        let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
+        x.par_chunks_mut(CHUNK).enumerate().for_each(|(k, ch)| {
+            for (o, xj) in ch.iter_mut().enumerate() {
+                let j = k * CHUNK + o;
+                let mut s = 0.0;
+                for p in cp[j]..cp[j + 1] {
+                    s += v[p] * y[ri[p]];
+                }
+                *xj = s;
+            }
+        });
+    }
+}
+
+/// A block preconditioner `M⁻¹ = Σ_B R_Bᵀ H_BB⁻¹ R_B` over (possibly overlapping) blocks of
+/// unknowns, with each `H_BB` Cholesky-factorised once.
+pub struct BlockPreconditioner {
+    /// Start of each block in `index` (and of its factor in `factor`, via `fstart`).
+    bstart: Vec<usize>,
+    /// Unknowns of each block, concatenated.
+    index: Vec<usize>,
+    /// Start of each block's factor in `factor`.
+    fstart: Vec<usize>,
+    /// Dense lower Cholesky factors, column-major, concatenated.
+    factor: Vec<f64>,
+    /// For each unknown: positions (into `index`) of its copies, CSR-style, to gather the
+    /// additive contributions in a fixed order.
+    cover_ptr: Vec<usize>,
+    cover: Vec<usize>,
+    /// Blocks whose Cholesky needed a diagonal shift (principal submatrix numerically singular).
+    pub shifted: usize,
+}
+
+impl BlockPreconditioner {
+    /// Builds the blocks' factors from `WK` (`H_BB[i][j] = (WK)_{:,i} · (WK)_{:,j}`, sparse
+    /// column dot products).
+    pub fn new(op: &WeightedOperator, blocks: Vec<Vec<usize>>) -> BlockPreconditioner {
+        let n = op.ncols();
+        let a = op.csc.as_ref();
+        let mut bstart = Vec::with_capacity(blocks.len() + 1);
+        let mut fstart = Vec::with_capacity(blocks.len() + 1);
+        bstart.push(0);
+        fstart.push(0);
+        for b in &blocks {
+            bstart.push(bstart.last().unwrap() + b.len());
+            fstart.push(fstart.last().unwrap() + b.len() * b.len());
+        }
+        let index: Vec<usize> = blocks.concat();
+        let factors: Vec<(Vec<f64>, bool)> = blocks.par_iter().map(|b| block_factor(a, b)).collect();
+        let shifted = factors.iter().filter(|f| f.1).count();
+        let factor: Vec<f64> = factors.into_iter().flat_map(|f| f.0).collect();
+        let mut cover_ptr = vec![0usize; n + 1];
+        for &j in &index {
+            cover_ptr[j + 1] += 1;
+        }
+        for j in 0..n {
+            cover_ptr[j + 1] += cover_ptr[j];
+        }
+        let mut next = cover_ptr.clone();
+        let mut cover = vec![0usize; index.len()];
+        for (pos, &j) in index.iter().enumerate() {
+            cover[next[j]] = pos;
+            next[j] += 1;
+        }
+        BlockPreconditioner { bstart, index, fstart, factor, cover_ptr, cover, shifted }
+    }
+
+    /// Number of blocks.
+    pub fn blocks(&self) -> usize {
+        self.bstart.len() - 1
+    }
+
+    /// Memory of the factors and indices, bytes.
+    pub fn bytes(&self) -> usize {
+        8 * (self.factor.len() + self.index.len() + self.cover.len() + self.cover_ptr.len() + 2 * self.bstart.len())
+    }
+
+    /// Length of the scratch buffer [`BlockPreconditioner::apply`] needs.
+    pub fn scratch_len(&self) -> usize {
+        self.index.len()
+    }
+
+    /// `z = M⁻¹ s`: local solves in parallel (into `local`, of length
+    /// [`BlockPreconditioner::scratch_len`]), then each unknown gathers its copies in a fixed
+    /// order.
+    pub fn apply(&self, s: &[f64], z: &mut [f64], local: &mut [f64]) {
+        let nb = self.blocks();
+        const GROUP: usize = 256;
+        let groups = nb.div_ceil(GROUP);
+        let mut slices: Vec<&mut [f64]> = Vec::with_capacity(groups);
+        let mut rest: &mut [f64] = &mut *local;
+        for g in 0..groups {
+            let len = self.bstart[((g + 1) * GROUP).min(nb)] - self.bstart[g * GROUP];
+            let (h, t) = rest.split_at_mut(len);
+            slices.push(h);
+            rest = t;
+        }
+        slices.into_par_iter().enumerate().for_each(|(g, sl)| {
+            let (b0, b1) = (g * GROUP, ((g + 1) * GROUP).min(nb));
+            let off = self.bstart[b0];
+            for b in b0..b1 {
+                let (i0, i1) = (self.bstart[b], self.bstart[b + 1]);
+                let m = i1 - i0;
+                let y = &mut sl[i0 - off..i1 - off];
+                for (yi, &j) in y.iter_mut().zip(&self.index[i0..i1]) {
+                    *yi = s[j];
+                }
+                chol_solve(&self.factor[self.fstart[b]..self.fstart[b] + m * m], m, y);
+            }
+        });
+        let local: &[f64] = local;
+        z.par_chunks_mut(CHUNK).enumerate().for_each(|(k, ch)| {
+            for (o, zj) in ch.iter_mut().enumerate() {
+                let j = k * CHUNK + o;
+                let mut acc = 0.0;
+                for &pos in &self.cover[self.cover_ptr[j]..self.cover_ptr[j + 1]] {
+                    acc += local[pos];
+                }
+                *zj = acc;
+            }
+        });
+    }
+}
+
+/// The Cholesky factor of `H_BB` for the unknowns `b`, and whether a shift was needed.
+fn block_factor(a: SparseColMatRef<'_, usize, f64>, b: &[usize]) -> (Vec<f64>, bool) {
+    let m = b.len();
+    let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
+    let mut h = vec![0.0; m * m];
+    for (jj, &j) in b.iter().enumerate() {
+        for (ii, &i) in b.iter().enumerate().take(jj + 1) {
+            // Sorted sparse columns: merge.
+            let (mut p, mut q) = (cp[i], cp[j]);
+            let mut s = 0.0;
+            while p < cp[i + 1] && q < cp[j + 1] {
+                match ri[p].cmp(&ri[q]) {
+                    std::cmp::Ordering::Less => p += 1,
+                    std::cmp::Ordering::Greater => q += 1,
+                    std::cmp::Ordering::Equal => {
+                        s += v[p] * v[q];
+                        p += 1;
+                        q += 1;
+                    }
+                }
+            }
+            h[ii + jj * m] = s;
+            h[jj + ii * m] = s;
+        }
+    }
+    let trace: f64 = (0..m).map(|i| h[i + i * m]).sum::<f64>().max(f64::MIN_POSITIVE);
+    let mut l = h.clone();
+    if chol(&mut l, m) {
+        return (l, false);
+    }
+    // A numerically singular principal block (only with dependent columns): shift it.
+    for shift in [1e-12, 1e-9, 1e-6] {
+        l.copy_from_slice(&h);
+        for i in 0..m {
+            l[i + i * m] += shift * trace / m as f64;
+        }
+        if chol(&mut l, m) {
+            return (l, true);
+        }
+    }
+    // Fall back to the diagonal.
+    let mut l = vec![0.0; m * m];
+    for i in 0..m {
+        l[i + i * m] = h[i + i * m].max(trace * 1e-12 / m as f64).sqrt();
+    }
+    (l, true)
+}
+
+/// In-place dense Cholesky `H = LLᵀ` (column-major, lower triangle); false if not positive.
+fn chol(a: &mut [f64], m: usize) -> bool {
+    for j in 0..m {
+        let mut d = a[j + j * m];
+        for k in 0..j {
+            d -= a[j + k * m] * a[j + k * m];
+        }
+        if !(d > 0.0) || !d.is_finite() {
+            return false;
+        }
+        let d = d.sqrt();
+        a[j + j * m] = d;
+        for i in j + 1..m {
+            let mut s = a[i + j * m];
+            for k in 0..j {
+                s -= a[i + k * m] * a[j + k * m];
+            }
+            a[i + j * m] = s / d;
+        }
+    }
+    true
+}
+
+/// Solves `LLᵀ y = y` in place with the column-major lower factor `l`.
+fn chol_solve(l: &[f64], m: usize, y: &mut [f64]) {
+    for j in 0..m {
+        y[j] /= l[j + j * m];
+        let yj = y[j];
+        for i in j + 1..m {
+            y[i] -= l[i + j * m] * yj;
+        }
+    }
+    for j in (0..m).rev() {
+        let mut s = y[j];
+        for i in j + 1..m {
+            s -= l[i + j * m] * y[i];
+        }
+        y[j] = s / l[j + j * m];
+    }
+}
+
+/// Blocks of unknowns per contact (block Jacobi).
+pub fn contact_blocks(sys: &System) -> Vec<Vec<usize>> {
+    sys.contact_unknowns.iter().filter(|c| c.1 > 0).map(|&(first, n)| (first..first + n as usize).collect()).collect()
+}
+
+/// Blocks of unknowns per grain: the unknowns of every contact whose rows touch the grain's
+/// force, moment or stress rows (each grain–grain contact lies in two blocks). Unknowns that no
+/// grain row touches (none in a valid system) get a block of their own.
+pub fn grain_blocks(sys: &System) -> Vec<Vec<usize>> {
+    let k = sys.k.as_ref();
+    let (cp, ri) = (k.symbolic().col_ptr(), k.symbolic().row_idx());
+    let ng = sys.grain_row.len();
+    let mut blocks: Vec<Vec<usize>> = vec![Vec::new(); ng];
+    let mut orphans = Vec::new();
+    for &(first, n) in sys.contact_unknowns.iter().filter(|c| c.1 > 0) {
+        // The grains of the contact, from the rows of its first unknown (all its unknowns share
+        // them).
+        let mut grains: [usize; 2] = [usize::MAX; 2];
+        for p in cp[first]..cp[first + 1] {
+            let row = sys.rows[ri[p]];
+            if matches!(row.kind, RowKind::BoundaryTotal(_)) {
+                continue;
+            }
+            if grains[0] == usize::MAX {
+                grains[0] = row.owner;
+            } else if grains[0] != row.owner && grains[1] == usize::MAX {
+                grains[1] = row.owner;
+            }
+        }
+        if grains[0] == usize::MAX {
+            orphans.push((first..first + n as usize).collect());
+        }
+        for g in grains.into_iter().filter(|&g| g != usize::MAX) {
+            blocks[g].extend(first..first + n as usize);
+        }
+    }
+    blocks.retain(|b| !b.is_empty());
+    blocks.extend(orphans);
+    blocks
+}
+
+/// The grains (dense indices, one or two) of each contact with unknowns, from the rows of its
+/// first unknown, and the unknown range of the contact.
+fn contact_grains(sys: &System) -> Vec<([usize; 2], std::ops::Range<usize>)> {
+    let k = sys.k.as_ref();
+    let (cp, ri) = (k.symbolic().col_ptr(), k.symbolic().row_idx());
+    sys.contact_unknowns
+        .iter()
+        .filter(|c| c.1 > 0)
+        .map(|&(first, n)| {
+            let mut grains: [usize; 2] = [usize::MAX; 2];
+            for p in cp[first]..cp[first + 1] {
+                let row = sys.rows[ri[p]];
+                if matches!(row.kind, RowKind::BoundaryTotal(_)) {
+                    continue;
+                }
+                if grains[0] == usize::MAX {
+                    grains[0] = row.owner;
+                } else if grains[0] != row.owner && grains[1] == usize::MAX {
+                    grains[1] = row.owner;
+                }
+            }
+            (grains, first..first + n as usize)
+        })
+        .collect()
+}
+
+/// Blocks of unknowns per aggregate of grains: greedy aggregation of the contact graph (each
+/// aggregate a seed grain and its not yet aggregated neighbours, then `levels − 1` further rings),
+/// each block all unknowns of the contacts touching the aggregate (so neighbouring blocks overlap
+/// by the contacts between aggregates).
+pub fn aggregate_blocks(sys: &System, levels: usize) -> Vec<Vec<usize>> {
+    let ng = sys.grain_row.len();
+    let cg = contact_grains(sys);
+    let mut adj: Vec<Vec<usize>> = vec![Vec::new(); ng];
+    for (g, _) in &cg {
+        if g[0] != usize::MAX && g[1] != usize::MAX {
+            adj[g[0]].push(g[1]);
+            adj[g[1]].push(g[0]);
+        }
+    }
+    let mut agg = vec![usize::MAX; ng];
+    let mut count = 0;
+    for seed in 0..ng {
+        if agg[seed] != usize::MAX || adj[seed].is_empty() && sys.grain_row[seed] == usize::MAX {
+            continue;
+        }
+        agg[seed] = count;
+        let mut front = vec![seed];
+        for _ in 0..levels.max(1) {
+            let mut next = Vec::new();
+            for &g in &front {
+                for &h in &adj[g] {
+                    if agg[h] == usize::MAX {
+                        agg[h] = count;
+                        next.push(h);
+                    }
+                }
+            }
+            front = next;
+        }
+        count += 1;
+    }
+    let mut blocks: Vec<Vec<usize>> = vec![Vec::new(); count];
+    let mut orphans = Vec::new();
+    for (g, range) in cg {
+        let a0 = if g[0] != usize::MAX { agg[g[0]] } else { usize::MAX };
+        let a1 = if g[1] != usize::MAX { agg[g[1]] } else { usize::MAX };
+        if a0 == usize::MAX && a1 == usize::MAX {
+            orphans.push(range.collect());
+            continue;
+        }
+        if a0 != usize::MAX {
+            blocks[a0].extend(range.clone());
+        }
+        if a1 != usize::MAX && a1 != a0 {
+            blocks[a1].extend(range);
+        }
+    }
+    blocks.retain(|b| !b.is_empty());
+    blocks.extend(orphans);
+    blocks
+}
+
+/// Deterministic dot product: fixed chunks summed in parallel, partial sums added in order.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let parts: Vec<f64> = a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)).map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>()).collect();
+    parts.iter().sum()
+}
+
+/// `y += α x` (parallel; elementwise, so deterministic).
+fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+    y.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(yc, xc)| yc.iter_mut().zip(xc).for_each(|(a, b)| *a += alpha * b));
+}
+
+/// An iterative least-squares solver for one fabric and weighting: `WK` and the preconditioner
+/// are built once ([`IterativeSystem::new`], the set-up) and reused for every right-hand side on
+/// the same contact graph (Monte-Carlo draws, outlier re-solves, increments whose fabric is
+/// unchanged).
+pub struct IterativeSystem {
+    /// `WK`.
+    pub op: WeightedOperator,
+    /// The row weights `W`.
+    pub w: Vec<f64>,
+    /// The preconditioner (`None` for plain CGLS).
+    pub precond: Option<BlockPreconditioner>,
+    /// Parameters.
+    pub params: IterativeParams,
+}
+
+impl IterativeSystem {
+    /// Forms `WK` and builds the preconditioner.
+    pub fn new(sys: &System, w: &[f64], params: &IterativeParams) -> IterativeSystem {
+        let op = WeightedOperator::new(sys, w);
+        let precond = match params.preconditioner {
+            PreconditionerKind::None => None,
+            PreconditionerKind::BlockJacobi => Some(BlockPreconditioner::new(&op, contact_blocks(sys))),
+            PreconditionerKind::GrainSchwarz => Some(BlockPreconditioner::new(&op, grain_blocks(sys))),
+            PreconditionerKind::AggregateSchwarz { levels } => Some(BlockPreconditioner::new(&op, aggregate_blocks(sys, levels))),
+        };
+        IterativeSystem { op, w: w.to_vec(), precond, params: *params }
+    }
+
+    /// Memory held (operator twice, preconditioner), bytes.
+    pub fn bytes(&self) -> usize {
+        let nnz = self.op.csr.val.len();
+        2 * 16 * nnz + 8 * (self.op.nrows() + 2 * self.op.ncols()) + self.precond.as_ref().map_or(0, |p| p.bytes())
+    }
+
+    /// Least squares for the right-hand side `b` (scaled, unweighted), from zero.
+    pub fn solve(&self, b: &[f64]) -> IterativeOutcome {
+        self.solve_from(b, None)
+    }
+
+    /// Least squares for `b` from the starting guess `x0` (e.g. the previous increment's answer).
+    ///
+    /// Preconditioned CGLS: `r = W b − WK x`, `s = (WK)ᵀ r`, `z = M⁻¹ s`, `γ = sᵀz`, `p = z`; then
+    /// `q = WK p`, `α = γ/‖q‖²`, `x += α p`, `r −= α q`, `s = (WK)ᵀ r`, `z = M⁻¹ s`,
+    /// `β = γ'/γ`, `p = z + β p`.
+    pub fn solve_from(&self, b: &[f64], x0: Option<&[f64]>) -> IterativeOutcome {
+        let (m, n) = (self.op.nrows(), self.op.ncols());
+        let bw: Vec<f64> = b.iter().zip(&self.w).map(|(b, w)| b * w).collect();
+        let mut x = x0.map_or_else(|| vec![0.0; n], <[f64]>::to_vec);
+        let mut r = bw.clone();
+        let mut q = vec![0.0; m];
+        if x0.is_some() {
+            self.op.apply(&x, &mut q);
+            axpy(-1.0, &q, &mut r);
+        }
+        let mut s = vec![0.0; n];
+        self.op.apply_t(&r, &mut s);
+        let mut s0 = vec![0.0; n];
+        self.op.apply_t(&bw, &mut s0);
+        let s0_norm = dot(&s0, &s0).sqrt().max(f64::MIN_POSITIVE);
+        drop(s0);
+        let mut local = vec![0.0; self.precond.as_ref().map_or(0, |p| p.scratch_len())];
+        let mut z = vec![0.0; n];
+        let precondition = |s: &[f64], z: &mut [f64], local: &mut [f64]| match &self.precond {
+            Some(p) => p.apply(s, z, local),
+            None => z.copy_from_slice(s),
+        };
+        precondition(&s, &mut z, &mut local);
+        let mut p = z.clone();
+        let mut gamma = dot(&s, &z);
+        let threshold = match self.params.tolerance {
+            Tolerance::Relative(rtol) => rtol * dot(&bw, &bw).sqrt(),
+            Tolerance::Noise { sigma, factor } => factor * sigma * (n as f64).sqrt(),
+        };
+        let d = self.params.delay.max(1);
+        let mut terms: std::collections::VecDeque<f64> = std::collections::VecDeque::with_capacity(d + 1);
+        let mut it = 0;
+        let mut estimate = f64::INFINITY;
+        let mut converged = gamma == 0.0;
+        while !converged && it < self.params.max_iterations {
+            self.op.apply(&p, &mut q);
+            let qq = dot(&q, &q);
+            if !(qq > 0.0) {
+                converged = true;
+                break;
+            }
+            let alpha = gamma / qq;
+            axpy(alpha, &p, &mut x);
+            axpy(-alpha, &q, &mut r);
+            self.op.apply_t(&r, &mut s);
+            precondition(&s, &mut z, &mut local);
+            let gnew = dot(&s, &z);
+            it += 1;
+            // ‖x_k − x_{k+1}‖²_H = α_k γ_k: the window sum estimates ‖e_{k−d+1}‖²_H.
+            terms.push_back(alpha * gamma);
+            if terms.len() > d {
+                terms.pop_front();
+            }
+            if terms.len() == d || gnew == 0.0 {
+                estimate = terms.iter().sum::<f64>().sqrt();
+                if estimate <= threshold || gnew == 0.0 {
+                    converged = true;
+                    break;
+                }
+            }
+            let beta = gnew / gamma;
+            gamma = gnew;
+            p.par_chunks_mut(CHUNK).zip(z.par_chunks(CHUNK)).for_each(|(pc, zc)| pc.iter_mut().zip(zc).for_each(|(a, b)| *a = b + beta * *a));
+        }
+        // The true normal residual of the returned iterate (r is recurred: recompute it).
+        self.op.apply(&x, &mut q);
+        r.copy_from_slice(&bw);
+        axpy(-1.0, &q, &mut r);
+        self.op.apply_t(&r, &mut s);
+        let normal_residual = dot(&s, &s).sqrt() / s0_norm;
+        IterativeOutcome { x, iterations: it, error_estimate: estimate, threshold, normal_residual, converged }
+    }
+}
+
+/// One-shot iterative least squares (set-up and solve).
+pub fn lsq_iterative(sys: &System, w: &[f64], params: &IterativeParams) -> IterativeOutcome {
+    IterativeSystem::new(sys, w, params).solve(&sys.b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dense_cholesky_solves() {
+        // H = [[4, 2, 0], [2, 5, 1], [0, 1, 3]], x = [1, -1, 2] → Hx = [2, -1, 5].
+        let mut h = vec![4.0, 2.0, 0.0, 2.0, 5.0, 1.0, 0.0, 1.0, 3.0];
+        assert!(chol(&mut h, 3));
+        let mut y = vec![2.0, -1.0, 5.0];
+        chol_solve(&h, 3, &mut y);
+        for (a, b) in y.iter().zip([1.0, -1.0, 2.0]) {
+            assert!((a - b).abs() < 1e-14, "{y:?}");
+        }
+        let mut ind = vec![1.0, 2.0, 2.0, 1.0];
+        assert!(!chol(&mut ind, 2));
+    }
+
+    #[test]
+    fn deterministic_dot_is_order_fixed() {
+        let a: Vec<f64> = (0..10_000).map(|i| ((i * 7919) % 1000) as f64 * 1e-3 - 0.4).collect();
+        let pool1 = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let pool2 = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let d1 = pool1.install(|| dot(&a, &a));
+        let d2 = pool2.install(|| dot(&a, &a));
+        assert_eq!(d1.to_bits(), d2.to_bits());
+        let exact: f64 = a.iter().map(|x| x * x).sum();
+        assert!((d1 - exact).abs() < 1e-9 * exact);
+    }
+}

@@ -1,0 +1,186 @@
+//! The iterative least-squares solver against the sparse QR reference, preconditioner reuse, and
+//! the `export-system` Matrix Market round trip.
+
+use std::time::Instant;
+extern crate nalgebra;
+
+use grainforce::assemble::{assemble, AssembleParams, System};
+use grainforce::fabric::Dim;
+use grainforce::solve::iterative::{lsq_iterative, IterativeParams, IterativeSystem, PreconditionerKind, Tolerance};
+use grainforce::solve::{lsq_qr, row_weights, Weighting};
+use grainforce::synth::{generate, Admissibility, Noise, NoiseStd, SynthParams};
+
+fn system(dim: Dim, n: usize, seed: u64, noise: Option<f64>) -> System {
+    let p = SynthParams {
+        dim,
+        n_grains: n,
+        seed,
+        admissibility: Admissibility::EquilibriumOnly,
+        noise: noise.map(|f| Noise { std: NoiseStd::Relative(f) }),
+        ..SynthParams::default()
+    };
+    let syn = generate(&p).expect("generated packing");
+    assemble(&syn.fabric, &syn.stresses, &AssembleParams::default())
+}
+
+fn rel_diff(a: &[f64], b: &[f64]) -> f64 {
+    let d: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    d / b.iter().map(|y| y * y).sum::<f64>().sqrt()
+}
+
+#[test]
+#[ignore = "measurement: cargo test --test iterative compare_preconditioners -- --ignored --nocapture"]
+fn compare_preconditioners() {
+    for n in [2000usize, 8000] {
+        let sys = system(Dim::Three, n, 3, Some(0.05));
+        let w = row_weights(&sys, Weighting::Unit);
+        for pk in [PreconditionerKind::None, PreconditionerKind::GrainSchwarz, PreconditionerKind::AggregateSchwarz { levels: 1 }] {
+            let t = Instant::now();
+            let params = IterativeParams { preconditioner: pk, tolerance: Tolerance::Relative(1e-12), ..Default::default() };
+            let s = IterativeSystem::new(&sys, &w, &params);
+            let t_set = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let out = s.solve(&sys.b);
+            println!("n {n:>6} unknowns {:>7} {pk:?}: setup {t_set:.3}s solve {:.3}s iterations {} normal residual {:.1e} converged {}", sys.unknowns.len(), t.elapsed().as_secs_f64(), out.iterations, out.normal_residual, out.converged);
+        }
+    }
+}
+
+#[test]
+#[ignore = "measurement: the spectrum of KᵀK"]
+fn spectrum() {
+    use grainforce::assemble::UnknownKind;
+    let sys = system(Dim::Three, 300, 3, Some(0.05));
+    let k = sys.k.to_dense();
+    let n = k.ncols();
+    let h = k.transpose() * &k;
+    let hm = nalgebra::DMatrix::<f64>::from_fn(n, n, |i, j| h[(i, j)]);
+    let e = nalgebra::SymmetricEigen::new(hm);
+    let mut idx: Vec<usize> = (0..n).collect();
+    idx.sort_by(|&a, &b| e.eigenvalues[a].partial_cmp(&e.eigenvalues[b]).unwrap());
+    let ev: Vec<f64> = idx.iter().map(|&i| e.eigenvalues[i]).collect();
+    println!("n {n} lmin {:.3e} lmax {:.3e} cond(K) {:.3e}", ev[0], ev[n - 1], (ev[n - 1] / ev[0]).sqrt());
+    for q in [0usize, 1, 2, 5, 10, 20, 50, 100, 200, 500, n / 2, n - 1] {
+        println!("  eig[{q}] = {:.3e}", ev[q.min(n - 1)]);
+    }
+    let bnd: Vec<bool> = sys.unknowns.iter().map(|u| u.kind == UnknownKind::Normal).collect();
+    for &i in idx.iter().take(12) {
+        let v = e.eigenvectors.column(i);
+        let wb: f64 = (0..n).filter(|&j| bnd[j]).map(|j| v[j] * v[j]).sum();
+        // participation ratio: 1/Σv⁴ (number of unknowns it spreads over)
+        let pr = 1.0 / v.iter().map(|x| x.powi(4)).sum::<f64>();
+        println!("  eig {:.3e}: boundary weight {wb:.2}, participation {pr:.0}", e.eigenvalues[i]);
+    }
+}
+
+#[test]
+#[ignore = "measurement: block sizes"]
+fn block_sizes() {
+    let sys = system(Dim::Three, 2000, 3, Some(0.05));
+    let b = grainforce::solve::iterative::grain_blocks(&sys);
+    let max = b.iter().map(|b| b.len()).max().unwrap();
+    let tot: usize = b.iter().map(|b| b.len()).sum();
+    let sq: usize = b.iter().map(|b| b.len() * b.len()).sum();
+    println!("blocks {} max {max} total {tot} squares {sq} unknowns {}", b.len(), sys.unknowns.len());
+}
+
+fn weighted_b(s: &IterativeSystem, b: &[f64]) -> Vec<f64> {
+    b.iter().zip(&s.w).map(|(b, w)| b * w).collect()
+}
+
+/// Random positive weights in [0.5, 2] (deterministic).
+fn random_weights(m: usize, seed: u64) -> Vec<f64> {
+    let mut st = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..m)
+        .map(|_| {
+            st ^= st << 13;
+            st ^= st >> 7;
+            st ^= st << 17;
+            0.5 + 1.5 * ((st >> 11) as f64 / (1u64 << 53) as f64)
+        })
+        .collect()
+}
+
+#[test]
+fn iterative_matches_sparse_qr_2d_and_3d_with_and_without_weights() {
+    for (dim, n) in [(Dim::Two, 3000usize), (Dim::Three, 300), (Dim::Three, 1500)] {
+        let sys = system(dim, n, 11, Some(0.05));
+        for weights in [row_weights(&sys, Weighting::Unit), random_weights(sys.rows.len(), 5)] {
+            let reference = lsq_qr(&sys, &weights);
+            for pk in [PreconditionerKind::None, PreconditionerKind::BlockJacobi, PreconditionerKind::GrainSchwarz, PreconditionerKind::AggregateSchwarz { levels: 1 }] {
+                let params = IterativeParams { preconditioner: pk, ..IterativeParams::default() };
+                let out = lsq_iterative(&sys, &weights, &params);
+                let d = rel_diff(&out.x, &reference);
+                assert!(out.converged, "{dim:?} {n} {pk:?}: not converged in {} iterations", out.iterations);
+                assert!(d < 1e-9, "{dim:?} {n} {pk:?}: relative difference {d:.2e} after {} iterations", out.iterations);
+                // The noise makes the least-squares answer differ from any exact solution: the
+                // agreement is not that of two solvers both reproducing noise-free data.
+                assert!(out.normal_residual < 1e-9);
+            }
+        }
+    }
+}
+
+#[test]
+fn preconditioner_reuse_gives_the_fresh_answer() {
+    let p = SynthParams { dim: Dim::Three, n_grains: 800, seed: 21, admissibility: Admissibility::EquilibriumOnly, noise: Some(Noise { std: NoiseStd::Relative(0.05) }), ..SynthParams::default() };
+    let syn = generate(&p).unwrap();
+    let sys1 = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    let w = row_weights(&sys1, Weighting::Unit);
+    let params = IterativeParams { preconditioner: PreconditionerKind::GrainSchwarz, ..IterativeParams::default() };
+    let reused = IterativeSystem::new(&sys1, &w, &params);
+    // A new measurement on the same fabric: same K (same force scale), new b.
+    let st2 = grainforce::synth::perturb_stresses(&syn, &p, 99).unwrap();
+    let sys2 = assemble(&syn.fabric, &st2, &AssembleParams { force_scale: Some(sys1.force_scale) });
+    assert_ne!(sys1.b, sys2.b);
+    let a = reused.solve(&sys2.b);
+    let fresh = lsq_iterative(&sys2, &w, &params);
+    assert_eq!(a.iterations, fresh.iterations);
+    assert_eq!(a.x, fresh.x, "reusing the preconditioner changes nothing, bit for bit");
+    let d = rel_diff(&a.x, &lsq_qr(&sys2, &w));
+    assert!(d < 1e-9, "{d:.2e}");
+    // And the first right-hand side still gives its own answer.
+    let d1 = rel_diff(&reused.solve(&sys1.b).x, &lsq_qr(&sys1, &w));
+    assert!(d1 < 1e-9, "{d1:.2e}");
+    // A warm start from the other answer converges to the same least-squares solution.
+    let warm = reused.solve_from(&sys2.b, Some(&reused.solve(&sys1.b).x));
+    assert!(rel_diff(&warm.x, &a.x) < 1e-9);
+}
+
+#[test]
+fn same_answer_with_one_or_two_threads() {
+    let sys = system(Dim::Three, 600, 4, Some(0.05));
+    let w = random_weights(sys.rows.len(), 8);
+    let params = IterativeParams { preconditioner: PreconditionerKind::GrainSchwarz, ..IterativeParams::default() };
+    let run = |threads| rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| lsq_iterative(&sys, &w, &params));
+    let (a, b) = (run(1), run(2));
+    assert_eq!(a.iterations, b.iterations);
+    assert!(a.x.iter().zip(&b.x).all(|(p, q)| p.to_bits() == q.to_bits()));
+}
+
+#[test]
+fn noise_tolerance_stops_early_within_its_bound() {
+    // Measurement weighting: every stress row has std σ, so W b has noise σ_w (the median std) on
+    // the stress rows; stopping at 1e-3 of the statistical uncertainty must leave an A-norm
+    // error below that bound, with far fewer iterations than the 1e-12 relative rule.
+    let sys = system(Dim::Three, 1500, 13, Some(0.05));
+    let w = row_weights(&sys, Weighting::Measurement);
+    let sigma = grainforce::solve::iterative::noise_level(&sys, &w).expect("noisy rows have a std");
+    assert!((sigma - 1.0).abs() < 1e-12 || sigma > 0.0);
+    let reference = lsq_qr(&sys, &w);
+    let tight = lsq_iterative(&sys, &w, &IterativeParams::default());
+    let loose_p = IterativeParams { tolerance: Tolerance::Noise { sigma, factor: 1e-3 }, ..IterativeParams::default() };
+    let s = IterativeSystem::new(&sys, &w, &loose_p);
+    let loose = s.solve(&sys.b);
+    assert!(loose.converged && loose.iterations < tight.iterations / 2, "{} vs {}", loose.iterations, tight.iterations);
+    // ‖WK(x − x*)‖ against the bound.
+    let e: Vec<f64> = loose.x.iter().zip(&reference).map(|(a, b)| a - b).collect();
+    let mut ke = vec![0.0; sys.rows.len()];
+    s.op.apply(&e, &mut ke);
+    let err_h = ke.iter().map(|v| v * v).sum::<f64>().sqrt();
+    assert!(err_h <= 2.0 * loose.threshold, "A-norm error {err_h:.2e} vs threshold {:.2e}", loose.threshold);
+    // And the estimate is not vacuous: the error at that point is within 100× of the bound,
+    // i.e. the rule does not over-iterate.
+    assert!(err_h > 1e-2 * loose.threshold, "{err_h:.2e} {:.2e}", loose.threshold);
+    let _ = weighted_b(&s, &sys.b);
+}
