@@ -184,3 +184,67 @@ fn noise_tolerance_stops_early_within_its_bound() {
     assert!(err_h > 1e-2 * loose.threshold, "{err_h:.2e} {:.2e}", loose.threshold);
     let _ = weighted_b(&s, &sys.b);
 }
+
+#[test]
+fn export_system_round_trips_through_matrix_market() {
+    use grainforce::cli::export::{export_system, read_mtx, Mtx};
+    let sys = system(Dim::Three, 200, 7, Some(0.05));
+    let w = random_weights(sys.rows.len(), 3);
+    let x = lsq_qr(&sys, &w);
+    let dir = tempfile::tempdir().unwrap();
+    export_system(dir.path(), &sys, &w, Some(&x), "test").unwrap();
+    let Mtx::Sparse(k) = read_mtx(&dir.path().join("K.mtx")).unwrap() else { panic!("K.mtx is sparse") };
+    let Mtx::Dense(mb, 1, b) = read_mtx(&dir.path().join("b.mtx")).unwrap() else { panic!("b.mtx is a column") };
+    let Mtx::Dense(_, 1, x2) = read_mtx(&dir.path().join("x.mtx")).unwrap() else { panic!("x.mtx is a column") };
+    let Mtx::Dense(_, 1, w2) = read_mtx(&dir.path().join("w.mtx")).unwrap() else { panic!("w.mtx is a column") };
+    assert_eq!((k.nrows(), k.ncols(), mb), (sys.rows.len(), sys.unknowns.len(), sys.rows.len()));
+    assert_eq!(x2, x, "values round-trip exactly");
+    assert_eq!(w2, w);
+    // (WK)x from the file equals W(Kx) from the system, and b.mtx is W b.
+    let kx_sys = sys.apply(&x);
+    let (cp, ri, v) = (k.symbolic().col_ptr(), k.symbolic().row_idx(), k.val());
+    let mut kx = vec![0.0; k.nrows()];
+    for j in 0..k.ncols() {
+        for p in cp[j]..cp[j + 1] {
+            kx[ri[p]] += v[p] * x[j];
+        }
+    }
+    for i in 0..kx.len() {
+        assert!((kx[i] - w[i] * kx_sys[i]).abs() <= 1e-13 * (1.0 + kx[i].abs()), "row {i}");
+        assert_eq!(b[i], w[i] * sys.b[i]);
+    }
+    // The normal equations hold for the exported answer on the exported system.
+    let r: Vec<f64> = b.iter().zip(&kx).map(|(b, a)| b - a).collect();
+    let s: Vec<f64> = (0..k.ncols()).map(|j| (cp[j]..cp[j + 1]).map(|p| v[p] * r[ri[p]]).sum()).collect();
+    let s0: Vec<f64> = (0..k.ncols()).map(|j| (cp[j]..cp[j + 1]).map(|p| v[p] * b[ri[p]]).sum()).collect();
+    let ns = s.iter().map(|v| v * v).sum::<f64>().sqrt() / s0.iter().map(|v| v * v).sum::<f64>().sqrt();
+    assert!(ns < 1e-10, "{ns:.1e}");
+}
+
+#[test]
+fn malformed_matrix_market_names_the_file_and_line() {
+    use grainforce::cli::export::read_mtx;
+    use grainforce::error::InputErrorKind;
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&str, &str, Option<usize>, InputErrorKind); 6] = [
+        ("hdr.mtx", "%%MatrixMarket matrix coordinate complex general\n1 1 1\n1 1 2.0\n", Some(1), InputErrorKind::Format),
+        ("idx.mtx", "%%MatrixMarket matrix coordinate real general\n% c\n2 2 2\n1 1 1.0\n3 1 1.0\n", Some(5), InputErrorKind::Value),
+        ("val.mtx", "%%MatrixMarket matrix coordinate real general\n2 2 1\n1 2 abc\n", Some(3), InputErrorKind::Value),
+        ("nan.mtx", "%%MatrixMarket matrix array real general\n2 1\n1.0\nNaN\n", Some(4), InputErrorKind::Value),
+        ("count.mtx", "%%MatrixMarket matrix coordinate real general\n2 2 3\n1 1 1.0\n", None, InputErrorKind::Format),
+        ("size.mtx", "%%MatrixMarket matrix array real general\n2\n1.0\n", Some(2), InputErrorKind::Format),
+    ];
+    for (name, text, line, kind) in cases {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        let e = read_mtx(&p).expect_err(name);
+        assert_eq!((e.kind, e.line), (kind, line), "{name}: {e}");
+        let msg = e.to_string();
+        assert!(msg.contains(name), "{msg}");
+        if let Some(l) = line {
+            assert!(msg.contains(&format!("{name}:{l}:")), "{msg}");
+        }
+    }
+    let e = read_mtx(&dir.path().join("missing.mtx")).unwrap_err();
+    assert_eq!(e.kind, InputErrorKind::Io);
+}

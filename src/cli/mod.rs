@@ -7,6 +7,7 @@
 mod bench;
 mod check;
 mod demo;
+pub mod export;
 mod fabric;
 mod solve;
 mod stress;
@@ -50,6 +51,53 @@ pub enum Command {
     Demo(DemoArgs),
     /// Time generation, assembly and solves on generated 3D packings (performance, not a test).
     Bench(BenchArgs),
+    /// Write the weighted, scaled least-squares system as Matrix Market files (K.mtx, b.mtx,
+    /// w.mtx, x.mtx) for comparisons with other solvers.
+    ExportSystem(ExportArgs),
+}
+
+/// `grainforce export-system`.
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// Grains table (as for `solve`).
+    #[arg(long, value_name = "CSV", required_unless_present = "synth")]
+    pub grains: Option<PathBuf>,
+    /// Contacts table (as for `solve`).
+    #[arg(long, value_name = "CSV", required_unless_present = "synth")]
+    pub contacts: Option<PathBuf>,
+    /// Grain stresses (as for `solve`).
+    #[arg(long, value_name = "CSV", required_unless_present = "synth")]
+    pub stress: Option<PathBuf>,
+    /// Boundaries (as for `solve`).
+    #[arg(long, value_name = "TOML")]
+    pub boundaries: Option<PathBuf>,
+    /// Declared input units.
+    #[command(flatten)]
+    pub units: UnitArgs,
+    /// Instead of tables: a generated packing of N grains (equilibrium-only forces).
+    #[arg(long, value_name = "N", conflicts_with_all = ["grains", "contacts", "stress", "boundaries"])]
+    pub synth: Option<usize>,
+    /// Dimensions of the generated packing (2 or 3).
+    #[arg(long, default_value_t = 3, requires = "synth")]
+    pub dim: usize,
+    /// Seed of the generated packing.
+    #[arg(long, default_value_t = 1, requires = "synth")]
+    pub seed: u64,
+    /// Gaussian noise on the generated stresses, as a fraction of the mean grain stress.
+    #[arg(long, value_name = "FRACTION", requires = "synth")]
+    pub noise: Option<f64>,
+    /// Weigh every equation equally instead of by the stresses' `std` column.
+    #[arg(long)]
+    pub unweighted: bool,
+    /// Do not solve (no x.mtx).
+    #[arg(long)]
+    pub no_solution: bool,
+    /// Output directory.
+    #[arg(short, long, value_name = "DIR")]
+    pub output: PathBuf,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
 }
 
 /// `grainforce check`.
@@ -391,6 +439,7 @@ pub fn run(args: Args) -> i32 {
         Command::Synth(a) => synth::run(a),
         Command::Demo(a) => demo::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::ExportSystem(a) => export::run(a),
     };
     match result {
         Ok(code) => code,
