@@ -1,14 +1,23 @@
-//! `grainforce bench`: timings and peak memory of generation, assembly and solves on generated
-//! 3D packings (seeded), for the performance targets of the issues. Not a test: numbers depend on
-//! the machine; the accuracy column is checked against the generator's exact forces.
+//! `grainforce bench`: timings and peak memory of generation, assembly and the least-squares
+//! solves on generated 3D packings (seeded), for the performance targets of issues 2 and 8. Not a
+//! test: numbers depend on the machine (and on what else runs on it).
+//!
+//! Per size: generation, assembly, the direct path (Cholesky of `KᵀW²K`: set-up = ordering,
+//! symbolic and numeric factorisation; solve = triangular solves with refinement; re-solve with a
+//! new right-hand side on the same factor), the iterative path (CGLS set-up = `WK` by rows and
+//! columns and the preconditioner; iterations and time stopped at 1e-3 of the noise, and to
+//! `‖e‖_H ≤ 1e-12 ‖Wb‖`), peak RSS, the relative difference of each iterative answer to the direct
+//! one, and the error against the generator's exact forces. At the end, the growth exponent
+//! `t ∝ N^p` of each stage fitted by least squares on `log t` against `log N`.
 
 use std::time::Instant;
 
-use super::{BenchArgs, CliError, EXIT_OK};
+use super::{BenchArgs, CliError, PreconditionerArg, EXIT_OK};
 use crate::assemble::{assemble, AssembleParams};
 use crate::fabric::Dim;
-use crate::solve::{analyse, lsq_normal, lsq_qr, row_weights, Weighting};
-use crate::synth::{generate, Admissibility, SynthParams};
+use crate::solve::iterative::{noise_level, IterativeParams, IterativeSystem, PreconditionerKind, Tolerance};
+use crate::solve::{analyse_normal, lsq_qr, row_weights, NormalSystem, Weighting};
+use crate::synth::{generate, perturb_stresses, Admissibility, Noise, NoiseStd, SynthParams};
 
 /// Peak resident set size of this process (VmHWM), bytes.
 pub fn peak_rss() -> Option<u64> {
@@ -27,53 +36,168 @@ fn gib(b: Option<u64>) -> String {
     b.map(|b| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)).unwrap_or_else(|| "?".into())
 }
 
+/// Slope of the least-squares line through `(ln x, ln y)`: the exponent p of `y ∝ x^p`.
+pub fn growth_exponent(points: &[(f64, f64)]) -> Option<f64> {
+    let pts: Vec<(f64, f64)> = points.iter().filter(|p| p.0 > 0.0 && p.1 > 0.0).map(|p| (p.0.ln(), p.1.ln())).collect();
+    if pts.len() < 2 {
+        return None;
+    }
+    let n = pts.len() as f64;
+    let (mx, my) = (pts.iter().map(|p| p.0).sum::<f64>() / n, pts.iter().map(|p| p.1).sum::<f64>() / n);
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    (sxx > 0.0).then(|| sxy / sxx)
+}
+
+fn rel_diff(a: &[f64], b: &[f64]) -> f64 {
+    let d: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    d / b.iter().map(|y| y * y).sum::<f64>().sqrt().max(f64::MIN_POSITIVE)
+}
+
+fn opt(v: Option<f64>, prec: usize) -> String {
+    v.map(|v| format!("{v:.prec$}")).unwrap_or_else(|| "-".into())
+}
+
+fn sci(v: Option<f64>) -> String {
+    v.map(|v| format!("{v:.1e}")).unwrap_or_else(|| "-".into())
+}
+
 pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
     let mut sizes = a.sizes.clone();
     if a.million {
         sizes.push(1_000_000);
     }
-    println!("grainforce bench: 3D generated packings (seed {}), least squares; machine: {} threads", a.seed, rayon::current_num_threads());
-    println!("{:>9} {:>9} {:>10} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>9} {:>10}", "grains", "contacts", "unknowns", "gen s", "asm s", "rank s", "solve s", "qr s", "error", "peak RSS");
+    let pk = match a.preconditioner {
+        PreconditionerArg::None => PreconditionerKind::None,
+        PreconditionerArg::Jacobi => PreconditionerKind::BlockJacobi,
+        PreconditionerArg::Schwarz => PreconditionerKind::GrainSchwarz,
+        PreconditionerArg::Aggregate => PreconditionerKind::AggregateSchwarz { levels: 1 },
+    };
+    println!(
+        "grainforce bench: 3D generated packings (seed {}, noise {}), least squares; {} rayon threads; iterative preconditioner {pk:?}",
+        a.seed,
+        a.noise,
+        rayon::current_num_threads()
+    );
+    println!("times in seconds; 'it' = CGLS iterations; 'noise' = stopped at 1e-3 of the noise-induced uncertainty, 'tight' = |e|_H <= 1e-12 |Wb|; diff = relative difference to the direct answer");
+    println!(
+        "{:>8} {:>8} {:>8} | {:>7} {:>6} | {:>7} {:>7} {:>7} | {:>6} {:>5} {:>7} {:>7} {:>8} | {:>5} {:>7} {:>8} | {:>9} {:>8} {:>9}",
+        "grains", "contacts", "unknowns", "gen", "asm", "dir.set", "dir.sol", "dir.re", "it.set", "it", "noise", "re", "diff", "it", "tight", "diff", "peak RSS", "cond", "err true"
+    );
+    let mut rows: Vec<[Option<f64>; 6]> = Vec::new();
     for &n in &sizes {
         reset_peak();
         let t = Instant::now();
-        let p = SynthParams { dim: Dim::Three, n_grains: n, seed: a.seed, admissibility: Admissibility::EquilibriumOnly, ..SynthParams::default() };
+        let noise = (a.noise > 0.0).then_some(Noise { std: NoiseStd::Relative(a.noise) });
+        let p = SynthParams { dim: Dim::Three, n_grains: n, seed: a.seed, admissibility: Admissibility::EquilibriumOnly, noise, ..SynthParams::default() };
         let syn = generate(&p).map_err(CliError::failed)?;
         let t_gen = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
         let t_asm = t.elapsed().as_secs_f64();
-        let w = row_weights(&sys, Weighting::Unit);
-        let t = Instant::now();
-        let rank = if a.skip_rank { None } else { Some(analyse(&sys, &w, 1e8)) };
-        let t_rank = t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let (x, _) = lsq_normal(&sys, &w);
-        let t_solve = t.elapsed().as_secs_f64();
-        let t_qr = if a.qr {
-            let t = Instant::now();
-            let _ = lsq_qr(&sys, &w);
-            format!("{:>8.2}", t.elapsed().as_secs_f64())
-        } else {
-            format!("{:>8}", "-")
+        let w = row_weights(&sys, Weighting::Measurement);
+        // A second measurement on the same fabric, for the re-solves.
+        let b2 = match noise {
+            Some(_) => {
+                let st2 = perturb_stresses(&syn, &p, a.seed + 1000).map_err(CliError::failed)?;
+                assemble(&syn.fabric, &st2, &AssembleParams { force_scale: Some(sys.force_scale) }).b
+            }
+            None => sys.b.iter().map(|v| v * 1.01).collect(),
         };
-        let f = sys.forces(&x);
-        let scale = syn.true_forces.iter().map(|v| v.norm()).fold(0.0, f64::max);
-        let err = f.iter().zip(&syn.true_forces).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max) / scale;
+        // Direct path.
+        let (mut t_dset, mut t_dsol, mut t_dre, mut xd, mut cond) = (None, None, None, None, None);
+        if n <= a.direct_up_to {
+            let t = Instant::now();
+            let ns = NormalSystem::new(&sys, &w);
+            t_dset = Some(t.elapsed().as_secs_f64());
+            let t = Instant::now();
+            xd = Some(ns.solve(&sys.b).0);
+            t_dsol = Some(t.elapsed().as_secs_f64());
+            let t = Instant::now();
+            let _ = ns.solve(&b2);
+            t_dre = Some(t.elapsed().as_secs_f64());
+            if !a.skip_rank {
+                cond = Some(analyse_normal(&sys, &ns, 1e8).condition);
+            }
+        }
+        // Iterative path.
+        let t = Instant::now();
+        let ip = IterativeParams { preconditioner: pk, ..IterativeParams::default() };
+        let it_sys = IterativeSystem::new(&sys, &w, &ip);
+        let t_iset = t.elapsed().as_secs_f64();
+        let (mut noisy, mut t_noise, mut t_re) = (None, None, None);
+        if let Some(sigma) = noise_level(&sys, &w) {
+            let pn = IterativeParams { tolerance: Tolerance::Noise { sigma, factor: 1e-3 }, ..ip };
+            let t = Instant::now();
+            noisy = Some(it_sys.solve_with(&sys.b, &pn));
+            t_noise = Some(t.elapsed().as_secs_f64());
+            let t = Instant::now();
+            let _ = it_sys.solve_with(&b2, &pn);
+            t_re = Some(t.elapsed().as_secs_f64());
+        }
+        let (tight, t_tight) = if n <= a.tight_up_to {
+            let t = Instant::now();
+            let o = it_sys.solve_with(&sys.b, &ip);
+            (Some(o), Some(t.elapsed().as_secs_f64()))
+        } else {
+            (None, None)
+        };
+        let x_best = xd.as_deref().or(tight.as_ref().map(|o| o.x.as_slice())).or(noisy.as_ref().map(|o| o.x.as_slice()));
+        let err = x_best.map(|x| {
+            let f = sys.forces(x);
+            let scale = syn.true_forces.iter().map(|v| v.norm()).fold(0.0, f64::max);
+            f.iter().zip(&syn.true_forces).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max) / scale
+        });
+        let d_noise = noisy.as_ref().zip(xd.as_deref()).map(|(o, x)| rel_diff(&o.x, x));
+        let d_tight = tight.as_ref().zip(xd.as_deref()).map(|(o, x)| rel_diff(&o.x, x));
         println!(
-            "{:>9} {:>9} {:>10} | {:>8.2} {:>8.2} {:>8.2} {:>8.2} {} | {:>9.1e} {:>10}{}",
+            "{:>8} {:>8} {:>8} | {:>7.2} {:>6.2} | {:>7} {:>7} {:>7} | {:>6.2} {:>5} {:>7} {:>7} {:>8} | {:>5} {:>7} {:>8} | {:>9} {:>8} {:>9}",
             n,
             syn.fabric.contacts.len(),
             sys.unknowns.len(),
             t_gen,
             t_asm,
-            t_rank,
-            t_solve,
-            t_qr,
-            err,
+            opt(t_dset, 2),
+            opt(t_dsol, 2),
+            opt(t_dre, 2),
+            t_iset,
+            noisy.as_ref().map_or("-".into(), |o| o.iterations.to_string()),
+            opt(t_noise, 2),
+            opt(t_re, 2),
+            sci(d_noise),
+            tight.as_ref().map_or("-".into(), |o| o.iterations.to_string()),
+            opt(t_tight, 2),
+            sci(d_tight),
             gib(peak_rss()),
-            rank.map(|r| format!("   cond ≈ {:.1e}", r.condition)).unwrap_or_default()
+            sci(cond),
+            sci(err)
         );
+        rows.push([Some(n as f64), Some(t_asm), t_dset.zip(t_dsol).map(|(a, b)| a + b), t_noise.map(|t| t + t_iset), t_tight.map(|t| t + t_iset), None]);
+        if a.qr && n <= a.direct_up_to {
+            let t = Instant::now();
+            let _ = lsq_qr(&sys, &w);
+            println!("{:>8} sparse QR reference: {:.2} s", n, t.elapsed().as_secs_f64());
+        }
     }
+    let fit = |k: usize| growth_exponent(&rows.iter().filter_map(|r| Some((r[0]?, r[k]?))).collect::<Vec<_>>());
+    println!(
+        "growth exponent p (t ∝ N^p, least squares over the sizes): assembly {}, direct set-up+solve {}, iterative set-up+solve (noise) {}, iterative (tight) {}",
+        opt(fit(1), 2),
+        opt(fit(2), 2),
+        opt(fit(3), 2),
+        opt(fit(4), 2)
+    );
     Ok(EXIT_OK)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::growth_exponent;
+
+    #[test]
+    fn growth_exponent_of_a_power_law() {
+        let pts: Vec<(f64, f64)> = [1e3, 1e4, 1e5].iter().map(|&n: &f64| (n, 3.0 * n.powf(1.25))).collect();
+        assert!((growth_exponent(&pts).unwrap() - 1.25).abs() < 1e-12);
+        assert_eq!(growth_exponent(&pts[..1]), None);
+    }
 }

@@ -190,6 +190,32 @@ pub struct BenchArgs {
     /// Seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Gaussian noise on the generated stresses (fraction of the mean grain stress), with its
+    /// std recorded, so that the rows are weighted and the iterative solve stops at the noise.
+    #[arg(long, value_name = "FRACTION", default_value_t = 0.05)]
+    pub noise: f64,
+    /// Run the direct (Cholesky) solve only up to this many grains.
+    #[arg(long, value_name = "GRAINS", default_value_t = 20_000)]
+    pub direct_up_to: usize,
+    /// Run the tight (1e-12) iterative solve only up to this many grains.
+    #[arg(long, value_name = "GRAINS", default_value_t = 20_000)]
+    pub tight_up_to: usize,
+    /// Preconditioner of the iterative solve.
+    #[arg(long, value_enum, default_value = "none")]
+    pub preconditioner: PreconditionerArg,
+}
+
+/// Preconditioner of the iterative least-squares solve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PreconditionerArg {
+    /// None (plain CGLS).
+    None,
+    /// 3×3 blocks per contact.
+    Jacobi,
+    /// Additive Schwarz over grains.
+    Schwarz,
+    /// Additive Schwarz over aggregates (a grain and its neighbours).
+    Aggregate,
 }
 
 /// Output format of `grainforce fabric`.

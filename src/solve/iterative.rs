@@ -561,6 +561,16 @@ impl IterativeSystem {
     /// `q = WK p`, `α = γ/‖q‖²`, `x += α p`, `r −= α q`, `s = (WK)ᵀ r`, `z = M⁻¹ s`,
     /// `β = γ'/γ`, `p = z + β p`.
     pub fn solve_from(&self, b: &[f64], x0: Option<&[f64]>) -> IterativeOutcome {
+        self.cgls(b, x0, &self.params)
+    }
+
+    /// Least squares for `b` from zero with another stopping rule (`params.tolerance`,
+    /// `max_iterations`, `delay`; the preconditioner is the one built).
+    pub fn solve_with(&self, b: &[f64], params: &IterativeParams) -> IterativeOutcome {
+        self.cgls(b, None, params)
+    }
+
+    fn cgls(&self, b: &[f64], x0: Option<&[f64]>, params: &IterativeParams) -> IterativeOutcome {
         let (m, n) = (self.op.nrows(), self.op.ncols());
         let bw: Vec<f64> = b.iter().zip(&self.w).map(|(b, w)| b * w).collect();
         let mut x = x0.map_or_else(|| vec![0.0; n], <[f64]>::to_vec);
@@ -585,16 +595,16 @@ impl IterativeSystem {
         precondition(&s, &mut z, &mut local);
         let mut p = z.clone();
         let mut gamma = dot(&s, &z);
-        let threshold = match self.params.tolerance {
+        let threshold = match params.tolerance {
             Tolerance::Relative(rtol) => rtol * dot(&bw, &bw).sqrt(),
             Tolerance::Noise { sigma, factor } => factor * sigma * (n as f64).sqrt(),
         };
-        let d = self.params.delay.max(1);
+        let d = params.delay.max(1);
         let mut terms: std::collections::VecDeque<f64> = std::collections::VecDeque::with_capacity(d + 1);
         let mut it = 0;
         let mut estimate = f64::INFINITY;
         let mut converged = gamma == 0.0;
-        while !converged && it < self.params.max_iterations {
+        while !converged && it < params.max_iterations {
             self.op.apply(&p, &mut q);
             let qq = dot(&q, &q);
             if !(qq > 0.0) {

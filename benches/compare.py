@@ -1,0 +1,69 @@
+#!/usr/bin/env python3
+"""Solve systems exported by `grainforce export-system` with the tools a scientist would use
+instead, and compare with grainforce's answer.
+
+    grainforce export-system --synth 10000 --noise 0.05 -o sys10k
+    python3 benches/compare.py sys10k [more dirs...]
+
+For each directory (K.mtx = W K, b.mtx = W b, x.mtx = grainforce's answer, scaled unknowns):
+- scipy.sparse.linalg.lsqr with atol = btol = 1e-12 (unpreconditioned LSQR);
+- if scikit-sparse imports: SuiteSparse CHOLMOD on the normal equations, K^T K x = K^T b
+  (supernodal Cholesky, its own fill-reducing ordering), time of analysis + factorisation + solve;
+and prints the times, the iterations, and ||x - x_grainforce|| / ||x_grainforce||.
+"""
+import sys
+import time
+
+import numpy as np
+import scipy
+import scipy.io
+import scipy.sparse as sp
+from scipy.sparse.linalg import lsqr
+
+try:
+    from sksparse.cholmod import cholesky_AAt
+except ImportError:  # scikit-sparse absent: CHOLMOD column skipped
+    cholesky_AAt = None
+
+
+def rel(a, b):
+    return np.linalg.norm(a - b) / np.linalg.norm(b)
+
+
+def main(dirs):
+    print(f"scipy {scipy.__version__}; CHOLMOD: {'scikit-sparse' if cholesky_AAt else 'not available'}")
+    for d in dirs:
+        t = time.perf_counter()
+        k = sp.csc_matrix(scipy.io.mmread(f"{d}/K.mtx"))
+        b = np.asarray(scipy.io.mmread(f"{d}/b.mtx")).ravel()
+        try:
+            xg = np.asarray(scipy.io.mmread(f"{d}/x.mtx")).ravel()
+        except FileNotFoundError:
+            xg = None
+        t_read = time.perf_counter() - t
+        m, n = k.shape
+        print(f"{d}: {m} rows x {n} unknowns, {k.nnz} non-zeros (read {t_read:.1f} s)")
+        t = time.perf_counter()
+        out = lsqr(k, b, atol=1e-12, btol=1e-12, iter_lim=100 * n)
+        t_lsqr = time.perf_counter() - t
+        x, istop, itn = out[0], out[1], out[2]
+        diff = f"{rel(x, xg):.2e}" if xg is not None else "-"
+        print(f"  scipy lsqr     {t_lsqr:9.2f} s  {itn:6d} iterations (istop {istop})  rel. diff to grainforce {diff}")
+        if cholesky_AAt is not None:
+            t = time.perf_counter()
+            kt = sp.csc_matrix(k.T)
+            f = cholesky_AAt(kt)
+            t_fac = time.perf_counter() - t
+            t = time.perf_counter()
+            xc = f(kt @ b)
+            t_sol = time.perf_counter() - t
+            diff = f"{rel(xc, xg):.2e}" if xg is not None else "-"
+            print(f"  CHOLMOD K^T K  {t_fac + t_sol:9.2f} s  (analysis+factor {t_fac:.2f} s, solve {t_sol:.2f} s)  rel. diff to grainforce {diff}")
+            if xg is not None:
+                print(f"  lsqr vs CHOLMOD rel. diff {rel(x, xc):.2e}")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 2:
+        sys.exit(__doc__)
+    main(sys.argv[1:])
