@@ -11,8 +11,13 @@ For each directory (K.mtx = W K, b.mtx = W b, x.mtx = grainforce's answer, scale
   (supernodal Cholesky, its own fill-reducing ordering), time of analysis + factorisation + solve;
 and prints the times, the iterations, and ||x - x_grainforce|| / ||x_grainforce||.
 """
+import os
 import sys
 import time
+
+# One BLAS thread unless asked otherwise: on a loaded 2-core machine OpenBLAS's spinning threads
+# made LSQR's vector operations ~35x slower (97 s instead of 2.7 s at 1k grains).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 import scipy
@@ -43,22 +48,23 @@ def main(dirs):
         t_read = time.perf_counter() - t
         m, n = k.shape
         print(f"{d}: {m} rows x {n} unknowns, {k.nnz} non-zeros (read {t_read:.1f} s)")
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = lsqr(k, b, atol=1e-12, btol=1e-12, iter_lim=100 * n)
-        t_lsqr = time.perf_counter() - t
+        t_lsqr, c_lsqr = time.perf_counter() - t, time.process_time() - c
         x, istop, itn = out[0], out[1], out[2]
         diff = f"{rel(x, xg):.2e}" if xg is not None else "-"
-        print(f"  scipy lsqr     {t_lsqr:9.2f} s  {itn:6d} iterations (istop {istop})  rel. diff to grainforce {diff}")
+        print(f"  scipy lsqr     {t_lsqr:9.2f} s (cpu {c_lsqr:.2f} s)  {itn:6d} iterations (istop {istop})  rel. diff to grainforce {diff}")
         if cholesky_AAt is not None:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             kt = sp.csc_matrix(k.T)
             f = cholesky_AAt(kt)
             t_fac = time.perf_counter() - t
             t = time.perf_counter()
             xc = f(kt @ b)
             t_sol = time.perf_counter() - t
+            c_all = time.process_time() - c
             diff = f"{rel(xc, xg):.2e}" if xg is not None else "-"
-            print(f"  CHOLMOD K^T K  {t_fac + t_sol:9.2f} s  (analysis+factor {t_fac:.2f} s, solve {t_sol:.2f} s)  rel. diff to grainforce {diff}")
+            print(f"  CHOLMOD K^T K  {t_fac + t_sol:9.2f} s (cpu {c_all:.2f} s)  (analysis+factor {t_fac:.2f} s, solve {t_sol:.2f} s)  rel. diff to grainforce {diff}")
             if xg is not None:
                 print(f"  lsqr vs CHOLMOD rel. diff {rel(x, xc):.2e}")
 
