@@ -7,6 +7,7 @@
 mod bench;
 mod check;
 mod demo;
+pub mod export;
 mod fabric;
 mod merge;
 mod run;
@@ -69,6 +70,9 @@ pub enum Command {
     /// Print, per increment, status, counts, residual, macro stresses, flagged grains and every
     /// extra statistic of a results file.
     Report(ReportArgs),
+    /// Write the weighted, scaled least-squares system as Matrix Market files (K.mtx, b.mtx,
+    /// w.mtx, x.mtx) for comparisons with other solvers.
+    ExportSystem(ExportArgs),
 }
 
 /// `grainforce run`.
@@ -150,6 +154,7 @@ impl RunArgs {
                 BackendArg::Normal => Backend::Normal,
                 BackendArg::Qr => Backend::Qr,
                 BackendArg::Dense => Backend::DenseSvd,
+                BackendArg::Iterative => Backend::Iterative,
             };
         }
         if let Some(t) = self.tikhonov {
@@ -173,6 +178,50 @@ pub struct MergeArgs {
     pub parts: Vec<PathBuf>,
     /// The merged results file.
     #[arg(short, long, value_name = "NC")]
+    pub output: PathBuf,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+/// `grainforce export-system`.
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// Grains table (as for `solve`).
+    #[arg(long, value_name = "CSV", required_unless_present = "synth")]
+    pub grains: Option<PathBuf>,
+    /// Contacts table (as for `solve`).
+    #[arg(long, value_name = "CSV", required_unless_present = "synth")]
+    pub contacts: Option<PathBuf>,
+    /// Grain stresses (as for `solve`).
+    #[arg(long, value_name = "CSV", required_unless_present = "synth")]
+    pub stress: Option<PathBuf>,
+    /// Boundaries (as for `solve`).
+    #[arg(long, value_name = "TOML")]
+    pub boundaries: Option<PathBuf>,
+    /// Declared input units.
+    #[command(flatten)]
+    pub units: UnitArgs,
+    /// Instead of tables: a generated packing of N grains (equilibrium-only forces).
+    #[arg(long, value_name = "N", conflicts_with_all = ["grains", "contacts", "stress", "boundaries"])]
+    pub synth: Option<usize>,
+    /// Dimensions of the generated packing (2 or 3).
+    #[arg(long, default_value_t = 3, requires = "synth")]
+    pub dim: usize,
+    /// Seed of the generated packing.
+    #[arg(long, default_value_t = 1, requires = "synth")]
+    pub seed: u64,
+    /// Gaussian noise on the generated stresses, as a fraction of the mean grain stress.
+    #[arg(long, value_name = "FRACTION", requires = "synth")]
+    pub noise: Option<f64>,
+    /// Weigh every equation equally instead of by the stresses' `std` column.
+    #[arg(long)]
+    pub unweighted: bool,
+    /// Do not solve (no x.mtx).
+    #[arg(long)]
+    pub no_solution: bool,
+    /// Output directory.
+    #[arg(short, long, value_name = "DIR")]
     pub output: PathBuf,
     /// Print nothing but errors.
     #[arg(short, long)]
@@ -272,6 +321,32 @@ pub struct BenchArgs {
     /// Seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Gaussian noise on the generated stresses (fraction of the mean grain stress), with its
+    /// std recorded, so that the rows are weighted and the iterative solve stops at the noise.
+    #[arg(long, value_name = "FRACTION", default_value_t = 0.05)]
+    pub noise: f64,
+    /// Run the direct (Cholesky) solve only up to this many grains.
+    #[arg(long, value_name = "GRAINS", default_value_t = 20_000)]
+    pub direct_up_to: usize,
+    /// Run the tight (1e-12) iterative solve only up to this many grains.
+    #[arg(long, value_name = "GRAINS", default_value_t = 20_000)]
+    pub tight_up_to: usize,
+    /// Preconditioner of the iterative solve.
+    #[arg(long, value_enum, default_value = "none")]
+    pub preconditioner: PreconditionerArg,
+}
+
+/// Preconditioner of the iterative least-squares solve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PreconditionerArg {
+    /// None (plain CGLS).
+    None,
+    /// 3×3 blocks per contact.
+    Jacobi,
+    /// Additive Schwarz over grains.
+    Schwarz,
+    /// Additive Schwarz over aggregates (a grain and its neighbours).
+    Aggregate,
 }
 
 /// Output format of `grainforce fabric`.
@@ -414,6 +489,8 @@ pub enum BackendArg {
     Qr,
     /// Dense SVD (small systems).
     Dense,
+    /// Preconditioned iterative least squares (large systems).
+    Iterative,
 }
 
 /// Solver options shared by `solve` and `run`.
@@ -462,6 +539,7 @@ impl SolverArgs {
                 BackendArg::Normal => Backend::Normal,
                 BackendArg::Qr => Backend::Qr,
                 BackendArg::Dense => Backend::DenseSvd,
+                BackendArg::Iterative => Backend::Iterative,
             },
             weighting: if self.unweighted { Weighting::Unit } else { Weighting::Measurement },
             tikhonov: self.tikhonov,
@@ -588,6 +666,7 @@ pub fn run(args: Args) -> i32 {
         Command::Plot(a) => plot::run(a),
         Command::ExportVtk(a) => vtk::run(a),
         Command::Report(a) => report::run(a),
+        Command::ExportSystem(a) => export::run(a),
     };
     match result {
         Ok(code) => code,
