@@ -13,6 +13,13 @@
 //! All are identical for a force network in equilibrium; their differences measure how far a
 //! solution is from it.
 
+pub mod fit;
+pub mod network;
+pub mod stats;
+
+pub use fit::{fit_and_flag, force_std, FitOutcome, FlagOptions, FlagRule, GrainFit, NoiseScale};
+pub use network::{network_stats, NetworkOptions, NetworkScalar, NetworkStats};
+
 use crate::fabric::{Dim, Fabric, GrainStresses, Partner};
 use crate::tensor::{sym, Mat3, Stress, Vec3};
 

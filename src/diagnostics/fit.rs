@@ -1,0 +1,695 @@
+//! Fit quality of every grain, flagging of mis-measured grains with an iterative re-solve,
+//! leave-one-grain-out influence, and the covariance of the solved forces.
+//!
+//! # The linearised estimator
+//! Both linear estimators are weighted least squares with a symmetric operator `T` (scaled units,
+//! `W` the row weights of [`crate::solve::row_weights`], `S` the measured rows — stresses and
+//! known boundary totals —, `E` the force and moment balance rows):
+//! - [`Method::LeastSquares`]: `x = T Kᵀ W² b` with `T = (KᵀW²K)⁻¹` (sparse Cholesky, one step of
+//!   iterative refinement);
+//! - [`Method::Equilibrium`]: `x = T K_sᵀ W_s² b_s + …(b_e)` with `T` the top-left block of the
+//!   inverse of the KKT matrix `[[K_sᵀW_s²K_s, K_eᵀ], [K_e, 0]]` (regularised `LDLᵀ`, refined on
+//!   the exact operator, as in the solver).
+//! - [`Method::Conic`]: linearised as [`Method::Equilibrium`] (exact where no cone constraint is
+//!   active; the covariance ignores active cones).
+//!
+//! Noise enters only the measured rows: `b_s + e`, `Cov(W_s e) = κ² D` with `D` diagonal,
+//! `D_i = (w_i s_i)²`, `s_i` the row's std ([`System::row_std`]) or, where unknown, the median
+//! measured std (1 if none is known) — i.e. a row without std is trusted as its weight says.
+//!
+//! # Standardised misfit of a grain (its group of stress rows G)
+//! With `ρ = W_s (b_s − K_s x)` the weighted residual and `P = W_s K_s T K_sᵀ W_s` (the S block of
+//! the hat matrix), `ρ = (I − P) W_s e`, so exactly (whatever the estimator):
+//!
+//! `Cov(ρ_G) = κ² C_G`, `C_G = D_G − P_GG D_G − D_G P_GGᵀ + P_G: D P_G:ᵀ`,
+//!
+//! which for the equilibrium estimator with `D = I` reduces to `I − P_GG` (P is then a projector;
+//! a test checks it). The statistic is `χ²_G = ρ_Gᵀ C_G⁺ ρ_G / κ²`, χ²-distributed with
+//! `dof_G = rank C_G` degrees of freedom under Gaussian noise (rank < |G| where the grain's stress
+//! rows are partly determined by themselves, a leverage of 1: those directions cannot be tested).
+//! The reported misfit is `χ²_G / dof_G` (mean 1 for a well-measured grain).
+//!
+//! For a grain whose stress rows were removed (flagged), the statistic is that of its
+//! *prediction*: `ρ_G = W_G (b_G − K_G x)` with `x` from the others, `C_G = D_G + Q D Qᵀ`,
+//! `Q = W_G K_G T K_sᵀ W_s` (independent of b_G), so a flagged grain that fits the rest is
+//! reinstated at the next iteration (this undoes the swamping of a first pass).
+//!
+//! Cost: the rows `P_G:` need `T` applied to each of the grain's `|G|` rows (`|G|` sparse triangular
+//! solve pairs with the one factorisation, plus a product with `W_s K_s`): `O(N_sd' N_p (nnz L +
+//! nnz K))` per iteration, in parallel over grains. This is exact; it is meant for up to ~10⁴
+//! grains (a 300-grain 3D packing takes well under a second per iteration).
+//!
+//! # Leave-one-grain-out influence
+//! Reinstating the stress rows G of a flagged grain changes the solution by (Woodbury, valid for
+//! both `T`s) `Δx = T U (I + Uᵀ T U)⁻¹ ρ_G` with `U = K_Gᵀ W_G`; the influence is the change
+//! `Δ⟨σ⟩ = macro_stress_reconstructed(Δf)` (Eq. 12, linear in the forces).
+//!
+//! # Force covariance
+//! `Cov(x) = κ² T K_sᵀ W_s D W_s K_s T`; column `j` needs `T e_j`: `n` solves in all (in parallel),
+//! then each contact's 3×3 block `Cov(f_c) = D_c Cov(x_c) D_cᵀ` with `D_c` its unknowns'
+//! directions. [`force_std`] returns the square roots of its diagonal.
+
+use faer::sparse::SparseColMat;
+use nalgebra::{DMatrix, DVector, SymmetricEigen};
+use rayon::prelude::*;
+
+use super::stats::{chi2_quantile, chi2_sf};
+use crate::assemble::{assemble, AssembleParams, RowKind, System};
+use crate::fabric::{Dim, Fabric, GrainStresses};
+use crate::solve::sparse::{from_columns, matvec, matvec_t, norm, normal_upper, select_rows, Csr, Factor};
+use crate::solve::{self, row_weights, Method, Solution, SolveError, SolveParams, Weighting};
+use crate::tensor::{Mat3, Stress, Vec3};
+
+/// Where the noise scale κ (the factor on the stated stds) comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoiseScale {
+    /// [`NoiseScale::Known`] if every measured grain has a `std`, else [`NoiseScale::Robust`].
+    Auto,
+    /// κ = 1: the stds are right.
+    Known,
+    /// κ² = median over testable grains of `χ²_raw,G / median(χ²_dof)`: robust to a minority of
+    /// outliers, and the only choice when no std is known.
+    Robust,
+}
+
+/// The rule that flags a grain as mis-measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FlagRule {
+    /// `χ²_G > F⁻¹_{χ²(dof_G)}(1 − alpha)`: a false-flag probability `alpha` per good grain.
+    ChiSquare {
+        /// Per-grain false-flag probability.
+        alpha: f64,
+    },
+    /// Wilson–Hilferty normal score `z_G = ((χ²_G/k)^{1/3} − 1 + 2/(9k)) / √(2/(9k))` beyond
+    /// `median(z) + k_mad · 1.4826 · MAD(z)`.
+    MedianMad {
+        /// Number of (normal-consistent) MADs.
+        k_mad: f64,
+    },
+}
+
+impl FlagRule {
+    /// The rule as a string for the results file attribute `flag_rule`.
+    pub fn describe(&self, noise: &str, iterated: bool) -> String {
+        let it = if iterated { "; iterated: flagged grains lose their stress rows and are re-tested by their prediction until no change" } else { "; single pass" };
+        match self {
+            FlagRule::ChiSquare { alpha } => format!("chi2 > chi2inv(1 - {alpha:e}, dof) of the standardised stress misfit (noise: {noise}){it}"),
+            FlagRule::MedianMad { k_mad } => format!("Wilson-Hilferty z of the stress misfit > median(z) + {k_mad} * 1.4826 * MAD(z) (noise: {noise}){it}"),
+        }
+    }
+}
+
+/// Options of [`fit_and_flag`].
+#[derive(Debug, Clone, Copy)]
+pub struct FlagOptions {
+    /// Iterate: re-solve without the flagged grains' stress rows until no change. `false`: one
+    /// solve; the rule is still evaluated (single-pass flags) but not acted upon.
+    pub flag: bool,
+    /// The rule.
+    pub rule: FlagRule,
+    /// Where κ comes from.
+    pub noise: NoiseScale,
+    /// Cap on the solves of the iteration (≥ 1).
+    pub max_iterations: usize,
+    /// Compute the force standard deviations of the final solution ([`FitOutcome::force_std`]).
+    pub force_std: bool,
+    /// Volume Ω for the influence on ⟨σ⟩ (m³); `None`: the box of the boundaries (3D only),
+    /// and no influence if that fails.
+    pub volume: Option<f64>,
+    /// Assembly options of the first solve; later solves keep its force scale.
+    pub assemble: AssembleParams,
+}
+
+impl Default for FlagOptions {
+    fn default() -> Self {
+        FlagOptions {
+            flag: true,
+            rule: FlagRule::ChiSquare { alpha: 1e-3 },
+            noise: NoiseScale::Auto,
+            max_iterations: 10,
+            force_std: true,
+            volume: None,
+            assemble: AssembleParams::default(),
+        }
+    }
+}
+
+/// The fit of one grain in the final solution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GrainFit {
+    /// Whether its stress was measured.
+    pub measured: bool,
+    /// `σ_meas − σ_rec` (Pa), σ_rec by Eq. 5 from the final forces (for a flagged grain: the
+    /// prediction error).
+    pub residual: Option<Stress>,
+    /// `‖residual‖_F / ‖σ_meas‖_F`.
+    pub relative_to_stress: Option<f64>,
+    /// RMS of the residual's independent components (6 in 3D, 3 in 2D) over the grain's std.
+    pub relative_to_std: Option<f64>,
+    /// `Σ_α s_pα f_α` (N).
+    pub force_imbalance: Vec3,
+    /// `Σ_α s_pα l_pα × f_α` (N·m).
+    pub moment_imbalance: Vec3,
+    /// The standardised statistic `χ²_G` (module docs), `None` if untestable.
+    pub chi2: Option<f64>,
+    /// Its degrees of freedom (0: untestable).
+    pub dof: usize,
+    /// `χ²_G / dof_G`, comparable across grains (≈ 1 when well measured).
+    pub misfit: Option<f64>,
+    /// `P(χ²_dof > χ²_G)`.
+    pub p_value: Option<f64>,
+    /// Flagged as mis-measured by the rule.
+    pub flagged: bool,
+    /// For a grain whose stress rows were removed: its stress predicted by the rest, Eq. 5 from
+    /// the final forces (Pa).
+    pub predicted: Option<Stress>,
+    /// For such a grain: the change of ⟨σ⟩ (Eq. 12, Pa) if its measured stress were used again.
+    pub influence: Option<Mat3>,
+}
+
+/// What [`fit_and_flag`] found.
+#[derive(Debug, Clone)]
+pub struct FitOutcome {
+    /// The final solution (flagged grains without stress rows when iterating).
+    pub solution: Solution,
+    /// The system it solved.
+    pub system: System,
+    /// Per grain (aligned with `fabric.grains`).
+    pub grains: Vec<GrainFit>,
+    /// The rule, for the `flag_rule` attribute.
+    pub flag_rule: String,
+    /// Solves done.
+    pub iterations: usize,
+    /// Number of grains flagged after each solve.
+    pub flagged_per_iteration: Vec<usize>,
+    /// κ used by the rule and the force std.
+    pub noise_scale: f64,
+    /// The robust estimate of κ from the final fit (≈ 1 when the stated stds are right).
+    pub noise_scale_estimate: f64,
+    /// Standard deviation of every force component (N, per contact), if asked.
+    pub force_std: Option<Vec<Vec3>>,
+    /// Why the iteration stopped early (cap reached, or a re-solve failed), if it did.
+    pub stopped: Option<String>,
+}
+
+impl FitOutcome {
+    /// Dense indices of the flagged grains.
+    pub fn flagged(&self) -> Vec<usize> {
+        (0..self.grains.len()).filter(|&g| self.grains[g].flagged).collect()
+    }
+    /// The misfit of every grain, NaN where there is none (for `grain_misfit`).
+    pub fn misfit_values(&self) -> Vec<f64> {
+        self.grains.iter().map(|g| g.misfit.unwrap_or(f64::NAN)).collect()
+    }
+}
+
+/// The operator `T` of the module docs and what is needed to apply `P`.
+struct Linear {
+    n: usize,
+    /// Row weights of the system.
+    w: Vec<f64>,
+    /// Position of each row among the measured rows (`usize::MAX` for balance rows).
+    s_pos: Vec<usize>,
+    /// `W_s K_s`.
+    ws_ks: SparseColMat<usize, f64>,
+    /// `D` on the measured rows.
+    d: Vec<f64>,
+    /// Median measured row std (scaled), if any.
+    med_std: Option<f64>,
+    /// Rows of `K`.
+    csr: Csr,
+    op: Op,
+}
+
+enum Op {
+    Normal { kw: SparseColMat<usize, f64>, f: Factor },
+    Kkt { ke: SparseColMat<usize, f64>, f: Factor, me: usize },
+}
+
+fn rank_error(sys: &System, what: &str) -> SolveError {
+    let n = sys.unknowns.len();
+    SolveError::RankDeficient { rank: n.saturating_sub(1), unknowns: n, condition: f64::INFINITY, undetermined: vec![], described: vec![format!("(found by the {what} factorisation; run the rank analysis for the contacts)")] }
+}
+
+/// The weight `row_weights` gives a row with this std in a system whose median std is `med`.
+fn weight_for(std: Option<f64>, med: Option<f64>, weighting: Weighting) -> f64 {
+    match (weighting, med, std) {
+        (Weighting::Measurement, Some(m), Some(s)) => m / s,
+        _ => 1.0,
+    }
+}
+
+impl Linear {
+    fn new(sys: &System, params: &SolveParams) -> Result<Linear, SolveError> {
+        let n = sys.unknowns.len();
+        let w = row_weights(sys, params.weighting);
+        let (eq_rows, st_rows) = sys.split_rows();
+        let mut s_pos = vec![usize::MAX; sys.rows.len()];
+        for (k, &r) in st_rows.iter().enumerate() {
+            s_pos[r] = k;
+        }
+        let ws_ks = select_rows(sys.k.as_ref(), &st_rows, Some(&w));
+        let mut stds: Vec<f64> = sys.row_std.iter().flatten().copied().collect();
+        let med_std = crate::fabric::median(&mut stds);
+        let c = med_std.unwrap_or(1.0);
+        let d = st_rows.iter().map(|&r| (w[r] * sys.row_std[r].unwrap_or(c)).powi(2)).collect();
+        let csr = Csr::from_csc(sys.k.as_ref());
+        let op = match params.method {
+            Method::LeastSquares => {
+                let all: Vec<usize> = (0..sys.rows.len()).collect();
+                let kw = select_rows(sys.k.as_ref(), &all, Some(&w));
+                let f = Factor::llt(normal_upper(kw.as_ref(), None, 0.0).as_ref()).map_err(|_| rank_error(sys, "normal-matrix"))?;
+                Op::Normal { kw, f }
+            }
+            Method::Equilibrium | Method::Conic { .. } => {
+                let ke = select_rows(sys.k.as_ref(), &eq_rows, None);
+                let hs = normal_upper(ws_ks.as_ref(), None, 0.0);
+                let scale = (0..n).map(|j| diag_of(&hs, j)).fold(0.0f64, f64::max).max(1.0);
+                let me = eq_rows.len();
+                let kkt = kkt_upper(&hs, &ke, 1e-9 * scale, 1e-9);
+                let signs: Vec<i8> = (0..n + me).map(|i| if i < n { 1 } else { -1 }).collect();
+                let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14 * scale, 1e-7 * scale);
+                Op::Kkt { ke, f, me }
+            }
+        };
+        Ok(Linear { n, w, s_pos, ws_ks, d, med_std, csr, op })
+    }
+
+    /// `T v`.
+    fn t(&self, v: &[f64]) -> Vec<f64> {
+        let n = self.n;
+        match &self.op {
+            Op::Normal { kw, f } => {
+                let mut x = v.to_vec();
+                f.solve_in_place(&mut x);
+                // One refinement step on H = (WK)ᵀ(WK) itself.
+                let hx = matvec_t(kw.as_ref(), &matvec(kw.as_ref(), &x));
+                let mut r: Vec<f64> = v.iter().zip(&hx).map(|(a, b)| a - b).collect();
+                f.solve_in_place(&mut r);
+                x.iter_mut().zip(&r).for_each(|(a, d)| *a += d);
+                x
+            }
+            Op::Kkt { ke, f, me } => {
+                let ks = &self.ws_ks;
+                let mut rhs = v.to_vec();
+                rhs.extend(std::iter::repeat_n(0.0, *me));
+                let rn = norm(&rhs).max(f64::MIN_POSITIVE);
+                let mut z = vec![0.0; n + me];
+                for _ in 0..50 {
+                    let (x, y) = z.split_at(n);
+                    let mut top = matvec_t(ks.as_ref(), &matvec(ks.as_ref(), x));
+                    top.iter_mut().zip(matvec_t(ke.as_ref(), y)).for_each(|(a, b)| *a += b);
+                    top.extend(matvec(ke.as_ref(), x));
+                    let mut r: Vec<f64> = rhs.iter().zip(&top).map(|(a, b)| a - b).collect();
+                    if norm(&r) <= 1e-14 * rn {
+                        break;
+                    }
+                    f.solve_in_place(&mut r);
+                    z.iter_mut().zip(&r).for_each(|(a, d)| *a += d);
+                }
+                z.truncate(n);
+                z
+            }
+        }
+    }
+
+    /// Row `i` of `K` as (column, value).
+    fn row(&self, i: usize) -> Vec<(usize, f64)> {
+        (self.csr.row_ptr[i]..self.csr.row_ptr[i + 1]).map(|q| (self.csr.col[q], self.csr.val[q])).collect()
+    }
+}
+
+fn diag_of(h: &SparseColMat<usize, f64>, j: usize) -> f64 {
+    let (cp, ri, v) = (h.symbolic().col_ptr(), h.symbolic().row_idx(), h.val());
+    (cp[j]..cp[j + 1]).find(|&p| ri[p] == j).map_or(0.0, |p| v[p])
+}
+
+/// Upper triangle of `[[H + ρI, Eᵀ], [E, −δI]]` (as the solver's, which is private).
+fn kkt_upper(h: &SparseColMat<usize, f64>, e: &SparseColMat<usize, f64>, rho: f64, delta: f64) -> SparseColMat<usize, f64> {
+    let n = h.ncols();
+    let me = e.nrows();
+    let (cp, ri, v) = (h.symbolic().col_ptr(), h.symbolic().row_idx(), h.val());
+    let mut cols: Vec<Vec<(usize, f64)>> = Vec::with_capacity(n + me);
+    for j in 0..n {
+        let mut c: Vec<(usize, f64)> = (cp[j]..cp[j + 1]).map(|p| (ri[p], v[p])).collect();
+        match c.last_mut() {
+            Some(last) if last.0 == j => last.1 += rho,
+            _ => c.push((j, rho)),
+        }
+        cols.push(c);
+    }
+    let csr = Csr::from_csc(e.as_ref());
+    for i in 0..me {
+        let mut c: Vec<(usize, f64)> = (csr.row_ptr[i]..csr.row_ptr[i + 1]).map(|q| (csr.col[q], csr.val[q])).collect();
+        c.push((n + i, -delta));
+        cols.push(c);
+    }
+    from_columns(n + me, n + me, cols)
+}
+
+/// One stress row of a grain: its entries in K, weight, right-hand side, `D` entry, and position
+/// among the measured rows of the solved system (`None` if it was removed).
+struct RowData {
+    k: Vec<(usize, f64)>,
+    w: f64,
+    b: f64,
+    d: f64,
+    pos: Option<usize>,
+}
+
+/// The statistic of one grain.
+#[derive(Debug, Clone)]
+struct GrainStat {
+    chi2_raw: f64,
+    dof: usize,
+    /// `Δx` on reinstating (removed grains only).
+    delta_x: Option<Vec<f64>>,
+}
+
+fn dot_sparse(k: &[(usize, f64)], x: &[f64]) -> f64 {
+    k.iter().map(|&(j, v)| v * x[j]).sum()
+}
+
+/// The grain statistic of the module docs for the rows `rows` (all present, or all removed).
+fn grain_stat(lin: &Linear, rows: &[RowData], x: &[f64], want_delta: bool) -> GrainStat {
+    let g = rows.len();
+    let included = rows[0].pos.is_some();
+    let mut u = Vec::with_capacity(g);
+    let mut p = Vec::with_capacity(g);
+    for r in rows {
+        let mut v = vec![0.0; lin.n];
+        for &(j, val) in &r.k {
+            v[j] = r.w * val;
+        }
+        let ua = lin.t(&v);
+        p.push(matvec(lin.ws_ks.as_ref(), &ua));
+        u.push(ua);
+    }
+    let rho = DVector::from_iterator(g, rows.iter().map(|r| r.w * (r.b - dot_sparse(&r.k, x))));
+    let mut c = DMatrix::<f64>::zeros(g, g);
+    for a in 0..g {
+        for b in 0..g {
+            let pdp: f64 = p[a].iter().zip(&p[b]).zip(&lin.d).map(|((x, y), d)| x * y * d).sum();
+            let mut v = pdp;
+            if a == b {
+                v += rows[a].d;
+            }
+            if included {
+                let pab = p[a][rows[b].pos.expect("included")];
+                let pba = p[b][rows[a].pos.expect("included")];
+                v -= pab * rows[b].d + rows[a].d * pba;
+            }
+            c[(a, b)] = v;
+        }
+    }
+    let c = (&c + c.transpose()) * 0.5;
+    let eig = SymmetricEigen::new(c);
+    let dmax = rows.iter().map(|r| r.d).fold(0.0f64, f64::max);
+    let tol = 1e-8 * dmax.max(f64::MIN_POSITIVE);
+    let mut chi2 = 0.0;
+    let mut dof = 0;
+    for (k, &lam) in eig.eigenvalues.iter().enumerate() {
+        if lam > tol {
+            let q = eig.eigenvectors.column(k).dot(&rho);
+            chi2 += q * q / lam;
+            dof += 1;
+        }
+    }
+    let delta_x = (want_delta && !included).then(|| {
+        // S = I + Uᵀ T U with U = K_Gᵀ W_G; Δx = T U S⁻¹ ρ_G.
+        let mut s = DMatrix::<f64>::identity(g, g);
+        for a in 0..g {
+            for b in 0..g {
+                s[(a, b)] += rows[a].w * dot_sparse(&rows[a].k, &u[b]);
+            }
+        }
+        let s = (&s + s.transpose()) * 0.5;
+        let coef = s.cholesky().map(|ch| ch.solve(&rho)).unwrap_or_else(|| DVector::zeros(g));
+        let mut dx = vec![0.0; lin.n];
+        for a in 0..g {
+            for (d, ua) in dx.iter_mut().zip(&u[a]) {
+                *d += coef[a] * ua;
+            }
+        }
+        dx
+    });
+    GrainStat { chi2_raw: chi2, dof, delta_x }
+}
+
+/// The stress rows of each grain in `sys`.
+fn stress_rows(sys: &System, ng: usize) -> Vec<Vec<usize>> {
+    let mut out = vec![Vec::new(); ng];
+    for (i, r) in sys.rows.iter().enumerate() {
+        if matches!(r.kind, RowKind::Stress(_)) {
+            out[r.owner].push(i);
+        }
+    }
+    out
+}
+
+/// Statistics of every measured grain with contacts: present grains from `sys`, removed ones
+/// (measured in `full` but not in `sys`) from `full`'s rows.
+fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, x: &[f64], weighting: Weighting, want_delta: bool) -> Vec<Option<GrainStat>> {
+    let ng = sys.grain_row.len();
+    let in_sys = stress_rows(sys, ng);
+    let in_full = stress_rows(full, ng);
+    let c = lin.med_std.unwrap_or(1.0);
+    (0..ng)
+        .into_par_iter()
+        .map(|g| {
+            let rows: Vec<RowData> = if !in_sys[g].is_empty() {
+                in_sys[g].iter().map(|&i| RowData { k: lin.row(i), w: lin.w[i], b: sys.b[i], d: lin.d[lin.s_pos[i]], pos: Some(lin.s_pos[i]) }).collect()
+            } else if !in_full[g].is_empty() {
+                in_full[g]
+                    .iter()
+                    .map(|&i| {
+                        let w = weight_for(full.row_std[i], lin.med_std, weighting);
+                        let k = (full_csr.row_ptr[i]..full_csr.row_ptr[i + 1]).map(|q| (full_csr.col[q], full_csr.val[q])).collect();
+                        RowData { k, w, b: full.b[i], d: (w * full.row_std[i].unwrap_or(c)).powi(2), pos: None }
+                    })
+                    .collect()
+            } else {
+                return None;
+            };
+            Some(grain_stat(lin, &rows, x, want_delta))
+        })
+        .collect()
+}
+
+/// Robust κ²: median of `χ²_raw / median(χ²_dof)` over testable grains (1 if none).
+fn robust_kappa2(stats: &[Option<GrainStat>], use_grain: &[bool]) -> f64 {
+    let mut med = [0.0; 7];
+    for (k, m) in med.iter_mut().enumerate().skip(1) {
+        *m = chi2_quantile(k as f64, 0.5);
+    }
+    let mut v: Vec<f64> = stats
+        .iter()
+        .zip(use_grain)
+        .filter_map(|(s, &u)| {
+            let s = s.as_ref()?;
+            (u && s.dof > 0).then(|| s.chi2_raw / if s.dof < 7 { med[s.dof] } else { chi2_quantile(s.dof as f64, 0.5) })
+        })
+        .collect();
+    crate::fabric::median(&mut v).filter(|m| *m > 0.0).unwrap_or(1.0)
+}
+
+/// Wilson–Hilferty: χ²_k → approximately standard normal.
+fn wilson_hilferty(chi2: f64, k: usize) -> f64 {
+    let k = k as f64;
+    let v = 2.0 / (9.0 * k);
+    ((chi2 / k).cbrt() - (1.0 - v)) / v.sqrt()
+}
+
+fn apply_rule(rule: &FlagRule, stats: &[Option<GrainStat>], kappa2: f64) -> Vec<bool> {
+    match *rule {
+        FlagRule::ChiSquare { alpha } => {
+            let mut cache = std::collections::HashMap::new();
+            stats
+                .iter()
+                .map(|s| match s {
+                    Some(s) if s.dof > 0 => {
+                        let q = *cache.entry(s.dof).or_insert_with(|| chi2_quantile(s.dof as f64, 1.0 - alpha));
+                        s.chi2_raw / kappa2 > q
+                    }
+                    _ => false,
+                })
+                .collect()
+        }
+        FlagRule::MedianMad { k_mad } => {
+            let z: Vec<Option<f64>> = stats.iter().map(|s| s.as_ref().filter(|s| s.dof > 0).map(|s| wilson_hilferty(s.chi2_raw / kappa2, s.dof))).collect();
+            let mut zs: Vec<f64> = z.iter().flatten().copied().collect();
+            let Some(med) = crate::fabric::median(&mut zs) else { return vec![false; stats.len()] };
+            let mut dev: Vec<f64> = zs.iter().map(|v| (v - med).abs()).collect();
+            let mad = crate::fabric::median(&mut dev).unwrap_or(0.0);
+            let thr = med + k_mad * 1.4826 * mad;
+            z.iter().map(|z| z.is_some_and(|z| z > thr)).collect()
+        }
+    }
+}
+
+/// The force change (N) of a change `dx` of the scaled unknowns (no prescribed part).
+fn force_change(sys: &System, dx: &[f64]) -> Vec<Vec3> {
+    sys.contact_unknowns.iter().map(|&(first, n)| (first..first + n as usize).map(|j| sys.directions[j] * dx[j]).sum()).collect()
+}
+
+/// Solves, measures the fit of every grain, and (with `opts.flag`) flags mis-measured grains and
+/// re-solves without their stress rows until the flagged set no longer changes (module docs).
+pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolveParams, opts: &FlagOptions) -> Result<FitOutcome, SolveError> {
+    let ng = fabric.grains.len();
+    let full = assemble(fabric, stresses, &opts.assemble);
+    let ap = AssembleParams { force_scale: Some(full.force_scale) };
+    let full_csr = Csr::from_csc(full.k.as_ref());
+    let measured: Vec<bool> = stresses.stress.iter().map(Option::is_some).collect();
+    let all_std = (0..ng).filter(|&g| measured[g]).all(|g| stresses.std[g].is_some());
+    let known = match opts.noise {
+        NoiseScale::Known => true,
+        NoiseScale::Robust => false,
+        NoiseScale::Auto => all_std,
+    };
+    let volume = opts.volume.or_else(|| super::assembly_volume(fabric, None).ok());
+    let max_it = if opts.flag { opts.max_iterations.max(1) } else { 1 };
+
+    let mut flagged = vec![false; ng];
+    let mut history = Vec::new();
+    let mut stopped = None;
+    let mut last = None;
+    for it in 0..max_it {
+        let st = GrainStresses {
+            stress: stresses.stress.iter().zip(&flagged).map(|(s, &f)| if f { None } else { *s }).collect(),
+            std: stresses.std.clone(),
+        };
+        let sys = if it == 0 { full.clone() } else { assemble(fabric, &st, &ap) };
+        let attempt = solve::solve(&sys, fabric, params).and_then(|sol| Linear::new(&sys, params).map(|lin| (sol, lin)));
+        let (sol, lin) = match attempt {
+            Ok(v) => v,
+            Err(e) if it > 0 => {
+                stopped = Some(format!("re-solve {} failed ({e}); kept the flags of the previous solve", it + 1));
+                break;
+            }
+            Err(e) => return Err(e),
+        };
+        let stats = all_stats(&lin, &sys, &full, &full_csr, &sol.x, params.weighting, true);
+        let present: Vec<bool> = (0..ng).map(|g| !flagged[g]).collect();
+        let kappa2_est = robust_kappa2(&stats, &present);
+        let kappa2 = if known { 1.0 } else { kappa2_est };
+        let new_flags = apply_rule(&opts.rule, &stats, kappa2);
+        history.push(new_flags.iter().filter(|&&f| f).count());
+        let converged = new_flags == flagged;
+        let used = flagged.clone();
+        last = Some((sys, sol, lin, stats, kappa2, kappa2_est, used, new_flags.clone()));
+        if !opts.flag || converged {
+            break;
+        }
+        if it + 1 == max_it {
+            stopped = Some(format!("no convergence in {max_it} solves; the flags are those of the last solve"));
+        }
+        flagged = new_flags;
+    }
+    let (sys, sol, lin, stats, kappa2, kappa2_est, used, rule_flags) = last.expect("at least one solve");
+    // The reported flags: those acted upon when iterating (consistent with the solution), the
+    // single-pass verdict otherwise.
+    let final_flags = if opts.flag { used.clone() } else { rule_flags };
+
+    let rec = super::grain_stress_reconstructed(fabric, &sol.forces);
+    let imb = super::grain_imbalance(fabric, &sol.forces);
+    let comps: &[usize] = if fabric.dim == Dim::Two { &[0, 1, 5] } else { &[0, 1, 2, 3, 4, 5] };
+    let grains = (0..ng)
+        .map(|g| {
+            let st = stats[g].as_ref();
+            let residual = stresses.stress[g].map(|m| Stress(m.0 - rec[g].0));
+            let chi2 = st.filter(|s| s.dof > 0).map(|s| s.chi2_raw / kappa2);
+            let dof = st.map_or(0, |s| s.dof);
+            GrainFit {
+                measured: measured[g],
+                residual,
+                relative_to_stress: residual.zip(stresses.stress[g]).and_then(|(r, m)| (m.norm() > 0.0).then(|| r.norm() / m.norm())),
+                relative_to_std: residual.zip(stresses.std[g]).and_then(|(r, sd)| {
+                    let v = r.voigt();
+                    let rms = (comps.iter().map(|&k| v[k] * v[k]).sum::<f64>() / comps.len() as f64).sqrt();
+                    (sd > 0.0).then(|| rms / sd)
+                }),
+                force_imbalance: imb[g].0,
+                moment_imbalance: imb[g].1,
+                chi2,
+                dof,
+                misfit: chi2.map(|c| c / dof as f64),
+                p_value: chi2.map(|c| chi2_sf(dof as f64, c)),
+                flagged: final_flags[g],
+                predicted: used[g].then_some(rec[g]),
+                influence: (used[g]).then(|| st.and_then(|s| s.delta_x.as_ref())).flatten().zip(volume).map(|(dx, v)| super::macro_stress_reconstructed(fabric, &force_change(&sys, dx), v)),
+            }
+        })
+        .collect();
+    let force_std = opts.force_std.then(|| contact_std(&lin, &sys, kappa2));
+    let noise = if known { "the stated measurement std" } else { "robust scale estimate" };
+    Ok(FitOutcome {
+        solution: sol,
+        system: sys,
+        grains,
+        flag_rule: opts.rule.describe(noise, opts.flag),
+        iterations: history.len(),
+        flagged_per_iteration: history,
+        noise_scale: kappa2.sqrt(),
+        noise_scale_estimate: kappa2_est.sqrt(),
+        force_std,
+        stopped,
+    })
+}
+
+/// Per contact, the std of each Cartesian force component (N) for noise scale `κ² = kappa2`.
+fn contact_std(lin: &Linear, sys: &System, kappa2: f64) -> Vec<Vec3> {
+    let sqrt_d: Vec<f64> = lin.d.iter().map(|d| d.sqrt()).collect();
+    sys.contact_unknowns
+        .par_iter()
+        .map(|&(first, n)| {
+            let n = n as usize;
+            if n == 0 {
+                return Vec3::zeros();
+            }
+            let g: Vec<Vec<f64>> = (first..first + n)
+                .map(|j| {
+                    let mut e = vec![0.0; lin.n];
+                    e[j] = 1.0;
+                    let u = lin.t(&e);
+                    matvec(lin.ws_ks.as_ref(), &u).iter().zip(&sqrt_d).map(|(a, s)| a * s).collect()
+                })
+                .collect();
+            let mut cov = Mat3::zeros();
+            for a in 0..n {
+                for b in 0..n {
+                    let c: f64 = kappa2 * g[a].iter().zip(&g[b]).map(|(x, y)| x * y).sum::<f64>();
+                    cov += sys.directions[first + a] * sys.directions[first + b].transpose() * c;
+                }
+            }
+            Vec3::new(cov[(0, 0)].max(0.0).sqrt(), cov[(1, 1)].max(0.0).sqrt(), cov[(2, 2)].max(0.0).sqrt())
+        })
+        .collect()
+}
+
+/// The standard deviation of every solved force component (N, per contact, Cartesian) for the
+/// estimator of `params` on `sys`, with noise scale κ = `noise_scale` on the stated stds
+/// (module docs: `Cov(x) = κ² T K_sᵀ W_s D W_s K_s T`, exact, `n` solves with one factor).
+pub fn force_std(sys: &System, params: &SolveParams, noise_scale: f64) -> Result<Vec<Vec3>, SolveError> {
+    let lin = Linear::new(sys, params)?;
+    Ok(contact_std(&lin, sys, noise_scale * noise_scale))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rule_description_names_threshold() {
+        let s = FlagRule::ChiSquare { alpha: 1e-3 }.describe("x", true);
+        assert!(s.contains("1e-3") && s.contains("iterated"), "{s}");
+        let s = FlagRule::MedianMad { k_mad: 3.5 }.describe("x", false);
+        assert!(s.contains("3.5") && s.contains("single pass"), "{s}");
+    }
+
+    #[test]
+    fn wilson_hilferty_is_near_normal_quantiles() {
+        // The 0.999 quantile of χ²_6 maps to ≈ z = 3.09.
+        let z = wilson_hilferty(chi2_quantile(6.0, 0.999), 6);
+        assert!((z - 3.090).abs() < 0.05, "{z}");
+    }
+}
