@@ -56,7 +56,13 @@ use rayon::prelude::*;
 use super::stats::{chi2_quantile, chi2_sf};
 use crate::assemble::{assemble, AssembleParams, RowKind, System};
 use crate::fabric::{Dim, Fabric, GrainStresses};
-use crate::solve::sparse::{from_columns, matvec, matvec_t, norm, normal_upper, select_rows, Csr, Factor};
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt::factor::LltRegularization;
+use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky, SymmetricOrdering};
+use faer::sparse::SparseColMatRef;
+use faer::{Conj, Mat, MatMut, Par, Side};
+
+use crate::solve::sparse::{matvec, matvec_t, norm, normal_upper, select_rows, Csr};
 use crate::solve::{self, row_weights, Method, Solution, SolveError, SolveParams, Weighting};
 use crate::tensor::{Mat3, Stress, Vec3};
 
@@ -218,12 +224,45 @@ struct Linear {
     med_std: Option<f64>,
     /// Rows of `K`.
     csr: Csr,
+    /// Cholesky factor of `A` (below).
+    chol: Chol,
     op: Op,
 }
 
+/// How `T` is applied with the factor of `A`.
 enum Op {
-    Normal { kw: SparseColMat<usize, f64>, f: Factor },
-    Kkt { ke: SparseColMat<usize, f64>, f: Factor, me: usize },
+    /// Least squares: `A = KᵀW²K = T⁻¹`; one refinement step on `W K`.
+    Normal { kw: SparseColMat<usize, f64> },
+    /// Equilibrium: `A = K_sᵀW_s²K_s + γ K_eᵀK_e`, and `T v` by the augmented Lagrangian
+    /// iteration `A x_{k+1} = v − K_eᵀ λ_k`, `λ_{k+1} = λ_k + γ K_e x_{k+1}`, whose fixed point is
+    /// the KKT solution (`K_e x = 0`, `K_sᵀW_s²K_s x + K_eᵀ λ = v`); the error falls by ~1/γ per
+    /// step. A positive definite factor with multi-column solves, where the solver's
+    /// regularised KKT `LDLᵀ` needs many refinement steps per column.
+    Penalty { ke: SparseColMat<usize, f64>, gamma: f64 },
+}
+
+/// `LLᵀ` of a sparse SPD matrix (faer, AMD), with multi-column solves (the solver's factor
+/// solves one column at a time).
+struct Chol {
+    symbolic: SymbolicCholesky<usize>,
+    values: Vec<f64>,
+}
+
+impl Chol {
+    fn new(h: SparseColMatRef<'_, usize, f64>) -> Option<Chol> {
+        let symbolic = factorize_symbolic_cholesky(h.symbolic(), Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default()).ok()?;
+        let mut values = vec![0.0; symbolic.len_val()];
+        let mut mem = MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()));
+        symbolic
+            .factorize_numeric_llt(&mut values, h, Side::Upper, LltRegularization { dynamic_regularization_delta: 0.0, dynamic_regularization_epsilon: 0.0 }, Par::Seq, MemStack::new(&mut mem), Default::default())
+            .ok()?;
+        Some(Chol { symbolic, values })
+    }
+
+    fn solve(&self, x: MatMut<'_, f64>) {
+        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(x.ncols(), Par::Seq));
+        LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, x, Par::Seq, MemStack::new(&mut mem));
+    }
 }
 
 fn rank_error(sys: &System, what: &str) -> SolveError {
@@ -237,6 +276,11 @@ fn weight_for(std: Option<f64>, med: Option<f64>, weighting: Weighting) -> f64 {
         (Weighting::Measurement, Some(m), Some(s)) => m / s,
         _ => 1.0,
     }
+}
+
+/// Columns of a dense matrix as slices.
+fn col(m: &Mat<f64>, j: usize) -> &[f64] {
+    m.col_as_slice(j)
 }
 
 impl Linear {
@@ -254,61 +298,73 @@ impl Linear {
         let c = med_std.unwrap_or(1.0);
         let d = st_rows.iter().map(|&r| (w[r] * sys.row_std[r].unwrap_or(c)).powi(2)).collect();
         let csr = Csr::from_csc(sys.k.as_ref());
-        let op = match params.method {
+        let all: Vec<usize> = (0..sys.rows.len()).collect();
+        let (chol, op) = match params.method {
             Method::LeastSquares => {
-                let all: Vec<usize> = (0..sys.rows.len()).collect();
                 let kw = select_rows(sys.k.as_ref(), &all, Some(&w));
-                let f = Factor::llt(normal_upper(kw.as_ref(), None, 0.0).as_ref()).map_err(|_| rank_error(sys, "normal-matrix"))?;
-                Op::Normal { kw, f }
+                let chol = Chol::new(normal_upper(kw.as_ref(), None, 0.0).as_ref()).ok_or_else(|| rank_error(sys, "normal-matrix"))?;
+                (chol, Op::Normal { kw })
             }
             Method::Equilibrium | Method::Conic { .. } => {
                 let ke = select_rows(sys.k.as_ref(), &eq_rows, None);
                 let hs = normal_upper(ws_ks.as_ref(), None, 0.0);
-                let scale = (0..n).map(|j| diag_of(&hs, j)).fold(0.0f64, f64::max).max(1.0);
-                let me = eq_rows.len();
-                let kkt = kkt_upper(&hs, &ke, 1e-9 * scale, 1e-9);
-                let signs: Vec<i8> = (0..n + me).map(|i| if i < n { 1 } else { -1 }).collect();
-                let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14 * scale, 1e-7 * scale);
-                Op::Kkt { ke, f, me }
+                let scale = (0..n).map(|j| diag_of(&hs, j)).fold(0.0f64, f64::max).max(f64::MIN_POSITIVE);
+                let gamma = 1e8 * scale;
+                let wp: Vec<f64> = (0..sys.rows.len()).map(|i| if s_pos[i] == usize::MAX { gamma.sqrt() } else { w[i] }).collect();
+                let kp = select_rows(sys.k.as_ref(), &all, Some(&wp));
+                let chol = Chol::new(normal_upper(kp.as_ref(), None, 0.0).as_ref()).ok_or_else(|| rank_error(sys, "penalty-matrix"))?;
+                (chol, Op::Penalty { ke, gamma })
             }
         };
-        Ok(Linear { n, w, s_pos, ws_ks, d, med_std, csr, op })
+        Ok(Linear { n, w, s_pos, ws_ks, d, med_std, csr, chol, op })
     }
 
-    /// `T v`.
-    fn t(&self, v: &[f64]) -> Vec<f64> {
-        let n = self.n;
+    /// `T V` for the columns of `v` (n × k), in place.
+    fn t(&self, v: &mut Mat<f64>) {
+        let k = v.ncols();
         match &self.op {
-            Op::Normal { kw, f } => {
-                let mut x = v.to_vec();
-                f.solve_in_place(&mut x);
+            Op::Normal { kw } => {
+                let rhs = v.clone();
+                self.chol.solve(v.as_mut());
                 // One refinement step on H = (WK)ᵀ(WK) itself.
-                let hx = matvec_t(kw.as_ref(), &matvec(kw.as_ref(), &x));
-                let mut r: Vec<f64> = v.iter().zip(&hx).map(|(a, b)| a - b).collect();
-                f.solve_in_place(&mut r);
-                x.iter_mut().zip(&r).for_each(|(a, d)| *a += d);
-                x
+                let mut r = Mat::<f64>::zeros(self.n, k);
+                for j in 0..k {
+                    let hx = matvec_t(kw.as_ref(), &matvec(kw.as_ref(), col(v, j)));
+                    for i in 0..self.n {
+                        r[(i, j)] = rhs[(i, j)] - hx[i];
+                    }
+                }
+                self.chol.solve(r.as_mut());
+                *v += &r;
             }
-            Op::Kkt { ke, f, me } => {
-                let ks = &self.ws_ks;
-                let mut rhs = v.to_vec();
-                rhs.extend(std::iter::repeat_n(0.0, *me));
-                let rn = norm(&rhs).max(f64::MIN_POSITIVE);
-                let mut z = vec![0.0; n + me];
-                for _ in 0..50 {
-                    let (x, y) = z.split_at(n);
-                    let mut top = matvec_t(ks.as_ref(), &matvec(ks.as_ref(), x));
-                    top.iter_mut().zip(matvec_t(ke.as_ref(), y)).for_each(|(a, b)| *a += b);
-                    top.extend(matvec(ke.as_ref(), x));
-                    let mut r: Vec<f64> = rhs.iter().zip(&top).map(|(a, b)| a - b).collect();
-                    if norm(&r) <= 1e-14 * rn {
+            Op::Penalty { ke, gamma } => {
+                let rhs = v.clone();
+                let me = ke.nrows();
+                let mut lambda = Mat::<f64>::zeros(me, k);
+                self.chol.solve(v.as_mut());
+                for _ in 0..30 {
+                    let mut worst = 0.0f64;
+                    for j in 0..k {
+                        let c = matvec(ke.as_ref(), col(v, j));
+                        let xn = norm(col(v, j)).max(f64::MIN_POSITIVE);
+                        worst = worst.max(norm(&c) / xn);
+                        for i in 0..me {
+                            lambda[(i, j)] += gamma * c[i];
+                        }
+                    }
+                    if worst <= 1e-13 {
                         break;
                     }
-                    f.solve_in_place(&mut r);
-                    z.iter_mut().zip(&r).for_each(|(a, d)| *a += d);
+                    let mut b = rhs.clone();
+                    for j in 0..k {
+                        let kl = matvec_t(ke.as_ref(), col(&lambda, j));
+                        for i in 0..self.n {
+                            b[(i, j)] -= kl[i];
+                        }
+                    }
+                    self.chol.solve(b.as_mut());
+                    *v = b;
                 }
-                z.truncate(n);
-                z
             }
         }
     }
@@ -322,29 +378,6 @@ impl Linear {
 fn diag_of(h: &SparseColMat<usize, f64>, j: usize) -> f64 {
     let (cp, ri, v) = (h.symbolic().col_ptr(), h.symbolic().row_idx(), h.val());
     (cp[j]..cp[j + 1]).find(|&p| ri[p] == j).map_or(0.0, |p| v[p])
-}
-
-/// Upper triangle of `[[H + ρI, Eᵀ], [E, −δI]]` (as the solver's, which is private).
-fn kkt_upper(h: &SparseColMat<usize, f64>, e: &SparseColMat<usize, f64>, rho: f64, delta: f64) -> SparseColMat<usize, f64> {
-    let n = h.ncols();
-    let me = e.nrows();
-    let (cp, ri, v) = (h.symbolic().col_ptr(), h.symbolic().row_idx(), h.val());
-    let mut cols: Vec<Vec<(usize, f64)>> = Vec::with_capacity(n + me);
-    for j in 0..n {
-        let mut c: Vec<(usize, f64)> = (cp[j]..cp[j + 1]).map(|p| (ri[p], v[p])).collect();
-        match c.last_mut() {
-            Some(last) if last.0 == j => last.1 += rho,
-            _ => c.push((j, rho)),
-        }
-        cols.push(c);
-    }
-    let csr = Csr::from_csc(e.as_ref());
-    for i in 0..me {
-        let mut c: Vec<(usize, f64)> = (csr.row_ptr[i]..csr.row_ptr[i + 1]).map(|q| (csr.col[q], csr.val[q])).collect();
-        c.push((n + i, -delta));
-        cols.push(c);
-    }
-    from_columns(n + me, n + me, cols)
 }
 
 /// One stress row of a grain: its entries in K, weight, right-hand side, `D` entry, and position
@@ -371,20 +404,9 @@ fn dot_sparse(k: &[(usize, f64)], x: &[f64]) -> f64 {
 }
 
 /// The grain statistic of the module docs for the rows `rows` (all present, or all removed).
-fn grain_stat(lin: &Linear, rows: &[RowData], x: &[f64], want_delta: bool) -> GrainStat {
+fn grain_stat(lin: &Linear, rows: &[RowData], u: &[Vec<f64>], p: &[Vec<f64>], x: &[f64], want_delta: bool) -> GrainStat {
     let g = rows.len();
     let included = rows[0].pos.is_some();
-    let mut u = Vec::with_capacity(g);
-    let mut p = Vec::with_capacity(g);
-    for r in rows {
-        let mut v = vec![0.0; lin.n];
-        for &(j, val) in &r.k {
-            v[j] = r.w * val;
-        }
-        let ua = lin.t(&v);
-        p.push(matvec(lin.ws_ks.as_ref(), &ua));
-        u.push(ua);
-    }
     let rho = DVector::from_iterator(g, rows.iter().map(|r| r.w * (r.b - dot_sparse(&r.k, x))));
     let mut c = DMatrix::<f64>::zeros(g, g);
     for a in 0..g {
@@ -454,27 +476,70 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, x: &[f64
     let in_sys = stress_rows(sys, ng);
     let in_full = stress_rows(full, ng);
     let c = lin.med_std.unwrap_or(1.0);
-    (0..ng)
-        .into_par_iter()
+    let rows: Vec<Option<Vec<RowData>>> = (0..ng)
         .map(|g| {
-            let rows: Vec<RowData> = if !in_sys[g].is_empty() {
-                in_sys[g].iter().map(|&i| RowData { k: lin.row(i), w: lin.w[i], b: sys.b[i], d: lin.d[lin.s_pos[i]], pos: Some(lin.s_pos[i]) }).collect()
+            if !in_sys[g].is_empty() {
+                Some(in_sys[g].iter().map(|&i| RowData { k: lin.row(i), w: lin.w[i], b: sys.b[i], d: lin.d[lin.s_pos[i]], pos: Some(lin.s_pos[i]) }).collect())
             } else if !in_full[g].is_empty() {
-                in_full[g]
-                    .iter()
-                    .map(|&i| {
-                        let w = weight_for(full.row_std[i], lin.med_std, weighting);
-                        let k = (full_csr.row_ptr[i]..full_csr.row_ptr[i + 1]).map(|q| (full_csr.col[q], full_csr.val[q])).collect();
-                        RowData { k, w, b: full.b[i], d: (w * full.row_std[i].unwrap_or(c)).powi(2), pos: None }
-                    })
-                    .collect()
+                Some(
+                    in_full[g]
+                        .iter()
+                        .map(|&i| {
+                            let w = weight_for(full.row_std[i], lin.med_std, weighting);
+                            let k = (full_csr.row_ptr[i]..full_csr.row_ptr[i + 1]).map(|q| (full_csr.col[q], full_csr.val[q])).collect();
+                            RowData { k, w, b: full.b[i], d: (w * full.row_std[i].unwrap_or(c)).powi(2), pos: None }
+                        })
+                        .collect(),
+                )
             } else {
-                return None;
-            };
-            Some(grain_stat(lin, &rows, x, want_delta))
+                None
+            }
+        })
+        .collect();
+    // Every row's `u = T(w k)` and `p = W_s K_s u`, by blocks of columns (multi-column solves are
+    // several times faster per column than single ones).
+    let cols: Vec<(usize, usize)> = rows.iter().enumerate().flat_map(|(g, r)| (0..r.as_ref().map_or(0, Vec::len)).map(move |a| (g, a))).collect();
+    let keep_u = |g: usize| want_delta && rows[g].as_ref().is_some_and(|r| r[0].pos.is_none());
+    let blocks: Vec<Vec<(Vec<f64>, Option<Vec<f64>>)>> = cols
+        .par_chunks(BLOCK)
+        .map(|chunk| {
+            let mut v = Mat::<f64>::zeros(lin.n, chunk.len());
+            for (c, &(g, a)) in chunk.iter().enumerate() {
+                let r = &rows[g].as_ref().expect("has rows")[a];
+                for &(j, val) in &r.k {
+                    v[(j, c)] = r.w * val;
+                }
+            }
+            lin.t(&mut v);
+            chunk.iter().enumerate().map(|(c, &(g, _))| (matvec(lin.ws_ks.as_ref(), col(&v, c)), keep_u(g).then(|| col(&v, c).to_vec()))).collect()
+        })
+        .collect();
+    let mut per_col = blocks.into_iter().flatten();
+    let mut grouped: Vec<Option<(Vec<Vec<f64>>, Vec<Vec<f64>>)>> = Vec::with_capacity(ng);
+    for r in &rows {
+        grouped.push(r.as_ref().map(|r| {
+            let (mut p, mut u) = (Vec::new(), Vec::new());
+            for _ in 0..r.len() {
+                let (pa, ua) = per_col.next().expect("one per row");
+                p.push(pa);
+                if let Some(ua) = ua {
+                    u.push(ua);
+                }
+            }
+            (p, u)
+        }));
+    }
+    rows.par_iter()
+        .zip(grouped.par_iter())
+        .map(|(r, pu)| {
+            let (r, (p, u)) = (r.as_ref()?, pu.as_ref()?);
+            Some(grain_stat(lin, r, u, p, x, want_delta))
         })
         .collect()
 }
+
+/// Columns per multi-column solve.
+const BLOCK: usize = 64;
 
 /// Robust κ²: median of `χ²_raw / median(χ²_dof)` over testable grains (1 if none).
 fn robust_kappa2(stats: &[Option<GrainStat>], use_grain: &[bool]) -> f64 {
@@ -500,31 +565,51 @@ fn wilson_hilferty(chi2: f64, k: usize) -> f64 {
     ((chi2 / k).cbrt() - (1.0 - v)) / v.sqrt()
 }
 
-fn apply_rule(rule: &FlagRule, stats: &[Option<GrainStat>], kappa2: f64) -> Vec<bool> {
+/// The rule on every grain: whether its statistic is beyond the threshold, and its score (how far
+/// beyond: `χ²/threshold`, or `z − threshold`), for ranking neighbours.
+fn apply_rule(rule: &FlagRule, stats: &[Option<GrainStat>], kappa2: f64) -> (Vec<bool>, Vec<f64>) {
     match *rule {
         FlagRule::ChiSquare { alpha } => {
             let mut cache = std::collections::HashMap::new();
-            stats
+            let score: Vec<f64> = stats
                 .iter()
                 .map(|s| match s {
                     Some(s) if s.dof > 0 => {
                         let q = *cache.entry(s.dof).or_insert_with(|| chi2_quantile(s.dof as f64, 1.0 - alpha));
-                        s.chi2_raw / kappa2 > q
+                        s.chi2_raw / kappa2 / q
                     }
-                    _ => false,
+                    _ => f64::NEG_INFINITY,
                 })
-                .collect()
+                .collect();
+            (score.iter().map(|&v| v > 1.0).collect(), score)
         }
         FlagRule::MedianMad { k_mad } => {
             let z: Vec<Option<f64>> = stats.iter().map(|s| s.as_ref().filter(|s| s.dof > 0).map(|s| wilson_hilferty(s.chi2_raw / kappa2, s.dof))).collect();
             let mut zs: Vec<f64> = z.iter().flatten().copied().collect();
-            let Some(med) = crate::fabric::median(&mut zs) else { return vec![false; stats.len()] };
+            let Some(med) = crate::fabric::median(&mut zs) else { return (vec![false; stats.len()], vec![f64::NEG_INFINITY; stats.len()]) };
             let mut dev: Vec<f64> = zs.iter().map(|v| (v - med).abs()).collect();
             let mad = crate::fabric::median(&mut dev).unwrap_or(0.0);
             let thr = med + k_mad * 1.4826 * mad;
-            z.iter().map(|z| z.is_some_and(|z| z > thr)).collect()
+            let score: Vec<f64> = z.iter().map(|z| z.map_or(f64::NEG_INFINITY, |z| z - thr)).collect();
+            (score.iter().map(|&v| v > 0.0).collect(), score)
         }
     }
+}
+
+/// The flags of the next solve. A flagged grain stays flagged while its prediction is still
+/// beyond the threshold (else it is reinstated: it was swamped by a bad neighbour). A present grain
+/// beyond the threshold is flagged only if no present neighbour beyond the threshold scores
+/// higher: one bad grain's error spreads into its neighbours' residuals, and the bad grain is the
+/// local maximum; neighbours that still exceed once it is gone are caught at the next solve.
+fn next_flags(flagged: &[bool], exceed: &[bool], score: &[f64], neighbours: &[Vec<usize>]) -> Vec<bool> {
+    (0..flagged.len())
+        .map(|g| {
+            if flagged[g] {
+                return exceed[g];
+            }
+            exceed[g] && neighbours[g].iter().all(|&h| flagged[h] || !exceed[h] || score[h] < score[g] || (score[h] == score[g] && g < h))
+        })
+        .collect()
 }
 
 /// The force change (N) of a change `dx` of the scaled unknowns (no prescribed part).
@@ -549,6 +634,13 @@ pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePar
     let volume = opts.volume.or_else(|| super::assembly_volume(fabric, None).ok());
     let max_it = if opts.flag { opts.max_iterations.max(1) } else { 1 };
 
+    let mut neighbours = vec![Vec::new(); ng];
+    for c in &fabric.contacts {
+        if let crate::fabric::Partner::Grain(b) = c.b {
+            neighbours[c.a].push(b);
+            neighbours[b].push(c.a);
+        }
+    }
     let mut flagged = vec![false; ng];
     let mut history = Vec::new();
     let mut stopped = None;
@@ -572,7 +664,8 @@ pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePar
         let present: Vec<bool> = (0..ng).map(|g| !flagged[g]).collect();
         let kappa2_est = robust_kappa2(&stats, &present);
         let kappa2 = if known { 1.0 } else { kappa2_est };
-        let new_flags = apply_rule(&opts.rule, &stats, kappa2);
+        let (exceed, score) = apply_rule(&opts.rule, &stats, kappa2);
+        let new_flags = if opts.flag { next_flags(&flagged, &exceed, &score, &neighbours) } else { exceed };
         history.push(new_flags.iter().filter(|&&f| f).count());
         let converged = new_flags == flagged;
         let used = flagged.clone();
@@ -639,29 +732,43 @@ pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePar
 /// Per contact, the std of each Cartesian force component (N) for noise scale `κ² = kappa2`.
 fn contact_std(lin: &Linear, sys: &System, kappa2: f64) -> Vec<Vec3> {
     let sqrt_d: Vec<f64> = lin.d.iter().map(|d| d.sqrt()).collect();
-    sys.contact_unknowns
+    // Contacts in groups of about BLOCK unknowns.
+    let nc = sys.contact_unknowns.len();
+    let mut groups: Vec<std::ops::Range<usize>> = Vec::new();
+    let mut start = 0;
+    let mut width = 0;
+    for c in 0..nc {
+        width += sys.contact_unknowns[c].1 as usize;
+        if width >= BLOCK || c + 1 == nc {
+            groups.push(start..c + 1);
+            start = c + 1;
+            width = 0;
+        }
+    }
+    groups
         .par_iter()
-        .map(|&(first, n)| {
-            let n = n as usize;
-            if n == 0 {
-                return Vec3::zeros();
+        .flat_map_iter(|range| {
+            let first = sys.contact_unknowns[range.start].0;
+            let last = range.clone().map(|c| sys.contact_unknowns[c].0 + sys.contact_unknowns[c].1 as usize).max().unwrap_or(first);
+            let mut e = Mat::<f64>::zeros(lin.n, last - first);
+            for j in first..last {
+                e[(j, j - first)] = 1.0;
             }
-            let g: Vec<Vec<f64>> = (first..first + n)
-                .map(|j| {
-                    let mut e = vec![0.0; lin.n];
-                    e[j] = 1.0;
-                    let u = lin.t(&e);
-                    matvec(lin.ws_ks.as_ref(), &u).iter().zip(&sqrt_d).map(|(a, s)| a * s).collect()
-                })
-                .collect();
-            let mut cov = Mat3::zeros();
-            for a in 0..n {
-                for b in 0..n {
-                    let c: f64 = kappa2 * g[a].iter().zip(&g[b]).map(|(x, y)| x * y).sum::<f64>();
-                    cov += sys.directions[first + a] * sys.directions[first + b].transpose() * c;
+            if last > first {
+                lin.t(&mut e);
+            }
+            let g: Vec<Vec<f64>> = (0..last - first).map(|a| matvec(lin.ws_ks.as_ref(), col(&e, a)).iter().zip(&sqrt_d).map(|(x, s)| x * s).collect()).collect();
+            range.clone().map(move |c| {
+                let (f0, n) = sys.contact_unknowns[c];
+                let mut cov = Mat3::zeros();
+                for a in 0..n as usize {
+                    for b in 0..n as usize {
+                        let v: f64 = kappa2 * g[f0 + a - first].iter().zip(&g[f0 + b - first]).map(|(x, y)| x * y).sum::<f64>();
+                        cov += sys.directions[f0 + a] * sys.directions[f0 + b].transpose() * v;
+                    }
                 }
-            }
-            Vec3::new(cov[(0, 0)].max(0.0).sqrt(), cov[(1, 1)].max(0.0).sqrt(), cov[(2, 2)].max(0.0).sqrt())
+                Vec3::new(cov[(0, 0)].max(0.0).sqrt(), cov[(1, 1)].max(0.0).sqrt(), cov[(2, 2)].max(0.0).sqrt())
+            }).collect::<Vec<_>>()
         })
         .collect()
 }

@@ -217,3 +217,77 @@ pub fn network_stats(fabric: &Fabric, forces: &[Vec3], opts: &NetworkOptions) ->
         sliding_fraction,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fabric::{Boundary, ContactId, ContactRecord, Dim, FabricSources, Grain, GrainId, PartnerRef};
+
+    /// Grains A (0,0), B (2,0), C (1,2), D (5,0) touching only B, and R with no contact; walls
+    /// ymin under A and B, ymax over C. Normal and tangential forces are set by hand.
+    fn network(c_wall_fn: f64) -> (Fabric, Vec<Vec3>) {
+        let g = |id, x, y| Grain { id: GrainId(id), centroid: Vec3::new(x, y, 0.0), volume: 1.0 };
+        let grains = vec![g(1, 0.0, 0.0), g(2, 2.0, 0.0), g(3, 1.0, 2.0), g(4, 5.0, 0.0), g(5, 10.0, 10.0)];
+        let s5 = 5f64.sqrt();
+        // (a, b, point, normal, fn, ft)
+        let spec: Vec<(i64, PartnerRef, Vec3, Vec3, f64, f64)> = vec![
+            (1, PartnerRef::Grain(GrainId(2)), Vec3::new(1.0, 0.0, 0.0), Vec3::x(), 2.0, 1.0),
+            (1, PartnerRef::Grain(GrainId(3)), Vec3::new(0.5, 1.0, 0.0), Vec3::new(1.0, 2.0, 0.0) / s5, 1.0, 0.5),
+            (2, PartnerRef::Grain(GrainId(3)), Vec3::new(1.5, 1.0, 0.0), Vec3::new(-1.0, 2.0, 0.0) / s5, 4.0, 0.0),
+            (2, PartnerRef::Grain(GrainId(4)), Vec3::new(3.5, 0.0, 0.0), Vec3::x(), 5.0, 2.5),
+            (1, PartnerRef::Boundary("ymin".into()), Vec3::new(0.0, -1.0, 0.0), -Vec3::y(), 1.0, 0.0),
+            (2, PartnerRef::Boundary("ymin".into()), Vec3::new(2.0, -1.0, 0.0), -Vec3::y(), 1.0, 0.0),
+            (3, PartnerRef::Boundary("ymax".into()), Vec3::new(1.0, 3.0, 0.0), Vec3::y(), c_wall_fn, 0.0),
+        ];
+        let mut records = Vec::new();
+        let mut forces = Vec::new();
+        for (i, (a, b, p, n, fnn, ft)) in spec.into_iter().enumerate() {
+            let t = Vec3::new(-n.y, n.x, 0.0);
+            forces.push(-n * fnn + t * ft);
+            records.push(ContactRecord { id: ContactId(i as i64), grain_a: GrainId(a), grain_b: b, point: p, normal: Some(n), area: None, prescribed: [None; 3], line: None });
+        }
+        let walls = vec![
+            Boundary { name: "ymin".into(), normal: -Vec3::y(), smooth: true, total_force: None, area: None },
+            Boundary { name: "ymax".into(), normal: Vec3::y(), smooth: true, total_force: None, area: None },
+        ];
+        (Fabric::new(Dim::Two, grains, records, walls, &FabricSources::generated()).unwrap(), forces)
+    }
+
+    #[test]
+    fn hand_made_network_has_the_hand_computed_statistics() {
+        let (f, forces) = network(1.0);
+        let s = network_stats(&f, &forces, &NetworkOptions { friction: Some(0.5), ..Default::default() });
+        // 2·4 grain–grain + 3 wall contacts over 5 grains.
+        assert!((s.coordination - 11.0 / 5.0).abs() < 1e-15);
+        // D (one contact) and R (none) are rattlers; A, B, C keep 3 force-carrying contacts each.
+        assert_eq!(s.rattlers, 2);
+        assert!((s.coordination_no_rattlers - 3.0).abs() < 1e-15);
+        // φ = ¼ [2 x⊗x + ((1,2)⊗(1,2) + (−1,2)⊗(−1,2))/5] = diag(0.6, 0.4).
+        let expect = Mat3::from_diagonal(&Vec3::new(0.6, 0.4, 0.0));
+        assert!((s.fabric - expect).amax() < 1e-15, "{}", s.fabric);
+        // fn = 2, 1, 4, 5: mean 3; f̃ above 1: 4/3, 5/3, mean 3/2, so β = 1/(3/2 − 1) = 2.
+        assert!((s.mean_normal_force - 3.0).abs() < 1e-14);
+        assert!((s.tail_decay - 2.0).abs() < 1e-12, "{}", s.tail_decay);
+        assert_eq!((s.strong, s.weak), (2, 2));
+        // −f·d = fn (n·d): 2·2, 1·√5, 4·√5, 5·3; strong: the last two.
+        let r5 = 5f64.sqrt();
+        assert!((s.strong_stress_fraction - (15.0 + 4.0 * r5) / (19.0 + 5.0 * r5)).abs() < 1e-14);
+        // ft/fn = 0.5, 0.5, 0, 0.5: mean 0.375; 3 of 4 at ≥ 0.95 μ.
+        assert!((s.mobilised_friction - 0.375).abs() < 1e-15);
+        assert!((s.sliding_fraction - 0.75).abs() < 1e-15);
+        let names: Vec<&str> = s.scalars().iter().map(|v| v.name).collect();
+        assert_eq!(names.len(), 16);
+        assert!(names.contains(&"coordination_number_no_rattlers") && names.contains(&"normal_force_tail_decay"));
+    }
+
+    #[test]
+    fn rattlers_cascade() {
+        // C's wall contact pulls: C keeps 2 force-carrying contacts and becomes a rattler, then A
+        // (AB and its wall), then B (its wall only): every grain is a rattler.
+        let (f, forces) = network(-1.0);
+        let s = network_stats(&f, &forces, &NetworkOptions::default());
+        assert_eq!(s.rattlers, 5);
+        assert_eq!(s.coordination_no_rattlers, 0.0);
+        assert!(s.sliding_fraction.is_nan(), "no μ given");
+    }
+}

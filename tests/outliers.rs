@@ -1,0 +1,299 @@
+//! Fit quality, outlier flagging with the iterative re-solve, force uncertainties (issue 6), on
+//! generated packings whose true forces are known.
+
+use grainforce::diagnostics::{fit_and_flag, force_std, FitOutcome, FlagOptions, FlagRule, NoiseScale};
+use grainforce::fabric::{Dim, GrainStresses};
+use grainforce::solve::{Method, SolveParams};
+use grainforce::synth::{generate, perturb_stresses, Admissibility, Noise, NoiseStd, SynthParams, Synthetic};
+use grainforce::tensor::{Mat3, Stress, Vec3, VOIGT, VOIGT_2D};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A packing with exact forces and its noise std: 1% of the mean grain stress norm.
+fn packing(dim: Dim, n: usize, seed: u64) -> (Synthetic, SynthParams, f64) {
+    let stress = if dim == Dim::Two { Mat3::from_diagonal(&Vec3::new(-1e5, -1.6e5, 0.0)) } else { Mat3::from_diagonal(&Vec3::new(-1e5, -1.6e5, -1e5)) };
+    let p = SynthParams { dim, n_grains: n, seed, boundary_stress: stress, admissibility: Admissibility::Exact, ..Default::default() };
+    let syn = generate(&p).expect("packing");
+    let norms: Vec<f64> = syn.true_stress.iter().map(Stress::norm).filter(|v| *v > 0.0).collect();
+    let s = 0.01 * norms.iter().sum::<f64>() / norms.len() as f64;
+    (syn, p, s)
+}
+
+/// Noisy stresses (std `s`) for `syn`, from `noise_seed`.
+fn noisy(syn: &Synthetic, p: &SynthParams, s: f64, noise_seed: u64) -> GrainStresses {
+    let q = SynthParams { noise: Some(Noise { std: NoiseStd::Absolute(s) }), corrupt: None, ..p.clone() };
+    perturb_stresses(syn, &q, noise_seed).expect("noise")
+}
+
+/// How a grain's measurement is corrupted (the issue's list), with a magnitude in units of the
+/// noise std `s`.
+#[derive(Debug, Clone, Copy)]
+enum Mode {
+    /// `±k s` on every independent component.
+    Additive,
+    /// σ multiplied by `1 + k s √d / ‖σ‖` (a change of Frobenius-like size k s √d).
+    Scale,
+    /// σ rotated about a random axis by the angle that changes it by about k s √d.
+    Rotate,
+    /// Stresses of pairs of grains exchanged (magnitude ignored).
+    Swap,
+}
+
+/// Corrupts `count` random grains with a non-zero stress; returns them, sorted.
+fn corrupt(st: &mut GrainStresses, dim: Dim, mode: Mode, k: f64, s: f64, count: usize, seed: u64) -> Vec<usize> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let comps: &[(usize, usize)] = if dim == Dim::Two { &VOIGT_2D } else { &VOIGT };
+    let d = comps.len() as f64;
+    let mut pool: Vec<usize> = (0..st.stress.len()).filter(|&g| st.stress[g].is_some_and(|s| s.norm() > 0.0)).collect();
+    for i in 0..count {
+        let j = rng.random_range(i..pool.len());
+        pool.swap(i, j);
+    }
+    let mut chosen = pool[..count].to_vec();
+    match mode {
+        Mode::Additive => {
+            for &g in &chosen {
+                let m = &mut st.stress[g].as_mut().unwrap().0;
+                for &(i, j) in comps {
+                    let e = if rng.random::<bool>() { k * s } else { -k * s };
+                    m[(i, j)] += e;
+                    if i != j {
+                        m[(j, i)] += e;
+                    }
+                }
+            }
+        }
+        Mode::Scale => {
+            for &g in &chosen {
+                let m = &mut st.stress[g].as_mut().unwrap().0;
+                let f = 1.0 + k * s * d.sqrt() / m.norm();
+                *m *= f;
+            }
+        }
+        Mode::Rotate => {
+            for &g in &chosen {
+                let m = &mut st.stress[g].as_mut().unwrap().0;
+                let axis = if dim == Dim::Two { Vec3::z() } else { Vec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)) };
+                // A rotation by θ changes a deviatoric tensor by ~2θ‖dev σ‖ at most: aim for k s √d.
+                let dev = (*m - Mat3::identity() * (m.trace() / 3.0)).norm().max(1e-30);
+                let angle = (k * s * d.sqrt() / dev).min(std::f64::consts::FRAC_PI_2);
+                let r: Mat3 = *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle).matrix();
+                *m = r * *m * r.transpose();
+            }
+        }
+        Mode::Swap => {
+            if chosen.len() % 2 == 1 {
+                chosen.pop();
+            }
+            for pair in chosen.chunks(2) {
+                st.stress.swap(pair[0], pair[1]);
+            }
+        }
+    }
+    chosen.sort_unstable();
+    chosen
+}
+
+fn eq_params() -> SolveParams {
+    SolveParams { method: Method::Equilibrium, ..Default::default() }
+}
+
+/// Detection and false-flag rates of an outcome.
+fn rates(out: &FitOutcome, corrupted: &[usize], measured: usize) -> (f64, f64) {
+    let flagged = out.flagged();
+    let hit = corrupted.iter().filter(|g| flagged.contains(g)).count();
+    let false_flags = flagged.iter().filter(|g| !corrupted.contains(g)).count();
+    (hit as f64 / corrupted.len().max(1) as f64, false_flags as f64 / (measured - corrupted.len()) as f64)
+}
+
+/// RMS force error relative to the RMS true force.
+fn force_error(f: &[Vec3], truth: &[Vec3]) -> f64 {
+    let num: f64 = f.iter().zip(truth).map(|(a, b)| (a - b).norm_squared()).sum();
+    let den: f64 = truth.iter().map(|b| b.norm_squared()).sum();
+    (num / den).sqrt()
+}
+
+/// Detection at 20× the noise with the iterative re-solve, and the force error after it.
+fn detection_at_20x(dim: Dim, n: usize, seeds: &[u64], params: &SolveParams) {
+    for &seed in seeds {
+        let (syn, p, s) = packing(dim, n, seed);
+        let mut st = noisy(&syn, &p, s, seed + 100);
+        let measured = st.stress.iter().flatten().count();
+        let bad = corrupt(&mut st, dim, Mode::Additive, 20.0, s, n / 20, seed + 200);
+        let out = fit_and_flag(&syn.fabric, &st, params, &FlagOptions { force_std: false, ..Default::default() }).unwrap();
+        let (det, ff) = rates(&out, &bad, measured);
+        let clean = fit_and_flag(&syn.fabric, &noisy(&syn, &p, s, seed + 100), params, &FlagOptions { flag: false, force_std: false, ..Default::default() }).unwrap();
+        let (e_out, e_clean) = (force_error(&out.solution.forces, &syn.true_forces), force_error(&clean.solution.forces, &syn.true_forces));
+        eprintln!("{dim:?} seed {seed} {}: detection {det:.3}, false flags {ff:.4}, solves {:?}, force error {e_out:.4} vs {e_clean:.4} uncorrupted", params.method, out.flagged_per_iteration);
+        assert!(det >= 0.95, "{dim:?} seed {seed}: detection {det}");
+        assert!(ff <= 0.01, "{dim:?} seed {seed}: false flags {ff}");
+        assert!(e_out <= 1.2 * e_clean, "{dim:?} seed {seed}: force error {e_out} vs {e_clean} without corruption");
+        // Flagged grains are predicted by the rest, and the prediction is near the truth.
+        for g in out.flagged() {
+            let pred = out.grains[g].predicted.expect("flagged grains are predicted");
+            assert!((pred.0 - syn.true_stress[g].0).norm() < 0.5 * (st.stress[g].unwrap().0 - syn.true_stress[g].0).norm(), "grain {g}");
+        }
+        // Without the re-solve the corruption costs accuracy: the test above can fail.
+        let single = fit_and_flag(&syn.fabric, &st, params, &FlagOptions { flag: false, force_std: false, ..Default::default() }).unwrap();
+        assert!(force_error(&single.solution.forces, &syn.true_forces) > 1.2 * e_clean);
+    }
+}
+
+#[test]
+fn flags_corrupted_grains_at_20x_noise_2d() {
+    detection_at_20x(Dim::Two, 300, &[1, 2], &eq_params());
+    detection_at_20x(Dim::Two, 300, &[3], &SolveParams::default());
+}
+
+#[test]
+fn flags_corrupted_grains_at_20x_noise_3d() {
+    detection_at_20x(Dim::Three, 150, &[4, 5], &eq_params());
+}
+
+#[test]
+fn other_corruptions_at_20x_are_flagged() {
+    // A strain multiplied, rotated, swapped: each changes the stress by ~20 noise std (swap: by
+    // the difference of two grains' stresses, which is larger).
+    let (syn, p, s) = packing(Dim::Two, 300, 8);
+    for (i, mode) in [Mode::Scale, Mode::Rotate, Mode::Swap].into_iter().enumerate() {
+        let mut st = noisy(&syn, &p, s, 40 + i as u64);
+        let measured = st.stress.iter().flatten().count();
+        let bad = corrupt(&mut st, Dim::Two, mode, 20.0, s, 14, 50 + i as u64);
+        // A rotation barely changes a near-isotropic stress: keep only the grains whose
+        // measurement moved by at least 10 noise std.
+        let moved: Vec<usize> = bad.iter().copied().filter(|&g| (st.stress[g].unwrap().0 - syn.true_stress[g].0).norm() > 10.0 * s * 3f64.sqrt()).collect();
+        let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
+        let flagged = out.flagged();
+        let det = moved.iter().filter(|g| flagged.contains(g)).count() as f64 / moved.len().max(1) as f64;
+        let ff = flagged.iter().filter(|g| !bad.contains(g)).count() as f64 / (measured - bad.len()) as f64;
+        eprintln!("{mode:?}: {} of {} moved by > 10 std; detection {det:.3}, false flags {ff:.4}", moved.len(), bad.len());
+        assert!(det >= 0.9 && ff <= 0.01, "{mode:?}: detection {det}, false flags {ff}");
+    }
+}
+
+#[test]
+fn clean_misfits_follow_chi_square() {
+    // Pure noise with the right std: misfit = χ²/dof has mean 1, and a single pass at α = 0.01
+    // flags about 1% of the grains.
+    let (syn, p, s) = packing(Dim::Two, 300, 21);
+    let (mut sum, mut cnt, mut flagged) = (0.0, 0usize, 0usize);
+    for k in 0..4 {
+        let st = noisy(&syn, &p, s, 300 + k);
+        let opts = FlagOptions { flag: false, force_std: false, rule: FlagRule::ChiSquare { alpha: 0.01 }, ..Default::default() };
+        let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &opts).unwrap();
+        for g in &out.grains {
+            if let Some(m) = g.misfit {
+                sum += m * g.dof as f64;
+                cnt += g.dof;
+            }
+        }
+        flagged += out.flagged().len();
+        assert!((out.noise_scale - 1.0).abs() < 1e-15 && (out.noise_scale_estimate - 1.0).abs() < 0.15, "{}", out.noise_scale_estimate);
+    }
+    let mean = sum / cnt as f64;
+    let rate = flagged as f64 / 1200.0;
+    eprintln!("mean χ² per dof {mean:.4}, single-pass flag rate at α = 0.01: {rate:.4}");
+    // χ² over ~3000 dof: the mean has a std of √(2/3000) ≈ 0.026.
+    assert!((mean - 1.0).abs() < 0.08, "{mean}");
+    assert!((0.002..0.025).contains(&rate), "{rate}");
+    // With the std understated 3×, the robust scale finds it.
+    let mut st = noisy(&syn, &p, s, 400);
+    st.std.iter_mut().for_each(|v| *v = v.map(|x| x / 3.0));
+    let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { flag: false, force_std: false, noise: NoiseScale::Robust, ..Default::default() }).unwrap();
+    assert!((out.noise_scale - 3.0).abs() < 0.45, "{}", out.noise_scale);
+}
+
+/// Fraction of true force components within ±2σ over a Monte-Carlo of the noise.
+fn coverage(dim: Dim, n: usize, params: &SolveParams, draws: u64) -> f64 {
+    let (syn, p, s) = packing(dim, n, 31);
+    let st0 = noisy(&syn, &p, s, 1000);
+    let out = fit_and_flag(&syn.fabric, &st0, params, &FlagOptions { flag: false, ..Default::default() }).unwrap();
+    let sd = out.force_std.clone().unwrap();
+    // The stds depend on the geometry and the stated noise only, not on the draw.
+    let sys = grainforce::assemble::assemble(&syn.fabric, &st0, &Default::default());
+    let direct = force_std(&sys, params, 1.0).unwrap();
+    for (a, b) in sd.iter().zip(&direct) {
+        assert!((a - b).norm() <= 1e-9 * b.norm().max(1e-300));
+    }
+    let (mut inside, mut total) = (0usize, 0usize);
+    for k in 0..draws {
+        let st = noisy(&syn, &p, s, 2000 + k);
+        let sys = grainforce::assemble::assemble(&syn.fabric, &st, &Default::default());
+        let sol = grainforce::solve::solve(&sys, &syn.fabric, &SolveParams { skip_analysis: true, ..*params }).unwrap();
+        for ((f, t), sdv) in sol.forces.iter().zip(&syn.true_forces).zip(&sd) {
+            for c in 0..dim.n() {
+                if sdv[c] > 0.0 {
+                    total += 1;
+                    inside += usize::from((f[c] - t[c]).abs() <= 2.0 * sdv[c]);
+                }
+            }
+        }
+    }
+    inside as f64 / total as f64
+}
+
+#[test]
+fn force_std_is_calibrated() {
+    for (dim, n, params) in [(Dim::Two, 200, eq_params()), (Dim::Two, 200, SolveParams::default()), (Dim::Three, 100, eq_params())] {
+        let c = coverage(dim, n, &params, 40);
+        eprintln!("{dim:?} {}: {c:.4} of true forces within ±2σ", params.method);
+        // Gaussian: 0.9545; the issue asks for 0.9–0.99.
+        assert!((0.93..0.975).contains(&c), "{dim:?} {}: coverage {c}", params.method);
+    }
+}
+
+#[test]
+fn influence_and_prediction_match_explicit_re_solves() {
+    // For a flagged grain g: (1) reinstating its stress rows by an explicit re-solve changes ⟨σ⟩
+    // by the reported influence (Woodbury); (2) with equal stds the equilibrium estimator is a
+    // projection, so g's prediction statistic equals its deletion statistic when present.
+    let (syn, p, s) = packing(Dim::Two, 200, 61);
+    let mut st = noisy(&syn, &p, s, 62);
+    corrupt(&mut st, Dim::Two, Mode::Additive, 20.0, s, 6, 63);
+    let vol = syn.volume;
+    let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, volume: Some(vol), ..Default::default() }).unwrap();
+    let flagged = out.flagged();
+    assert!(!flagged.is_empty());
+    let ap = grainforce::assemble::AssembleParams { force_scale: Some(out.system.force_scale) };
+    let base = grainforce::diagnostics::macro_stress_reconstructed(&syn.fabric, &out.solution.forces, vol);
+    for &g in flagged.iter().take(3) {
+        let mut st_g = st.clone();
+        for &h in &flagged {
+            if h != g {
+                st_g.stress[h] = None;
+            }
+        }
+        let opts = FlagOptions { flag: false, force_std: false, volume: Some(vol), assemble: ap, rule: FlagRule::ChiSquare { alpha: 1e-3 }, ..Default::default() };
+        let with_g = fit_and_flag(&syn.fabric, &st_g, &eq_params(), &opts).unwrap();
+        let explicit = grainforce::diagnostics::macro_stress_reconstructed(&syn.fabric, &with_g.solution.forces, vol) - base;
+        let inf = out.grains[g].influence.expect("influence of a flagged grain");
+        assert!((inf - explicit).norm() <= 1e-6 * explicit.norm(), "grain {g}: {inf} vs {explicit}");
+        let (a, b) = (out.grains[g].chi2.unwrap(), with_g.grains[g].chi2.unwrap());
+        assert!((a - b).abs() <= 1e-6 * b, "grain {g}: prediction χ² {a} vs deletion χ² {b}");
+    }
+}
+
+#[test]
+fn least_squares_and_conic_give_fit_quality() {
+    let (syn, p, s) = packing(Dim::Two, 120, 71);
+    let mut st = noisy(&syn, &p, s, 72);
+    let bad = corrupt(&mut st, Dim::Two, Mode::Additive, 50.0, s, 4, 73);
+    for params in [SolveParams::default(), SolveParams { method: Method::Conic { friction: Some(0.5) }, ..Default::default() }] {
+        let out = fit_and_flag(&syn.fabric, &st, &params, &FlagOptions { force_std: false, ..Default::default() }).unwrap();
+        let flagged = out.flagged();
+        eprintln!("{}: flagged {flagged:?}, corrupted {bad:?}", params.method);
+        assert!(bad.iter().all(|g| flagged.contains(g)), "{}: {flagged:?} vs {bad:?}", params.method);
+        assert!(flagged.len() <= bad.len() + 1);
+        assert!(out.flag_rule.contains("chi2inv"));
+    }
+}
+
+#[test]
+#[ignore]
+fn timing() {
+    let (syn, p, s) = packing(Dim::Three, 300, 11);
+    let st = noisy(&syn, &p, s, 5);
+    let t = std::time::Instant::now();
+    let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { flag: false, force_std: false, ..Default::default() }).unwrap();
+    eprintln!("3D fit {:.2}s {}", t.elapsed().as_secs_f64(), out.flagged().len());
+}
