@@ -39,12 +39,13 @@ enum Mode {
     Swap,
 }
 
-/// Corrupts `count` random grains with a non-zero stress; returns them, sorted.
-fn corrupt(st: &mut GrainStresses, dim: Dim, mode: Mode, k: f64, s: f64, count: usize, seed: u64) -> Vec<usize> {
+/// Corrupts `count` random grains with a non-zero true stress (`truth`: not the rattlers); returns
+/// them, sorted.
+fn corrupt(st: &mut GrainStresses, truth: &[Stress], dim: Dim, mode: Mode, k: f64, s: f64, count: usize, seed: u64) -> Vec<usize> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let comps: &[(usize, usize)] = if dim == Dim::Two { &VOIGT_2D } else { &VOIGT };
     let d = comps.len() as f64;
-    let mut pool: Vec<usize> = (0..st.stress.len()).filter(|&g| st.stress[g].is_some_and(|s| s.norm() > 0.0)).collect();
+    let mut pool: Vec<usize> = (0..st.stress.len()).filter(|&g| st.stress[g].is_some() && truth[g].norm() > 0.0).collect();
     for i in 0..count {
         let j = rng.random_range(i..pool.len());
         pool.swap(i, j);
@@ -119,13 +120,14 @@ fn detection_at_20x(dim: Dim, n: usize, seeds: &[u64], params: &SolveParams) {
         let (syn, p, s) = packing(dim, n, seed);
         let mut st = noisy(&syn, &p, s, seed + 100);
         let measured = st.stress.iter().flatten().count();
-        let bad = corrupt(&mut st, dim, Mode::Additive, 20.0, s, n / 20, seed + 200);
+        let bad = corrupt(&mut st, &syn.true_stress, dim, Mode::Additive, 20.0, s, n / 20, seed + 200);
         let out = fit_and_flag(&syn.fabric, &st, params, &FlagOptions { force_std: false, ..Default::default() }).unwrap();
         let (det, ff) = rates(&out, &bad, measured);
         let clean = fit_and_flag(&syn.fabric, &noisy(&syn, &p, s, seed + 100), params, &FlagOptions { flag: false, force_std: false, ..Default::default() }).unwrap();
         let (e_out, e_clean) = (force_error(&out.solution.forces, &syn.true_forces), force_error(&clean.solution.forces, &syn.true_forces));
         eprintln!("{dim:?} seed {seed} {}: detection {det:.3}, false flags {ff:.4}, solves {:?}, force error {e_out:.4} vs {e_clean:.4} uncorrupted", params.method, out.flagged_per_iteration);
-        assert!(det >= 0.95, "{dim:?} seed {seed}: detection {det}");
+        let missed: Vec<_> = bad.iter().filter(|g| !out.flagged().contains(g)).map(|&g| (g, out.grains[g].dof, out.grains[g].chi2, syn.fabric.contacts_per_grain()[g])).collect();
+        assert!(det >= 0.95, "{dim:?} seed {seed}: detection {det}, missed (grain, dof, χ², contacts) {missed:?}");
         assert!(ff <= 0.01, "{dim:?} seed {seed}: false flags {ff}");
         assert!(e_out <= 1.2 * e_clean, "{dim:?} seed {seed}: force error {e_out} vs {e_clean} without corruption");
         // Flagged grains are predicted by the rest, and the prediction is near the truth.
@@ -158,7 +160,7 @@ fn other_corruptions_at_20x_are_flagged() {
     for (i, mode) in [Mode::Scale, Mode::Rotate, Mode::Swap].into_iter().enumerate() {
         let mut st = noisy(&syn, &p, s, 40 + i as u64);
         let measured = st.stress.iter().flatten().count();
-        let bad = corrupt(&mut st, Dim::Two, mode, 20.0, s, 14, 50 + i as u64);
+        let bad = corrupt(&mut st, &syn.true_stress, Dim::Two, mode, 20.0, s, 14, 50 + i as u64);
         // A rotation barely changes a near-isotropic stress: keep only the grains whose
         // measurement moved by at least 10 noise std.
         let moved: Vec<usize> = bad.iter().copied().filter(|&g| (st.stress[g].unwrap().0 - syn.true_stress[g].0).norm() > 10.0 * s * 3f64.sqrt()).collect();
@@ -247,11 +249,17 @@ fn influence_and_prediction_match_explicit_re_solves() {
     // For a flagged grain g: (1) reinstating its stress rows by an explicit re-solve changes ⟨σ⟩
     // by the reported influence (Woodbury); (2) with equal stds the equilibrium estimator is a
     // projection, so g's prediction statistic equals its deletion statistic when present.
-    let (syn, p, s) = packing(Dim::Two, 200, 61);
+    // Exact when the weights do not move: `row_weights` normalises by the median measured std,
+    // which shifts when a grain is reinstated, and that changes the weight of the boundary-total
+    // rows (which have none) relative to the stress rows. Without known boundary totals the
+    // equilibrium estimator is invariant to that common factor.
+    let (mut syn, p, s) = packing(Dim::Two, 200, 61);
+    syn.fabric.boundaries.iter_mut().for_each(|b| b.total_force = None);
     let mut st = noisy(&syn, &p, s, 62);
-    corrupt(&mut st, Dim::Two, Mode::Additive, 20.0, s, 6, 63);
+    corrupt(&mut st, &syn.true_stress, Dim::Two, Mode::Additive, 20.0, s, 6, 63);
     let vol = syn.volume;
-    let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, volume: Some(vol), ..Default::default() }).unwrap();
+    let pm = eq_params();
+    let out = fit_and_flag(&syn.fabric, &st, &pm, &FlagOptions { force_std: false, volume: Some(vol), ..Default::default() }).unwrap();
     let flagged = out.flagged();
     assert!(!flagged.is_empty());
     let ap = grainforce::assemble::AssembleParams { force_scale: Some(out.system.force_scale) };
@@ -264,9 +272,10 @@ fn influence_and_prediction_match_explicit_re_solves() {
             }
         }
         let opts = FlagOptions { flag: false, force_std: false, volume: Some(vol), assemble: ap, rule: FlagRule::ChiSquare { alpha: 1e-3 }, ..Default::default() };
-        let with_g = fit_and_flag(&syn.fabric, &st_g, &eq_params(), &opts).unwrap();
+        let with_g = fit_and_flag(&syn.fabric, &st_g, &pm, &opts).unwrap();
         let explicit = grainforce::diagnostics::macro_stress_reconstructed(&syn.fabric, &with_g.solution.forces, vol) - base;
         let inf = out.grains[g].influence.expect("influence of a flagged grain");
+        eprintln!("grain {g}: influence {:e} explicit {:e} difference {:e}", inf.norm(), explicit.norm(), (inf - explicit).norm());
         assert!((inf - explicit).norm() <= 1e-6 * explicit.norm(), "grain {g}: {inf} vs {explicit}");
         let (a, b) = (out.grains[g].chi2.unwrap(), with_g.grains[g].chi2.unwrap());
         assert!((a - b).abs() <= 1e-6 * b, "grain {g}: prediction χ² {a} vs deletion χ² {b}");
@@ -277,7 +286,7 @@ fn influence_and_prediction_match_explicit_re_solves() {
 fn least_squares_and_conic_give_fit_quality() {
     let (syn, p, s) = packing(Dim::Two, 120, 71);
     let mut st = noisy(&syn, &p, s, 72);
-    let bad = corrupt(&mut st, Dim::Two, Mode::Additive, 50.0, s, 4, 73);
+    let bad = corrupt(&mut st, &syn.true_stress, Dim::Two, Mode::Additive, 50.0, s, 4, 73);
     for params in [SolveParams::default(), SolveParams { method: Method::Conic { friction: Some(0.5) }, ..Default::default() }] {
         let out = fit_and_flag(&syn.fabric, &st, &params, &FlagOptions { force_std: false, ..Default::default() }).unwrap();
         let flagged = out.flagged();

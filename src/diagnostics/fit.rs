@@ -338,35 +338,68 @@ impl Linear {
                 *v += &r;
             }
             Op::Penalty { ke, gamma } => {
-                let rhs = v.clone();
                 let me = ke.nrows();
-                let mut lambda = Mat::<f64>::zeros(me, k);
-                self.chol.solve(v.as_mut());
-                for _ in 0..30 {
-                    let mut worst = 0.0f64;
-                    for j in 0..k {
-                        let c = matvec(ke.as_ref(), col(v, j));
-                        let xn = norm(col(v, j)).max(f64::MIN_POSITIVE);
-                        worst = worst.max(norm(&c) / xn);
-                        for i in 0..me {
-                            lambda[(i, j)] += gamma * c[i];
-                        }
+                let zero = Mat::<f64>::zeros(me, k);
+                let (mut x, mut lam) = self.al(ke, *gamma, v, &zero);
+                // One round of refinement on the exact KKT residual: the penalty matrix is stiff
+                // (condition ~γ), so a single augmented-Lagrangian pass is accurate to ~1e-4 only
+                // in the soft directions.
+                let ks = &self.ws_ks;
+                let mut r = v.clone();
+                let mut q = Mat::<f64>::zeros(me, k);
+                for j in 0..k {
+                    let hx = matvec_t(ks.as_ref(), &matvec(ks.as_ref(), col(&x, j)));
+                    let el = matvec_t(ke.as_ref(), col(&lam, j));
+                    let ex = matvec(ke.as_ref(), col(&x, j));
+                    for i in 0..self.n {
+                        r[(i, j)] -= hx[i] + el[i];
                     }
-                    if worst <= 1e-13 {
-                        break;
+                    for i in 0..me {
+                        q[(i, j)] = -ex[i];
                     }
-                    let mut b = rhs.clone();
-                    for j in 0..k {
-                        let kl = matvec_t(ke.as_ref(), col(&lambda, j));
-                        for i in 0..self.n {
-                            b[(i, j)] -= kl[i];
-                        }
-                    }
-                    self.chol.solve(b.as_mut());
-                    *v = b;
                 }
+                let (dx, dl) = self.al(ke, *gamma, &r, &q);
+                x += &dx;
+                lam += &dl;
+                *v = x;
             }
         }
+    }
+
+    /// The augmented-Lagrangian iteration for `[[H_s, K_eᵀ], [K_e, 0]] [x; λ] = [f; g]`:
+    /// `A x_{k+1} = f − K_eᵀ(λ_k − γ g)`, `λ_{k+1} = λ_k + γ (K_e x_{k+1} − g)`.
+    fn al(&self, ke: &SparseColMat<usize, f64>, gamma: f64, f: &Mat<f64>, g: &Mat<f64>) -> (Mat<f64>, Mat<f64>) {
+        let (n, k, me) = (self.n, f.ncols(), ke.nrows());
+        let mut lam = Mat::<f64>::zeros(me, k);
+        let mut x = Mat::<f64>::zeros(n, k);
+        for it in 0..30 {
+            let mut b = f.clone();
+            for j in 0..k {
+                let shifted: Vec<f64> = (0..me).map(|i| lam[(i, j)] - gamma * g[(i, j)]).collect();
+                let kl = matvec_t(ke.as_ref(), &shifted);
+                for i in 0..n {
+                    b[(i, j)] -= kl[i];
+                }
+            }
+            self.chol.solve(b.as_mut());
+            x = b;
+            let mut worst = 0.0f64;
+            for j in 0..k {
+                let c = matvec(ke.as_ref(), col(&x, j));
+                let xn = norm(col(&x, j)).max(f64::MIN_POSITIVE);
+                let mut cn = 0.0;
+                for i in 0..me {
+                    let ci = c[i] - g[(i, j)];
+                    lam[(i, j)] += gamma * ci;
+                    cn += ci * ci;
+                }
+                worst = worst.max(cn.sqrt() / xn);
+            }
+            if worst <= 1e-13 || it == 29 {
+                break;
+            }
+        }
+        (x, lam)
     }
 
     /// Row `i` of `K` as (column, value).
