@@ -130,9 +130,13 @@ fn detection_at_20x(dim: Dim, n: usize, seeds: &[u64], params: &SolveParams) {
         assert!(det >= 0.95, "{dim:?} seed {seed}: detection {det}, missed (grain, dof, χ², contacts) {missed:?}");
         assert!(ff <= 0.01, "{dim:?} seed {seed}: false flags {ff}");
         assert!(e_out <= 1.2 * e_clean, "{dim:?} seed {seed}: force error {e_out} vs {e_clean} without corruption");
-        // Flagged grains are predicted by the rest, and the prediction is near the truth.
+        // Flagged grains are predicted by the rest; for the corrupted ones the prediction is much
+        // nearer the truth than the measurement (a false flag's measurement is only noisy).
         for g in out.flagged() {
             let pred = out.grains[g].predicted.expect("flagged grains are predicted");
+            if !bad.contains(&g) {
+                continue;
+            }
             assert!((pred.0 - syn.true_stress[g].0).norm() < 0.5 * (st.stress[g].unwrap().0 - syn.true_stress[g].0).norm(), "grain {g}");
         }
         // Without the re-solve the corruption costs accuracy: the test above can fail.

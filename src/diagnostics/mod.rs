@@ -12,6 +12,11 @@
 //!
 //! All are identical for a force network in equilibrium; their differences measure how far a
 //! solution is from it.
+//!
+//! Submodules: [`fit`] (standardised misfit of every grain from the exact leverages, flagging of
+//! mis-measured grains with the iterative re-solve, leave-one-grain-out influence, force
+//! standard deviations), [`network`] (coordination, fabric, force distribution, strong/weak
+//! network, mobilised friction), [`stats`] (the χ² distribution). See `docs/diagnostics.md`.
 
 pub mod fit;
 pub mod network;
