@@ -310,3 +310,23 @@ fn timing() {
     let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { flag: false, force_std: false, ..Default::default() }).unwrap();
     eprintln!("3D fit {:.2}s {}", t.elapsed().as_secs_f64(), out.flagged().len());
 }
+
+#[test]
+fn a_rattler_with_a_measured_stress_is_tested() {
+    // A grain without contacts carries no stress: its whole measurement is the residual, so
+    // χ² = Σ_c (σ_c / s)² with 3 dof; 20× the noise is flagged, and predicted as zero.
+    let (syn, p, s) = packing(Dim::Two, 300, 1);
+    let z = syn.fabric.contacts_per_grain();
+    let r = (0..z.len()).find(|&g| z[g] == 0).expect("this packing has a rattler");
+    let st = noisy(&syn, &p, s, 9);
+    let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { flag: false, force_std: false, ..Default::default() }).unwrap();
+    let v = st.stress[r].unwrap().voigt();
+    let expect = [0, 1, 5].iter().map(|&c| (v[c] / s).powi(2)).sum::<f64>();
+    assert_eq!(out.grains[r].dof, 3);
+    assert!((out.grains[r].chi2.unwrap() - expect).abs() < 1e-9 * expect);
+    let mut bad = st.clone();
+    bad.stress[r] = Some(Stress(bad.stress[r].unwrap().0 + Mat3::from_diagonal(&Vec3::new(20.0 * s, -20.0 * s, 0.0))));
+    let out = fit_and_flag(&syn.fabric, &bad, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
+    assert!(out.grains[r].flagged);
+    assert!(out.grains[r].predicted.unwrap().norm() == 0.0);
+}

@@ -504,7 +504,8 @@ fn stress_rows(sys: &System, ng: usize) -> Vec<Vec<usize>> {
 
 /// Statistics of every measured grain with contacts: present grains from `sys`, removed ones
 /// (measured in `full` but not in `sys`) from `full`'s rows.
-fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, x: &[f64], weighting: Weighting, want_delta: bool) -> Vec<Option<GrainStat>> {
+#[allow(clippy::too_many_arguments)]
+fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured: &GrainStresses, x: &[f64], weighting: Weighting, want_delta: bool) -> Vec<Option<GrainStat>> {
     let ng = sys.grain_row.len();
     let in_sys = stress_rows(sys, ng);
     let in_full = stress_rows(full, ng);
@@ -562,10 +563,21 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, x: &[f64
             (p, u)
         }));
     }
+    let comps: &[usize] = if sys.dim == Dim::Two { &[0, 1, 5] } else { &[0, 1, 2, 3, 4, 5] };
     rows.par_iter()
         .zip(grouped.par_iter())
-        .map(|(r, pu)| {
-            let (r, (p, u)) = (r.as_ref()?, pu.as_ref()?);
+        .enumerate()
+        .map(|(g, (r, pu))| {
+            let Some(r) = r.as_ref() else {
+                // A rattler (no contact, so no rows) with a measured stress and std: its stress is
+                // zero, so the whole measurement is the residual, with no leverage:
+                // χ²_raw = Σ_c (σ_c / s)², as for a grain with rows (the weighted rows are in
+                // units of the std there too).
+                let (st, sd) = (measured.stress[g]?, measured.std[g]?);
+                let v = st.voigt();
+                return (sd > 0.0).then(|| GrainStat { chi2_raw: comps.iter().map(|&c| (v[c] / sd).powi(2)).sum(), dof: comps.len(), delta_x: None });
+            };
+            let (p, u) = pu.as_ref()?;
             Some(grain_stat(lin, r, u, p, x, want_delta))
         })
         .collect()
@@ -693,7 +705,7 @@ pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePar
             }
             Err(e) => return Err(e),
         };
-        let stats = all_stats(&lin, &sys, &full, &full_csr, &sol.x, params.weighting, true);
+        let stats = all_stats(&lin, &sys, &full, &full_csr, stresses, &sol.x, params.weighting, true);
         let present: Vec<bool> = (0..ng).map(|g| !flagged[g]).collect();
         let kappa2_est = robust_kappa2(&stats, &present);
         let kappa2 = if known { 1.0 } else { kappa2_est };
