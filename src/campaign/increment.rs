@@ -100,6 +100,11 @@ pub fn detect_dim(grains: &std::path::Path) -> Result<Dim, InputError> {
 pub fn process(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vol: &VolumeSpec) -> Result<IncrementResult, SolveError> {
     let sys: System = assemble(&fabric, &stresses, &AssembleParams::default());
     let solution = solve(&sys, &fabric, params)?;
+    Ok(process_solved(fabric, stresses, sys.counts, solution, vol))
+}
+
+/// The diagnostics of an increment already solved (e.g. by [`diagnostics::fit_and_flag`]).
+pub fn process_solved(fabric: Fabric, stresses: GrainStresses, counts: Counts, solution: Solution, vol: &VolumeSpec) -> IncrementResult {
     let reconstructed = diagnostics::grain_stress_reconstructed(&fabric, &solution.forces);
     let misfit = diagnostics::grain_misfit(&fabric, &stresses, &reconstructed);
     let volume = match vol.volume {
@@ -109,7 +114,7 @@ pub fn process(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vo
     let macro_measured = volume.map(|(v, _)| diagnostics::macro_stress_measured(&fabric, &stresses, v));
     let macro_reconstructed = volume.map(|(v, _)| diagnostics::macro_stress_reconstructed(&fabric, &solution.forces, v));
     let macro_applied = diagnostics::applied_stress_from_boundaries(&fabric);
-    Ok(IncrementResult { counts: sys.counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied, flagged: None })
+    IncrementResult { counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied, flagged: None }
 }
 
 /// The summary of an increment, as printed and as written to `--summary` JSON.

@@ -24,7 +24,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use super::increment::{process, IncrementResult, VolumeSpec};
+use super::increment::{process, process_solved, IncrementResult, VolumeSpec};
 use super::load::{load_increment, LoadedIncrement};
 use super::manifest::{parse_ids, IncrementSpec, Manifest};
 use crate::diagnostics;
@@ -32,7 +32,9 @@ use crate::error::InputError;
 use crate::output::netcdf::{
     read_results, status, write_results, ContactRecordOut, GrainRecord, IncrementRecord, NetcdfError, ResultsFile, ResultsMeta,
 };
+use crate::output::netcdf::{ExtraKind, ExtraVariable};
 use crate::solve::{Method, SolveError, SolveParams};
+use crate::tensor::Vec3;
 
 /// `--shard k/n`: run the increments at positions `k−1, k−1+n, k−1+2n, …` of the selection (k is
 /// 1-based, so that `1/4 … 4/4` are the four parts).
@@ -76,13 +78,15 @@ pub struct RunOptions {
     pub resume: bool,
     /// Worker threads (`None`: rayon's default, one per core).
     pub threads: Option<usize>,
+    /// Compute the standard deviation of every force component from the solution covariance.
+    pub force_std: bool,
     /// The `history` attribute (the command line).
     pub history: String,
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        RunOptions { solver: None, flag_outliers: None, increments: None, shard: None, resume: false, threads: None, history: String::new() }
+        RunOptions { solver: None, flag_outliers: None, increments: None, shard: None, resume: false, threads: None, force_std: false, history: String::new() }
     }
 }
 
@@ -131,8 +135,10 @@ pub struct Settings {
     pub params: SolveParams,
     /// Flag outliers and re-solve.
     pub flag_outliers: bool,
-    /// Outlier threshold (robust standard deviations).
-    pub outlier_threshold: f64,
+    /// Significance level α of the χ² flagging rule.
+    pub flag_alpha: f64,
+    /// Compute the standard deviation of every force component (`contact_force_std`).
+    pub force_std: bool,
 }
 
 impl Settings {
@@ -141,7 +147,8 @@ impl Settings {
         Settings {
             params: opts.solver.unwrap_or_else(|| m.solver.params()),
             flag_outliers: opts.flag_outliers.unwrap_or(m.diagnostics.flag_outliers),
-            outlier_threshold: m.diagnostics.outlier_threshold,
+            flag_alpha: 1e-3,
+            force_std: opts.force_std,
         }
     }
 
@@ -157,9 +164,7 @@ impl Settings {
         v.push(("weighting".into(), format!("{:?}", p.weighting).to_lowercase()));
         v.push(("rank_condition_limit".into(), format!("{:e}", p.rank_condition_limit)));
         v.push(("flag_outliers".into(), self.flag_outliers.to_string()));
-        if self.flag_outliers {
-            v.push(("outlier_threshold".into(), format!("{}", self.outlier_threshold)));
-        }
+        v.push(("force_std".into(), self.force_std.to_string()));
         v
     }
 }
@@ -177,18 +182,37 @@ pub fn results_meta(m: &Manifest, settings: &Settings, history: &str) -> Results
     let mut meta = ResultsMeta::new(format!("grainforce contact forces: {}", m.name), m.name.clone(), history);
     meta.solver_settings = settings.attributes();
     meta.flag_rule = flag_rule(settings);
+    meta.extra_variables = network_variables();
     meta
 }
 
 /// The rule by which grains are flagged (the `flag_rule` attribute of `grain_flagged`).
 pub fn flag_rule(settings: &Settings) -> String {
     if settings.flag_outliers {
-        format!(
-            "grain_misfit > median + {k} * 1.4826 * MAD of the measured grains' misfits, iterated: flagged grains lose their stress rows and the increment is solved again until no new grain is flagged",
-            k = settings.outlier_threshold
-        )
+        diagnostics::FlagRule::ChiSquare { alpha: settings.flag_alpha }.describe("the measurement std where every measured grain has one, else a robust scale of the residuals", true)
     } else {
-        "none: flagging not requested (grainforce run --flag-outliers)".into()
+        "none: flagging not requested (grainforce run --flag-outliers, or [diagnostics] flag_outliers = true)".into()
+    }
+}
+
+/// The per-increment network statistics, declared as extra variables of the results file.
+pub fn network_variables() -> Vec<ExtraVariable> {
+    let empty = crate::fabric::Fabric::new(crate::fabric::Dim::Three, Vec::new(), Vec::new(), Vec::new(), &crate::fabric::FabricSources::generated());
+    let stats = match empty {
+        Ok(f) => diagnostics::network_stats(&f, &[], &diagnostics::NetworkOptions::default()).scalars(),
+        Err(_) => Vec::new(),
+    };
+    stats.into_iter().map(|s| ExtraVariable { name: s.name.to_string(), kind: ExtraKind::Increment, units: s.units.to_string(), long_name: s.long_name.to_string() }).collect()
+}
+
+fn add_network_stats(r: &mut IncrementRecord, res: &IncrementResult, settings: &Settings) {
+    let friction = match settings.params.method {
+        Method::Conic { friction } => friction,
+        _ => None,
+    };
+    let stats = diagnostics::network_stats(&res.fabric, &res.solution.forces, &diagnostics::NetworkOptions { friction, ..Default::default() });
+    for s in stats.scalars() {
+        r.extra.insert(s.name.to_string(), s.value);
     }
 }
 
@@ -394,7 +418,16 @@ pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings
     let n_contacts = loaded.fabric.contacts.len();
     let result = process_loaded(&loaded, settings, &vol);
     match result {
-        Ok(res) => record_of(spec, &loaded, &res, m.diagnostics.symmetry_tolerance),
+        Ok((res, std)) => {
+            let mut r = record_of(spec, &loaded, &res, m.diagnostics.symmetry_tolerance);
+            if let Some(std) = std {
+                for (c, s) in r.contacts.iter_mut().zip(std) {
+                    c.force_std = Some(s);
+                }
+            }
+            add_network_stats(&mut r, &res, settings);
+            r
+        }
         Err(e) => {
             let code = match e {
                 SolveError::RankDeficient { .. } => status::RANK_DEFICIENT,
@@ -414,63 +447,26 @@ pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings
     }
 }
 
-fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) -> Result<IncrementResult, SolveError> {
-    let mut res = process(l.fabric.clone(), l.stresses.clone(), &settings.params, vol)?;
+fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) -> Result<(IncrementResult, Option<Vec<Vec3>>), SolveError> {
+    if !settings.flag_outliers && !settings.force_std {
+        return Ok((process(l.fabric.clone(), l.stresses.clone(), &settings.params, vol)?, None));
+    }
+    // The fit: standardised misfits from the hat matrix, flagging with re-solves, force std.
+    let volume = vol.volume.or_else(|| diagnostics::assembly_volume(&l.fabric, vol.thickness).ok());
+    let opts = diagnostics::FlagOptions {
+        flag: settings.flag_outliers,
+        rule: diagnostics::FlagRule::ChiSquare { alpha: settings.flag_alpha },
+        force_std: settings.force_std,
+        volume,
+        ..diagnostics::FlagOptions::default()
+    };
+    let fit = diagnostics::fit_and_flag(&l.fabric, &l.stresses, &settings.params, &opts)?;
+    let mut res = process_solved(l.fabric.clone(), l.stresses.clone(), fit.system.counts, fit.solution.clone(), vol);
+    res.misfit = fit.grains.iter().map(|g| g.misfit).collect();
     if settings.flag_outliers {
-        flag_outliers(&mut res, settings, vol)?;
+        res.flagged = Some(fit.grains.iter().map(|g| g.flagged).collect());
     }
-    Ok(res)
-}
-
-/// Iterative flagging: grains whose misfit exceeds `median + k·1.4826·MAD` over the measured
-/// grains lose their stress rows, and the increment is solved again, until no new grain is
-/// flagged (at most 10 rounds, and never more than half of the measured grains).
-fn flag_outliers(res: &mut IncrementResult, settings: &Settings, vol: &VolumeSpec) -> Result<(), SolveError> {
-    let n = res.fabric.grains.len();
-    let original = res.stresses.clone();
-    let mut flagged = vec![false; n];
-    let measured = original.stress.iter().filter(|s| s.is_some()).count();
-    for _round in 0..10 {
-        // Misfits of every measured grain against the current solution (flagged ones included,
-        // so that a grain whose stress the others now predict well is not flagged).
-        let misfit = diagnostics::grain_misfit(&res.fabric, &original, &res.reconstructed);
-        let mut vals: Vec<f64> = misfit.iter().flatten().copied().collect();
-        let Some(med) = crate::fabric::median(&mut vals.clone()) else { break };
-        let mut dev: Vec<f64> = vals.iter_mut().map(|v| (*v - med).abs()).collect();
-        let mad = crate::fabric::median(&mut dev).unwrap_or(0.0);
-        let limit = med + settings.outlier_threshold * 1.4826 * mad;
-        let mut new = Vec::new();
-        for p in 0..n {
-            if let Some(v) = misfit[p] {
-                if !flagged[p] && v > limit && mad > 0.0 {
-                    new.push(p);
-                }
-            }
-        }
-        if new.is_empty() || flagged.iter().filter(|f| **f).count() + new.len() > measured / 2 {
-            break;
-        }
-        for p in new {
-            flagged[p] = true;
-        }
-        let mut st = original.clone();
-        for p in 0..n {
-            if flagged[p] {
-                st.stress[p] = None;
-                st.std[p] = None;
-            }
-        }
-        // Dropping stress rows keeps the equilibrium rows: the rank analysis of the first solve
-        // stands (a deficiency would show as a failed factorisation, handled by the solver).
-        let params = SolveParams { skip_analysis: true, ..settings.params };
-        let mut next = process(res.fabric.clone(), st, &params, vol)?;
-        next.solution.rank = res.solution.rank.clone();
-        next.stresses = original.clone();
-        *res = next;
-    }
-    res.misfit = diagnostics::grain_misfit(&res.fabric, &original, &res.reconstructed);
-    res.flagged = Some(flagged);
-    Ok(())
+    Ok((res, fit.force_std))
 }
 
 fn failed_record(spec: &IncrementSpec, code: i32, message: String) -> IncrementRecord {

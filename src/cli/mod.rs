@@ -103,6 +103,10 @@ pub struct RunArgs {
     /// flagged (also `[diagnostics] flag_outliers = true`).
     #[arg(long)]
     pub flag_outliers: bool,
+    /// Also compute the standard deviation of every force component (`contact_force_std`) from
+    /// the covariance of the solution (costly on large increments: one solve per unknown).
+    #[arg(long)]
+    pub force_std: bool,
     /// Increments to run, by id: `3..10` (10 excluded), `3..=10`, `0..=99:5`, lists `1,4,7`.
     #[arg(long, value_name = "IDS")]
     pub increments: Option<String>,

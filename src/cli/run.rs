@@ -54,6 +54,7 @@ pub(super) fn run(a: RunArgs) -> Result<i32, CliError> {
         shard,
         resume: a.resume,
         threads: a.threads,
+        force_std: a.force_std,
         history: command_line(),
     };
     let show = !a.quiet && std::io::stderr().is_terminal();
