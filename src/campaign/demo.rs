@@ -15,7 +15,7 @@
 //!   one with a dilatation of 1e-3 added (a wrong reference lattice parameter);
 //! - `incNNN/forces_true.csv`: the true forces;
 //! - `campaign.toml`: the manifest (α-quartz, the six platens with their areas, load-cell totals
-//!   per increment, the identity frame transform, flagging on).
+//!   per increment, the identity frame transform).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -225,8 +225,9 @@ preset = "alpha-quartz"
 method = "lsq"
 
 [diagnostics]
-flag_outliers = true
-outlier_threshold = 3.5
+# true: flag mis-measured grains by a chi-square test and solve again without them (exact
+# leverages: minutes per increment at this size; see docs/diagnostics.md)
+flag_outliers = false
 
 [quality]
 min_completeness = 0.8

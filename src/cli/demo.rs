@@ -45,6 +45,9 @@ pub(super) fn run(a: DemoArgs) -> Result<i32, CliError> {
         print!("{}", report.table());
         println!("\nAgainst the truth (forces_true.csv):");
         println!("  inc  axial load [N]  force error (rms, relative)  corr(fn)  flagged grains (* = truly mis-measured)");
+        if m.diagnostics.flag_outliers {
+            println!("       (flagging by the manifest's [diagnostics] rule)");
+        }
         for inc in &results.increments {
             let Some(tf) = truth.forces.get(inc.id as usize) else { continue };
             let (mut num, mut den) = (0.0, 0.0);
@@ -58,12 +61,15 @@ pub(super) fn run(a: DemoArgs) -> Result<i32, CliError> {
                     }
                 }
             }
-            let flagged: Vec<String> = inc
-                .grains
-                .iter()
-                .filter(|g| g.flagged == Some(true))
-                .map(|g| format!("{}{}", g.id, if truth.corrupted.iter().any(|(id, _)| *id == g.id) { "*" } else { "" }))
-                .collect();
+            let star = |id: i64| if truth.corrupted.iter().any(|(c, _)| *c == id) { "*" } else { "" };
+            let mut flagged: Vec<String> = inc.grains.iter().filter(|g| g.flagged == Some(true)).map(|g| format!("{}{}", g.id, star(g.id))).collect();
+            if inc.grains.iter().all(|g| g.flagged.is_none()) {
+                // Flagging is off: the five largest misfits instead.
+                let mut by: Vec<_> = inc.grains.iter().filter(|g| g.misfit.is_some_and(f64::is_finite)).collect();
+                by.sort_by(|a, b| b.misfit.unwrap().total_cmp(&a.misfit.unwrap()));
+                flagged = by.iter().take(5).map(|g| format!("{}{} ({:.1})", g.id, star(g.id), g.misfit.unwrap())).collect();
+                flagged.insert(0, "largest misfit:".into());
+            }
             println!(
                 "  {:>3}  {:>14.1}  {:>27}  {:>8}  {}",
                 inc.id,
