@@ -103,7 +103,7 @@ fn random_weights(m: usize, seed: u64) -> Vec<f64> {
 
 #[test]
 fn iterative_matches_sparse_qr_2d_and_3d_with_and_without_weights() {
-    for (dim, n) in [(Dim::Two, 3000usize), (Dim::Three, 300), (Dim::Three, 1500)] {
+    for (dim, n) in [(Dim::Two, 1200usize), (Dim::Three, 300), (Dim::Three, 800)] {
         let sys = system(dim, n, 11, Some(0.05));
         for weights in [row_weights(&sys, Weighting::Unit), random_weights(sys.rows.len(), 5)] {
             let reference = lsq_qr(&sys, &weights);

@@ -64,6 +64,8 @@ pub struct IncrementResult {
     pub macro_applied: Option<Mat3>,
     /// Grains flagged as mis-measured, where flagging ran.
     pub flagged: Option<Vec<bool>>,
+    /// The fit of every grain, where it ran ([`diagnostics::fit_and_flag`]).
+    pub fit: Option<Vec<diagnostics::GrainFit>>,
 }
 
 /// An increment could not be processed.
@@ -114,7 +116,7 @@ pub fn process_solved(fabric: Fabric, stresses: GrainStresses, counts: Counts, s
     let macro_measured = volume.map(|(v, _)| diagnostics::macro_stress_measured(&fabric, &stresses, v));
     let macro_reconstructed = volume.map(|(v, _)| diagnostics::macro_stress_reconstructed(&fabric, &solution.forces, v));
     let macro_applied = diagnostics::applied_stress_from_boundaries(&fabric);
-    IncrementResult { counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied, flagged: None }
+    IncrementResult { counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied, flagged: None, fit: None }
 }
 
 /// The summary of an increment, as printed and as written to `--summary` JSON.

@@ -19,7 +19,6 @@
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -202,7 +201,10 @@ pub fn network_variables() -> Vec<ExtraVariable> {
         Ok(f) => diagnostics::network_stats(&f, &[], &diagnostics::NetworkOptions::default()).scalars(),
         Err(_) => Vec::new(),
     };
-    stats.into_iter().map(|s| ExtraVariable { name: s.name.to_string(), kind: ExtraKind::Increment, units: s.units.to_string(), long_name: s.long_name.to_string() }).collect()
+    let mut v: Vec<ExtraVariable> =
+        stats.into_iter().map(|s| ExtraVariable { name: s.name.to_string(), kind: ExtraKind::Increment, units: s.units.to_string(), long_name: s.long_name.to_string() }).collect();
+    v.extend(GRAIN_FIT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Grain, units: u.to_string(), long_name: l.to_string() }));
+    v
 }
 
 fn add_network_stats(r: &mut IncrementRecord, res: &IncrementResult, settings: &Settings) {
@@ -426,6 +428,7 @@ pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings
                 }
             }
             add_network_stats(&mut r, &res, settings);
+            add_fit_variables(&mut r, &res);
             r
         }
         Err(e) => {
@@ -466,7 +469,43 @@ fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) ->
     if settings.flag_outliers {
         res.flagged = Some(fit.grains.iter().map(|g| g.flagged).collect());
     }
+    res.fit = Some(fit.grains);
     Ok((res, fit.force_std))
+}
+
+/// Per-grain variables of the fit ([`diagnostics::GrainFit`]), written where the fit ran. (A
+/// flagged grain's `grain_stress_reconstructed` is what the other grains predict for it: Eq. 5
+/// with forces solved without its stress rows.)
+const GRAIN_FIT_VARIABLES: [(&str, &str, &str); 8] = [
+    ("grain_chi2", "1", "chi-square of the grain's standardised stress residual (prediction residual for a flagged grain)"),
+    ("grain_dof", "1", "degrees of freedom of grain_chi2"),
+    ("grain_p_value", "1", "probability of a chi-square at least grain_chi2 for a well-measured grain"),
+    ("grain_residual_relative", "1", "|sigma_measured - sigma_reconstructed| / |sigma_measured| (Frobenius)"),
+    ("grain_residual_over_std", "1", "|sigma_measured - sigma_reconstructed| / (std * sqrt(components))"),
+    ("grain_force_imbalance", "N", "norm of the grain's force imbalance with the solved forces"),
+    ("grain_moment_imbalance", "N m", "norm of the grain's moment imbalance with the solved forces"),
+    ("grain_macro_influence", "Pa", "|change of macro_stress_reconstructed| when the grain's stress rows are left out (flagged grains)"),
+];
+
+fn add_fit_variables(r: &mut IncrementRecord, res: &IncrementResult) {
+    let Some(fit) = &res.fit else { return };
+    for (gr, g) in r.grains.iter_mut().zip(fit) {
+        let vals = [
+            g.chi2,
+            (g.dof > 0).then_some(g.dof as f64),
+            g.p_value,
+            g.relative_to_stress,
+            g.relative_to_std,
+            Some(g.force_imbalance.norm()),
+            Some(g.moment_imbalance.norm()),
+            g.influence.map(|m| m.norm()),
+        ];
+        for ((name, _, _), v) in GRAIN_FIT_VARIABLES.iter().zip(vals) {
+            if let Some(v) = v {
+                gr.extra.insert(name.to_string(), v);
+            }
+        }
+    }
 }
 
 fn failed_record(spec: &IncrementSpec, code: i32, message: String) -> IncrementRecord {
@@ -539,12 +578,9 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
     r
 }
 
-/// Serialises netCDF/HDF5 use: the C libraries are not thread-safe, and the checkpoints are
-/// written from the worker threads.
-static NETCDF: Mutex<()> = Mutex::new(());
-
+/// The checkpoints are written from the worker threads; the netCDF module serialises the C
+/// libraries' use itself.
 fn with_netcdf<T>(f: impl FnOnce() -> T) -> T {
-    let _g = NETCDF.lock().unwrap_or_else(|p| p.into_inner());
     f()
 }
 

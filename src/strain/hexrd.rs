@@ -226,7 +226,8 @@ mod writer_tests {
         assert_eq!(got.len(), 1);
         let d = &got[0];
         assert_eq!(d.id, 17);
-        assert!((d.strain - eps).amax() < 1e-15, "strain {}", (d.strain - eps).amax());
+        // ln and exp of V round-trip to ~1e-12 relative.
+        assert!((d.strain - eps).amax() < 1e-13, "strain {}", (d.strain - eps).amax());
         assert!((d.orientation.unwrap() - u).amax() < 1e-14);
         assert!((d.position - Vec3::new(0.1e-3, -0.25e-3, 0.75e-3)).amax() < 1e-18);
     }

@@ -431,14 +431,3 @@ pub(crate) fn project(eq: &Equilibrium, mut x: Vec<f64>, free: &[bool]) -> Resul
     Ok(x)
 }
 
-/// The boundary stress tensor of a network, `Σ_walls sym(f_α ⊗ x_α) / V` (for tests).
-#[cfg(test)]
-pub(crate) fn boundary_moment(contacts: &[GeoContact], forces: &[Vec3]) -> Mat3 {
-    let mut m = Mat3::zeros();
-    for (c, f) in contacts.iter().zip(forces) {
-        if let Side::Wall(_) = c.b {
-            m += f * c.point.transpose();
-        }
-    }
-    crate::tensor::sym(&m)
-}

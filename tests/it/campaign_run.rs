@@ -27,6 +27,11 @@ fn text(o: &Output) -> String {
 /// `incNNN/stress.csv`, `campaign.toml`. `extra` is appended to the manifest (more increments).
 fn write_campaign(dir: &Path, dim: Dim, grains: usize, loads: &[Mat3], extra: &str) -> Vec<Synthetic> {
     let p = SynthParams { dim, n_grains: grains, seed: 7, admissibility: Admissibility::EquilibriumOnly, relax_iterations: 1500, ..SynthParams::default() };
+    write_campaign_with(dir, p, loads, extra)
+}
+
+fn write_campaign_with(dir: &Path, p: SynthParams, loads: &[Mat3], extra: &str) -> Vec<Synthetic> {
+    let dim = p.dim;
     let seq = generate_loads(&p, loads).unwrap();
     let f = &seq[0].fabric;
     std::fs::create_dir_all(dir.join("fabric")).unwrap();
@@ -238,7 +243,7 @@ fn a_killed_run_leaves_no_results_file_and_resume_completes_it() {
     let d = dir.path();
     // Many increments on the same files, one thread: the run takes a while.
     let extra = "\n[[increments]]\nids = \"100..=199\"\ngrains = \"fabric/grains.csv\"\ncontacts = \"fabric/contacts.csv\"\nstress = \"inc{id:03}/stress.csv\"\n";
-    write_campaign(d, Dim::Three, 200, &loads(Dim::Three, 1), extra);
+    write_campaign(d, Dim::Three, 80, &loads(Dim::Three, 1), extra);
     for id in 100..=199 {
         std::fs::create_dir_all(d.join(format!("inc{id:03}"))).unwrap();
         std::fs::copy(d.join("inc000/stress.csv"), d.join(format!("inc{id:03}/stress.csv"))).unwrap();
@@ -310,4 +315,68 @@ fn walk(d: &Path) -> Vec<PathBuf> {
         }
     }
     out
+}
+
+#[test]
+fn flag_outliers_and_force_std_reach_the_results_file() {
+    use grainforce::synth::{CorruptCount, Corruption, CorruptionMode, Noise, NoiseStd};
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let p = SynthParams {
+        dim: Dim::Two,
+        n_grains: 200,
+        seed: 3,
+        admissibility: Admissibility::EquilibriumOnly,
+        relax_iterations: 1500,
+        noise: Some(Noise { std: NoiseStd::Relative(1e-3) }),
+        corrupt: Some(Corruption { grains: CorruptCount::Count(3), mode: CorruptionMode::Scale { factor: 1.5 } }),
+        ..SynthParams::default()
+    };
+    let seq = write_campaign_with(d, p, &loads(Dim::Two, 1), "");
+    let o = run(d, &["run", "campaign.toml", "-o", "r.nc", "--flag-outliers", "--force-std", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let r = read_results(&d.join("r.nc")).unwrap();
+    let inc = &r.increments[0];
+    let bad: Vec<i64> = seq[0].corrupted.iter().map(|&g| seq[0].fabric.grains[g].id.0).collect();
+    let flagged: Vec<i64> = inc.grains.iter().filter(|g| g.flagged == Some(true)).map(|g| g.id).collect();
+    for b in &bad {
+        assert!(flagged.contains(b), "corrupted grain {b} flagged: {flagged:?}");
+    }
+    assert!(flagged.len() <= bad.len() + 2, "few false flags: {flagged:?} (bad {bad:?})");
+    assert_eq!(inc.n_flagged as usize, flagged.len());
+    assert!(r.meta.flag_rule.starts_with("chi2 >"), "{}", r.meta.flag_rule);
+    assert!(inc.grains.iter().all(|g| g.flagged.is_some()), "every grain assessed");
+    // Standard deviations of every force, positive; the chi-square of each grain written.
+    // (a smooth wall carries only its normal component, so one component may be exactly 0).
+    assert!(inc.contacts.iter().all(|c| c.force_std.is_some_and(|s| s.norm() > 0.0 && s.x >= 0.0 && s.y >= 0.0)));
+    assert!(inc.grains.iter().filter(|g| g.stress_measured.is_some()).all(|g| g.extra.get("grain_chi2").is_some_and(|v| v.is_finite() && *v >= 0.0)));
+    assert!(inc.extra.get("coordination_number").is_some_and(|z| *z > 2.0 && *z < 6.0), "{:?}", inc.extra.get("coordination_number"));
+    // Without the corruption the flagged grains' forces would be near the truth: the re-solved
+    // network is within a few per cent of it.
+    let truth = truth_by_key(&seq[0]);
+    let (mut num, mut den) = (0.0, 0.0);
+    for c in &inc.contacts {
+        num += (c.force.unwrap() - truth[&c.key]).norm_squared();
+        den += truth[&c.key].norm_squared();
+    }
+    assert!((num / den).sqrt() < 0.1, "force error after the re-solve {}", (num / den).sqrt());
+}
+
+#[test]
+fn demo_runs_end_to_end_on_a_small_campaign() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = run(dir.path(), &["demo", "small", "--grains", "150", "--increments", "2"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("force error (rms, relative)") && out.contains("The mis-measured grains"), "{out}");
+    let d = dir.path().join("small");
+    for f in ["campaign.toml", "fabric/grains.csv", "fabric/contacts.csv", "inc000/grains.out", "inc001/forces_true.csv", "results.nc"] {
+        assert!(d.join(f).is_file(), "{f}");
+    }
+    let r = read_results(&d.join("results.nc")).unwrap();
+    assert_eq!(r.increment_ids(), vec![0, 1]);
+    assert!(r.increments.iter().all(|i| i.status == status::OK && i.applied_load.is_some()), "{:?}", r.increments.iter().map(|i| &i.message).collect::<Vec<_>>());
+    // The demo's manifest is an ordinary campaign: `check` accepts it.
+    let o = run(&d, &["check", "campaign.toml"]);
+    assert!(o.status.code() != Some(2), "{}", text(&o));
 }

@@ -522,6 +522,15 @@ pub(crate) fn quiet_hdf5() {
     hdf5_metno::silence_errors(true);
 }
 
+/// Serialises whole-file reads and writes across threads. libnetcdf and libhdf5 (as packaged,
+/// without thread safety) must not be entered from two threads at once; the `netcdf` crate locks
+/// each of its own calls, but a file is written by many calls (and a few direct FFI ones), and
+/// two files written at once by two threads corrupt HDF5's state.
+pub(crate) fn library_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 fn invalid(path: &std::path::Path, message: impl Into<String>) -> NetcdfError {
     NetcdfError::Invalid {
         path: path.to_path_buf(),

@@ -19,6 +19,7 @@ use crate::tensor::{Mat3, Vec3};
 /// Errors name the file and the variable or attribute: a file that is not a grainforce results
 /// file, a missing variable, a variable with the wrong dimensions, an unreadable value.
 pub fn read_results(path: &Path) -> Result<ResultsFile, NetcdfError> {
+    let _serialised = super::library_lock();
     super::quiet_hdf5();
     let file = nc(path, ::netcdf::open(path), || {
         "cannot open as netCDF".into()

@@ -73,6 +73,7 @@ pub(crate) fn is_name(s: &str) -> bool {
 /// [`ResultsFile::from_increments`]); otherwise an [`NetcdfError::Invalid`] says what is wrong.
 pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
     validate(path, r)?;
+    let _serialised = super::library_lock();
     super::quiet_hdf5();
     let tmp = temp_path_for(path);
     let _ = std::fs::remove_file(&tmp);
