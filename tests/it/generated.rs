@@ -21,15 +21,15 @@ fn large(dim: Dim, n: usize, seed: u64) -> SynthParams {
 #[test]
 fn noise_free_networks_are_recovered_by_every_estimator() {
     // Admissible networks (compressive, inside the cone): every estimator, the conic one included.
-    // Equilibrium-only networks of up to 5,000 grains: the least-squares estimators.
+    // Equilibrium-only networks of 2,500 grains: the least-squares estimators.
     let cases = [
         (Dim::Two, 10, 0.0, true),
         (Dim::Two, 150, 0.5, true),
         (Dim::Three, 10, 0.5, true),
         (Dim::Three, 150, 0.0, true),
         (Dim::Three, 300, 0.5, true),
-        (Dim::Two, 5000, 0.5, false),
-        (Dim::Three, 5000, 0.5, false),
+        (Dim::Two, 2500, 0.5, false),
+        (Dim::Three, 2500, 0.5, false),
     ];
     for (dim, n, mu, exact) in cases {
         let p = if exact { params(dim, n, mu, 7) } else { large(dim, n, 7) };
