@@ -21,8 +21,34 @@ fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_grainforce")
 }
 
+/// HDF5 takes an flock on a file it writes; a child forked by another test thread while the file
+/// is open inherits the descriptor and holds the lock after the writer has closed it, so the
+/// child that should read the file cannot open it ("HDF error"). Writing files and spawning
+/// processes therefore never overlap.
+static FORK_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn fork_lock() -> std::sync::MutexGuard<'static, ()> {
+    FORK_LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// `Command::output`, with the fork under [`fork_lock`].
+trait LockedOutput {
+    fn locked_output(&mut self) -> std::io::Result<Output>;
+}
+
+impl LockedOutput for Command {
+    fn locked_output(&mut self) -> std::io::Result<Output> {
+        use std::process::Stdio;
+        let child = {
+            let _g = fork_lock();
+            self.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn()?
+        };
+        child.wait_with_output()
+    }
+}
+
 fn run(args: &[&str]) -> Output {
-    Command::new(bin()).args(args).output().expect("run grainforce")
+    Command::new(bin()).args(args).locked_output().expect("run grainforce")
 }
 
 fn ok(out: &Output) -> String {
@@ -128,7 +154,10 @@ fn results(dim: Dim, n: usize, with_load: bool) -> ResultsFile {
 
 fn write(dir: &Path, r: &ResultsFile) -> PathBuf {
     let p = dir.join("results.nc");
-    write_results(&p, r).expect("write results");
+    {
+        let _g = fork_lock();
+        write_results(&p, r).expect("write results");
+    }
     p
 }
 
@@ -139,7 +168,7 @@ fn s(p: &Path) -> &str {
 fn python_has(module: &str) -> bool {
     Command::new("python3")
         .args(["-c", &format!("import {module}")])
-        .output()
+        .locked_output()
         .map(|o| o.status.success())
         .unwrap_or(false)
 }
@@ -157,7 +186,7 @@ fn count_class(svg: &Path, class: &str) -> usize {
                 s(svg),
                 class,
             ])
-            .output()
+            .locked_output()
             .unwrap();
         let n: usize = ok(&out).trim().parse().unwrap();
         assert_eq!(n, by_string, "{}", svg.display());
@@ -357,7 +386,7 @@ for e in expect.split(";"):
             assert (math.isnan(got) and math.isnan(want)) or got == want, (i, got, want)
 print("vtk" if vtk is not None else "xml")
 "#;
-    let out = Command::new("python3").args(["-c", script_vtp, s(&vtp), &expect]).output().unwrap();
+    let out = Command::new("python3").args(["-c", script_vtp, s(&vtp), &expect]).locked_output().unwrap();
     let how = ok(&out);
     if how.trim() != "vtk" {
         println!("note: Python vtk is not installed; the .vtp files were checked as XML only");
@@ -391,7 +420,7 @@ for e in expect.split(";"):
         assert (math.isnan(got) and math.isnan(want)) or got == want, (i, got, want)
 print("ok")
 "#;
-    let out = Command::new("python3").args(["-c", script_vtu, s(&vtu), &expect]).output().unwrap();
+    let out = Command::new("python3").args(["-c", script_vtu, s(&vtu), &expect]).locked_output().unwrap();
     assert_eq!(ok(&out).trim(), "ok");
 }
 
@@ -414,7 +443,7 @@ fn pvd_lists_one_dataset_per_increment() {
                 "import sys, os, xml.etree.ElementTree as ET\nr = ET.parse(sys.argv[1]).getroot()\nds = r.findall('Collection/DataSet')\nassert all(os.path.isfile(os.path.join(os.path.dirname(sys.argv[1]), d.get('file'))) for d in ds)\nprint(' '.join(d.get('timestep') for d in ds))",
                 s(&vtk.join("forces.pvd")),
             ])
-            .output()
+            .locked_output()
             .unwrap();
         assert_eq!(ok(&out).trim(), "10 20 30 40");
     }

@@ -16,8 +16,6 @@ use super::pack::Packing;
 use super::{Admissibility, GeoContact, Side, SynthError, SynthParams, Wall};
 use crate::fabric::Dim;
 use crate::tensor::{tangent_basis, Vec3};
-#[cfg(test)]
-use crate::tensor::Mat3;
 
 /// The equilibrium constraints `K x = rhs` in compressed-column form, with the basis of each
 /// contact.
