@@ -60,7 +60,7 @@ impl std::str::FromStr for Shard {
 }
 
 /// How to run a campaign.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct RunOptions {
     /// Solver parameters; `None`: the manifest's `[solver]`.
     pub solver: Option<SolveParams>,
@@ -83,11 +83,6 @@ pub struct RunOptions {
     pub history: String,
 }
 
-impl Default for RunOptions {
-    fn default() -> Self {
-        RunOptions { solver: None, flag_outliers: None, increments: None, shard: None, resume: false, threads: None, force_std: false, history: String::new() }
-    }
-}
 
 /// Why a run could not start or could not write its output.
 #[derive(Debug, thiserror::Error)]
@@ -578,11 +573,6 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
     r
 }
 
-/// The checkpoints are written from the worker threads; the netCDF module serialises the C
-/// libraries' use itself.
-fn with_netcdf<T>(f: impl FnOnce() -> T) -> T {
-    f()
-}
 
 /// Runs the campaign `m` into `output`. Returns the report (whose [`RunReport::failed`] counts the
 /// increments that failed; their reasons are in the rows and in the file), or an error if the run
@@ -613,7 +603,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
             sources.extend(parts);
         }
         for src in sources {
-            let file = with_netcdf(|| read_results(&src))?;
+            let file = read_results(&src)?;
             check_compatible(&src, &file, &meta, dim)?;
             for inc in file.increments {
                 // Failed increments are computed again (their input may have been fixed).
@@ -637,7 +627,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
                 let rec = process_increment(m, spec, &settings);
                 let one = ResultsFile::from_increments(meta.clone(), dim, vec![rec])?;
                 let path = checkpoint_path(&dir, spec.id);
-                with_netcdf(|| write_results(&path, &one))?;
+                write_results(&path, &one)?;
                 let rec = one.increments.into_iter().next().expect("one increment");
                 progress.done(&RunRow::of_record(&rec, false));
                 Ok(rec)
@@ -659,7 +649,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     let mut all = done;
     all.extend(computed);
     let file = ResultsFile::from_increments(meta, dim, all)?;
-    with_netcdf(|| write_results(output, &file))?;
+    write_results(output, &file)?;
     // The output is in place: the checkpoints are no longer needed.
     let _ = std::fs::remove_dir_all(&dir);
     Ok(RunReport { output: output.to_path_buf(), rows, seconds: t0.elapsed().as_secs_f64() })

@@ -27,9 +27,8 @@ impl Progress for Bar {
     fn done(&self, row: &RunRow) {
         let g = self.grains.fetch_add(row.grains, Ordering::Relaxed) + row.grains;
         let c = self.contacts.fetch_add(row.contacts, Ordering::Relaxed) + row.contacts;
-        let f = self.failed.load(Ordering::Relaxed) + usize::from(row.failed());
+        let f = self.failed.fetch_add(usize::from(row.failed()), Ordering::Relaxed) + usize::from(row.failed());
         if row.failed() {
-            self.failed.store(f, Ordering::Relaxed);
             self.bar.println(format!("increment {}: {}", row.id, row.message));
         }
         self.bar.set_message(format!("{g} grains, {c} contacts{}", if f > 0 { format!(", {f} failed") } else { String::new() }));
