@@ -1,7 +1,7 @@
 //! Fit quality, outlier flagging with the iterative re-solve, force uncertainties (issue 6), on
 //! generated packings whose true forces are known.
 
-use grainforce::diagnostics::{fit_and_flag, force_std, FitOutcome, FlagOptions, FlagRule, NoiseScale};
+use grainforce::diagnostics::{fit_and_flag, force_std, FitOutcome, FlagOptions, FlagRule, Leverage, NoiseScale};
 use grainforce::fabric::{Dim, GrainStresses};
 use grainforce::solve::{Method, SolveParams};
 use grainforce::synth::{generate, perturb_stresses, Admissibility, Noise, NoiseStd, SynthParams, Synthetic};
@@ -329,4 +329,65 @@ fn a_rattler_with_a_measured_stress_is_tested() {
     let out = fit_and_flag(&syn.fabric, &bad, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
     assert!(out.grains[r].flagged);
     assert!(out.grains[r].predicted.unwrap().norm() == 0.0);
+}
+
+/// [`Leverage::Sampled`] against the exact residual covariances on a 3D packing (least squares
+/// and hard equilibrium): the degrees of freedom are the same grain by grain, and the χ² of each
+/// grain scatters about the exact one with the spread the Wishart law of `Ĉ_G` predicts
+/// (relative `≈ √(2/s)`-ish per grain), shrinking as `1/√s`; the median ratio is 1 within a few
+/// percent.
+#[test]
+fn sampled_covariances_approach_the_exact_ones() {
+    let (syn, p, s) = packing(Dim::Three, 300, 5);
+    let st = noisy(&syn, &p, s, 500);
+    for params in [SolveParams::default(), eq_params()] {
+        let run = |leverage| fit_and_flag(&syn.fabric, &st, &params, &FlagOptions { flag: false, force_std: false, noise: NoiseScale::Known, leverage, ..Default::default() }).unwrap();
+        let exact = run(Leverage::Exact);
+        let mut spreads = Vec::new();
+        for samples in [96, 384, 1536] {
+            let sampled = run(Leverage::Sampled { samples, seed: 3 });
+            let mut ratios = Vec::new();
+            for (e, l) in exact.grains.iter().zip(&sampled.grains) {
+                assert_eq!(e.dof, l.dof, "the sampled covariance has the exact null space");
+                if let (Some(ce), Some(cl)) = (e.chi2, l.chi2) {
+                    if ce > 1e-3 {
+                        ratios.push(cl / ce);
+                    }
+                }
+            }
+            assert!(ratios.len() > 200, "{}", ratios.len());
+            ratios.sort_by(f64::total_cmp);
+            let median = ratios[ratios.len() / 2];
+            let spread = (ratios.iter().map(|r| (r - 1.0).powi(2)).sum::<f64>() / ratios.len() as f64).sqrt();
+            println!("{:?} s = {samples}: median χ²/χ²_exact {median:.4}, rms deviation {spread:.4}", params.method);
+            assert!((median - 1.0).abs() < 0.08 + 1.0 / (samples as f64).sqrt(), "{median}");
+            spreads.push(spread);
+        }
+        // 16× the samples: the spread falls by about 4 (allow 2.5).
+        assert!(spreads[2] < spreads[0] / 2.5, "{spreads:?}");
+        assert!(spreads[1] < 0.35, "{spreads:?}");
+    }
+}
+
+#[test]
+#[ignore]
+fn timing_tmp() {
+    let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2000);
+    let t = std::time::Instant::now();
+    let (syn, p, s) = packing(Dim::Three, n, 11);
+    let st = noisy(&syn, &p, s, 111);
+    println!("gen {:.2}s", t.elapsed().as_secs_f64());
+    for params in [SolveParams::default(), eq_params()] {
+        let t = std::time::Instant::now();
+        let sol = grainforce::solve::solve(&grainforce::assemble::assemble(&syn.fabric, &st, &Default::default()), &syn.fabric, &params).unwrap();
+        println!("{:?} solve {:.2}s {}", params.method, t.elapsed().as_secs_f64(), sol.x.len());
+        let t = std::time::Instant::now();
+        if std::env::var("EXACT").is_ok() {
+            let out = fit_and_flag(&syn.fabric, &st, &params, &FlagOptions { flag: false, force_std: false, leverage: Leverage::Exact, ..Default::default() }).unwrap();
+            println!("{:?} exact fit {:.2}s ({} flagged)", params.method, t.elapsed().as_secs_f64(), out.flagged().len());
+        }
+        let t = std::time::Instant::now();
+        let out = fit_and_flag(&syn.fabric, &st, &params, &FlagOptions { flag: false, force_std: false, leverage: Leverage::Sampled { samples: 384, seed: 1 }, ..Default::default() }).unwrap();
+        println!("{:?} sampled fit {:.2}s ({} flagged)", params.method, t.elapsed().as_secs_f64(), out.flagged().len());
+    }
 }

@@ -225,9 +225,9 @@ preset = "alpha-quartz"
 method = "lsq"
 
 [diagnostics]
-# true: flag mis-measured grains by a chi-square test and solve again without them (exact
-# leverages: minutes per increment at this size; see docs/diagnostics.md)
-flag_outliers = false
+# flag mis-measured grains by a chi-square test of each grain's stress residual and solve again
+# without them (docs/diagnostics.md)
+flag_outliers = true
 
 [quality]
 min_completeness = 0.8

@@ -152,6 +152,9 @@ pub struct Summary {
     pub rank: Option<usize>,
     /// Condition estimate of the scaled K.
     pub condition: Option<f64>,
+    /// How the rank was checked: `"factorised"` (Cholesky of the normal matrix) or `"local"`
+    /// (per grain, iterative backend: the condition is then a lower bound).
+    pub rank_check: Option<String>,
     /// `‖W(Kx − b)‖ / ‖Wb‖`.
     pub relative_residual: f64,
     /// Largest force/moment imbalance of a grain (N, N·m).
@@ -201,6 +204,7 @@ impl IncrementResult {
             uniqueness_bound: c.bound(),
             rank: self.solution.rank.as_ref().map(|r| r.rank),
             condition: self.solution.rank.as_ref().map(|r| r.condition),
+            rank_check: self.solution.rank.as_ref().map(|r| if r.local { "local".to_string() } else { "factorised".to_string() }),
             relative_residual: self.solution.relative_residual,
             max_force_imbalance: maxf,
             max_moment_imbalance: maxm,
@@ -232,7 +236,11 @@ impl Summary {
             self.unknowns, self.equations, self.contacts_per_grain, self.uniqueness_bound, self.prescribed_components
         );
         if let (Some(r), Some(c)) = (self.rank, self.condition) {
-            let _ = writeln!(s, "rank              {r} of {} (full), condition ≈ {c:.2e}", self.unknowns);
+            if self.rank_check.as_deref() == Some("local") {
+                let _ = writeln!(s, "rank              {r} of {} (full by the local check: no dependent contacts of any one grain), condition ≥ {c:.2e}", self.unknowns);
+            } else {
+                let _ = writeln!(s, "rank              {r} of {} (full), condition ≈ {c:.2e}", self.unknowns);
+            }
         }
         let _ = writeln!(s, "relative residual {:.3e}   max grain imbalance {:.3e} N, {:.3e} N·m", self.relative_residual, self.max_force_imbalance, self.max_moment_imbalance);
         if let Some(st) = &self.conic_status {

@@ -79,10 +79,10 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         a.noise,
         rayon::current_num_threads()
     );
-    println!("times in seconds; 'it' = CGLS iterations; 'noise' = stopped at 1e-3 of the noise-induced uncertainty, 'tight' = |e|_H <= 1e-12 |Wb|; diff = relative difference to the direct answer");
+    println!("times in seconds; 'it' = CGLS iterations; 'noise' = stopped at 1e-3 of the noise-induced uncertainty, 'tight' = |e|_H <= 1e-12 |Wb|; diff = relative difference to the direct answer; e2e = assembly + `solve` with the iterative backend (local rank check + CGLS to the noise)");
     println!(
-        "{:>8} {:>8} {:>8} | {:>7} {:>6} | {:>7} {:>7} {:>7} | {:>6} {:>5} {:>7} {:>7} {:>8} | {:>5} {:>7} {:>8} | {:>9} {:>8} {:>9}",
-        "grains", "contacts", "unknowns", "gen", "asm", "dir.set", "dir.sol", "dir.re", "it.set", "it", "noise", "re", "diff", "it", "tight", "diff", "peak RSS", "cond", "err true"
+        "{:>8} {:>8} {:>8} | {:>7} {:>6} | {:>7} {:>7} {:>7} | {:>6} {:>5} {:>7} {:>7} {:>8} | {:>5} {:>7} {:>8} | {:>7} | {:>9} {:>8} {:>9}",
+        "grains", "contacts", "unknowns", "gen", "asm", "dir.set", "dir.sol", "dir.re", "it.set", "it", "noise", "re", "diff", "it", "tight", "diff", "e2e", "peak RSS", "cond", "err true"
     );
     let mut rows: Vec<[Option<f64>; 6]> = Vec::new();
     for &n in &sizes {
@@ -142,6 +142,11 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         } else {
             (None, None)
         };
+        // End to end as `grainforce solve --backend iterative` does it: assembly, the local rank
+        // check, CGLS to the noise.
+        let t = Instant::now();
+        let e2e_params = crate::solve::SolveParams { backend: crate::solve::Backend::Iterative, ..Default::default() };
+        let e2e = crate::solve::solve(&sys, &syn.fabric, &e2e_params).map(|_| t.elapsed().as_secs_f64() + t_asm).ok();
         let x_best = xd.as_deref().or(tight.as_ref().map(|o| o.x.as_slice())).or(noisy.as_ref().map(|o| o.x.as_slice()));
         let err = x_best.map(|x| {
             let f = sys.forces(x);
@@ -151,7 +156,7 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         let d_noise = noisy.as_ref().zip(xd.as_deref()).map(|(o, x)| rel_diff(&o.x, x));
         let d_tight = tight.as_ref().zip(xd.as_deref()).map(|(o, x)| rel_diff(&o.x, x));
         println!(
-            "{:>8} {:>8} {:>8} | {:>7.2} {:>6.2} | {:>7} {:>7} {:>7} | {:>6.2} {:>5} {:>7} {:>7} {:>8} | {:>5} {:>7} {:>8} | {:>9} {:>8} {:>9}",
+            "{:>8} {:>8} {:>8} | {:>7.2} {:>6.2} | {:>7} {:>7} {:>7} | {:>6.2} {:>5} {:>7} {:>7} {:>8} | {:>5} {:>7} {:>8} | {:>7} | {:>9} {:>8} {:>9}",
             n,
             syn.fabric.contacts.len(),
             sys.unknowns.len(),
@@ -168,6 +173,7 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
             tight.as_ref().map_or("-".into(), |o| o.iterations.to_string()),
             opt(t_tight, 2),
             sci(d_tight),
+            opt(e2e, 2),
             gib(peak_rss()),
             sci(cond),
             sci(err)

@@ -36,8 +36,13 @@
 //!
 //! Cost: the rows `P_G:` need `T` applied to each of the grain's `|G|` rows (`|G|` sparse triangular
 //! solve pairs with the one factorisation, plus a product with `W_s K_s`): `O(N_sd' N_p (nnz L +
-//! nnz K))` per iteration, in parallel over grains. This is exact; it is meant for up to ~10⁴
-//! grains (a 300-grain 3D packing takes well under a second per iteration).
+//! nnz K))` per iteration, in parallel over grains. This is exact, and slow beyond ~10³ grains
+//! (73 s for a 2,000-grain 3D packing). Beyond [`EXACT_LEVERAGE_UNKNOWNS`] unknowns the blocks are
+//! by default estimated from simulated noise ([`Leverage::Sampled`]: a few hundred solves for all
+//! grains at once; 2–4 s at 2,000 grains, `χ²` within 7–9 % rms of the exact one per grain, dof
+//! exact). Restricting `T` to a patch of neighbouring grains (`(A_UU)⁻¹`) was tried and rejected:
+//! the hat matrix is not local (leverages ≈ 0.85, so `I − P_GG` is small and sensitive), and even
+//! two-contact patches underestimated `χ²` by 32 % on average (67 % for the grain alone).
 //!
 //! # Leave-one-grain-out influence
 //! Reinstating the stress rows G of a flagged grain changes the solution by (Woodbury, valid for
@@ -105,6 +110,39 @@ impl FlagRule {
     }
 }
 
+/// How each grain's residual covariance `C_G` (module docs) is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Leverage {
+    /// [`Leverage::Exact`] up to [`EXACT_LEVERAGE_UNKNOWNS`] unknowns, else
+    /// [`Leverage::Sampled`] with [`DEFAULT_SAMPLES`] samples.
+    Auto,
+    /// `C_G` from the rows `P_G:` of the hat matrix, `T` applied exactly to each of the grain's
+    /// stress rows (one pair of triangular solves per row: `O(N_p · nnz L)`).
+    Exact,
+    /// `C_G` estimated from `samples` simulated pure-noise measurements: `e_k ~ N(0, D)` on the
+    /// measured rows, solved with the same estimator (`T` applied to all samples at once), whose
+    /// residuals `ρ_k = (I − P) e_k` have exactly the covariance `C = (I − P) D (I − P)ᵀ` of the
+    /// module docs: `Ĉ_G = (1/s) Σ_k ρ_kG ρ_kGᵀ` for every grain from the same `s` solves
+    /// (`O(s · nnz L)` in all, where the exact blocks cost `O(N_p · nnz L)`). `Ĉ_G` has the null space of `C_G`
+    /// (every sample lies in the range of `C_G`), so `dof_G` is exact. `s Ĉ_G` is Wishart, and
+    /// `ρ_Gᵀ Ĉ_G⁻¹ ρ_G` is Hotelling's T² (`E[Ĉ⁻¹] = C⁻¹ s/(s − p − 1)`): the reported χ² is
+    /// `T² (s − p − 1)/s`, unbiased, whose χ²_p p-value is off by a relative `O(p/s)` in the tail
+    /// (at s = 256, p = 6, a nominal α = 10⁻³ is an actual false-flag rate of 1.3·10⁻³ under the exact `F` law).
+    /// Deterministic from `seed`. (Flagged grains, which are few, stay exact.)
+    Sampled {
+        /// Number of simulated measurements `s` (> dof + 1; a few hundred).
+        samples: usize,
+        /// Seed of the simulation.
+        seed: u64,
+    },
+}
+
+/// [`Leverage::Auto`] is exact up to this many unknowns (≈ 600 grains in 3D).
+pub const EXACT_LEVERAGE_UNKNOWNS: usize = 6_000;
+
+/// Samples of [`Leverage::Auto`] beyond [`EXACT_LEVERAGE_UNKNOWNS`].
+pub const DEFAULT_SAMPLES: usize = 256;
+
 /// Options of [`fit_and_flag`].
 #[derive(Debug, Clone, Copy)]
 pub struct FlagOptions {
@@ -124,6 +162,8 @@ pub struct FlagOptions {
     pub volume: Option<f64>,
     /// Assembly options of the first solve; later solves keep its force scale.
     pub assemble: AssembleParams,
+    /// How the leverages are computed.
+    pub leverage: Leverage,
 }
 
 impl Default for FlagOptions {
@@ -136,6 +176,7 @@ impl Default for FlagOptions {
             force_std: true,
             volume: None,
             assemble: AssembleParams::default(),
+            leverage: Leverage::Auto,
         }
     }
 }
@@ -319,7 +360,7 @@ impl Linear {
         Ok(Linear { n, w, s_pos, ws_ks, d, med_std, csr, chol, op })
     }
 
-    /// `T V` for the columns of `v` (n × k), in place.
+    /// `T V` for the columns of `v` (n × k), in place, to working accuracy.
     fn t(&self, v: &mut Mat<f64>) {
         let k = v.ncols();
         match &self.op {
@@ -366,9 +407,26 @@ impl Linear {
         }
     }
 
+    /// `T V` to ~1e-8 relative (simulated noise for [`Leverage::Sampled`] needs no more): no
+    /// refinement step, and the augmented Lagrangian stopped at 1e-9.
+    fn t_rough(&self, v: &mut Mat<f64>) {
+        match &self.op {
+            Op::Normal { .. } => self.chol.solve(v.as_mut()),
+            Op::Penalty { ke, gamma } => {
+                let zero = Mat::<f64>::zeros(ke.nrows(), v.ncols());
+                *v = self.al_to(ke, *gamma, v, &zero, 1e-9).0;
+            }
+        }
+    }
+
     /// The augmented-Lagrangian iteration for `[[H_s, K_eᵀ], [K_e, 0]] [x; λ] = [f; g]`:
     /// `A x_{k+1} = f − K_eᵀ(λ_k − γ g)`, `λ_{k+1} = λ_k + γ (K_e x_{k+1} − g)`.
     fn al(&self, ke: &SparseColMat<usize, f64>, gamma: f64, f: &Mat<f64>, g: &Mat<f64>) -> (Mat<f64>, Mat<f64>) {
+        self.al_to(ke, gamma, f, g, 1e-13)
+    }
+
+    /// [`Linear::al`] until the constraint residual is below `tol` relative (at most 30 steps).
+    fn al_to(&self, ke: &SparseColMat<usize, f64>, gamma: f64, f: &Mat<f64>, g: &Mat<f64>, tol: f64) -> (Mat<f64>, Mat<f64>) {
         let (n, k, me) = (self.n, f.ncols(), ke.nrows());
         let mut lam = Mat::<f64>::zeros(me, k);
         let mut x = Mat::<f64>::zeros(n, k);
@@ -395,7 +453,7 @@ impl Linear {
                 }
                 worst = worst.max(cn.sqrt() / xn);
             }
-            if worst <= 1e-13 || it == 29 {
+            if worst <= tol || it == 29 {
                 break;
             }
         }
@@ -437,40 +495,32 @@ fn dot_sparse(k: &[(usize, f64)], x: &[f64]) -> f64 {
 }
 
 /// The grain statistic of the module docs for the rows `rows` (all present, or all removed).
-fn grain_stat(lin: &Linear, rows: &[RowData], u: &[Vec<f64>], p: &[Vec<f64>], x: &[f64], want_delta: bool) -> GrainStat {
+/// `p[a]` is row `a`'s `P_G:` (or `Q_G:`) over some set of measured rows, `d` their `D`, and
+/// `own[a]` the position of the grain's own row `a` in that set (present grains).
+#[allow(clippy::too_many_arguments)]
+fn grain_stat(n: usize, rows: &[RowData], u: &[Vec<f64>], p: &[Vec<f64>], d: &[f64], own: Option<&[usize]>, x: &[f64], want_delta: bool) -> GrainStat {
     let g = rows.len();
-    let included = rows[0].pos.is_some();
     let rho = DVector::from_iterator(g, rows.iter().map(|r| r.w * (r.b - dot_sparse(&r.k, x))));
     let mut c = DMatrix::<f64>::zeros(g, g);
     for a in 0..g {
         for b in 0..g {
-            let pdp: f64 = p[a].iter().zip(&p[b]).zip(&lin.d).map(|((x, y), d)| x * y * d).sum();
+            let pdp: f64 = p[a].iter().zip(&p[b]).zip(d).map(|((x, y), d)| x * y * d).sum();
             let mut v = pdp;
             if a == b {
                 v += rows[a].d;
             }
-            if included {
-                let pab = p[a][rows[b].pos.expect("included")];
-                let pba = p[b][rows[a].pos.expect("included")];
+            if let Some(own) = own {
+                let pab = p[a][own[b]];
+                let pba = p[b][own[a]];
                 v -= pab * rows[b].d + rows[a].d * pba;
             }
             c[(a, b)] = v;
         }
     }
     let c = (&c + c.transpose()) * 0.5;
-    let eig = SymmetricEigen::new(c);
     let dmax = rows.iter().map(|r| r.d).fold(0.0f64, f64::max);
-    let tol = 1e-8 * dmax.max(f64::MIN_POSITIVE);
-    let mut chi2 = 0.0;
-    let mut dof = 0;
-    for (k, &lam) in eig.eigenvalues.iter().enumerate() {
-        if lam > tol {
-            let q = eig.eigenvectors.column(k).dot(&rho);
-            chi2 += q * q / lam;
-            dof += 1;
-        }
-    }
-    let delta_x = (want_delta && !included).then(|| {
+    let (chi2, dof) = chi2_of(c, &rho, dmax);
+    let delta_x = (want_delta && own.is_none()).then(|| {
         // S = I + Uᵀ T U with U = K_Gᵀ W_G; Δx = T U S⁻¹ ρ_G.
         let mut s = DMatrix::<f64>::identity(g, g);
         for a in 0..g {
@@ -480,7 +530,7 @@ fn grain_stat(lin: &Linear, rows: &[RowData], u: &[Vec<f64>], p: &[Vec<f64>], x:
         }
         let s = (&s + s.transpose()) * 0.5;
         let coef = s.cholesky().map(|ch| ch.solve(&rho)).unwrap_or_else(|| DVector::zeros(g));
-        let mut dx = vec![0.0; lin.n];
+        let mut dx = vec![0.0; n];
         for a in 0..g {
             for (d, ua) in dx.iter_mut().zip(&u[a]) {
                 *d += coef[a] * ua;
@@ -502,14 +552,108 @@ fn stress_rows(sys: &System, ng: usize) -> Vec<Vec<usize>> {
     out
 }
 
+/// `Ĉ_G` of [`Leverage::Sampled`] for every present grain (`own[g]`: its rows' positions among
+/// the measured rows; empty for grains that are not sampled), summed over `samples` simulated
+/// noise vectors in blocks of [`BLOCK`] (in a fixed order: the result does not depend on the
+/// thread count).
+fn sampled_covariances(lin: &Linear, own: &[Vec<usize>], samples: usize, seed: u64) -> Vec<DMatrix<f64>> {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let m_s = lin.d.len();
+    let sqrt_d: Vec<f64> = lin.d.iter().map(|d| d.sqrt()).collect();
+    let nblocks = samples.div_ceil(BLOCK);
+    let partial: Vec<Vec<DMatrix<f64>>> = (0..nblocks)
+        .into_par_iter()
+        .map(|blk| {
+            let k = BLOCK.min(samples - blk * BLOCK);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (blk as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut e = Mat::<f64>::zeros(m_s, k);
+            for c in 0..k {
+                for i in 0..m_s {
+                    let z: f64 = StandardNormal.sample(&mut rng);
+                    e[(i, c)] = sqrt_d[i] * z;
+                }
+            }
+            // x_k = T (W_s K_s)ᵀ e_k, ρ_k = e_k − W_s K_s x_k.
+            let mut v = Mat::<f64>::zeros(lin.n, k);
+            for c in 0..k {
+                let kt = matvec_t(lin.ws_ks.as_ref(), col(&e, c));
+                v.col_as_slice_mut(c).copy_from_slice(&kt);
+            }
+            lin.t_rough(&mut v);
+            let mut rho = e;
+            for c in 0..k {
+                let kx = matvec(lin.ws_ks.as_ref(), col(&v, c));
+                for (r, q) in rho.col_as_slice_mut(c).iter_mut().zip(&kx) {
+                    *r -= q;
+                }
+            }
+            own.iter()
+                .map(|pos| {
+                    let g = pos.len();
+                    let mut cg = DMatrix::<f64>::zeros(g, g);
+                    for c in 0..k {
+                        let rc = col(&rho, c);
+                        for a in 0..g {
+                            for b in 0..=a {
+                                cg[(a, b)] += rc[pos[a]] * rc[pos[b]];
+                            }
+                        }
+                    }
+                    cg
+                })
+                .collect()
+        })
+        .collect();
+    let mut total: Vec<DMatrix<f64>> = own.iter().map(|pos| DMatrix::zeros(pos.len(), pos.len())).collect();
+    for blk in partial {
+        for (t, p) in total.iter_mut().zip(blk) {
+            *t += p;
+        }
+    }
+    for t in &mut total {
+        let g = t.nrows();
+        for a in 0..g {
+            for b in 0..a {
+                t[(b, a)] = t[(a, b)];
+            }
+        }
+        *t /= samples as f64;
+    }
+    total
+}
+
+/// χ² and dof of a weighted residual `rho` with covariance (estimate) `c` (eigenvalues below
+/// `1e-8 · dmax` are the directions the grain cannot test).
+fn chi2_of(c: DMatrix<f64>, rho: &DVector<f64>, dmax: f64) -> (f64, usize) {
+    let eig = SymmetricEigen::new(c);
+    let tol = 1e-8 * dmax.max(f64::MIN_POSITIVE);
+    let mut chi2 = 0.0;
+    let mut dof = 0;
+    for (k, &lam) in eig.eigenvalues.iter().enumerate() {
+        if lam > tol {
+            let q = eig.eigenvectors.column(k).dot(rho);
+            chi2 += q * q / lam;
+            dof += 1;
+        }
+    }
+    (chi2, dof)
+}
+
 /// Statistics of every measured grain with contacts: present grains from `sys`, removed ones
-/// (measured in `full` but not in `sys`) from `full`'s rows.
+/// (measured in `full` but not in `sys`) from `full`'s rows. Present grains use `leverage`;
+/// removed ones are always exact (their Δx needs `T` exactly, and they are few).
 #[allow(clippy::too_many_arguments)]
-fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured: &GrainStresses, x: &[f64], weighting: Weighting, want_delta: bool) -> Vec<Option<GrainStat>> {
+fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured: &GrainStresses, x: &[f64], weighting: Weighting, want_delta: bool, leverage: Leverage) -> Vec<Option<GrainStat>> {
     let ng = sys.grain_row.len();
     let in_sys = stress_rows(sys, ng);
     let in_full = stress_rows(full, ng);
     let c = lin.med_std.unwrap_or(1.0);
+    let sampled = match leverage {
+        Leverage::Exact => None,
+        Leverage::Sampled { samples, seed } => Some((samples.max(8), seed)),
+        Leverage::Auto => (lin.n > EXACT_LEVERAGE_UNKNOWNS).then_some((DEFAULT_SAMPLES, 0x6a09_e667)),
+    };
     let rows: Vec<Option<Vec<RowData>>> = (0..ng)
         .map(|g| {
             if !in_sys[g].is_empty() {
@@ -530,9 +674,10 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
             }
         })
         .collect();
-    // Every row's `u = T(w k)` and `p = W_s K_s u`, by blocks of columns (multi-column solves are
-    // several times faster per column than single ones).
-    let cols: Vec<(usize, usize)> = rows.iter().enumerate().flat_map(|(g, r)| (0..r.as_ref().map_or(0, Vec::len)).map(move |a| (g, a))).collect();
+    let exact = |g: usize| rows[g].as_ref().is_some_and(|r| sampled.is_none() || r[0].pos.is_none());
+    // Every exact row's `u = T(w k)` and `p = W_s K_s u`, by blocks of columns (multi-column
+    // solves are several times faster per column than single ones).
+    let cols: Vec<(usize, usize)> = (0..ng).filter(|&g| exact(g)).flat_map(|g| (0..rows[g].as_ref().map_or(0, Vec::len)).map(move |a| (g, a))).collect();
     let keep_u = |g: usize| want_delta && rows[g].as_ref().is_some_and(|r| r[0].pos.is_none());
     let blocks: Vec<Vec<(Vec<f64>, Option<Vec<f64>>)>> = cols
         .par_chunks(BLOCK)
@@ -550,8 +695,8 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
         .collect();
     let mut per_col = blocks.into_iter().flatten();
     let mut grouped: Vec<Option<(Vec<Vec<f64>>, Vec<Vec<f64>>)>> = Vec::with_capacity(ng);
-    for r in &rows {
-        grouped.push(r.as_ref().map(|r| {
+    for (g, r) in rows.iter().enumerate() {
+        grouped.push(r.as_ref().filter(|_| exact(g)).map(|r| {
             let (mut p, mut u) = (Vec::new(), Vec::new());
             for _ in 0..r.len() {
                 let (pa, ua) = per_col.next().expect("one per row");
@@ -564,10 +709,20 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
         }));
     }
     let comps: &[usize] = if sys.dim == Dim::Two { &[0, 1, 5] } else { &[0, 1, 2, 3, 4, 5] };
+    let mut cov: Vec<Option<DMatrix<f64>>> = vec![None; ng];
+    if let Some((samples, seed)) = sampled {
+        let own: Vec<Vec<usize>> = (0..ng).map(|g| rows[g].as_ref().filter(|_| !exact(g)).map_or_else(Vec::new, |r| r.iter().filter_map(|row| row.pos).collect())).collect();
+        for (g, c) in sampled_covariances(lin, &own, samples, seed).into_iter().enumerate() {
+            if !own[g].is_empty() {
+                cov[g] = Some(c);
+            }
+        }
+    }
     rows.par_iter()
         .zip(grouped.par_iter())
+        .zip(cov.into_par_iter())
         .enumerate()
-        .map(|(g, (r, pu))| {
+        .map(|(g, ((r, pu), cov))| {
             let Some(r) = r.as_ref() else {
                 // A rattler (no contact, so no rows) with a measured stress and std: its stress is
                 // zero, so the whole measurement is the residual, with no leverage:
@@ -577,8 +732,17 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
                 let v = st.voigt();
                 return (sd > 0.0).then(|| GrainStat { chi2_raw: comps.iter().map(|&c| (v[c] / sd).powi(2)).sum(), dof: comps.len(), delta_x: None });
             };
-            let (p, u) = pu.as_ref()?;
-            Some(grain_stat(lin, r, u, p, x, want_delta))
+            if let Some((p, u)) = pu.as_ref() {
+                let own: Option<Vec<usize>> = r.iter().map(|row| row.pos).collect();
+                return Some(grain_stat(lin.n, r, u, p, &lin.d, own.as_deref(), x, want_delta));
+            }
+            let (c, (samples, _)) = (cov?, sampled?);
+            let rho = DVector::from_iterator(r.len(), r.iter().map(|row| row.w * (row.b - dot_sparse(&row.k, x))));
+            let dmax = r.iter().map(|row| row.d).fold(0.0f64, f64::max);
+            let (t2, dof) = chi2_of(c, &rho, dmax);
+            // Hotelling's T² with s samples: E[Ĉ⁻¹] = C⁻¹ s/(s − p − 1).
+            let unbias = (samples as f64 - dof as f64 - 1.0).max(1.0) / samples as f64;
+            Some(GrainStat { chi2_raw: t2 * unbias, dof, delta_x: None })
         })
         .collect()
 }
@@ -705,7 +869,7 @@ pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePar
             }
             Err(e) => return Err(e),
         };
-        let stats = all_stats(&lin, &sys, &full, &full_csr, stresses, &sol.x, params.weighting, true);
+        let stats = all_stats(&lin, &sys, &full, &full_csr, stresses, &sol.x, params.weighting, true, opts.leverage);
         let present: Vec<bool> = (0..ng).map(|g| !flagged[g]).collect();
         let kappa2_est = robust_kappa2(&stats, &present);
         let kappa2 = if known { 1.0 } else { kappa2_est };

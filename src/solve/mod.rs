@@ -67,9 +67,9 @@ pub enum Backend {
     Normal,
     /// Dense SVD (small systems only).
     DenseSvd,
-    /// Preconditioned CGLS ([`iterative`], grain Schwarz), stopped at 1e-3 of the
+    /// CGLS ([`iterative`], no preconditioner by default), stopped at 1e-3 of the
     /// noise-induced uncertainty where the rows have a measured std, else at
-    /// `‖e‖_H ≤ 1e-12 ‖Wb‖`.
+    /// `‖e‖_H ≤ 1e-12 ‖Wb‖`; no factorisation anywhere: the rank check is [`analyse_local`].
     Iterative,
 }
 
@@ -126,6 +126,9 @@ pub struct RankReport {
     /// Contacts (dense indices) that take part in the null space of K: their forces are not
     /// determined by the data.
     pub undetermined: Vec<usize>,
+    /// The check was local ([`analyse_local`], the iterative backend): `full_rank` then means
+    /// that no set of one grain's contacts is dependent, and `condition` is a lower bound.
+    pub local: bool,
 }
 
 /// What a solve did (the Info of the triple).
@@ -306,7 +309,7 @@ pub fn analyse(sys: &System, w: &[f64], limit: f64) -> RankReport {
 pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport {
     let n = sys.unknowns.len();
     if n == 0 {
-        return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![] };
+        return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![], local: false };
     }
     let kw = &ns.kw;
     let lmax = power_iteration(kw, 30);
@@ -318,7 +321,7 @@ pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport
         Err(_) => f64::INFINITY,
     };
     if cond <= limit {
-        return RankReport { rank: n, full_rank: true, condition: cond, undetermined: vec![] };
+        return RankReport { rank: n, full_rank: true, condition: cond, undetermined: vec![], local: false };
     }
     // Null space: subspace iteration with (H + ε λmax I)⁻¹.
     let shifted = normal_upper(kw.as_ref(), None, 1e-10 * lmax);
@@ -367,7 +370,120 @@ pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport
         full_rank: false,
         condition: cond,
         undetermined: undetermined.into_iter().collect(),
+        local: false,
     }
+}
+
+/// A rank check without a factorisation, for the iterative backend, in `O(N_p k³)` (k ≈ 20
+/// unknowns per grain). For each grain it takes the columns `U` of all its contacts' unknowns: a
+/// dependency among them is a dependency of `K` (a column subset has `σ_min(K_U) ≥ σ_min(K)`),
+/// found exactly from the Gram matrix `(KᵀW²K)_UU` (formed from the columns, all of whose rows it
+/// holds): its eigenvalues below `λ_max(KᵀW²K)/limit²` are null directions, and their contacts are
+/// reported as in [`analyse`]. This finds what makes GEM systems singular in practice — a duplicated
+/// contact, a grain whose contacts with smooth walls leave a force free, too few or degenerate
+/// contacts — but not a dependency that only spans several grains' contacts together; the
+/// condition it reports, `√(λ_max / min_G λ_min(G_UU))`, is a lower bound on `cond(WK)`.
+pub fn analyse_local(sys: &System, fabric: &Fabric, w: &[f64], limit: f64) -> RankReport {
+    use rayon::prelude::*;
+    let n = sys.unknowns.len();
+    if n == 0 {
+        return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![], local: true };
+    }
+    let kw = weighted(sys, w);
+    let lmax = power_iteration(&kw, 30);
+    let thresh = lmax / (limit * limit);
+    let mut grain_contacts = vec![Vec::new(); fabric.grains.len()];
+    for (ci, c) in fabric.contacts.iter().enumerate() {
+        grain_contacts[c.a].push(ci);
+        if let crate::fabric::Partner::Grain(b) = c.b {
+            grain_contacts[b].push(ci);
+        }
+    }
+    let (cp, ri, val) = (kw.symbolic().col_ptr(), kw.symbolic().row_idx(), kw.val());
+    let dot = |i: usize, j: usize| -> f64 {
+        // Sorted row indices: a merge.
+        let (mut p, mut q, mut s) = (cp[i], cp[j], 0.0);
+        while p < cp[i + 1] && q < cp[j + 1] {
+            match ri[p].cmp(&ri[q]) {
+                std::cmp::Ordering::Less => p += 1,
+                std::cmp::Ordering::Greater => q += 1,
+                std::cmp::Ordering::Equal => {
+                    s += val[p] * val[q];
+                    p += 1;
+                    q += 1;
+                }
+            }
+        }
+        s
+    };
+    // Per grain: (smallest eigenvalue or pivot bound, null directions' unknowns).
+    let per: Vec<(f64, Vec<Vec<(usize, f64)>>)> = grain_contacts
+        .par_iter()
+        .map(|cs| {
+            let u: Vec<usize> = cs.iter().flat_map(|&ci| {
+                let (first, k) = sys.contact_unknowns[ci];
+                first..first + k as usize
+            }).collect();
+            let k = u.len();
+            if k == 0 {
+                return (f64::INFINITY, vec![]);
+            }
+            let mut g = nalgebra::DMatrix::<f64>::zeros(k, k);
+            for a in 0..k {
+                for b in 0..=a {
+                    let v = dot(u[a], u[b]);
+                    g[(a, b)] = v;
+                    g[(b, a)] = v;
+                }
+            }
+            // Cheap first: the Cholesky pivots bound λ_min from above (λ_min ≤ min pivot); only
+            // a small pivot needs the eigenvalues.
+            if let Some(ch) = g.clone().cholesky() {
+                let piv = ch.l_dirty().diagonal().iter().map(|d| d * d).fold(f64::INFINITY, f64::min);
+                if piv > 1e3 * thresh {
+                    return (piv, vec![]);
+                }
+            }
+            let eig = nalgebra::SymmetricEigen::new(g);
+            let lmin = eig.eigenvalues.iter().copied().fold(f64::INFINITY, f64::min);
+            let null = (0..k)
+                .filter(|&e| eig.eigenvalues[e] <= thresh)
+                .map(|e| (0..k).map(|a| (u[a], eig.eigenvectors[(a, e)])).collect())
+                .collect();
+            (lmin, null)
+        })
+        .collect();
+    let lmin = per.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+    let mut undetermined = std::collections::BTreeSet::new();
+    // The same null direction is seen from both grains of a contact (and may come as a different
+    // basis): the nullity is the dimension of the span of all of them (Gram–Schmidt on the sparse
+    // vectors).
+    let mut basis: Vec<std::collections::BTreeMap<usize, f64>> = Vec::new();
+    for (_, null) in &per {
+        for z in null {
+            let zmax = z.iter().fold(0.0f64, |m, (_, x)| m.max(x.abs()));
+            for &(j, x) in z {
+                if x.abs() > 0.05 * zmax {
+                    undetermined.insert(sys.unknowns[j].contact);
+                }
+            }
+            let mut v: std::collections::BTreeMap<usize, f64> = z.iter().copied().collect();
+            for b in &basis {
+                let d: f64 = v.iter().map(|(j, x)| x * b.get(j).unwrap_or(&0.0)).sum();
+                for (j, y) in b {
+                    *v.entry(*j).or_insert(0.0) -= d * y;
+                }
+            }
+            let nv = v.values().map(|x| x * x).sum::<f64>().sqrt();
+            if nv > 1e-6 {
+                v.values_mut().for_each(|x| *x /= nv);
+                basis.push(v);
+            }
+        }
+    }
+    let nullity = basis.len();
+    let condition = if lmin > 0.0 { (lmax / lmin).sqrt() } else { f64::INFINITY };
+    RankReport { rank: n - nullity, full_rank: nullity == 0, condition, undetermined: undetermined.into_iter().collect(), local: true }
 }
 
 fn weighted(sys: &System, w: &[f64]) -> faer::sparse::SparseColMat<usize, f64> {
@@ -448,11 +564,17 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         return Err(SolveError::NonFinite { row });
     }
     let w = row_weights(sys, params.weighting);
-    let normal = (!params.skip_analysis || (params.method == Method::LeastSquares && params.backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
+    // The iterative backend must not factorise: its rank check is local.
+    let iterative = params.method == Method::LeastSquares && params.backend == Backend::Iterative;
+    let normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && params.backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
     let rank = if params.skip_analysis {
         None
     } else {
-        let r = analyse_normal(sys, normal.as_ref().expect("formed for the analysis"), params.rank_condition_limit);
+        let r = if iterative {
+            analyse_local(sys, fabric, &w, params.rank_condition_limit)
+        } else {
+            analyse_normal(sys, normal.as_ref().expect("formed for the analysis"), params.rank_condition_limit)
+        };
         if !r.full_rank {
             let described = r.undetermined.iter().map(|&ci| fabric.describe_contact(ci)).collect();
             return Err(SolveError::RankDeficient { rank: r.rank, unknowns: n, condition: r.condition, undetermined: r.undetermined.clone(), described });
@@ -754,6 +876,22 @@ mod tests {
     }
 
     #[test]
+    fn local_rank_check_passes_a_full_rank_packing_with_a_lower_bound_on_the_condition() {
+        use crate::synth::{generate, SynthParams};
+        let syn = generate(&SynthParams { dim: Dim::Three, n_grains: 300, seed: 4, ..Default::default() }).unwrap();
+        let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+        let w = row_weights(&sys, Weighting::Measurement);
+        let full = analyse(&sys, &w, 1e8);
+        let local = analyse_local(&sys, &syn.fabric, &w, 1e8);
+        assert!(full.full_rank && local.full_rank && local.local && !full.local);
+        assert_eq!(local.rank, sys.unknowns.len());
+        assert!(local.condition <= full.condition * 1.01 && local.condition > 1.0, "{} vs {}", local.condition, full.condition);
+        // And the iterative solve reports it.
+        let sol = solve(&sys, &syn.fabric, &SolveParams { backend: Backend::Iterative, ..Default::default() }).unwrap();
+        assert!(sol.rank.unwrap().local);
+    }
+
+    #[test]
     fn rank_deficiency_names_the_contacts() {
         // A contact given twice at the same point (as a segmentation can do): only the sum of the
         // two forces is determined, which the dense SVD confirms.
@@ -773,13 +911,16 @@ mod tests {
         let w = row_weights(&sys, Weighting::Unit);
         let (rank, _) = dense::rank_and_condition(&sys, &w, 1e-10);
         assert_eq!(rank, sys.unknowns.len() - 2, "two free directions: the difference of the duplicated forces");
-        match solve(&sys, &fabric, &SolveParams::default()) {
-            Err(SolveError::RankDeficient { rank: r, undetermined, described, .. }) => {
-                let ids: Vec<i64> = undetermined.iter().map(|&c| fabric.contacts[c].id.0).collect();
-                assert_eq!(ids, vec![fabric.contacts[first_gg].id.0, 999], "{described:?}");
-                assert_eq!(r, rank);
+        // The factorised analysis and the local one of the iterative backend find the same.
+        for backend in [Backend::Normal, Backend::Iterative] {
+            match solve(&sys, &fabric, &SolveParams { backend, ..SolveParams::default() }) {
+                Err(SolveError::RankDeficient { rank: r, undetermined, described, .. }) => {
+                    let ids: Vec<i64> = undetermined.iter().map(|&c| fabric.contacts[c].id.0).collect();
+                    assert_eq!(ids, vec![fabric.contacts[first_gg].id.0, 999], "{backend:?}: {described:?}");
+                    assert_eq!(r, rank, "{backend:?}");
+                }
+                other => panic!("{backend:?}: expected a rank-deficiency error, got {other:?}"),
             }
-            other => panic!("expected a rank-deficiency error, got {other:?}"),
         }
     }
 

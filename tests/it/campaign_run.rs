@@ -376,6 +376,25 @@ fn demo_runs_end_to_end_on_a_small_campaign() {
     let r = read_results(&d.join("results.nc")).unwrap();
     assert_eq!(r.increment_ids(), vec![0, 1]);
     assert!(r.increments.iter().all(|i| i.status == status::OK && i.applied_load.is_some()), "{:?}", r.increments.iter().map(|i| &i.message).collect::<Vec<_>>());
+    // The demo flags: of its three corrupted grains (listed at the end of its output), the
+    // strain ×3 and the 90° rotation are flagged in every increment, with at most one false flag.
+    // (The third, a dilatation of 1e-3, is an isotropic stress error that the grain's own contacts
+    // can carry; it is not always detectable.)
+    let bad: Vec<(i64, String)> = out.lines().filter_map(|l| {
+        let (id, what) = l.trim().strip_prefix("grain ")?.split_once(':')?;
+        Some((id.parse().ok()?, what.to_string()))
+    }).collect();
+    assert_eq!(bad.len(), 3, "{out}");
+    for inc in &r.increments {
+        let flagged: Vec<i64> = inc.grains.iter().filter(|g| g.flagged == Some(true)).map(|g| g.id).collect();
+        for (id, what) in &bad {
+            if what.contains("multiplied") || what.contains("rotated") {
+                assert!(flagged.contains(id), "increment {}: {id} ({what}) not flagged: {flagged:?}\n{out}", inc.id);
+            }
+        }
+        let false_flags = flagged.iter().filter(|g| !bad.iter().any(|(b, _)| b == *g)).count();
+        assert!(false_flags <= 1, "increment {}: flagged {flagged:?}, corrupted {bad:?}", inc.id);
+    }
     // The demo's manifest is an ordinary campaign: `check` accepts it.
     let o = run(&d, &["check", "campaign.toml"]);
     assert!(o.status.code() != Some(2), "{}", text(&o));
