@@ -493,7 +493,7 @@ pub enum BackendArg {
     Qr,
     /// Dense SVD (small systems).
     Dense,
-    /// Preconditioned iterative least squares (large systems).
+    /// Iterative least squares, CGLS without factorisation (10⁴ grains and more; local rank check).
     Iterative,
 }
 

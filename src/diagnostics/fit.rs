@@ -854,15 +854,30 @@ pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePar
     let mut history = Vec::new();
     let mut stopped = None;
     let mut last = None;
+    let mut first_rank = None;
     for it in 0..max_it {
         let st = GrainStresses {
             stress: stresses.stress.iter().zip(&flagged).map(|(s, &f)| if f { None } else { *s }).collect(),
             std: stresses.std.clone(),
         };
         let sys = if it == 0 { full.clone() } else { assemble(fabric, &st, &ap) };
-        let attempt = solve::solve(&sys, fabric, params).and_then(|sol| Linear::new(&sys, params).map(|lin| (sol, lin)));
+        // The re-solves drop stress rows of the same fabric: they keep the rank analysis of the
+        // first solve (all rows); one that lost the rank fails in `Linear::new`'s factorisation,
+        // and the flags of the previous solve are kept.
+        let p_it = SolveParams { skip_analysis: params.skip_analysis || it > 0, ..*params };
+        let attempt = solve::solve(&sys, fabric, &p_it).and_then(|mut sol| {
+            if it > 0 {
+                sol.rank = first_rank.clone();
+            }
+            Linear::new(&sys, params).map(|lin| (sol, lin))
+        });
         let (sol, lin) = match attempt {
-            Ok(v) => v,
+            Ok(v) => {
+                if it == 0 {
+                    first_rank = v.0.rank.clone();
+                }
+                v
+            }
             Err(e) if it > 0 => {
                 stopped = Some(format!("re-solve {} failed ({e}); kept the flags of the previous solve", it + 1));
                 break;
