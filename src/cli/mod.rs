@@ -155,6 +155,7 @@ impl RunArgs {
         }
         if let Some(b) = self.backend {
             p.backend = match b {
+                BackendArg::Auto => Backend::Auto,
                 BackendArg::Normal => Backend::Normal,
                 BackendArg::Qr => Backend::Qr,
                 BackendArg::Dense => Backend::DenseSvd,
@@ -487,6 +488,8 @@ pub enum MethodArg {
 /// The least-squares backend.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum BackendArg {
+    /// `normal` up to 60,000 unknowns (≈ 6,000 grains), `iterative` beyond.
+    Auto,
     /// Cholesky of the normal equations with refinement (fast).
     Normal,
     /// Sparse QR (the reference).
@@ -508,7 +511,7 @@ pub struct SolverArgs {
     #[arg(long, value_name = "MU")]
     pub friction: Option<f64>,
     /// Linear-algebra backend of the least-squares solve.
-    #[arg(long, value_enum, default_value = "normal")]
+    #[arg(long, value_enum, default_value = "auto")]
     pub backend: BackendArg,
     /// Tikhonov regularisation weight (scaled units) for --method conic.
     #[arg(long, value_name = "TAU", default_value_t = 0.0)]
@@ -540,6 +543,7 @@ impl SolverArgs {
                 MethodArg::Conic => Method::Conic { friction: self.friction },
             },
             backend: match self.backend {
+                BackendArg::Auto => Backend::Auto,
                 BackendArg::Normal => Backend::Normal,
                 BackendArg::Qr => Backend::Qr,
                 BackendArg::Dense => Backend::DenseSvd,

@@ -61,6 +61,9 @@ impl fmt::Display for Method {
 /// Linear-algebra backend of the least-squares solve.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Backend {
+    /// [`Backend::Normal`] up to [`AUTO_ITERATIVE_UNKNOWNS`] unknowns, [`Backend::Iterative`]
+    /// beyond (where the factor's fill makes the direct path 10× slower at 10⁴ grains).
+    Auto,
     /// Sparse QR of `W K` (faer): the reference answer.
     Qr,
     /// Cholesky of `KᵀW²K` with iterative refinement on `K` (corrected semi-normal equations).
@@ -72,6 +75,10 @@ pub enum Backend {
     /// `‖e‖_H ≤ 1e-12 ‖Wb‖`; no factorisation anywhere: the rank check is [`analyse_local`].
     Iterative,
 }
+
+/// [`Backend::Auto`] switches to the iterative solve above this many unknowns (≈ 6,000 grains in
+/// 3D).
+pub const AUTO_ITERATIVE_UNKNOWNS: usize = 60_000;
 
 /// How rows are weighted.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -105,7 +112,7 @@ impl Default for SolveParams {
     fn default() -> Self {
         SolveParams {
             method: Method::LeastSquares,
-            backend: Backend::Normal,
+            backend: Backend::Auto,
             weighting: Weighting::Measurement,
             tikhonov: 0.0,
             rank_condition_limit: 1e8,
@@ -565,8 +572,13 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
     }
     let w = row_weights(sys, params.weighting);
     // The iterative backend must not factorise: its rank check is local.
-    let iterative = params.method == Method::LeastSquares && params.backend == Backend::Iterative;
-    let normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && params.backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
+    let backend = match params.backend {
+        Backend::Auto if n > AUTO_ITERATIVE_UNKNOWNS => Backend::Iterative,
+        Backend::Auto => Backend::Normal,
+        b => b,
+    };
+    let iterative = params.method == Method::LeastSquares && backend == Backend::Iterative;
+    let normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
     let rank = if params.skip_analysis {
         None
     } else {
@@ -582,7 +594,8 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         Some(r)
     };
     let (x, iterations, conic_status) = match params.method {
-        Method::LeastSquares => match params.backend {
+        Method::LeastSquares => match backend {
+            Backend::Auto => unreachable!("resolved above"),
             Backend::Qr => (lsq_qr(sys, &w), 0, None),
             Backend::Normal => {
                 let (x, it) = normal.as_ref().expect("formed for the normal backend").solve(&sys.b);
