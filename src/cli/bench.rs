@@ -74,7 +74,8 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         PreconditionerArg::Aggregate => PreconditionerKind::AggregateSchwarz { levels: 1 },
     };
     println!(
-        "grainforce bench: 3D generated packings (seed {}, noise {}), least squares; {} rayon threads; iterative preconditioner {pk:?}",
+        "grainforce bench: 3D generated {} (seed {}, noise {}), least squares; {} rayon threads; iterative preconditioner {pk:?}",
+        if a.lattice { "simple cubic lattices" } else { "random packings" },
         a.seed,
         a.noise,
         rayon::current_num_threads()
@@ -90,7 +91,16 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         let t = Instant::now();
         let noise = (a.noise > 0.0).then_some(Noise { std: NoiseStd::Relative(a.noise) });
         let p = SynthParams { dim: Dim::Three, n_grains: n, seed: a.seed, admissibility: Admissibility::EquilibriumOnly, noise, ..SynthParams::default() };
-        let syn = generate(&p).map_err(CliError::failed)?;
+        let syn = if a.lattice {
+            let side = ((n as f64).cbrt().round() as usize).max(1);
+            let mut syn = crate::synth::simple_cubic_3d(side, side, side, 2.0 * p.mean_radius, [-1e5, -1.6e5, -1e5]).map_err(CliError::failed)?;
+            if noise.is_some() {
+                syn.stresses = perturb_stresses(&syn, &p, a.seed + 500).map_err(CliError::failed)?;
+            }
+            syn
+        } else {
+            generate(&p).map_err(CliError::failed)?
+        };
         let t_gen = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());

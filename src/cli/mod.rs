@@ -339,6 +339,11 @@ pub struct BenchArgs {
     /// Preconditioner of the iterative solve.
     #[arg(long, value_enum, default_value = "none")]
     pub preconditioner: PreconditionerArg,
+    /// Simple cubic lattices of equal spheres between smooth walls (closed-form exact forces,
+    /// built in O(N): for 10⁵–10⁶ grains, where the random packing generator is too slow)
+    /// instead of random polydisperse packings.
+    #[arg(long)]
+    pub lattice: bool,
 }
 
 /// Preconditioner of the iterative least-squares solve.
