@@ -369,9 +369,12 @@ fn sampled_covariances_approach_the_exact_ones() {
     }
 }
 
+/// Measurement, not a check: solve and fit times of a 3D packing of `N` grains (default 2,000),
+/// sampled covariances, and with `EXACT=1` the exact ones too:
+/// `N=2000 EXACT=1 cargo test --release --test outliers fit_timing -- --ignored --nocapture`.
 #[test]
 #[ignore]
-fn timing_tmp() {
+fn fit_timing() {
     let n: usize = std::env::var("N").ok().and_then(|v| v.parse().ok()).unwrap_or(2000);
     let t = std::time::Instant::now();
     let (syn, p, s) = packing(Dim::Three, n, 11);
