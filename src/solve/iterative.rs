@@ -106,6 +106,63 @@ pub struct IterativeOutcome {
     pub normal_residual: f64,
     /// Whether the stopping rule was met before the iteration cap.
     pub converged: bool,
+    /// `√(θ_max/θ_min)` of the Ritz values of `KᵀW²K` on the Krylov space (the eigenvalues of
+    /// CG's Lanczos tridiagonal matrix, from its own coefficients): a lower bound on `cond(WK)`
+    /// that tightens with the iterations. `None` with a preconditioner (the Ritz values are then
+    /// those of the preconditioned operator) or before two iterations.
+    pub condition_lower_bound: Option<f64>,
+}
+
+/// The lower bound of [`IterativeOutcome::condition_lower_bound`] from CG's step lengths `α_j`
+/// and ratios `β_j = γ_{j+1}/γ_j`: the Lanczos matrix has diagonal `1/α_j + β_{j−1}/α_{j−1}` and
+/// off-diagonal `√β_j / α_j` (Golub & Van Loan, §11.3).
+fn ritz_condition(alphas: &[f64], betas: &[f64]) -> Option<f64> {
+    let k = alphas.len();
+    if k < 2 {
+        return None;
+    }
+    let diag: Vec<f64> = (0..k).map(|j| 1.0 / alphas[j] + if j > 0 { betas[j - 1] / alphas[j - 1] } else { 0.0 }).collect();
+    let off2: Vec<f64> = (0..k - 1).map(|j| betas[j] / (alphas[j] * alphas[j])).collect();
+    // Extreme eigenvalues of the symmetric tridiagonal matrix by bisection on Sturm counts (O(k)
+    // per count; a dense eigensolver would cost O(k³) after thousands of iterations).
+    let count_below = |x: f64| -> usize {
+        let mut n = 0;
+        let mut d = 1.0;
+        for j in 0..k {
+            d = diag[j] - x - if j > 0 { off2[j - 1] / d } else { 0.0 };
+            if d == 0.0 {
+                d = -f64::EPSILON * (diag[j].abs() + x.abs()).max(f64::MIN_POSITIVE);
+            }
+            if d < 0.0 {
+                n += 1;
+            }
+        }
+        n
+    };
+    let radius = |j: usize| (if j > 0 { off2[j - 1].sqrt() } else { 0.0 }) + if j + 1 < k { off2[j].sqrt() } else { 0.0 };
+    let lo0 = (0..k).map(|j| diag[j] - radius(j)).fold(f64::INFINITY, f64::min).min(0.0);
+    let hi0 = (0..k).map(|j| diag[j] + radius(j)).fold(0.0f64, f64::max);
+    if !(hi0.is_finite() && hi0 > 0.0) {
+        return None;
+    }
+    // The i-th smallest eigenvalue (0-based): the x where count_below(x) passes i.
+    let nth = |i: usize| -> f64 {
+        let (mut lo, mut hi) = (lo0, hi0);
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            if count_below(mid) > i {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+            if hi - lo <= 1e-13 * hi.abs() {
+                break;
+            }
+        }
+        0.5 * (lo + hi)
+    };
+    let (lmin, lmax) = (nth(0), nth(k - 1));
+    (lmin > 0.0 && lmax.is_finite()).then(|| (lmax / lmin).sqrt())
 }
 
 /// `σ_w` for [`Tolerance::Noise`]: the root mean square of `w_i · std_i` over the rows with a
@@ -604,6 +661,7 @@ impl IterativeSystem {
         let mut it = 0;
         let mut estimate = f64::INFINITY;
         let mut converged = gamma == 0.0;
+        let (mut alphas, mut betas) = (Vec::new(), Vec::new());
         while !converged && it < params.max_iterations {
             self.op.apply(&p, &mut q);
             let qq = dot(&q, &q);
@@ -612,6 +670,7 @@ impl IterativeSystem {
                 break;
             }
             let alpha = gamma / qq;
+            alphas.push(alpha);
             axpy(alpha, &p, &mut x);
             axpy(-alpha, &q, &mut r);
             self.op.apply_t(&r, &mut s);
@@ -631,6 +690,7 @@ impl IterativeSystem {
                 }
             }
             let beta = gnew / gamma;
+            betas.push(beta);
             gamma = gnew;
             p.par_chunks_mut(CHUNK).zip(z.par_chunks(CHUNK)).for_each(|(pc, zc)| pc.iter_mut().zip(zc).for_each(|(a, b)| *a = b + beta * *a));
         }
@@ -640,7 +700,9 @@ impl IterativeSystem {
         axpy(-1.0, &q, &mut r);
         self.op.apply_t(&r, &mut s);
         let normal_residual = dot(&s, &s).sqrt() / s0_norm;
-        IterativeOutcome { x, iterations: it, error_estimate: estimate, threshold, normal_residual, converged }
+        betas.truncate(alphas.len().saturating_sub(1));
+        let condition_lower_bound = if self.precond.is_none() { ritz_condition(&alphas, &betas) } else { None };
+        IterativeOutcome { x, iterations: it, error_estimate: estimate, threshold, normal_residual, converged, condition_lower_bound }
     }
 }
 
@@ -652,6 +714,25 @@ pub fn lsq_iterative(sys: &System, w: &[f64], params: &IterativeParams) -> Itera
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ritz_condition_matches_the_dense_eigenvalues_of_the_lanczos_matrix() {
+        let k = 40;
+        let alphas: Vec<f64> = (0..k).map(|j| 0.5 + 0.4 * ((j as f64) * 0.7).sin().abs()).collect();
+        let betas: Vec<f64> = (0..k - 1).map(|j| 0.1 + 0.8 * ((j as f64) * 1.3).cos().abs()).collect();
+        let mut t = nalgebra::DMatrix::<f64>::zeros(k, k);
+        for j in 0..k {
+            t[(j, j)] = 1.0 / alphas[j] + if j > 0 { betas[j - 1] / alphas[j - 1] } else { 0.0 };
+            if j + 1 < k {
+                t[(j, j + 1)] = betas[j].sqrt() / alphas[j];
+                t[(j + 1, j)] = t[(j, j + 1)];
+            }
+        }
+        let ev = nalgebra::SymmetricEigen::new(t).eigenvalues;
+        let (lo, hi) = ev.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &v| (a.min(v), b.max(v)));
+        let c = ritz_condition(&alphas, &betas).unwrap();
+        assert!((c - (hi / lo).sqrt()).abs() <= 1e-9 * c, "{c} vs {}", (hi / lo).sqrt());
+    }
 
     #[test]
     fn dense_cholesky_solves() {

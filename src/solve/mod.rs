@@ -389,7 +389,9 @@ pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport
 /// reported as in [`analyse`]. This finds what makes GEM systems singular in practice — a duplicated
 /// contact, a grain whose contacts with smooth walls leave a force free, too few or degenerate
 /// contacts — but not a dependency that only spans several grains' contacts together; the
-/// condition it reports, `√(λ_max / min_G λ_min(G_UU))`, is a lower bound on `cond(WK)`.
+/// condition it reports, `√(λ_max / min_G λ_min(G_UU))`, is a lower bound on `cond(WK)` (the
+/// solve raises it to the Krylov lower bound of [`iterative::IterativeOutcome::condition_lower_bound`]
+/// where that is larger).
 pub fn analyse_local(sys: &System, fabric: &Fabric, w: &[f64], limit: f64) -> RankReport {
     use rayon::prelude::*;
     let n = sys.unknowns.len();
@@ -593,6 +595,7 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         }
         Some(r)
     };
+    let mut rank = rank;
     let (x, iterations, conic_status) = match params.method {
         Method::LeastSquares => match backend {
             Backend::Auto => unreachable!("resolved above"),
@@ -608,6 +611,10 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
                     ip.tolerance = iterative::Tolerance::Noise { sigma, factor: 1e-3 };
                 }
                 let out = iterative::lsq_iterative(sys, &w, &ip);
+                // The local check's condition is a lower bound; so is the Krylov one, often tighter.
+                if let (Some(r), Some(c)) = (rank.as_mut(), out.condition_lower_bound) {
+                    r.condition = r.condition.max(c);
+                }
                 (out.x, out.iterations, None)
             }
         },
@@ -891,17 +898,23 @@ mod tests {
     #[test]
     fn local_rank_check_passes_a_full_rank_packing_with_a_lower_bound_on_the_condition() {
         use crate::synth::{generate, SynthParams};
-        let syn = generate(&SynthParams { dim: Dim::Three, n_grains: 300, seed: 4, ..Default::default() }).unwrap();
+        let syn = generate(&SynthParams { dim: Dim::Three, n_grains: 80, seed: 4, ..Default::default() }).unwrap();
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
         let w = row_weights(&sys, Weighting::Measurement);
+        // The exact condition number, from the dense SVD.
+        let (rank, exact) = dense::rank_and_condition(&sys, &w, 1e-10);
+        assert_eq!(rank, sys.unknowns.len());
         let full = analyse(&sys, &w, 1e8);
         let local = analyse_local(&sys, &syn.fabric, &w, 1e8);
         assert!(full.full_rank && local.full_rank && local.local && !full.local);
         assert_eq!(local.rank, sys.unknowns.len());
-        assert!(local.condition <= full.condition * 1.01 && local.condition > 1.0, "{} vs {}", local.condition, full.condition);
-        // And the iterative solve reports it.
+        assert!(local.condition <= exact * (1.0 + 1e-9) && local.condition > 1.0, "{} vs {exact}", local.condition);
+        // The iterative solve raises it to the Krylov bound from CG's coefficients: still a lower
+        // bound, and close to the exact value once CG has converged tightly.
         let sol = solve(&sys, &syn.fabric, &SolveParams { backend: Backend::Iterative, ..Default::default() }).unwrap();
-        assert!(sol.rank.unwrap().local);
+        let r = sol.rank.unwrap();
+        assert!(r.local);
+        assert!(r.condition <= exact * (1.0 + 1e-6) && r.condition >= 0.9 * exact, "{} vs {exact} (factorised estimate {})", r.condition, full.condition);
     }
 
     #[test]
