@@ -202,7 +202,7 @@ fn full_manifest_reads() {
     let m = Manifest::from_toml(Path::new("full.toml"), FULL).unwrap();
     assert_eq!(m.solver.method, Method::Conic { friction: Some(0.5) });
     assert_eq!(m.solver.tikhonov, 1e-6);
-    assert!(m.diagnostics.flag_outliers && m.diagnostics.outlier_threshold == 3.0);
+    assert!(m.diagnostics.flag_outliers && m.diagnostics.outlier_threshold == Some(3.0));
     assert_eq!(m.quality.min_npks, Some(20));
     assert!(close(m.matching.params.tolerance, 5e-5));
     assert_eq!(m.strain_std, Some(1e-5));

@@ -85,8 +85,9 @@ impl SolverDefaults {
 pub struct DiagnosticsSettings {
     /// Flag grains whose misfit is an outlier.
     pub flag_outliers: bool,
-    /// Outlier threshold, in robust standard deviations of the misfit (default 3.5).
-    pub outlier_threshold: f64,
+    /// Outlier threshold, in robust standard deviations of the misfit: when given, `run` flags by
+    /// `FlagRule::MedianMad { k_mad: threshold }`; when absent, by the χ² test at α = 1e-3.
+    pub outlier_threshold: Option<f64>,
     /// Relative asymmetry `max|σ_ij − σ_ji| / max|σ_ij|` above which a stress is warned about
     /// (default 1e-3).
     pub symmetry_tolerance: f64,
@@ -94,7 +95,7 @@ pub struct DiagnosticsSettings {
 
 impl Default for DiagnosticsSettings {
     fn default() -> Self {
-        DiagnosticsSettings { flag_outliers: false, outlier_threshold: 3.5, symmetry_tolerance: 1e-3 }
+        DiagnosticsSettings { flag_outliers: false, outlier_threshold: None, symmetry_tolerance: 1e-3 }
     }
 }
 
@@ -553,7 +554,7 @@ impl Manifest {
                 if !(t.is_finite() && t > 0.0) {
                     return Err(e("outlier_threshold", format!("outlier_threshold = {t} must be positive")));
                 }
-                diagnostics.outlier_threshold = t;
+                diagnostics.outlier_threshold = Some(t);
             }
             if let Some(t) = d.symmetry_tolerance {
                 if !(t.is_finite() && t >= 0.0) {

@@ -129,8 +129,9 @@ pub struct Settings {
     pub params: SolveParams,
     /// Flag outliers and re-solve.
     pub flag_outliers: bool,
-    /// Significance level α of the χ² flagging rule.
-    pub flag_alpha: f64,
+    /// The flagging rule: the χ² test at α = 1e-3, or, where the manifest gives
+    /// `[diagnostics] outlier_threshold = k`, the robust rule `FlagRule::MedianMad { k_mad: k }`.
+    pub flag_rule: diagnostics::FlagRule,
     /// Compute the standard deviation of every force component (`contact_force_std`).
     pub force_std: bool,
 }
@@ -141,7 +142,7 @@ impl Settings {
         Settings {
             params: opts.solver.unwrap_or_else(|| m.solver.params()),
             flag_outliers: opts.flag_outliers.unwrap_or(m.diagnostics.flag_outliers),
-            flag_alpha: 1e-3,
+            flag_rule: m.diagnostics.outlier_threshold.map_or(diagnostics::FlagRule::ChiSquare { alpha: 1e-3 }, |k| diagnostics::FlagRule::MedianMad { k_mad: k }),
             force_std: opts.force_std,
         }
     }
@@ -183,7 +184,7 @@ pub fn results_meta(m: &Manifest, settings: &Settings, history: &str) -> Results
 /// The rule by which grains are flagged (the `flag_rule` attribute of `grain_flagged`).
 pub fn flag_rule(settings: &Settings) -> String {
     if settings.flag_outliers {
-        diagnostics::FlagRule::ChiSquare { alpha: settings.flag_alpha }.describe("the measurement std where every measured grain has one, else a robust scale of the residuals", true)
+        settings.flag_rule.describe("the measurement std where every measured grain has one, else a robust scale of the residuals", true)
     } else {
         "none: flagging not requested (grainforce run --flag-outliers, or [diagnostics] flag_outliers = true)".into()
     }
@@ -453,7 +454,7 @@ fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) ->
     let volume = vol.volume.or_else(|| diagnostics::assembly_volume(&l.fabric, vol.thickness).ok());
     let opts = diagnostics::FlagOptions {
         flag: settings.flag_outliers,
-        rule: diagnostics::FlagRule::ChiSquare { alpha: settings.flag_alpha },
+        rule: settings.flag_rule,
         force_std: settings.force_std,
         volume,
         ..diagnostics::FlagOptions::default()
