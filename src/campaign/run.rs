@@ -8,16 +8,18 @@
 //! Faults: an increment that cannot be read or solved becomes a record with its status code and
 //! the reason (`status`, `status_message`) and the others go on. Nothing half-written is ever
 //! left at the output path: each finished increment is written at once, atomically, as a
-//! one-increment results file into the checkpoint directory `<output>.parts/`; at the end the
-//! records are written to a temporary file that is renamed to the output, and the checkpoints are
-//! removed. A killed run leaves only the checkpoints, and `--resume` ([`RunOptions::resume`])
+//! one-increment results file into the checkpoint directory `<output>.parts/`, and the record is
+//! dropped (the driver keeps only the small [`RunRow`]s of the summary, so memory stays flat over
+//! hundreds of increments); at the end the checkpoints (and the increments reused by `--resume`)
+//! are streamed, one increment at a time, into a temporary file that is renamed to the output
+//! ([`crate::output::netcdf::write_results_from`]), and the checkpoints are removed. A killed run leaves only the checkpoints, and `--resume` ([`RunOptions::resume`])
 //! takes up the increments found there (and in an existing output file) instead of computing them
 //! again; increments whose status is not ok are computed again.
 //!
 //! Every increment is computed sequentially on one thread of the pool (rayon over increments), so
 //! the file does not depend on the number of threads.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -29,7 +31,8 @@ use super::manifest::{parse_ids, IncrementSpec, Manifest};
 use crate::diagnostics;
 use crate::error::InputError;
 use crate::output::netcdf::{
-    read_results, status, write_results, ContactRecordOut, GrainRecord, IncrementRecord, NetcdfError, ResultsFile, ResultsMeta,
+    read_increment, read_index, status, write_results, write_results_from, ContactRecordOut, GrainRecord, IncrementRecord, IncrementSource, NetcdfError, ResultsFile,
+    ResultsMeta,
 };
 use crate::output::netcdf::{ExtraKind, ExtraVariable};
 use crate::solve::{Method, SolveError, SolveParams};
@@ -585,8 +588,10 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     let dim = m.dim.n();
     let dir = checkpoint_dir(output);
 
-    // What is already done.
-    let mut done: Vec<IncrementRecord> = Vec::new();
+    // What is already done: where each reused increment is (it is read again, one at a time,
+    // by the final write) and its summary row. No record is kept.
+    let mut done: BTreeMap<i64, IncrementSource> = BTreeMap::new();
+    let mut rows: Vec<RunRow> = Vec::new();
     if opts.resume {
         let wanted: BTreeSet<i64> = specs.iter().map(|s| s.id).collect();
         let mut sources: Vec<PathBuf> = Vec::new();
@@ -603,12 +608,14 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
             sources.extend(parts);
         }
         for src in sources {
-            let file = read_results(&src)?;
-            check_compatible(&src, &file, &meta, dim)?;
-            for inc in file.increments {
+            let index = read_index(&src)?;
+            check_compatible(&src, &index.meta, index.dim, &meta, dim)?;
+            for (position, (&id, &st)) in index.increment_ids.iter().zip(&index.statuses).enumerate() {
                 // Failed increments are computed again (their input may have been fixed).
-                if inc.status == status::OK && wanted.contains(&inc.id) && !done.iter().any(|d| d.id == inc.id) {
-                    done.push(inc);
+                if st == status::OK && wanted.contains(&id) && !done.contains_key(&id) {
+                    let rec = read_increment(&src, position)?;
+                    rows.push(RunRow::of_record(&rec, true));
+                    done.insert(id, IncrementSource { id, path: src.clone(), position });
                 }
             }
         }
@@ -618,9 +625,11 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     }
     std::fs::create_dir_all(&dir).map_err(|e| RunError::Io { path: dir.clone(), message: format!("cannot create the checkpoint directory: {e}") })?;
 
-    let todo: Vec<&IncrementSpec> = specs.iter().copied().filter(|s| !done.iter().any(|d| d.id == s.id)).collect();
+    let todo: Vec<&IncrementSpec> = specs.iter().copied().filter(|s| !done.contains_key(&s.id)).collect();
     progress.start(todo.len(), done.len());
-    let work = || -> Result<Vec<IncrementRecord>, RunError> {
+    // Each worker writes its increment's checkpoint and keeps only the summary row: memory does
+    // not grow with the number of increments.
+    let work = || -> Result<Vec<RunRow>, RunError> {
         todo.par_iter()
             .with_max_len(1)
             .map(|spec| {
@@ -628,9 +637,10 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
                 let one = ResultsFile::from_increments(meta.clone(), dim, vec![rec])?;
                 let path = checkpoint_path(&dir, spec.id);
                 write_results(&path, &one)?;
-                let rec = one.increments.into_iter().next().expect("one increment");
-                progress.done(&RunRow::of_record(&rec, false));
-                Ok(rec)
+                let row = RunRow::of_record(&one.increments[0], false);
+                drop(one);
+                progress.done(&row);
+                Ok(row)
             })
             .collect()
     };
@@ -644,31 +654,34 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     };
     progress.finish();
 
-    let mut rows: Vec<RunRow> = done.iter().map(|r| RunRow::of_record(r, true)).chain(computed.iter().map(|r| RunRow::of_record(r, false))).collect();
+    for row in &computed {
+        done.insert(row.id, IncrementSource { id: row.id, path: checkpoint_path(&dir, row.id), position: 0 });
+    }
+    rows.extend(computed);
     rows.sort_by_key(|r| r.id);
-    let mut all = done;
-    all.extend(computed);
-    let file = ResultsFile::from_increments(meta, dim, all)?;
-    write_results(output, &file)?;
+    // The final file, streamed from the checkpoints (and the reused sources) one increment at a
+    // time: the same content as `write_results` of all the records at once.
+    let sources: Vec<IncrementSource> = done.into_values().collect();
+    write_results_from(output, &meta, dim, &sources)?;
     // The output is in place: the checkpoints are no longer needed.
     let _ = std::fs::remove_dir_all(&dir);
     Ok(RunReport { output: output.to_path_buf(), rows, seconds: t0.elapsed().as_secs_f64() })
 }
 
 /// `--resume` reuses results only if they were made the same way.
-fn check_compatible(path: &Path, file: &ResultsFile, meta: &ResultsMeta, dim: usize) -> Result<(), RunError> {
+fn check_compatible(path: &Path, file_meta: &ResultsMeta, file_dim: usize, meta: &ResultsMeta, dim: usize) -> Result<(), RunError> {
     let incompatible = |what: String| RunError::Incompatible { path: path.to_path_buf(), what };
-    if file.dim != dim {
-        return Err(incompatible(format!("{}D, this campaign is {dim}D", file.dim)));
+    if file_dim != dim {
+        return Err(incompatible(format!("{file_dim}D, this campaign is {dim}D")));
     }
-    if file.meta.campaign != meta.campaign {
-        return Err(incompatible(format!("campaign '{}', this one is '{}'", file.meta.campaign, meta.campaign)));
+    if file_meta.campaign != meta.campaign {
+        return Err(incompatible(format!("campaign '{}', this one is '{}'", file_meta.campaign, meta.campaign)));
     }
-    if file.meta.solver_settings != meta.solver_settings {
+    if file_meta.solver_settings != meta.solver_settings {
         let show = |s: &[(String, String)]| s.iter().map(|(k, v)| format!("{k} = {v}")).collect::<Vec<_>>().join(", ");
-        return Err(incompatible(format!("solver {}; now {}", show(&file.meta.solver_settings), show(&meta.solver_settings))));
+        return Err(incompatible(format!("solver {}; now {}", show(&file_meta.solver_settings), show(&meta.solver_settings))));
     }
-    let mut a = file.meta.clone();
+    let mut a = file_meta.clone();
     a.history = meta.history.clone();
     if &a != meta {
         return Err(incompatible("its global attributes differ (another grainforce version?)".into()));

@@ -1,17 +1,19 @@
-//! `grainforce merge`: the part files of a sharded run into one results file.
+//! `grainforce merge`: the part files of a sharded run into one results file, streamed one
+//! increment at a time ([`MergePlan`]).
 
 use super::{command_line, CliError, MergeArgs, EXIT_OK};
-use crate::output::netcdf::{merge, write_results};
+use crate::output::netcdf::MergePlan;
 
 pub(super) fn run(a: MergeArgs) -> Result<i32, CliError> {
     if let Some(p) = a.parts.iter().find(|p| **p == a.output) {
         return Err(CliError::usage(anyhow::anyhow!("{}: the output is also a part; write the merge to a new file", p.display())));
     }
-    let mut file = merge(&a.parts).map_err(CliError::usage)?;
-    file.meta.history = format!("{}\n{}", file.meta.history, command_line());
-    write_results(&a.output, &file).map_err(CliError::failed)?;
+    // Parts that cannot be merged are bad input (exit 2); a failed write is exit 1.
+    let mut plan = MergePlan::new(&a.parts).map_err(CliError::usage)?;
+    plan.meta.history = format!("{}\n{}", plan.meta.history, command_line());
+    let file = plan.write(&a.output).map_err(CliError::failed)?;
     if !a.quiet {
-        let ids = file.increment_ids();
+        let ids = &file.increment_ids;
         println!(
             "merged {} part file(s): {} increment(s) ({}), {} grains, {} contacts → {}",
             a.parts.len(),
@@ -20,8 +22,8 @@ pub(super) fn run(a: MergeArgs) -> Result<i32, CliError> {
                 (Some(f), Some(l)) => format!("ids {f} to {l}"),
                 _ => "none".into(),
             },
-            file.grain_ids.len(),
-            file.contacts.len(),
+            file.grains,
+            file.contacts,
             a.output.display()
         );
     }

@@ -12,6 +12,11 @@
 //! same value back exactly (NaN stays NaN; compare with [`ResultsFile::same_content`]), and
 //! [`merge`] joins part files into what a single run would have written: writing the merged value
 //! gives a file identical in content to the one a single run writes.
+//!
+//! For campaigns too large to hold in memory, [`write_results_from`] writes a file from increments
+//! held in other results files (checkpoints, parts), reading one increment at a time
+//! ([`read_index`], [`read_increment`]); [`MergePlan`] merges parts that way. Both give files
+//! identical in content to [`write_results`] on the same increments.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
@@ -22,13 +27,15 @@ use crate::tensor::{Mat3, Vec3};
 
 mod merge;
 mod read;
+mod stream;
 mod write;
 
 #[cfg(test)]
 mod tests;
 
-pub use merge::merge;
-pub use read::read_results;
+pub use merge::{merge, MergePlan};
+pub use read::{read_increment, read_index, read_results, ResultsIndex};
+pub use stream::{write_results_from, IncrementSource, StreamedFile};
 pub use write::write_results;
 
 /// The value of the global attribute `grainforce_format`, which marks a grainforce results file

@@ -1,7 +1,10 @@
-//! [`read_results`]: the reader, exact inverse of the writer; also what `merge`, `--resume` and
-//! `report` open files with.
+//! [`read_results`]: the reader, exact inverse of the writer; also what `report` opens files
+//! with. [`read_index`] and [`read_increment`] read a file's ids and keys, and one increment,
+//! without the rest: what the streaming writer, `merge` and `--resume` use so that a campaign is
+//! never held in memory whole.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::Path;
 
 use ::netcdf::{AttributeValue, File, NcTypeDescriptor};
@@ -21,16 +24,68 @@ use crate::tensor::{Mat3, Vec3};
 pub fn read_results(path: &Path) -> Result<ResultsFile, NetcdfError> {
     let _serialised = super::library_lock();
     super::quiet_hdf5();
-    let file = nc(path, ::netcdf::open(path), || {
-        "cannot open as netCDF".into()
-    })?;
-    let r = Reader { path, file: &file };
-    r.read()
+    let file = open(path)?;
+    Reader { path, file: &file }.read()
 }
 
-struct Reader<'a> {
-    path: &'a Path,
-    file: &'a File,
+/// What a results file holds apart from its per-increment values: its metadata, its grain ids
+/// and contact keys (the unions over its increments), and the id and status of every increment,
+/// in file order (by increasing id).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResultsIndex {
+    /// Global attributes and declarations.
+    pub meta: ResultsMeta,
+    /// 2 or 3.
+    pub dim: usize,
+    /// The `grain` coordinate.
+    pub grain_ids: Vec<i64>,
+    /// The `contact` coordinate.
+    pub contacts: Vec<ContactKey>,
+    /// The `increment` coordinate; the position of an id here is its position in the file.
+    pub increment_ids: Vec<i64>,
+    /// The `status` of each increment, in the same order.
+    pub statuses: Vec<i32>,
+}
+
+impl ResultsIndex {
+    /// The position along the `increment` dimension of increment `id`.
+    pub fn position(&self, id: i64) -> Option<usize> {
+        self.increment_ids.binary_search(&id).ok()
+    }
+}
+
+/// Reads the metadata, ids and keys of a results file, not its per-increment values (a few
+/// variables, whatever the number of increments). Errors as [`read_results`].
+pub fn read_index(path: &Path) -> Result<ResultsIndex, NetcdfError> {
+    let _serialised = super::library_lock();
+    super::quiet_hdf5();
+    let file = open(path)?;
+    Reader { path, file: &file }.index()
+}
+
+/// Reads the increment at `position` along the `increment` dimension of a results file (see
+/// [`ResultsIndex::increment_ids`]): the same record [`read_results`] would give there, reading
+/// only that increment's slice of each variable.
+pub fn read_increment(path: &Path, position: usize) -> Result<IncrementRecord, NetcdfError> {
+    let _serialised = super::library_lock();
+    super::quiet_hdf5();
+    let file = open(path)?;
+    let r = Reader { path, file: &file };
+    let (meta, d) = r.meta()?;
+    let (grain_ids, contacts) = r.keys()?;
+    let ids = r.increment_ids()?;
+    r.one(&meta, d, &grain_ids, &contacts, &ids, position)
+}
+
+/// Opens `path` for reading (the caller holds [`super::library_lock`]).
+pub(super) fn open(path: &Path) -> Result<File, NetcdfError> {
+    nc(path, ::netcdf::open(path), || "cannot open as netCDF".into())
+}
+
+/// Reads the parts of one open results file.
+pub(super) struct Reader<'a> {
+    pub(super) path: &'a Path,
+    pub(super) file: &'a File,
 }
 
 fn layout(path: &Path, variable: &str, message: impl Into<String>) -> NetcdfError {
@@ -139,28 +194,107 @@ impl Reader<'_> {
         if v.len() == 0 {
             return Ok(Vec::new());
         }
-        let mut ptrs: Vec<NcStr> = nc(self.path, v.get_values::<NcStr, _>(..), || {
+        let ptrs: Vec<NcStr> = nc(self.path, v.get_values::<NcStr, _>(..), || {
             format!("variable '{name}': read values")
         })?;
-        let out = ptrs
+        Ok(take_strings(ptrs))
+    }
+
+    /// The values of a numeric variable whose first dimension is `increment`, at the positions
+    /// `inc` along it (all of the other dimensions), C order.
+    fn values_in<T: NcTypeDescriptor + Copy>(
+        &self,
+        name: &str,
+        dims: &[&str],
+        inc: Range<usize>,
+    ) -> Result<Vec<T>, NetcdfError> {
+        let v = self.var(name, dims)?;
+        if v.len() == 0 || inc.is_empty() {
+            return Ok(Vec::new());
+        }
+        let ext: Vec<Range<usize>> = v
+            .dimensions()
             .iter()
-            .map(|p| {
-                if p.0.is_null() {
-                    String::new()
-                } else {
-                    // SAFETY: netCDF returns NUL-terminated strings it allocated.
-                    unsafe { std::ffi::CStr::from_ptr(p.0) }
-                        .to_string_lossy()
-                        .into_owned()
-                }
-            })
+            .enumerate()
+            .map(|(i, dim)| if i == 0 { inc.clone() } else { 0..dim.len() })
             .collect();
-        // SAFETY: the pointers came from netCDF's get and are freed once, here.
-        unsafe { super::nc_free_string(ptrs.len(), ptrs.as_mut_ptr().cast()) };
-        Ok(out)
+        nc(self.path, v.get_values::<T, _>(ext), || {
+            format!("variable '{name}': read values at increments {inc:?}")
+        })
+    }
+
+    fn strings_in(
+        &self,
+        name: &str,
+        dim: &str,
+        inc: Range<usize>,
+    ) -> Result<Vec<String>, NetcdfError> {
+        let v = self.var(name, &[dim])?;
+        if v.len() == 0 || inc.is_empty() {
+            return Ok(Vec::new());
+        }
+        let ptrs: Vec<NcStr> = nc(self.path, v.get_values::<NcStr, _>(inc.clone()), || {
+            format!("variable '{name}': read values at {inc:?}")
+        })?;
+        Ok(take_strings(ptrs))
     }
 
     fn read(&self) -> Result<ResultsFile, NetcdfError> {
+        let (meta, d) = self.meta()?;
+        let (grain_ids, contacts) = self.keys()?;
+        let ids = self.increment_ids()?;
+        let increments = self.records(&meta, d, &grain_ids, &contacts, &ids, 0..ids.len())?;
+        Ok(ResultsFile {
+            meta,
+            dim: d,
+            grain_ids,
+            contacts,
+            increments,
+        })
+    }
+
+    pub(super) fn index(&self) -> Result<ResultsIndex, NetcdfError> {
+        let (meta, dim) = self.meta()?;
+        let (grain_ids, contacts) = self.keys()?;
+        let increment_ids = self.increment_ids()?;
+        let statuses = self.statuses()?;
+        Ok(ResultsIndex {
+            meta,
+            dim,
+            grain_ids,
+            contacts,
+            increment_ids,
+            statuses,
+        })
+    }
+
+    /// The record of the increment at `position`, which must exist.
+    pub(super) fn one(
+        &self,
+        meta: &ResultsMeta,
+        d: usize,
+        grain_ids: &[i64],
+        contacts: &[ContactKey],
+        ids: &[i64],
+        position: usize,
+    ) -> Result<IncrementRecord, NetcdfError> {
+        if position >= ids.len() {
+            return Err(layout(
+                self.path,
+                "increment",
+                format!(
+                    "no increment at position {position}: the file holds {}",
+                    ids.len()
+                ),
+            ));
+        }
+        let mut v = self.records(meta, d, grain_ids, contacts, ids, position..position + 1)?;
+        Ok(v.pop().expect("one position read"))
+    }
+
+    /// The global attributes, the declarations and the spatial dimension; checks that the file is
+    /// a grainforce results file and that its dimensions exist with the right lengths.
+    pub(super) fn meta(&self) -> Result<(ResultsMeta, usize), NetcdfError> {
         let path = self.path;
         match self.global_value("grainforce_format")? {
             Some(AttributeValue::Str(s)) if s == FORMAT => {}
@@ -192,11 +326,10 @@ impl Reader<'_> {
                 ));
             }
         }
-        let ni = self.dim_len("increment")?;
-        let ng = self.dim_len("grain")?;
-        let nk = self.dim_len("contact")?;
+        for name in ["increment", "grain", "contact"] {
+            self.dim_len(name)?;
+        }
 
-        // Metadata.
         let mut solver_settings = Vec::new();
         for a in self.file.attributes() {
             if let Some(key) = a.name().strip_prefix("solver_") {
@@ -292,13 +425,25 @@ impl Reader<'_> {
             status_meanings,
             extra_variables,
         };
+        Ok((meta, d))
+    }
 
-        // Coordinates.
-        let ids: Vec<i64> = self.values("increment", &["increment"])?;
+    /// The grain ids and the contact keys (the `grain` and `contact` coordinates), checked to be
+    /// strictly increasing.
+    pub(super) fn keys(&self) -> Result<(Vec<i64>, Vec<ContactKey>), NetcdfError> {
+        let path = self.path;
+        let nk = self.dim_len("contact")?;
         let grain_ids: Vec<i64> = self.values("grain", &["grain"])?;
         let ga: Vec<i64> = self.values("contact_grain_a", &["contact"])?;
         let gb: Vec<i64> = self.values("contact_grain_b", &["contact"])?;
         let bn = self.strings("contact_boundary", "contact")?;
+        if ga.len() != nk || gb.len() != nk || bn.len() != nk {
+            return Err(layout(
+                path,
+                "contact_grain_a",
+                format!("the contact variables do not all have the {nk} values of dimension 'contact'"),
+            ));
+        }
         let contacts: Vec<ContactKey> = (0..nk)
             .map(|k| {
                 if bn[k].is_empty() {
@@ -322,12 +467,56 @@ impl Reader<'_> {
                 format!("contacts not strictly increasing at {} then {}", w[0], w[1]),
             ));
         }
+        Ok((grain_ids, contacts))
+    }
 
-        // Per increment.
-        let inc = ["increment"];
-        let applied: Vec<f64> = self.values("applied_load", &inc)?;
-        let status: Vec<i32> = self.values("status", &inc)?;
-        let messages = self.strings("status_message", "increment")?;
+    /// The increment ids (the `increment` coordinate), checked to be strictly increasing.
+    pub(super) fn increment_ids(&self) -> Result<Vec<i64>, NetcdfError> {
+        let ids: Vec<i64> = self.values("increment", &["increment"])?;
+        if let Some(w) = ids.windows(2).find(|w| w[0] >= w[1]) {
+            return Err(layout(
+                self.path,
+                "increment",
+                format!("ids not strictly increasing at {} then {}", w[0], w[1]),
+            ));
+        }
+        Ok(ids)
+    }
+
+    /// The `status` of every increment.
+    pub(super) fn statuses(&self) -> Result<Vec<i32>, NetcdfError> {
+        self.values("status", &["increment"])
+    }
+
+    /// Which grains and contacts are present in the increments at positions `inc` (flat over
+    /// `inc × grain` and `inc × contact`, as stored: 0 or 1).
+    pub(super) fn presence(&self, inc: Range<usize>) -> Result<(Vec<i8>, Vec<i8>), NetcdfError> {
+        Ok((
+            self.values_in("grain_present", &["increment", "grain"], inc.clone())?,
+            self.values_in("contact_present", &["increment", "contact"], inc)?,
+        ))
+    }
+
+    /// The records of the increments at positions `inc` along the `increment` dimension, read
+    /// with one call per variable for the whole range (`inc = 0..n` for the whole file; one
+    /// position for the streaming merge). `ids`, `grain_ids` and `contacts` are the file's, as
+    /// [`Self::increment_ids`] and [`Self::keys`] give them.
+    pub(super) fn records(
+        &self,
+        meta: &ResultsMeta,
+        d: usize,
+        grain_ids: &[i64],
+        contacts: &[ContactKey],
+        ids: &[i64],
+        inc: Range<usize>,
+    ) -> Result<Vec<IncrementRecord>, NetcdfError> {
+        let path = self.path;
+        let (ng, nk) = (grain_ids.len(), contacts.len());
+        let r = || inc.clone();
+        let i1 = ["increment"];
+        let applied: Vec<f64> = self.values_in("applied_load", &i1, r())?;
+        let status: Vec<i32> = self.values_in("status", &i1, r())?;
+        let messages = self.strings_in("status_message", "increment", r())?;
         let counts: Vec<Vec<i64>> = [
             "n_grains",
             "n_contacts",
@@ -337,36 +526,36 @@ impl Reader<'_> {
             "n_flagged",
         ]
         .iter()
-        .map(|n| self.values(n, &inc))
+        .map(|n| self.values_in(n, &i1, r()))
         .collect::<Result<_, _>>()?;
-        let resid: Vec<f64> = self.values("relative_residual", &inc)?;
-        let cond: Vec<f64> = self.values("condition_estimate", &inc)?;
+        let resid: Vec<f64> = self.values_in("relative_residual", &i1, r())?;
+        let cond: Vec<f64> = self.values_in("condition_estimate", &i1, r())?;
         let tens = ["increment", "row", "col"];
-        let msm: Vec<f64> = self.values("macro_stress_measured", &tens)?;
-        let msr: Vec<f64> = self.values("macro_stress_reconstructed", &tens)?;
-        let msa: Vec<f64> = self.values("macro_stress_applied", &tens)?;
+        let msm: Vec<f64> = self.values_in("macro_stress_measured", &tens, r())?;
+        let msr: Vec<f64> = self.values_in("macro_stress_reconstructed", &tens, r())?;
+        let msa: Vec<f64> = self.values_in("macro_stress_applied", &tens, r())?;
 
         let ig = ["increment", "grain"];
-        let gpresent: Vec<i8> = self.values("grain_present", &ig)?;
+        let gpresent: Vec<i8> = self.values_in("grain_present", &ig, r())?;
         let centroid: Vec<f64> =
-            self.values("grain_centroid", &["increment", "grain", "component"])?;
-        let volume: Vec<f64> = self.values("grain_volume", &ig)?;
+            self.values_in("grain_centroid", &["increment", "grain", "component"], r())?;
+        let volume: Vec<f64> = self.values_in("grain_volume", &ig, r())?;
         let gt = ["increment", "grain", "row", "col"];
-        let gsm: Vec<f64> = self.values("grain_stress_measured", &gt)?;
-        let gsr: Vec<f64> = self.values("grain_stress_reconstructed", &gt)?;
-        let misfit: Vec<f64> = self.values("grain_misfit", &ig)?;
-        let flagged: Vec<i8> = self.values("grain_flagged", &ig)?;
+        let gsm: Vec<f64> = self.values_in("grain_stress_measured", &gt, r())?;
+        let gsr: Vec<f64> = self.values_in("grain_stress_reconstructed", &gt, r())?;
+        let misfit: Vec<f64> = self.values_in("grain_misfit", &ig, r())?;
+        let flagged: Vec<i8> = self.values_in("grain_flagged", &ig, r())?;
 
         let ic = ["increment", "contact"];
         let icc = ["increment", "contact", "component"];
-        let cpresent: Vec<i8> = self.values("contact_present", &ic)?;
-        let point: Vec<f64> = self.values("contact_point", &icc)?;
-        let normal: Vec<f64> = self.values("contact_normal", &icc)?;
-        let area: Vec<f64> = self.values("contact_area", &ic)?;
-        let force: Vec<f64> = self.values("contact_force", &icc)?;
-        let fstd: Vec<f64> = self.values("contact_force_std", &icc)?;
-        let fnorm: Vec<f64> = self.values("contact_normal_force", &ic)?;
-        let ftan: Vec<f64> = self.values("contact_tangential_force", &ic)?;
+        let cpresent: Vec<i8> = self.values_in("contact_present", &ic, r())?;
+        let point: Vec<f64> = self.values_in("contact_point", &icc, r())?;
+        let normal: Vec<f64> = self.values_in("contact_normal", &icc, r())?;
+        let area: Vec<f64> = self.values_in("contact_area", &ic, r())?;
+        let force: Vec<f64> = self.values_in("contact_force", &icc, r())?;
+        let fstd: Vec<f64> = self.values_in("contact_force_std", &icc, r())?;
+        let fnorm: Vec<f64> = self.values_in("contact_normal_force", &ic, r())?;
+        let ftan: Vec<f64> = self.values_in("contact_tangential_force", &ic, r())?;
 
         let mut extras = Vec::new();
         for x in &meta.extra_variables {
@@ -375,7 +564,7 @@ impl Reader<'_> {
                 ExtraKind::Grain => &["increment", "grain"],
                 ExtraKind::Contact => &["increment", "contact"],
             };
-            extras.push(self.values::<f64>(&x.name, dims)?);
+            extras.push(self.values_in::<f64>(&x.name, dims, r())?);
         }
         let extra_of = |kind: ExtraKind, p: usize| -> BTreeMap<String, f64> {
             meta.extra_variables
@@ -386,13 +575,6 @@ impl Reader<'_> {
                 .collect()
         };
 
-        if let Some(w) = ids.windows(2).find(|w| w[0] >= w[1]) {
-            return Err(layout(
-                path,
-                "increment",
-                format!("ids not strictly increasing at {} then {}", w[0], w[1]),
-            ));
-        }
         let present = |v: &[i8], p: usize, name: &str| -> Result<bool, NetcdfError> {
             match v[p] {
                 0 => Ok(false),
@@ -400,30 +582,34 @@ impl Reader<'_> {
                 x => Err(layout(
                     path,
                     name,
-                    format!("value {x} at flat index {p}, expected 0 or 1"),
+                    format!(
+                        "value {x} at flat index {}, expected 0 or 1",
+                        p + inc.start * if name == "grain_present" { ng } else { nk }
+                    ),
                 )),
             }
         };
-        let mut increments = Vec::with_capacity(ni);
-        for k in 0..ni {
+        let mut increments = Vec::with_capacity(inc.len());
+        // `k` is the position in the file, `q` in the range read.
+        for (q, k) in inc.clone().enumerate() {
             let mut rec = IncrementRecord::new(ids[k]);
-            rec.applied_load = opt(applied[k]);
-            rec.status = status[k];
-            rec.message = messages[k].clone();
-            rec.n_grains = counts[0][k];
-            rec.n_contacts = counts[1][k];
-            rec.n_unknowns = counts[2][k];
-            rec.n_equations = counts[3][k];
-            rec.rank = counts[4][k];
-            rec.n_flagged = counts[5][k];
-            rec.relative_residual = resid[k];
-            rec.condition_estimate = opt(cond[k]);
-            rec.macro_stress_measured = mat(&msm[k * d * d..(k + 1) * d * d], d);
-            rec.macro_stress_reconstructed = mat(&msr[k * d * d..(k + 1) * d * d], d);
-            rec.macro_stress_applied = opt_mat(&msa[k * d * d..(k + 1) * d * d], d);
-            rec.extra = extra_of(ExtraKind::Increment, k);
+            rec.applied_load = opt(applied[q]);
+            rec.status = status[q];
+            rec.message = messages[q].clone();
+            rec.n_grains = counts[0][q];
+            rec.n_contacts = counts[1][q];
+            rec.n_unknowns = counts[2][q];
+            rec.n_equations = counts[3][q];
+            rec.rank = counts[4][q];
+            rec.n_flagged = counts[5][q];
+            rec.relative_residual = resid[q];
+            rec.condition_estimate = opt(cond[q]);
+            rec.macro_stress_measured = mat(&msm[q * d * d..(q + 1) * d * d], d);
+            rec.macro_stress_reconstructed = mat(&msr[q * d * d..(q + 1) * d * d], d);
+            rec.macro_stress_applied = opt_mat(&msa[q * d * d..(q + 1) * d * d], d);
+            rec.extra = extra_of(ExtraKind::Increment, q);
             for (g, &id) in grain_ids.iter().enumerate() {
-                let p = k * ng + g;
+                let p = q * ng + g;
                 if !present(&gpresent, p, "grain_present")? {
                     continue;
                 }
@@ -443,7 +629,10 @@ impl Reader<'_> {
                             return Err(layout(
                                 path,
                                 "grain_flagged",
-                                format!("value {x} at flat index {p}, expected 0, 1 or -1 (fill)"),
+                                format!(
+                                    "value {x} at flat index {}, expected 0, 1 or -1 (fill)",
+                                    p + inc.start * ng
+                                ),
                             ))
                         }
                     },
@@ -451,7 +640,7 @@ impl Reader<'_> {
                 });
             }
             for (c, key) in contacts.iter().enumerate() {
-                let p = k * nk + c;
+                let p = q * nk + c;
                 if !present(&cpresent, p, "contact_present")? {
                     continue;
                 }
@@ -470,14 +659,28 @@ impl Reader<'_> {
             }
             increments.push(rec);
         }
-        Ok(ResultsFile {
-            meta,
-            dim: d,
-            grain_ids,
-            contacts,
-            increments,
-        })
+        Ok(increments)
     }
+}
+
+/// Copies the strings netCDF allocated on a get and frees them.
+fn take_strings(mut ptrs: Vec<NcStr>) -> Vec<String> {
+    let out = ptrs
+        .iter()
+        .map(|p| {
+            if p.0.is_null() {
+                String::new()
+            } else {
+                // SAFETY: netCDF returns NUL-terminated strings it allocated.
+                unsafe { std::ffi::CStr::from_ptr(p.0) }
+                    .to_string_lossy()
+                    .into_owned()
+            }
+        })
+        .collect();
+    // SAFETY: the pointers came from netCDF's get and are freed once, here.
+    unsafe { super::nc_free_string(ptrs.len(), ptrs.as_mut_ptr().cast()) };
+    out
 }
 
 fn opt(x: f64) -> Option<f64> {

@@ -493,6 +493,144 @@ fn merge_of_parts_equals_the_single_run() {
     let merged = tmp(&dir, "merged.nc");
     write_results(&merged, &m).unwrap();
     assert_same_file_content(&single, &merged);
+
+    // The streaming merge writes the same file, one increment at a time.
+    let plan = MergePlan::new(&[p2.clone(), p1.clone()]).unwrap();
+    assert_eq!(plan.increment_ids(), vec![10, 20, 30]);
+    assert_eq!(plan.meta, m.meta);
+    let streamed = tmp(&dir, "streamed.nc");
+    let w = plan.write(&streamed).unwrap();
+    assert_eq!(
+        (w.increment_ids.clone(), w.grains, w.contacts),
+        (vec![10, 20, 30], 5, 6)
+    );
+    assert_same_file_content(&single, &streamed);
+    assert!(read_results(&streamed).unwrap().same_content(&m));
+}
+
+/// Each increment of `ks` in a one-increment file of its own (as the checkpoints of a run), in
+/// `dir`; the sources of a streamed write of them.
+fn checkpoints(dir: &tempfile::TempDir, dim: usize, ks: &[i64]) -> Vec<IncrementSource> {
+    ks.iter()
+        .map(|&k| {
+            let p = tmp(dir, &format!("increment_{k}.nc"));
+            write_results(&p, &sample(dim, &[k])).unwrap();
+            IncrementSource {
+                id: k * 10,
+                path: p,
+                position: 0,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn streamed_file_equals_the_file_written_from_memory() {
+    for dim in [3, 2] {
+        let dir = tempfile::tempdir().unwrap();
+        let whole = tmp(&dir, "whole.nc");
+        let r = sample(dim, &[1, 2, 3]);
+        write_results(&whole, &r).unwrap();
+        // Given out of order: the file is by id.
+        let sources = checkpoints(&dir, dim, &[3, 1, 2]);
+        let streamed = tmp(&dir, "streamed.nc");
+        let w = write_results_from(&streamed, &r.meta, dim, &sources).unwrap();
+        assert_eq!(w.increment_ids, vec![10, 20, 30]);
+        assert_eq!((w.grains, w.contacts), (r.grain_ids.len(), r.contacts.len()));
+        assert_same_file_content(&whole, &streamed);
+        // history too: same metadata.
+        assert!(read_results(&streamed).unwrap().same_content(&r), "{dim}D");
+        // Increments taken from a file of several (as --resume takes them from an earlier
+        // output) equal those of the checkpoints.
+        let mixed = vec![
+            IncrementSource {
+                id: 10,
+                path: whole.clone(),
+                position: 0,
+            },
+            sources[2].clone(),
+            IncrementSource {
+                id: 30,
+                path: whole.clone(),
+                position: 2,
+            },
+        ];
+        let again = tmp(&dir, "mixed.nc");
+        write_results_from(&again, &r.meta, dim, &mixed).unwrap();
+        assert_same_file_content(&whole, &again);
+    }
+}
+
+#[test]
+fn streamed_file_takes_the_keys_of_the_increments_taken_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let whole = tmp(&dir, "whole.nc");
+    write_results(&whole, &sample(3, &[1, 2, 3])).unwrap();
+    // Increments 20 and 30 only: contact 3-4 (increment 10 only) is in the file's coordinates but
+    // must not be in the output, as a run over 20 and 30 does not have it.
+    let sources: Vec<IncrementSource> = [(20, 1), (30, 2)]
+        .into_iter()
+        .map(|(id, position)| IncrementSource {
+            id,
+            path: whole.clone(),
+            position,
+        })
+        .collect();
+    let out = tmp(&dir, "out.nc");
+    let w = write_results_from(&out, &meta(), 3, &sources).unwrap();
+    assert_eq!((w.grains, w.contacts), (5, 5));
+    let expected = sample(3, &[2, 3]);
+    assert!(!expected.contacts.contains(&ContactKey::grains(3, 4)));
+    assert!(read_results(&out).unwrap().same_content(&expected));
+    // Writing over a source (resume from an existing output) reads it before replacing it.
+    write_results_from(&whole, &meta(), 3, &sources).unwrap();
+    assert!(read_results(&whole).unwrap().same_content(&expected));
+}
+
+#[test]
+fn streamed_write_rejects_bad_sources_and_leaves_no_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let sources = checkpoints(&dir, 3, &[1, 2]);
+    let out = tmp(&dir, "out.nc");
+    let twice = vec![sources[0].clone(), sources[0].clone()];
+    let e = write_results_from(&out, &meta(), 3, &twice).unwrap_err().to_string();
+    assert!(e.contains("increment 10 given twice"), "{e}");
+    let mut wrong = sources.clone();
+    wrong[1].position = 1;
+    let e = write_results_from(&out, &meta(), 3, &wrong).unwrap_err().to_string();
+    assert!(e.contains("increment_2.nc") && e.contains("no increment at position 1"), "{e}");
+    let mut wrong = sources.clone();
+    wrong[1].id = 40;
+    let e = write_results_from(&out, &meta(), 3, &wrong).unwrap_err().to_string();
+    assert!(e.contains("increment_2.nc") && e.contains("expected increment 40 at position 0, found 20"), "{e}");
+    let e = write_results_from(&out, &meta(), 2, &sources).unwrap_err().to_string();
+    assert!(e.contains("increment_1.nc") && e.contains("spatial dimension 3"), "{e}");
+    assert!(!out.exists());
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+        .collect();
+    assert!(left.is_empty(), "temporary files left: {left:?}");
+}
+
+#[test]
+fn index_and_one_increment_read_what_the_whole_read_gives() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "r.nc");
+    let r = sample(3, &[1, 2, 3]);
+    write_results(&p, &r).unwrap();
+    let ix = read_index(&p).unwrap();
+    assert_eq!(ix.meta, r.meta);
+    assert_eq!((ix.dim, &ix.grain_ids, &ix.contacts), (3, &r.grain_ids, &r.contacts));
+    assert_eq!(ix.increment_ids, vec![10, 20, 30]);
+    assert_eq!(ix.statuses, vec![status::OK, status::OK, status::RANK_DEFICIENT]);
+    assert_eq!(ix.position(20), Some(1));
+    for (k, inc) in r.increments.iter().enumerate() {
+        assert!(read_increment(&p, k).unwrap().content_eq(inc, 3), "position {k}");
+    }
+    let e = read_increment(&p, 3).unwrap_err().to_string();
+    assert!(e.contains("no increment at position 3"), "{e}");
 }
 
 #[test]

@@ -3,14 +3,23 @@
 //! Every variable gets `units` and `long_name` (and `standard_name` where CF has one), floats get
 //! `_FillValue` NaN, and the file is written to a temporary path and renamed into place. Nothing
 //! time-dependent is written, so equal [`ResultsFile`]s give files equal in content.
+//!
+//! The file is written in two stages shared by [`write_results`] (a [`ResultsFile`] in memory)
+//! and the streaming [`write_results_from`](super::write_results_from) (increments read one at a
+//! time from other files): [`Writer::define`] (attributes, dimensions, every variable, the
+//! coordinates), then [`Writer::put_increment`] for each increment, one slice of the unlimited
+//! `increment` dimension each.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::ops::Range;
 use std::path::Path;
 
 use ::netcdf::{AttributeValue, FileMut, NcTypeDescriptor};
 
-use super::{invalid, ExtraKind, NcStr, NetcdfError, ResultsFile, FORMAT};
+use super::{
+    invalid, ContactKey, ExtraKind, IncrementRecord, NcStr, NetcdfError, ResultsFile, ResultsMeta,
+    FORMAT,
+};
 use crate::output::atomic::{finish_atomic, temp_path_for};
 use crate::tensor::{Mat3, Vec3};
 
@@ -71,10 +80,36 @@ pub(crate) fn is_name(s: &str) -> bool {
 ///
 /// `r` must be in the canonical form of [`ResultsFile`] (as built by
 /// [`ResultsFile::from_increments`]); otherwise an [`NetcdfError::Invalid`] says what is wrong.
+/// The increments are written one slice of the `increment` dimension at a time, by the same code
+/// as the streaming [`write_results_from`](super::write_results_from), so both give the same file.
 pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
     validate(path, r)?;
     let _serialised = super::library_lock();
     super::quiet_hdf5();
+    let layout = Layout {
+        meta: &r.meta,
+        dim: r.dim,
+        grain_ids: &r.grain_ids,
+        contacts: &r.contacts,
+    };
+    let (gi, ci) = (r.grain_index(), r.contact_index());
+    write_atomically(path, &layout, |w| {
+        for (k, inc) in r.increments.iter().enumerate() {
+            w.put_increment(k, inc, &gi, &ci)?;
+        }
+        Ok(())
+    })
+}
+
+/// Creates the file (a temporary beside `path`), defines everything of `layout` and writes its
+/// coordinates, lets `increments` write the increments, closes the file and renames it to `path`.
+/// On any error the temporary is removed and `path` is untouched. The caller holds
+/// [`super::library_lock`].
+pub(super) fn write_atomically(
+    path: &Path,
+    layout: &Layout<'_>,
+    increments: impl FnOnce(&mut Writer<'_>) -> Result<(), NetcdfError>,
+) -> Result<(), NetcdfError> {
     let tmp = temp_path_for(path);
     let _ = std::fs::remove_file(&tmp);
     let res = (|| {
@@ -83,8 +118,16 @@ pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
             ::netcdf::create_with(&tmp, ::netcdf::Options::NETCDF4),
             || "create".into(),
         )?;
-        let mut w = Writer { path: &tmp, file };
-        w.fill(r)?;
+        let mut w = Writer {
+            path: &tmp,
+            file,
+            meta: layout.meta,
+            d: layout.dim,
+            ng: layout.grain_ids.len(),
+            nk: layout.contacts.len(),
+        };
+        w.define(layout)?;
+        increments(&mut w)?;
         let Writer { file, .. } = w;
         nc(&tmp, file.close(), || "close".into())
     })();
@@ -124,28 +167,51 @@ pub(crate) fn nc<T>(
 }
 
 fn validate(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
-    let bad = |m: String| Err(invalid(path, m));
-    if r.dim != 2 && r.dim != 3 {
-        return bad(format!("dimension must be 2 or 3, found {}", r.dim));
+    validate_layout(
+        path,
+        &Layout {
+            meta: &r.meta,
+            dim: r.dim,
+            grain_ids: &r.grain_ids,
+            contacts: &r.contacts,
+        },
+    )?;
+    if let Some(w) = r.increments.windows(2).find(|w| w[0].id >= w[1].id) {
+        return Err(invalid(
+            path,
+            format!(
+                "increment ids not strictly increasing at {} then {}",
+                w[0].id, w[1].id
+            ),
+        ));
     }
-    if let Some(w) = r.grain_ids.windows(2).find(|w| w[0] >= w[1]) {
+    let gi = r.grain_index();
+    let ci = r.contact_index();
+    for inc in &r.increments {
+        validate_increment(path, &r.meta, inc, &gi, &ci)?;
+    }
+    Ok(())
+}
+
+/// Checks what a file declares before any increment: dimension, ids and keys strictly increasing,
+/// valid contact keys and metadata names.
+pub(super) fn validate_layout(path: &Path, l: &Layout<'_>) -> Result<(), NetcdfError> {
+    let bad = |m: String| Err(invalid(path, m));
+    if l.dim != 2 && l.dim != 3 {
+        return bad(format!("dimension must be 2 or 3, found {}", l.dim));
+    }
+    if let Some(w) = l.grain_ids.windows(2).find(|w| w[0] >= w[1]) {
         return bad(format!("grain ids not strictly increasing at {} then {} (build with ResultsFile::from_increments)", w[0], w[1]));
     }
-    if let Some(c) = r.contacts.iter().find(|c| !c.is_valid()) {
+    if let Some(c) = l.contacts.iter().find(|c| !c.is_valid()) {
         return bad(format!(
             "contact {c:?} must have exactly one of grain_b and a non-empty boundary name"
         ));
     }
-    if let Some(w) = r.contacts.windows(2).find(|w| w[0] >= w[1]) {
+    if let Some(w) = l.contacts.windows(2).find(|w| w[0] >= w[1]) {
         return bad(format!("contacts not strictly increasing at {} then {} (build with ResultsFile::from_increments)", w[0], w[1]));
     }
-    if let Some(w) = r.increments.windows(2).find(|w| w[0].id >= w[1].id) {
-        return bad(format!(
-            "increment ids not strictly increasing at {} then {}",
-            w[0].id, w[1].id
-        ));
-    }
-    let m = &r.meta;
+    let m = l.meta;
     let mut keys = HashSet::new();
     for (k, _) in &m.solver_settings {
         if !is_name(k) {
@@ -178,72 +244,89 @@ fn validate(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
             return bad(format!("extra variable '{}' declared twice", x.name));
         }
     }
+    Ok(())
+}
+
+/// Checks one increment against the file's declarations and keys (`gi`, `ci`: the index of
+/// every grain id and contact key of the file).
+pub(super) fn validate_increment(
+    path: &Path,
+    m: &ResultsMeta,
+    inc: &IncrementRecord,
+    gi: &HashMap<i64, usize>,
+    ci: &HashMap<&ContactKey, usize>,
+) -> Result<(), NetcdfError> {
+    let bad = |m: String| Err(invalid(path, m));
     let declared = |kind: ExtraKind, key: &str| {
         m.extra_variables
             .iter()
             .any(|x| x.kind == kind && x.name == key)
     };
-    let gi = r.grain_index();
-    let ci = r.contact_index();
-    for inc in &r.increments {
-        if !m.status_meanings.is_empty() && !m.status_meanings.iter().any(|(c, _)| *c == inc.status)
-        {
+    if !m.status_meanings.is_empty() && !m.status_meanings.iter().any(|(c, _)| *c == inc.status) {
+        return bad(format!(
+            "increment {}: status {} has no meaning in meta.status_meanings (the file's flag_values)",
+            inc.id, inc.status
+        ));
+    }
+    if let Some(k) = inc
+        .extra
+        .keys()
+        .find(|k| !declared(ExtraKind::Increment, k))
+    {
+        return bad(format!("increment {}: extra value '{k}' is not declared in meta.extra_variables as per-increment", inc.id));
+    }
+    let mut seen = HashSet::new();
+    for g in &inc.grains {
+        if !gi.contains_key(&g.id) {
             return bad(format!(
-                "increment {}: status {} has no meaning in meta.status_meanings (the file's flag_values)",
-                inc.id, inc.status
+                "increment {}: grain {} is not in grain_ids",
+                inc.id, g.id
             ));
         }
-        if let Some(k) = inc
-            .extra
-            .keys()
-            .find(|k| !declared(ExtraKind::Increment, k))
-        {
-            return bad(format!("increment {}: extra value '{k}' is not declared in meta.extra_variables as per-increment", inc.id));
+        if !seen.insert(g.id) {
+            return bad(format!(
+                "increment {}: grain {} appears twice",
+                inc.id, g.id
+            ));
         }
-        let mut seen = HashSet::new();
-        for g in &inc.grains {
-            if !gi.contains_key(&g.id) {
-                return bad(format!(
-                    "increment {}: grain {} is not in grain_ids",
-                    inc.id, g.id
-                ));
-            }
-            if !seen.insert(g.id) {
-                return bad(format!(
-                    "increment {}: grain {} appears twice",
-                    inc.id, g.id
-                ));
-            }
-            if let Some(k) = g.extra.keys().find(|k| !declared(ExtraKind::Grain, k)) {
-                return bad(format!(
-                    "increment {} grain {}: extra value '{k}' is not declared as per-grain",
-                    inc.id, g.id
-                ));
-            }
+        if let Some(k) = g.extra.keys().find(|k| !declared(ExtraKind::Grain, k)) {
+            return bad(format!(
+                "increment {} grain {}: extra value '{k}' is not declared as per-grain",
+                inc.id, g.id
+            ));
         }
-        let mut seen = HashSet::new();
-        for c in &inc.contacts {
-            if !ci.contains_key(&c.key) {
-                return bad(format!(
-                    "increment {}: contact {} is not in contacts",
-                    inc.id, c.key
-                ));
-            }
-            if !seen.insert(&c.key) {
-                return bad(format!(
-                    "increment {}: contact {} appears twice",
-                    inc.id, c.key
-                ));
-            }
-            if let Some(k) = c.extra.keys().find(|k| !declared(ExtraKind::Contact, k)) {
-                return bad(format!(
-                    "increment {} contact {}: extra value '{k}' is not declared as per-contact",
-                    inc.id, c.key
-                ));
-            }
+    }
+    let mut seen = HashSet::new();
+    for c in &inc.contacts {
+        if !ci.contains_key(&c.key) {
+            return bad(format!(
+                "increment {}: contact {} is not in contacts",
+                inc.id, c.key
+            ));
+        }
+        if !seen.insert(&c.key) {
+            return bad(format!(
+                "increment {}: contact {} appears twice",
+                inc.id, c.key
+            ));
+        }
+        if let Some(k) = c.extra.keys().find(|k| !declared(ExtraKind::Contact, k)) {
+            return bad(format!(
+                "increment {} contact {}: extra value '{k}' is not declared as per-contact",
+                inc.id, c.key
+            ));
         }
     }
     Ok(())
+}
+
+/// What a file declares before its increments: the metadata, the spatial dimension and the
+/// grain and contact coordinates (sorted, strictly increasing).
+pub(super) struct Layout<'a> {
+    pub(super) meta: &'a ResultsMeta,
+    pub(super) dim: usize,
+    pub(super) grain_ids: &'a [i64],
+    pub(super) contacts: &'a [ContactKey],
 }
 
 /// Attributes of one variable.
@@ -274,9 +357,15 @@ impl<'s> Attrs<'s> {
     }
 }
 
-struct Writer<'p> {
+/// Writes one file: [`Writer::define`] once, then [`Writer::put_increment`] for each increment
+/// in order.
+pub(super) struct Writer<'p> {
     path: &'p Path,
     file: FileMut,
+    meta: &'p ResultsMeta,
+    d: usize,
+    ng: usize,
+    nk: usize,
 }
 
 const ROW_COL: [&str; 3] = ["x", "y", "z"];
@@ -298,18 +387,14 @@ impl Writer<'_> {
         )
     }
 
-    /// Defines a numeric variable with its attributes and writes `data` (C order over `dims`,
-    /// whose lengths are `shape`).
-    fn num<T: NcTypeDescriptor + Copy>(
+    /// Defines a numeric variable with its attributes (no values).
+    fn def<T: NcTypeDescriptor + Copy>(
         &mut self,
         name: &str,
         dims: &[&str],
-        shape: &[usize],
         a: Attrs<'_>,
         fill: Option<T>,
-        data: &[T],
     ) -> Result<(), NetcdfError> {
-        debug_assert_eq!(shape.iter().product::<usize>(), data.len(), "{name}");
         let path = self.path;
         let ctx = |what: &str| format!("variable '{name}': {what}");
         let mut var = nc(path, self.file.add_variable::<T>(name, dims), || {
@@ -324,63 +409,92 @@ impl Writer<'_> {
         if let Some(f) = fill {
             nc(path, var.set_fill_value(f), || ctx("set _FillValue"))?;
         }
-        put_attrs(path, name, &mut var, a)?;
-        if !data.is_empty() {
-            let ext: Vec<Range<usize>> = shape.iter().map(|&n| 0..n).collect();
-            nc(path, var.put_values(data, ext), || ctx("write values"))?;
-        }
-        Ok(())
+        put_attrs(path, name, &mut var, a)
     }
 
-    fn f64s(
-        &mut self,
-        name: &str,
-        dims: &[&str],
-        shape: &[usize],
-        a: Attrs<'_>,
-        data: &[f64],
-    ) -> Result<(), NetcdfError> {
-        self.num(name, dims, shape, a, Some(f64::NAN), data)
+    fn def_f64(&mut self, name: &str, dims: &[&str], a: Attrs<'_>) -> Result<(), NetcdfError> {
+        self.def(name, dims, a, Some(f64::NAN))
     }
 
-    fn strings(
-        &mut self,
-        name: &str,
-        dim: &str,
-        a: Attrs<'_>,
-        data: &[String],
-    ) -> Result<(), NetcdfError> {
+    fn def_strings(&mut self, name: &str, dim: &str, a: Attrs<'_>) -> Result<(), NetcdfError> {
         let path = self.path;
-        let ctx = |what: &str| format!("variable '{name}': {what}");
         let mut var = nc(path, self.file.add_string_variable(name, &[dim]), || {
-            ctx("define")
+            format!("variable '{name}': define")
         })?;
-        put_attrs(path, name, &mut var, a)?;
+        put_attrs(path, name, &mut var, a)
+    }
+
+    /// Writes `data` (C order) into `name` at `ext`, one range per dimension.
+    fn put<T: NcTypeDescriptor + Copy>(
+        &mut self,
+        name: &str,
+        ext: Vec<Range<usize>>,
+        data: &[T],
+    ) -> Result<(), NetcdfError> {
+        debug_assert_eq!(ext.iter().map(|r| r.len()).product::<usize>(), data.len(), "{name}");
         if data.is_empty() {
             return Ok(());
         }
-        // One call for the whole variable: one `put_string` per element costs an HDF5 heap
-        // update each (seconds for ten thousand contacts).
+        let path = self.path;
+        let mut var = self.file.variable_mut(name).ok_or_else(|| {
+            invalid(path, format!("variable '{name}' is written before it is defined"))
+        })?;
+        nc(path, var.put_values(data, ext), || {
+            format!("variable '{name}': write values")
+        })
+    }
+
+    /// Writes the slice at position `k` of a variable whose first dimension is `increment` and
+    /// whose other dimensions have the lengths `rest`.
+    fn put_at<T: NcTypeDescriptor + Copy>(
+        &mut self,
+        name: &str,
+        k: usize,
+        rest: &[usize],
+        data: &[T],
+    ) -> Result<(), NetcdfError> {
+        let ext = std::iter::once(k..k + 1)
+            .chain(rest.iter().map(|&n| 0..n))
+            .collect();
+        self.put(name, ext, data)
+    }
+
+    /// Writes strings into `name` at `range` in one call: one `put_string` per element costs an
+    /// HDF5 heap update each (seconds for ten thousand contacts).
+    fn put_strings(
+        &mut self,
+        name: &str,
+        range: Range<usize>,
+        data: &[String],
+    ) -> Result<(), NetcdfError> {
+        if data.is_empty() {
+            return Ok(());
+        }
+        let path = self.path;
+        let ctx = || format!("variable '{name}': write values");
         let owned: Vec<std::ffi::CString> = data
             .iter()
             .map(|s| std::ffi::CString::new(s.as_str()))
             .collect::<Result<_, _>>()
             .map_err(|e| NetcdfError::Library {
                 path: path.to_path_buf(),
-                context: ctx("write values"),
+                context: ctx(),
                 source: ::netcdf::Error::NulError(e),
             })?;
         let ptrs: Vec<NcStr> = owned.iter().map(|c| NcStr(c.as_ptr().cast_mut())).collect();
-        nc(path, var.put_values(&ptrs, 0..ptrs.len()), || {
-            ctx("write values")
+        let mut var = self.file.variable_mut(name).ok_or_else(|| {
+            invalid(path, format!("variable '{name}' is written before it is defined"))
         })?;
-        Ok(())
+        nc(path, var.put_values(&ptrs, range), ctx)
     }
 
-    fn fill(&mut self, r: &ResultsFile) -> Result<(), NetcdfError> {
-        let m = &r.meta;
-        let d = r.dim;
-        let (ni, ng, nk) = (r.increments.len(), r.grain_ids.len(), r.contacts.len());
+    /// The global attributes, the dimensions, every variable's definition and the values of the
+    /// coordinates that do not depend on the increments (`grain`, `component`, `row`, `col`, the
+    /// contact keys and labels).
+    pub(super) fn define(&mut self, l: &Layout<'_>) -> Result<(), NetcdfError> {
+        let m = l.meta;
+        let d = l.dim;
+        let (ng, nk) = (l.grain_ids.len(), l.contacts.len());
 
         self.global("Conventions", "CF-1.10")?;
         self.global("grainforce_format", FORMAT)?;
@@ -406,101 +520,71 @@ impl Writer<'_> {
         self.dim("col", d)?;
 
         // Coordinates and labels.
-        let ids: Vec<i64> = r.increments.iter().map(|i| i.id).collect();
-        self.num(
+        self.def::<i64>(
             "increment",
             &["increment"],
-            &[ni],
             attrs("1", "increment (load step) id").with("axis", "T"),
             None,
-            &ids,
         )?;
-        self.num(
-            "grain",
-            &["grain"],
-            &[ng],
-            attrs("1", "grain id"),
-            None,
-            &r.grain_ids,
-        )?;
+        self.def::<i64>("grain", &["grain"], attrs("1", "grain id"), None)?;
+        self.put("grain", vec![0..ng], l.grain_ids)?;
         let labels: Vec<String> = ROW_COL[..d].iter().map(|s| s.to_string()).collect();
-        self.strings(
-            "component",
-            "component",
-            attrs("1", "vector component (laboratory frame)"),
-            &labels,
-        )?;
-        self.strings(
-            "row",
-            "row",
-            attrs("1", "tensor row (laboratory frame)"),
-            &labels,
-        )?;
-        self.strings(
-            "col",
-            "col",
-            attrs("1", "tensor column (laboratory frame)"),
-            &labels,
-        )?;
-        let ga: Vec<i64> = r.contacts.iter().map(|c| c.grain_a).collect();
-        let gb: Vec<i64> = r.contacts.iter().map(|c| c.grain_b.unwrap_or(-1)).collect();
-        let bn: Vec<String> = r
+        for (name, long_name) in [
+            ("component", "vector component (laboratory frame)"),
+            ("row", "tensor row (laboratory frame)"),
+            ("col", "tensor column (laboratory frame)"),
+        ] {
+            self.def_strings(name, name, attrs("1", long_name))?;
+            self.put_strings(name, 0..d, &labels)?;
+        }
+        let ga: Vec<i64> = l.contacts.iter().map(|c| c.grain_a).collect();
+        let gb: Vec<i64> = l.contacts.iter().map(|c| c.grain_b.unwrap_or(-1)).collect();
+        let bn: Vec<String> = l
             .contacts
             .iter()
             .map(|c| c.boundary.clone().unwrap_or_default())
             .collect();
-        let cl: Vec<String> = r.contacts.iter().map(|c| c.to_string()).collect();
-        self.num(
+        let cl: Vec<String> = l.contacts.iter().map(|c| c.to_string()).collect();
+        self.def::<i64>(
             "contact_grain_a",
             &["contact"],
-            &[nk],
             attrs("1", "id of grain_a, the grain the contact force acts on"),
             None,
-            &ga,
         )?;
-        self.num(
+        self.put("contact_grain_a", vec![0..nk], &ga)?;
+        self.def::<i64>(
             "contact_grain_b",
             &["contact"],
-            &[nk],
             attrs(
                 "1",
                 "id of grain_b, the grain exerting the contact force; -1 for a boundary contact",
             ),
             None,
-            &gb,
         )?;
-        self.strings(
+        self.put("contact_grain_b", vec![0..nk], &gb)?;
+        self.def_strings(
             "contact_boundary",
             "contact",
             attrs(
                 "1",
                 "name of the boundary exerting the contact force; empty for a grain-grain contact",
             ),
-            &bn,
         )?;
-        self.strings(
+        self.put_strings("contact_boundary", 0..nk, &bn)?;
+        self.def_strings(
             "contact_label",
             "contact",
             attrs("1", "contact label grain_a-grain_b or grain_a-boundary"),
-            &cl,
         )?;
+        self.put_strings("contact_label", 0..nk, &cl)?;
 
         // Per increment.
-        let col = |f: &dyn Fn(&super::IncrementRecord) -> f64| -> Vec<f64> {
-            r.increments.iter().map(f).collect()
-        };
-        let coli = |f: &dyn Fn(&super::IncrementRecord) -> i64| -> Vec<i64> {
-            r.increments.iter().map(f).collect()
-        };
         let inc = ["increment"];
-        self.f64s(
+        self.def_f64(
             "applied_load",
             &inc,
-            &[ni],
             attrs("N", "applied load (load cell); NaN where not given"),
-            &col(&|i| i.applied_load.unwrap_or(f64::NAN)),
         )?;
-        let st: Vec<i32> = r.increments.iter().map(|i| i.status).collect();
         let mut sa = attrs("1", "status of the increment's solve (0 = ok)").standard("status_flag");
         if !m.status_meanings.is_empty() {
             sa = sa
@@ -520,341 +604,310 @@ impl Writer<'_> {
                         .join(" "),
                 );
         }
-        self.num("status", &inc, &[ni], sa, None, &st)?;
-        let msgs: Vec<String> = r.increments.iter().map(|i| i.message.clone()).collect();
-        self.strings(
+        self.def::<i32>("status", &inc, sa, None)?;
+        self.def_strings(
             "status_message",
             "increment",
             attrs(
                 "1",
                 "why the increment failed, or warnings; empty when all went well",
             ),
-            &msgs,
         )?;
-        self.num(
-            "n_grains",
-            &inc,
-            &[ni],
-            attrs("1", "number of grains in the increment"),
-            None,
-            &coli(&|i| i.n_grains),
-        )?;
-        self.num(
-            "n_contacts",
-            &inc,
-            &[ni],
-            attrs("1", "number of contacts in the increment"),
-            None,
-            &coli(&|i| i.n_contacts),
-        )?;
-        self.num(
-            "n_unknowns",
-            &inc,
-            &[ni],
-            attrs("1", "number of scalar force unknowns"),
-            None,
-            &coli(&|i| i.n_unknowns),
-        )?;
-        self.num(
-            "n_equations",
-            &inc,
-            &[ni],
-            attrs("1", "number of equations (rows of K)"),
-            None,
-            &coli(&|i| i.n_equations),
-        )?;
-        self.num(
-            "rank",
-            &inc,
-            &[ni],
-            attrs("1", "numerical rank of K"),
-            None,
-            &coli(&|i| i.rank),
-        )?;
-        self.num(
-            "n_flagged",
-            &inc,
-            &[ni],
-            attrs("1", "number of grains flagged as mis-measured"),
-            None,
-            &coli(&|i| i.n_flagged),
-        )?;
-        self.f64s(
+        for (name, long_name) in COUNTS {
+            self.def::<i64>(name, &inc, attrs("1", long_name), None)?;
+        }
+        self.def_f64(
             "relative_residual",
             &inc,
-            &[ni],
             attrs("1", "relative residual |W(K f - b)| / |W b|"),
-            &col(&|i| i.relative_residual),
         )?;
-        self.f64s(
+        self.def_f64(
             "condition_estimate",
             &inc,
-            &[ni],
             attrs("1", "estimated condition number of the row-scaled K"),
-            &col(&|i| i.condition_estimate.unwrap_or(f64::NAN)),
         )?;
         let tens = ["increment", "row", "col"];
-        let mut buf = Vec::with_capacity(ni * d * d);
-        for i in &r.increments {
-            push_mat(&mut buf, Some(&i.macro_stress_measured), d);
-        }
-        self.f64s("macro_stress_measured", &tens, &[ni, d, d], attrs("Pa", "macroscopic stress from the measured grain stresses, sum V_p sigma_p / sum V_p (Eq. 11), tension positive"), &buf)?;
-        buf.clear();
-        for i in &r.increments {
-            push_mat(&mut buf, Some(&i.macro_stress_reconstructed), d);
-        }
-        self.f64s(
+        self.def_f64("macro_stress_measured", &tens, attrs("Pa", "macroscopic stress from the measured grain stresses, sum V_p sigma_p / sum V_p (Eq. 11), tension positive"))?;
+        self.def_f64(
             "macro_stress_reconstructed",
             &tens,
-            &[ni, d, d],
             attrs(
                 "Pa",
                 "macroscopic stress from the solved contact forces (Eq. 12), tension positive",
             ),
-            &buf,
         )?;
-        buf.clear();
-        for i in &r.increments {
-            push_mat(&mut buf, i.macro_stress_applied.as_ref(), d);
-        }
-        self.f64s("macro_stress_applied", &tens, &[ni, d, d], attrs("Pa", "macroscopic stress applied by the load cell or boundaries, tension positive; NaN where unknown"), &buf)?;
+        self.def_f64("macro_stress_applied", &tens, attrs("Pa", "macroscopic stress applied by the load cell or boundaries, tension positive; NaN where unknown"))?;
 
         // Per grain.
-        let gi = r.grain_index();
-        let at = |k: usize, g: i64| k * ng + gi[&g];
-        let mut present = vec![0i8; ni * ng];
-        let mut centroid = vec![f64::NAN; ni * ng * d];
-        let mut volume = vec![f64::NAN; ni * ng];
-        let mut sm = vec![f64::NAN; ni * ng * d * d];
-        let mut sr = vec![f64::NAN; ni * ng * d * d];
-        let mut misfit = vec![f64::NAN; ni * ng];
-        let mut flagged = vec![-1i8; ni * ng];
-        for (k, inc) in r.increments.iter().enumerate() {
-            for g in &inc.grains {
-                let p = at(k, g.id);
-                present[p] = 1;
-                put_vec(&mut centroid[p * d..(p + 1) * d], Some(&g.centroid));
-                volume[p] = g.volume;
-                put_mat(
-                    &mut sm[p * d * d..(p + 1) * d * d],
-                    g.stress_measured.as_ref(),
-                    d,
-                );
-                put_mat(
-                    &mut sr[p * d * d..(p + 1) * d * d],
-                    g.stress_reconstructed.as_ref(),
-                    d,
-                );
-                misfit[p] = g.misfit.unwrap_or(f64::NAN);
-                flagged[p] = g.flagged.map_or(-1, i8::from);
-            }
-        }
         let ig = ["increment", "grain"];
-        self.num(
+        self.def::<i8>(
             "grain_present",
             &ig,
-            &[ni, ng],
             attrs("1", "1 if the grain is in the increment, else 0")
                 .with("flag_values", vec![0i8, 1])
                 .with("flag_meanings", "absent present"),
             None,
-            &present,
         )?;
-        self.f64s(
+        self.def_f64(
             "grain_centroid",
             &["increment", "grain", "component"],
-            &[ni, ng, d],
             attrs("m", "grain centroid"),
-            &centroid,
         )?;
-        self.f64s(
-            "grain_volume",
-            &ig,
-            &[ni, ng],
-            attrs("m3", "grain volume"),
-            &volume,
-        )?;
+        self.def_f64("grain_volume", &ig, attrs("m3", "grain volume"))?;
         let gt = ["increment", "grain", "row", "col"];
-        self.f64s(
+        self.def_f64(
             "grain_stress_measured",
             &gt,
-            &[ni, ng, d, d],
             attrs(
                 "Pa",
                 "grain-averaged stress from the measured strain by Hooke's law, tension positive",
             ),
-            &sm,
         )?;
-        self.f64s(
+        self.def_f64(
             "grain_stress_reconstructed",
             &gt,
-            &[ni, ng, d, d],
             attrs(
                 "Pa",
                 "grain-averaged stress from the solved contact forces (Eq. 5), tension positive",
             ),
-            &sr,
         )?;
-        self.f64s(
+        self.def_f64(
             "grain_misfit",
             &ig,
-            &[ni, ng],
             attrs("1", "normalised residual of the grain's equations"),
-            &misfit,
         )?;
-        self.num(
+        self.def(
             "grain_flagged",
             &ig,
-            &[ni, ng],
             attrs("1", "1 if the grain is flagged as mis-measured, 0 if not")
                 .standard("quality_flag")
                 .with("flag_values", vec![0i8, 1])
                 .with("flag_meanings", "not_flagged flagged")
                 .with("flag_rule", m.flag_rule.as_str()),
             Some(-1i8),
-            &flagged,
         )?;
 
         // Per contact.
-        let ci = r.contact_index();
-        let cat = |k: usize, c: &super::ContactKey| k * nk + ci[c];
-        let mut present = vec![0i8; ni * nk];
-        let mut point = vec![f64::NAN; ni * nk * d];
-        let mut normal = vec![f64::NAN; ni * nk * d];
-        let mut force = vec![f64::NAN; ni * nk * d];
-        let mut fstd = vec![f64::NAN; ni * nk * d];
-        let mut area = vec![f64::NAN; ni * nk];
-        let mut fnorm = vec![f64::NAN; ni * nk];
-        let mut ftan = vec![f64::NAN; ni * nk];
-        for (k, inc) in r.increments.iter().enumerate() {
-            for c in &inc.contacts {
-                let p = cat(k, &c.key);
-                present[p] = 1;
-                let s = p * d..(p + 1) * d;
-                put_vec(&mut point[s.clone()], Some(&c.point));
-                put_vec(&mut normal[s.clone()], c.normal.as_ref());
-                area[p] = c.area.unwrap_or(f64::NAN);
-                put_vec(&mut force[s.clone()], c.force.as_ref());
-                put_vec(&mut fstd[s], c.force_std.as_ref());
-                fnorm[p] = c.normal_force.unwrap_or(f64::NAN);
-                ftan[p] = c.tangential_force.unwrap_or(f64::NAN);
-            }
-        }
         let ic = ["increment", "contact"];
         let icc = ["increment", "contact", "component"];
-        self.num(
+        self.def::<i8>(
             "contact_present",
             &ic,
-            &[ni, nk],
             attrs("1", "1 if the contact is in the increment, else 0")
                 .with("flag_values", vec![0i8, 1])
                 .with("flag_meanings", "absent present"),
             None,
-            &present,
         )?;
-        self.f64s(
-            "contact_point",
-            &icc,
-            &[ni, nk, d],
-            attrs("m", "contact point"),
-            &point,
-        )?;
-        self.f64s(
+        self.def_f64("contact_point", &icc, attrs("m", "contact point"))?;
+        self.def_f64(
             "contact_normal",
             &icc,
-            &[ni, nk, d],
             attrs(
                 "1",
                 "unit contact normal from grain_a towards grain_b or into the boundary",
             ),
-            &normal,
         )?;
-        self.f64s(
+        self.def_f64(
             "contact_area",
             &ic,
-            &[ni, nk],
             attrs(
                 "m2",
                 "contact area (from the CT interface); NaN where unknown",
             ),
-            &area,
         )?;
-        self.f64s(
+        self.def_f64(
             "contact_force",
             &icc,
-            &[ni, nk, d],
             attrs(
                 "N",
                 "contact force on grain_a exerted by grain_b or the boundary",
             ),
-            &force,
         )?;
-        self.f64s(
+        self.def_f64(
             "contact_force_std",
             &icc,
-            &[ni, nk, d],
             attrs("N", "standard deviation of each component of contact_force"),
-            &fstd,
         )?;
-        self.f64s(
+        self.def_f64(
             "contact_normal_force",
             &ic,
-            &[ni, nk],
             attrs("N", "normal contact force -f.n, positive in compression"),
-            &fnorm,
         )?;
-        self.f64s(
+        self.def_f64(
             "contact_tangential_force",
             &ic,
-            &[ni, nk],
             attrs(
                 "N",
                 "magnitude of the tangential contact force |f - (f.n) n|",
             ),
-            &ftan,
         )?;
 
         // Declared extras, in declaration order.
         for x in &m.extra_variables {
-            let (dims, n): (&[&str], usize) = match x.kind {
-                ExtraKind::Increment => (&["increment"], 1),
-                ExtraKind::Grain => (&["increment", "grain"], ng),
-                ExtraKind::Contact => (&["increment", "contact"], nk),
+            let dims: &[&str] = match x.kind {
+                ExtraKind::Increment => &["increment"],
+                ExtraKind::Grain => &["increment", "grain"],
+                ExtraKind::Contact => &["increment", "contact"],
             };
-            let mut v = vec![f64::NAN; ni * n];
-            for (k, inc) in r.increments.iter().enumerate() {
-                match x.kind {
-                    ExtraKind::Increment => {
-                        v[k] = inc.extra.get(&x.name).copied().unwrap_or(f64::NAN)
-                    }
-                    ExtraKind::Grain => {
-                        for g in &inc.grains {
-                            v[at(k, g.id)] = g.extra.get(&x.name).copied().unwrap_or(f64::NAN);
-                        }
-                    }
-                    ExtraKind::Contact => {
-                        for c in &inc.contacts {
-                            v[cat(k, &c.key)] = c.extra.get(&x.name).copied().unwrap_or(f64::NAN);
-                        }
-                    }
-                }
-            }
-            let shape: Vec<usize> = if dims.len() == 1 {
-                vec![ni]
-            } else {
-                vec![ni, n]
-            };
-            self.f64s(
+            self.def_f64(
                 &x.name,
                 dims,
-                &shape,
                 attrs(&x.units, &x.long_name).with(EXTRA_ATTR, x.kind.as_str()),
-                &v,
             )?;
         }
         Ok(())
     }
+
+    /// Writes increment `inc` as the slice at position `k` of every per-increment variable; `gi`
+    /// and `ci` give the index of each grain id and contact key along `grain` and `contact`.
+    /// Holds one increment's slices (the size of the unions) and nothing else.
+    pub(super) fn put_increment(
+        &mut self,
+        k: usize,
+        inc: &IncrementRecord,
+        gi: &HashMap<i64, usize>,
+        ci: &HashMap<&ContactKey, usize>,
+    ) -> Result<(), NetcdfError> {
+        let (d, ng, nk) = (self.d, self.ng, self.nk);
+        self.put_at("increment", k, &[], &[inc.id])?;
+        self.put_at(
+            "applied_load",
+            k,
+            &[],
+            &[inc.applied_load.unwrap_or(f64::NAN)],
+        )?;
+        self.put_at("status", k, &[], &[inc.status])?;
+        self.put_strings("status_message", k..k + 1, std::slice::from_ref(&inc.message))?;
+        let counts = [
+            inc.n_grains,
+            inc.n_contacts,
+            inc.n_unknowns,
+            inc.n_equations,
+            inc.rank,
+            inc.n_flagged,
+        ];
+        for ((name, _), v) in COUNTS.iter().zip(counts) {
+            self.put_at(name, k, &[], &[v])?;
+        }
+        self.put_at("relative_residual", k, &[], &[inc.relative_residual])?;
+        self.put_at(
+            "condition_estimate",
+            k,
+            &[],
+            &[inc.condition_estimate.unwrap_or(f64::NAN)],
+        )?;
+        let mut buf = Vec::with_capacity(d * d);
+        push_mat(&mut buf, Some(&inc.macro_stress_measured), d);
+        self.put_at("macro_stress_measured", k, &[d, d], &buf)?;
+        buf.clear();
+        push_mat(&mut buf, Some(&inc.macro_stress_reconstructed), d);
+        self.put_at("macro_stress_reconstructed", k, &[d, d], &buf)?;
+        buf.clear();
+        push_mat(&mut buf, inc.macro_stress_applied.as_ref(), d);
+        self.put_at("macro_stress_applied", k, &[d, d], &buf)?;
+
+        // Per grain: scattered into the union's order, NaN (or 0, -1) where absent.
+        let mut present = vec![0i8; ng];
+        let mut centroid = vec![f64::NAN; ng * d];
+        let mut volume = vec![f64::NAN; ng];
+        let mut sm = vec![f64::NAN; ng * d * d];
+        let mut sr = vec![f64::NAN; ng * d * d];
+        let mut misfit = vec![f64::NAN; ng];
+        let mut flagged = vec![-1i8; ng];
+        for g in &inc.grains {
+            let p = gi[&g.id];
+            present[p] = 1;
+            put_vec(&mut centroid[p * d..(p + 1) * d], Some(&g.centroid));
+            volume[p] = g.volume;
+            put_mat(
+                &mut sm[p * d * d..(p + 1) * d * d],
+                g.stress_measured.as_ref(),
+                d,
+            );
+            put_mat(
+                &mut sr[p * d * d..(p + 1) * d * d],
+                g.stress_reconstructed.as_ref(),
+                d,
+            );
+            misfit[p] = g.misfit.unwrap_or(f64::NAN);
+            flagged[p] = g.flagged.map_or(-1, i8::from);
+        }
+        self.put_at("grain_present", k, &[ng], &present)?;
+        self.put_at("grain_centroid", k, &[ng, d], &centroid)?;
+        self.put_at("grain_volume", k, &[ng], &volume)?;
+        self.put_at("grain_stress_measured", k, &[ng, d, d], &sm)?;
+        self.put_at("grain_stress_reconstructed", k, &[ng, d, d], &sr)?;
+        self.put_at("grain_misfit", k, &[ng], &misfit)?;
+        self.put_at("grain_flagged", k, &[ng], &flagged)?;
+        drop((centroid, sm, sr));
+
+        // Per contact.
+        let mut present = vec![0i8; nk];
+        let mut point = vec![f64::NAN; nk * d];
+        let mut normal = vec![f64::NAN; nk * d];
+        let mut force = vec![f64::NAN; nk * d];
+        let mut fstd = vec![f64::NAN; nk * d];
+        let mut area = vec![f64::NAN; nk];
+        let mut fnorm = vec![f64::NAN; nk];
+        let mut ftan = vec![f64::NAN; nk];
+        for c in &inc.contacts {
+            let p = ci[&c.key];
+            present[p] = 1;
+            let s = p * d..(p + 1) * d;
+            put_vec(&mut point[s.clone()], Some(&c.point));
+            put_vec(&mut normal[s.clone()], c.normal.as_ref());
+            area[p] = c.area.unwrap_or(f64::NAN);
+            put_vec(&mut force[s.clone()], c.force.as_ref());
+            put_vec(&mut fstd[s], c.force_std.as_ref());
+            fnorm[p] = c.normal_force.unwrap_or(f64::NAN);
+            ftan[p] = c.tangential_force.unwrap_or(f64::NAN);
+        }
+        self.put_at("contact_present", k, &[nk], &present)?;
+        self.put_at("contact_point", k, &[nk, d], &point)?;
+        self.put_at("contact_normal", k, &[nk, d], &normal)?;
+        self.put_at("contact_area", k, &[nk], &area)?;
+        self.put_at("contact_force", k, &[nk, d], &force)?;
+        self.put_at("contact_force_std", k, &[nk, d], &fstd)?;
+        self.put_at("contact_normal_force", k, &[nk], &fnorm)?;
+        self.put_at("contact_tangential_force", k, &[nk], &ftan)?;
+
+        // Declared extras.
+        for x in &self.meta.extra_variables {
+            let get = |e: &std::collections::BTreeMap<String, f64>| {
+                e.get(&x.name).copied().unwrap_or(f64::NAN)
+            };
+            let (v, rest): (Vec<f64>, Vec<usize>) = match x.kind {
+                ExtraKind::Increment => (vec![get(&inc.extra)], vec![]),
+                ExtraKind::Grain => {
+                    let mut v = vec![f64::NAN; ng];
+                    for g in &inc.grains {
+                        v[gi[&g.id]] = get(&g.extra);
+                    }
+                    (v, vec![ng])
+                }
+                ExtraKind::Contact => {
+                    let mut v = vec![f64::NAN; nk];
+                    for c in &inc.contacts {
+                        v[ci[&c.key]] = get(&c.extra);
+                    }
+                    (v, vec![nk])
+                }
+            };
+            self.put_at(&x.name, k, &rest, &v)?;
+        }
+        Ok(())
+    }
 }
+
+/// The per-increment counts: name and `long_name`, in the order of the file.
+const COUNTS: [(&str, &str); 6] = [
+    ("n_grains", "number of grains in the increment"),
+    ("n_contacts", "number of contacts in the increment"),
+    ("n_unknowns", "number of scalar force unknowns"),
+    ("n_equations", "number of equations (rows of K)"),
+    ("rank", "numerical rank of K"),
+    ("n_flagged", "number of grains flagged as mis-measured"),
+];
 
 fn put_attrs(
     path: &Path,
