@@ -41,6 +41,9 @@ pub enum WarningKind {
     NothingMeasured,
     /// No volume given and none can be estimated from the boundaries.
     NoVolume,
+    /// Contacts whose point is far from where the grains' equivalent spheres meet, for both
+    /// grains ([`misplaced_contact_points`]).
+    ContactPointFar,
 }
 
 /// A warning with the number of items it concerns.
@@ -114,7 +117,7 @@ fn check_one(m: &Manifest, inc: &super::manifest::IncrementSpec) -> Result<Incre
         Some(v) => Some((v, "given")),
         None => crate::diagnostics::assembly_volume(f, m.thickness).ok().map(|v| (v, "box bounded by the boundaries")),
     };
-    let w = physics_warnings(f, &li.stresses, &counts, Some(&li.report), volume.is_some(), m.diagnostics.symmetry_tolerance);
+    let w = physics_warnings(f, &li.stresses, &counts, Some(&li.report), volume.is_some(), m.diagnostics.symmetry_tolerance, m.thickness);
     Ok(IncrementStats { counts, few_contacts: few, volume, load: li.report, warnings: w })
 }
 
@@ -275,11 +278,88 @@ fn list(ids: &[i64]) -> String {
     out.join(", ")
 }
 
+/// Default tolerance of the contact-point check ([`misplaced_contact_points`]), in equivalent
+/// radii: a contact point is suspect when it lies more than half a radius from where *both* of
+/// its grains' equivalent spheres meet. Generated polydisperse packings (`synth`) and YADE's
+/// packings put their points within a few per cent of a radius of it; irregular sand grains
+/// (aspect ratios up to ~1.6) move a point by up to about half a radius for one of the two grains,
+/// rarely for both; a point in the wrong units, frame or row, or on the far side of a grain, is off
+/// by a radius or more.
+pub const CONTACT_POINT_TOLERANCE: f64 = 0.5;
+
+/// The equivalent-sphere radius of grain `g`: `r = (3V/4π)^{1/3}` in 3D; in 2D, where the volume
+/// is area × thickness, `r = (A/π)^{1/2}` with `A = V / thickness` (`None` without a thickness, or
+/// for a volume that is not positive and finite).
+pub fn equivalent_radius(dim: Dim, volume: f64, thickness: Option<f64>) -> Option<f64> {
+    let r = match dim {
+        Dim::Three => (3.0 * volume / (4.0 * std::f64::consts::PI)).cbrt(),
+        Dim::Two => (volume / (thickness? * std::f64::consts::PI)).sqrt(),
+    };
+    (r.is_finite() && r > 0.0).then_some(r)
+}
+
+/// The contacts (indices into `f.contacts`) whose point is far from where the equivalent spheres
+/// of its grains meet, for every grain of the contact, with radii from [`equivalent_radius`].
+///
+/// For a grain–grain contact between `a` and `b`, with `u` the unit vector from `c_a` to `c_b`,
+/// the spheres' surfaces face each other at `s_a = c_a + r_a u` and `s_b = c_b − r_b u`; the
+/// contact is far when `|x − s_a| > tol · r_a` **and** `|x − s_b| > tol · r_b`. For a boundary
+/// contact, `u` is the contact normal (into the boundary; the boundary's normal where the contact
+/// has none) and only grain `a` is tested. Where `u` is undefined (coincident centres, no
+/// normal), the distance from the sphere's surface `| |x − c| − r |` is used instead. The distance
+/// from the facing point is never smaller than that from the surface, so a point far from both
+/// surfaces is always caught; it also catches a point moved to the far side of a grain, which
+/// is on that grain's surface but a diameter from where it touches its partner.
+///
+/// `None` when the radii cannot be computed (2D without a thickness).
+pub fn misplaced_contact_points(f: &crate::fabric::Fabric, thickness: Option<f64>, tol: f64) -> Option<Vec<usize>> {
+    if f.dim == Dim::Two && thickness.is_none() {
+        return None;
+    }
+    let radius = |p: usize| equivalent_radius(f.dim, f.grains[p].volume, thickness);
+    // Distance of `x` from grain `p`'s sphere where it faces along `u` (unit), in radii.
+    let off = |p: usize, x: &crate::tensor::Vec3, u: Option<crate::tensor::Vec3>| -> Option<f64> {
+        let r = radius(p)?;
+        let c = f.grains[p].centroid;
+        Some(match u {
+            Some(u) => (x - (c + u * r)).norm() / r,
+            None => ((x - c).norm() - r).abs() / r,
+        })
+    };
+    let unit = |v: crate::tensor::Vec3| {
+        let n = v.norm();
+        (n > 0.0 && n.is_finite()).then(|| v / n)
+    };
+    let far = f
+        .contacts
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| {
+            let x = c.point;
+            match c.b {
+                crate::fabric::Partner::Grain(b) => {
+                    let u = unit(f.grains[b].centroid - f.grains[c.a].centroid);
+                    let fa = off(c.a, &x, u).is_some_and(|d| d > tol);
+                    fa && off(b, &x, u.map(|u| -u)).is_some_and(|d| d > tol)
+                }
+                crate::fabric::Partner::Boundary(_) => {
+                    let u = f.normal(c).and_then(unit);
+                    off(c.a, &x, u).is_some_and(|d| d > tol)
+                }
+            }
+        })
+        .map(|(i, _)| i)
+        .collect();
+    Some(far)
+}
+
 /// The physically suspect features of an increment, each with its count (issue: warnings, not
 /// silence): rattlers, grains with fewer than N_sd + 1 contacts, N_c/N_p above the uniqueness
 /// bound, asymmetric measured stresses, diffraction grains without a CT partner and CT grains
 /// without a measurement, ambiguous matches, rejected diffraction grains, nothing measured, no
-/// volume for ⟨σ⟩. Used by `check`, `solve` and `run`.
+/// volume for ⟨σ⟩, contact points far from both grains ([`misplaced_contact_points`] with
+/// [`CONTACT_POINT_TOLERANCE`]; `thickness` is the out-of-plane thickness of a 2D fabric, without
+/// which that check is not made in 2D). Used by `check`, `solve` and `run`.
 pub fn physics_warnings(
     f: &crate::fabric::Fabric,
     stresses: &crate::fabric::GrainStresses,
@@ -287,6 +367,7 @@ pub fn physics_warnings(
     report: Option<&super::load::LoadReport>,
     volume_known: bool,
     symmetry_tolerance: f64,
+    thickness: Option<f64>,
 ) -> Vec<Warning> {
     let need = f.dim.n() + 1;
     let few = f.contacts_per_grain().iter().filter(|&&n| n > 0 && n < need).count();
@@ -324,5 +405,81 @@ pub fn physics_warnings(
     if !volume_known {
         warn(WarningKind::NoVolume, 1, "no volume given and no box bounded by the boundaries: ⟨σ⟩ (Eq. 11) cannot be computed; give volume".into());
     }
+    if let Some(far) = misplaced_contact_points(f, thickness, CONTACT_POINT_TOLERANCE) {
+        let examples: Vec<String> = far.iter().take(5).map(|&i| f.describe_contact(i)).collect();
+        warn(
+            WarningKind::ContactPointFar,
+            far.len(),
+            format!(
+                "contacts whose point is more than {CONTACT_POINT_TOLERANCE} equivalent radii from where both grains' surfaces meet (e.g. {}{}): check the contact table's units, frame and grain ids; their lever arms are wrong",
+                examples.join(", "),
+                if far.len() > 5 { ", …" } else { "" }
+            ),
+        );
+    }
     w
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fabric::{Boundary, ContactId, ContactRecord, Fabric, FabricSources, Grain, PartnerRef};
+    use crate::tensor::Vec3;
+    use std::f64::consts::PI;
+
+    /// Grain 1 of radius 1 at the origin, grain 2 of radius 2 at x = 3 (touching at x = 1), a wall
+    /// `zmin` below grain 1 (touching at z = −1); the grain–grain contact point at `p`, the
+    /// boundary one at `q`.
+    fn pair(p: Vec3, q: Vec3) -> Fabric {
+        let grains = vec![
+            Grain { id: GrainId(1), centroid: Vec3::zeros(), volume: 4.0 / 3.0 * PI },
+            Grain { id: GrainId(2), centroid: Vec3::new(3.0, 0.0, 0.0), volume: 4.0 / 3.0 * PI * 8.0 },
+        ];
+        let contact = |id, b, point| ContactRecord { id: ContactId(id), grain_a: GrainId(1), grain_b: b, point, normal: None, area: None, prescribed: [None; 3], line: None };
+        let contacts = vec![contact(0, PartnerRef::Grain(GrainId(2)), p), contact(1, PartnerRef::Boundary("zmin".into()), q)];
+        let wall = Boundary { name: "zmin".into(), normal: Vec3::new(0.0, 0.0, -1.0), smooth: true, total_force: None, area: None };
+        Fabric::new(Dim::Three, grains, contacts, vec![wall], &FabricSources::generated()).unwrap()
+    }
+
+    fn far(p: Vec3, q: Vec3) -> Vec<usize> {
+        misplaced_contact_points(&pair(p, q), None, CONTACT_POINT_TOLERANCE).unwrap()
+    }
+
+    #[test]
+    fn equivalent_radius_of_a_sphere_and_of_a_disc() {
+        assert!((equivalent_radius(Dim::Three, 4.0 / 3.0 * PI * 8.0, None).unwrap() - 2.0).abs() < 1e-15);
+        // 2D: the volume is area × thickness.
+        assert!((equivalent_radius(Dim::Two, PI * 4.0 * 0.01, Some(0.01)).unwrap() - 2.0).abs() < 1e-15);
+        assert_eq!(equivalent_radius(Dim::Two, 1.0, None), None);
+        assert_eq!(equivalent_radius(Dim::Three, -1.0, None), None);
+    }
+
+    #[test]
+    fn contact_point_far_from_both_grains_is_flagged_and_only_then() {
+        let wall_ok = Vec3::new(0.0, 0.0, -1.0);
+        // Where the spheres touch; 0.4 r_a off along the line (b: 0.2 r_b): not flagged.
+        assert!(far(Vec3::new(1.0, 0.0, 0.0), wall_ok).is_empty());
+        assert!(far(Vec3::new(1.4, 0.0, 0.0), wall_ok).is_empty());
+        // 0.9 off sideways: 0.9 r_a but 0.45 r_b, near grain b: not flagged.
+        assert!(far(Vec3::new(1.0, 0.9, 0.0), wall_ok).is_empty());
+        // 1.2 off sideways: 1.2 r_a and 0.6 r_b: flagged.
+        assert_eq!(far(Vec3::new(1.0, 1.2, 0.0), wall_ok), vec![0]);
+        // The far side of grain a: on its surface, but 2 r_a from where it touches b (and 1 r_b).
+        assert_eq!(far(Vec3::new(-1.0, 0.0, 0.0), wall_ok), vec![0]);
+        // Boundary contacts: grain a only, along the boundary's normal; 0.6 r_a off: flagged.
+        assert!(far(Vec3::new(1.0, 0.0, 0.0), Vec3::new(0.0, 0.4, -1.0)).is_empty());
+        assert_eq!(far(Vec3::new(1.0, 0.0, 0.0), Vec3::new(0.0, 0.0, -1.6)), vec![1]);
+        assert_eq!(far(Vec3::new(1.0, 0.0, 0.0), Vec3::new(0.0, 0.0, 1.0)), vec![1]);
+    }
+
+    #[test]
+    fn the_warning_counts_and_names_the_contacts() {
+        let f = pair(Vec3::new(-1.0, 0.0, 0.0), Vec3::new(0.0, 0.0, 1.0));
+        let stresses = crate::fabric::GrainStresses { stress: vec![None; 2], std: vec![None; 2] };
+        let counts = assemble(&f, &stresses, &AssembleParams::default()).counts;
+        let w = physics_warnings(&f, &stresses, &counts, None, true, 1e-3, None);
+        let w = w.iter().find(|w| w.kind == WarningKind::ContactPointFar).expect("the warning");
+        assert_eq!(w.count, 2);
+        assert!(w.message.contains("contact 0 (grain 1 – grain 2)") && w.message.contains("contact 1 (grain 1 – boundary 'zmin')"), "{}", w.message);
+    }
 }

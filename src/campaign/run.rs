@@ -419,7 +419,7 @@ pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings
     let result = process_loaded(&loaded, settings, &vol);
     match result {
         Ok((res, std)) => {
-            let mut r = record_of(spec, &loaded, &res, m.diagnostics.symmetry_tolerance);
+            let mut r = record_of(spec, &loaded, &res, m.diagnostics.symmetry_tolerance, m.thickness);
             if let Some(std) = std {
                 for (c, s) in r.contacts.iter_mut().zip(std) {
                     c.force_std = Some(s);
@@ -516,8 +516,9 @@ fn failed_record(spec: &IncrementSpec, code: i32, message: String) -> IncrementR
     r
 }
 
-/// The record of a processed increment.
-pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResult, symmetry_tolerance: f64) -> IncrementRecord {
+/// The record of a processed increment (`thickness`: of a 2D campaign, for the contact-point
+/// check of [`super::check::physics_warnings`]).
+pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResult, symmetry_tolerance: f64, thickness: Option<f64>) -> IncrementRecord {
     let f = &res.fabric;
     let mut r = IncrementRecord::new(spec.id);
     r.applied_load = spec.applied_load;
@@ -565,7 +566,7 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
         .map(|(c, force)| ContactRecordOut::from_fabric(f, c, Some(*force), None))
         .collect();
     let volume_known = res.volume.is_some();
-    let mut warnings: Vec<String> = super::check::physics_warnings(f, &res.stresses, &res.counts, Some(&l.report), volume_known, symmetry_tolerance)
+    let mut warnings: Vec<String> = super::check::physics_warnings(f, &res.stresses, &res.counts, Some(&l.report), volume_known, symmetry_tolerance, thickness)
         .iter()
         .map(|w| format!("warning: {} {}", w.count, w.message))
         .collect();

@@ -27,7 +27,7 @@ pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
     let result = process(fabric, stresses, &params, &vol).map_err(CliError::failed)?;
     let header = format!("grainforce {} forces\n{}", env!("CARGO_PKG_VERSION"), command_line());
     write_forces(&a.output, &result.fabric, &result.solution.forces, &header).map_err(CliError::failed)?;
-    let warnings = crate::campaign::check::physics_warnings(&result.fabric, &result.stresses, &result.counts, None, result.volume.is_some(), 1e-3);
+    let warnings = crate::campaign::check::physics_warnings(&result.fabric, &result.stresses, &result.counts, None, result.volume.is_some(), 1e-3, vol.thickness);
     let summary = result.summary();
     if let Some(p) = &a.summary {
         let json = serde_json::to_string_pretty(&summary).expect("summary serialises");

@@ -7,3 +7,4 @@ mod paper;
 mod campaign_run;
 mod cli_solve;
 mod generated;
+mod contact_points;
