@@ -256,7 +256,8 @@ const CASES: &[Case] = &[
     //   twice — each with the manifest's path and the key's line.
     // labelled-volume TIFF / HDF5: wrong dtype, wrong rank, missing dataset path — with the
     //   dataset path in `column`.
-    // netCDF parts for merge: missing variable, mismatched dimensions — with the variable name.
+    // netCDF parts for merge: in `tests/merge_parts.rs` (not netCDF, a missing variable, a
+    //   damaged value inside an increment's slice; the binary's exit codes 2 and 1).
     // -------------------------------------------------------------------------------------------
 ];
 
