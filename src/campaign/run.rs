@@ -2,8 +2,8 @@
 //!
 //! [`run_campaign`] selects the increments (`--increments`, `--shard`), loads and solves each one
 //! ([`process_increment`]: inputs → stresses → `K f = b` → forces → diagnostics), turns it into an
-//! [`IncrementRecord`] and writes the records into one netCDF file
-//! ([`crate::output::netcdf::write_results`]).
+//! [`IncrementRecord`], writes it as a checkpoint, and at the end streams the checkpoints into
+//! one netCDF file ([`crate::output::netcdf::write_results_from`]).
 //!
 //! Faults: an increment that cannot be read or solved becomes a record with its status code and
 //! the reason (`status`, `status_message`) and the others go on. Nothing half-written is ever
@@ -12,9 +12,10 @@
 //! dropped (the driver keeps only the small [`RunRow`]s of the summary, so memory stays flat over
 //! hundreds of increments); at the end the checkpoints (and the increments reused by `--resume`)
 //! are streamed, one increment at a time, into a temporary file that is renamed to the output
-//! ([`crate::output::netcdf::write_results_from`]), and the checkpoints are removed. A killed run leaves only the checkpoints, and `--resume` ([`RunOptions::resume`])
-//! takes up the increments found there (and in an existing output file) instead of computing them
-//! again; increments whose status is not ok are computed again.
+//! ([`crate::output::netcdf::write_results_from`]), and the checkpoints are removed. A killed run
+//! leaves only the checkpoints, and `--resume` ([`RunOptions::resume`]) takes up the increments
+//! found there (and in an existing output file) instead of computing them again; increments whose
+//! status is not ok are computed again.
 //!
 //! Every increment is computed sequentially on one thread of the pool (rayon over increments), so
 //! the file does not depend on the number of threads.
