@@ -10,18 +10,18 @@
 //!
 //! ```text
 //! cargo bench --bench soak -- [--grains 5000] [--increments 200] [--distinct 20] [--threads 2]
-//!                             [--backend iterative|normal] [--dir DIR] [--keep]
+//!                             [--backend iterative|normal] [--dir DIR] [--keep] [--limit N]
 //! ```
 //!
 //! `--distinct k`: only `k` load networks are generated (`synth::generate_loads` solves one
 //! network per load) and the increments reuse their strain files cyclically (increment `i` reads
 //! those of network `i mod k`); every increment is still loaded, solved and written on its own.
 //! `--dir`: where the campaign is written (default a temporary directory); an existing campaign
-//! there is reused. The solver is the manifest's least squares with the iterative backend unless
+//! there is reused. `--limit N`: run only increments `0..N` of the campaign. The solver is the manifest's least squares with the iterative backend unless
 //! `--backend normal`.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
@@ -45,6 +45,8 @@ fn memory() -> (f64, f64) {
 struct Sampler {
     t0: Instant,
     done: AtomicUsize,
+    /// Set when every increment is computed: the final (streamed) write runs.
+    writing: AtomicBool,
     /// (increments done, seconds, RSS MiB, HWM MiB, failed)
     samples: Mutex<Vec<(usize, f64, f64, f64, bool)>>,
 }
@@ -64,7 +66,9 @@ impl Progress for Sampler {
             eprintln!("  {n:>4} done  {t:>7.1} s  RSS {rss:>8.1} MiB  HWM {hwm:>8.1} MiB");
         }
     }
-    fn finish(&self) {}
+    fn finish(&self) {
+        self.writing.store(true, Ordering::SeqCst);
+    }
 }
 
 /// Least-squares slope of y against x.
@@ -139,19 +143,42 @@ fn main() {
         "normal" => Backend::Normal,
         other => panic!("--backend {other}: iterative or normal"),
     };
-    let opts = RunOptions { solver: Some(solver), threads: Some(threads), history: "soak benchmark".into(), ..RunOptions::default() };
+    let limit: Option<usize> = args.iter().position(|a| a == "--limit").map(|i| args[i + 1].parse().expect("--limit N"));
+    let opts = RunOptions {
+        solver: Some(solver),
+        threads: Some(threads),
+        history: "soak benchmark".into(),
+        increments: limit.map(|n| format!("0..{n}")),
+        ..RunOptions::default()
+    };
     let output = dir.join("results.nc");
-    let s = Sampler { t0: Instant::now(), done: AtomicUsize::new(0), samples: Mutex::new(Vec::new()) };
+    let s = Sampler { t0: Instant::now(), done: AtomicUsize::new(0), writing: AtomicBool::new(false), samples: Mutex::new(Vec::new()) };
     let (rss0, hwm0) = memory();
     eprintln!("before the run: RSS {rss0:.1} MiB, HWM {hwm0:.1} MiB; {} increments, {threads} threads, backend {backend}", m.increments.len());
-    let report = run_campaign(&m, &opts, &output, &s).expect("run");
+    // The peak RSS of the final write, polled every 10 ms (VmHWM holds the solves' peak).
+    let stop = AtomicBool::new(false);
+    let write_peak_kib = AtomicU64::new(0);
+    let report = std::thread::scope(|sc| {
+        sc.spawn(|| {
+            while !stop.load(Ordering::SeqCst) {
+                if s.writing.load(Ordering::SeqCst) {
+                    write_peak_kib.fetch_max((memory().0 * 1024.0) as u64, Ordering::SeqCst);
+                }
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+        });
+        let r = run_campaign(&m, &opts, &output, &s).expect("run");
+        stop.store(true, Ordering::SeqCst);
+        r
+    });
+    let write_peak = write_peak_kib.load(Ordering::SeqCst) as f64 / 1024.0;
     let t_all = s.t0.elapsed().as_secs_f64();
     let (rss_end, hwm_end) = memory();
     let samples = s.samples.into_inner().unwrap();
     let last = samples.last().copied().unwrap();
     let size = std::fs::metadata(&output).map(|m| m.len() as f64 / (1 << 20) as f64).unwrap_or(f64::NAN);
 
-    println!("# soak: {} increments of {grains} grains ({distinct} distinct load networks), {threads} threads, backend {backend}", m.increments.len());
+    println!("# soak: {} increments of {grains} grains ({distinct} distinct load networks), {threads} threads, backend {backend}", report.rows.len());
     println!("# failed increments: {}", report.failed());
     println!("{:>6} {:>9} {:>10} {:>10}", "done", "time_s", "rss_MiB", "hwm_MiB");
     for (i, smp) in samples.iter().enumerate() {
@@ -167,7 +194,7 @@ fn main() {
     println!("fitted slope, all {} increments: {:.3} MiB/increment", pts.len(), slope(&pts));
     println!("fitted slope, second half ({} increments): {:.3} MiB/increment", half.len(), slope(&half));
     println!(
-        "solve phase: {:.1} s; final streamed write: {:.1} s; after it RSS {rss_end:.1} MiB, HWM {hwm_end:.1} MiB (HWM at the last increment {:.1} MiB); results file {size:.1} MiB",
+        "solve phase: {:.1} s; final streamed write: {:.1} s, peak RSS during it {write_peak:.1} MiB; after it RSS {rss_end:.1} MiB, HWM {hwm_end:.1} MiB (HWM at the last increment {:.1} MiB); results file {size:.1} MiB",
         last.1,
         t_all - last.1,
         last.3

@@ -519,6 +519,45 @@ unsafe impl ::netcdf::NcTypeDescriptor for NcStr {
 extern "C" {
     /// Frees strings that netCDF allocated on a get (libnetcdf, linked by `netcdf-sys`).
     fn nc_free_string(len: usize, data: *mut *mut std::ffi::c_char) -> std::ffi::c_int;
+    /// The chunk cache given to every variable of the files opened or created from now on.
+    fn nc_set_chunk_cache(size: usize, nelems: usize, preemption: f32) -> std::ffi::c_int;
+    fn nc_get_chunk_cache(size: *mut usize, nelems: *mut usize, preemption: *mut f32) -> std::ffi::c_int;
+}
+
+/// Per-variable HDF5 chunk cache, bytes, of the files opened or created while a
+/// [`SmallChunkCache`] lives.
+pub(crate) const STREAM_CHUNK_CACHE: usize = 256 * 1024;
+
+/// While it lives, files opened or created get a chunk cache of [`STREAM_CHUNK_CACHE`] bytes per
+/// variable, with fully read or written chunks evicted first; dropping it restores the previous
+/// default. Why: the results file is read and written one slice of the `increment` dimension at a
+/// time, and every chunk holds one increment, so a chunk is touched once; netCDF's default cache
+/// (16 MiB or more per variable) would keep the chunks of the last dozens of increments of every
+/// variable in memory (hundreds of MiB for a file and its sources at 5,000 grains). Chunks larger
+/// than the cache are read and written directly. Construct under [`library_lock`]: the setting is
+/// global to the library.
+pub(crate) struct SmallChunkCache {
+    saved: Option<(usize, usize, f32)>,
+}
+
+impl SmallChunkCache {
+    pub(crate) fn new() -> Self {
+        let (mut size, mut nelems, mut pre) = (0usize, 0usize, 0f32);
+        // SAFETY: plain out-parameters; the caller holds the library lock.
+        let got = unsafe { nc_get_chunk_cache(&mut size, &mut nelems, &mut pre) } == 0;
+        // SAFETY: as above. A failure leaves the default cache: slower to free, not wrong.
+        let set = unsafe { nc_set_chunk_cache(STREAM_CHUNK_CACHE, 1009, 1.0) } == 0;
+        SmallChunkCache { saved: (got && set).then_some((size, nelems, pre)) }
+    }
+}
+
+impl Drop for SmallChunkCache {
+    fn drop(&mut self) {
+        if let Some((size, nelems, pre)) = self.saved {
+            // SAFETY: restores the values read in `new`, still under the library lock.
+            unsafe { nc_set_chunk_cache(size, nelems, pre) };
+        }
+    }
 }
 
 /// HDF5 prints its error stack to stderr on every failed lookup (netCDF probes attributes that

@@ -133,6 +133,8 @@ pub fn write_results_from(
     }
     let _serialised = super::library_lock();
     super::quiet_hdf5();
+    // Each chunk is touched once: no cache worth the memory (dropped before the lock).
+    let _cache = super::SmallChunkCache::new();
 
     // Pass 1: the unions, from ids and keys (and presence flags) only.
     let mut taken: BTreeMap<&Path, Vec<usize>> = BTreeMap::new();

@@ -86,6 +86,8 @@ pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
     validate(path, r)?;
     let _serialised = super::library_lock();
     super::quiet_hdf5();
+    // As in the streaming write: each chunk (one increment) is written once.
+    let _cache = super::SmallChunkCache::new();
     let layout = Layout {
         meta: &r.meta,
         dim: r.dim,
