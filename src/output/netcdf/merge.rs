@@ -147,7 +147,7 @@ pub fn merge(parts: &[PathBuf]) -> Result<ResultsFile, NetcdfError> {
         let ix = read_index(p)?;
         out.grain_ids.extend(ix.grain_ids);
         out.contacts.extend(ix.contacts);
-        out.normalise()?;
     }
+    out.normalise()?;
     Ok(out)
 }
