@@ -532,7 +532,7 @@ pub(crate) const STREAM_CHUNK_CACHE: usize = 256 * 1024;
 /// variable, with fully read or written chunks evicted first; dropping it restores the previous
 /// default. Why: the results file is read and written one slice of the `increment` dimension at a
 /// time, and every chunk holds one increment, so a chunk is touched once; netCDF's default cache
-/// (16 MiB or more per variable) would keep the chunks of the last dozens of increments of every
+/// (megabytes per variable) would keep the chunks of the last dozens of increments of every
 /// variable in memory (hundreds of MiB for a file and its sources at 5,000 grains). Chunks larger
 /// than the cache are read and written directly. Construct under [`library_lock`]: the setting is
 /// global to the library.
