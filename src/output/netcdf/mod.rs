@@ -12,6 +12,11 @@
 //! same value back exactly (NaN stays NaN; compare with [`ResultsFile::same_content`]), and
 //! [`merge`] joins part files into what a single run would have written: writing the merged value
 //! gives a file identical in content to the one a single run writes.
+//!
+//! For campaigns too large to hold in memory, [`write_results_from`] writes a file from increments
+//! held in other results files (checkpoints, parts), reading one increment at a time
+//! ([`read_index`], [`read_increment`]); [`MergePlan`] merges parts that way. Both give files
+//! identical in content to [`write_results`] on the same increments.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
@@ -22,13 +27,15 @@ use crate::tensor::{Mat3, Vec3};
 
 mod merge;
 mod read;
+mod stream;
 mod write;
 
 #[cfg(test)]
 mod tests;
 
-pub use merge::merge;
-pub use read::read_results;
+pub use merge::{merge, MergePlan};
+pub use read::{read_increment, read_index, read_results, ResultsIndex};
+pub use stream::{write_results_from, IncrementSource, StreamedFile};
 pub use write::write_results;
 
 /// The value of the global attribute `grainforce_format`, which marks a grainforce results file
@@ -512,6 +519,45 @@ unsafe impl ::netcdf::NcTypeDescriptor for NcStr {
 extern "C" {
     /// Frees strings that netCDF allocated on a get (libnetcdf, linked by `netcdf-sys`).
     fn nc_free_string(len: usize, data: *mut *mut std::ffi::c_char) -> std::ffi::c_int;
+    /// The chunk cache given to every variable of the files opened or created from now on.
+    fn nc_set_chunk_cache(size: usize, nelems: usize, preemption: f32) -> std::ffi::c_int;
+    fn nc_get_chunk_cache(size: *mut usize, nelems: *mut usize, preemption: *mut f32) -> std::ffi::c_int;
+}
+
+/// Per-variable HDF5 chunk cache, bytes, of the files opened or created while a
+/// [`SmallChunkCache`] lives.
+pub(crate) const STREAM_CHUNK_CACHE: usize = 256 * 1024;
+
+/// While it lives, files opened or created get a chunk cache of [`STREAM_CHUNK_CACHE`] bytes per
+/// variable, with fully read or written chunks evicted first; dropping it restores the previous
+/// default. Why: the results file is read and written one slice of the `increment` dimension at a
+/// time, and every chunk holds one increment, so a chunk is touched once; netCDF's default cache
+/// (megabytes per variable) would keep the chunks of the last dozens of increments of every
+/// variable in memory (hundreds of MiB for a file and its sources at 5,000 grains). Chunks larger
+/// than the cache are read and written directly. Construct under [`library_lock`]: the setting is
+/// global to the library.
+pub(crate) struct SmallChunkCache {
+    saved: Option<(usize, usize, f32)>,
+}
+
+impl SmallChunkCache {
+    pub(crate) fn new() -> Self {
+        let (mut size, mut nelems, mut pre) = (0usize, 0usize, 0f32);
+        // SAFETY: plain out-parameters; the caller holds the library lock.
+        let got = unsafe { nc_get_chunk_cache(&mut size, &mut nelems, &mut pre) } == 0;
+        // SAFETY: as above. A failure leaves the default cache: slower to free, not wrong.
+        let set = unsafe { nc_set_chunk_cache(STREAM_CHUNK_CACHE, 1009, 1.0) } == 0;
+        SmallChunkCache { saved: (got && set).then_some((size, nelems, pre)) }
+    }
+}
+
+impl Drop for SmallChunkCache {
+    fn drop(&mut self) {
+        if let Some((size, nelems, pre)) = self.saved {
+            // SAFETY: restores the values read in `new`, still under the library lock.
+            unsafe { nc_set_chunk_cache(size, nelems, pre) };
+        }
+    }
 }
 
 /// HDF5 prints its error stack to stderr on every failed lookup (netCDF probes attributes that
