@@ -7,14 +7,14 @@
 //! - points: the grain centroids, in the order of the increment's grains, then one point per
 //!   boundary contact at its contact point (and, should a contact name a grain absent from the
 //!   increment, a point at its contact point for that end). Point data: `grain_id` (−1 for the
-//!   contact points), `volume` [m³], `misfit` [1], `flagged` (1 flagged as mis-measured, 0 not,
+//!   contact points), `volume` \[m³\], `misfit` \[1\], `flagged` (1 flagged as mis-measured, 0 not,
 //!   −1 not assessed or not a grain), `stress_measured` and `stress_reconstructed` (9 components,
 //!   row-major `xx xy xz yx yy yz zx zy zz`, Pa, tension positive), and every per-grain extra
 //!   variable of the file by its name;
 //! - cells: one line per contact present, from the centroid of grain_a to that of grain_b (or to
 //!   the contact point of a boundary contact). Cell data: `normal_force` [N, compression
-//!   positive], `tangential_force` [N], `force` (3, N, on grain_a), `force_std` (3, N),
-//!   `grain_a`, `grain_b` (−1 for a boundary contact), `area` [m²], and every per-contact extra
+//!   positive], `tangential_force` \[N\], `force` (3, N, on grain_a), `force_std` (3, N),
+//!   `grain_a`, `grain_b` (−1 for a boundary contact), `area` \[m²\], and every per-contact extra
 //!   variable.
 //!
 //! Values that are unknown are NaN. Arrays are written inline as base64 of little-endian bytes

@@ -3,8 +3,8 @@
 //! 21 whitespace-separated numbers per grain; `#` lines are the header (its names contain
 //! spaces, so columns are by position). Columns: 0 id, 1 completeness, 2 χ², 3–5 `exp_map_c`
 //! (rotation vector, rad, crystal → sample), 6–8 `t_vec_c` (centroid, sample frame, mm),
-//! 9–14 `inv(V_s)` (diagonal, then [1,2], [0,2], [0,1] multiplied by √2), 15–20 `ln(V_s)` (log
-//! strain, sample frame, diagonal then [1,2], [0,2], [0,1] as plain tensor components).
+//! 9–14 `inv(V_s)` (diagonal, then \[1,2\], \[0,2\], \[0,1\] multiplied by √2), 15–20 `ln(V_s)` (log
+//! strain, sample frame, diagonal then \[1,2\], \[0,2\], \[0,1\] as plain tensor components).
 
 use std::path::Path;
 
