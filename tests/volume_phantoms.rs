@@ -366,3 +366,38 @@ fn phantom_truth_matches_closed_forms() {
     assert!((g[0].volume - v).abs() < 1e-9);
     assert!(g[0].centroid.x < s[0].centre.x, "the cut side loses mass");
 }
+
+#[test]
+fn bridged_voxelisation_joins_touching_spheres_on_their_tangent_plane() {
+    let mut joined = 0;
+    for (t, d) in directions().into_iter().enumerate() {
+        // Touching spheres (overlap 0), off the grid.
+        let s = phantom::two_spheres(40, 9.0, 6.0, 0.0, d, Vec3::new(0.13, 0.29, 0.41 + 0.05 * t as f64));
+        let plain = phantom::voxelise::<u16>(&s, [40; 3]);
+        // A lone sphere is not changed by the bridge: only voxels near two surfaces are added.
+        let one = phantom::voxelise_bridged::<u16>(&s[..1], [40; 3], 0.5);
+        assert_eq!(one.data, phantom::voxelise::<u16>(&s[..1], [40; 3]).data);
+        assert_eq!(phantom::voxelise_bridged::<u16>(&s, [40; 3], 0.0).data, plain.data, "bridge 0 is the plain voxelisation");
+        let v = phantom::voxelise_bridged::<u16>(&s, [40; 3], 0.5);
+        // Every voxel of the plain phantom keeps its label; the added ones are near both surfaces.
+        for (idx, (a, b)) in plain.data.iter().zip(&v.data).enumerate() {
+            if *a != 0 {
+                assert_eq!(a, b);
+            } else if *b != 0 {
+                joined += 1;
+                let x = Vec3::new((idx % 40) as f64, ((idx / 40) % 40) as f64, (idx / 1600) as f64);
+                for sp in &s {
+                    assert!((x - sp.centre).norm() <= sp.radius + 0.5, "voxel {x:?} is not within half a voxel of sphere {}", sp.label);
+                }
+            }
+        }
+        let f = extract(&v, &unit());
+        assert_eq!(f.contacts.len(), 1, "direction {d:?}: the touching spheres share faces");
+        let c = &f.contacts[0];
+        // The tangent point, where the radical plane touches both spheres.
+        let tp = s[0].centre + (s[1].centre - s[0].centre).normalize() * 9.0;
+        assert!((c.point - tp).norm() < 0.5, "direction {d:?}: contact point {:?}, tangent point {tp:?}", c.point);
+        assert!(c.faces >= 8, "direction {d:?}: {} faces", c.faces);
+    }
+    assert!(joined > 0);
+}

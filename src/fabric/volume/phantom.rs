@@ -6,6 +6,11 @@
 //! `|x − c|² − R²`. Two overlapping spheres are then separated by their radical plane, which
 //! contains their circle of intersection: the grains are the spheres minus caps, their contact is
 //! the disc of that circle (centre, normal and area in closed form, [`truth`]).
+//!
+//! Spheres that only touch share a voxel face by chance of the grid; [`voxelise_bridged`] also
+//! fills the neck between them (voxels within a given distance of two surfaces), as partial
+//! volume does in a scan, so that every touching pair is a contact (used by the phantom → solver
+//! test, `tests/phantom_solve.rs`).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -112,12 +117,32 @@ pub fn truth(spheres: &[Sphere]) -> (Vec<TrueGrain>, Vec<TrueContact>) {
 /// Voxelises slice `k` of a phantom of `ny × nx` voxels: `spheres` is any superset of the spheres
 /// crossing the slice.
 pub fn slice<T: Label + TryFrom<u32>>(spheres: &[Sphere], k: usize, ny: usize, nx: usize) -> Vec<T> {
+    slice_bridged(spheres, k, ny, nx, 0.0)
+}
+
+/// As [`slice`], and a voxel whose centre lies within `bridge` voxels of the surfaces of two or
+/// more spheres (outside all of them) is solid too, labelled by the same smallest-power rule.
+///
+/// This is the neck that partial-volume blurring fills between touching grains in a CT image:
+/// without it two spheres that touch at a point (or overlap by much less than a voxel) share no
+/// voxel face, and their contact is lost. With `bridge = 0.5` a voxel half inside each of two
+/// grains is solid. The interface between the two grains stays on their radical plane (the
+/// tangent plane of touching spheres), so contact points and normals are not biased; each grain
+/// gains the half of the neck on its side, about `π (6R + 4 bridge) bridge² / 6` voxels per
+/// contact for equal radii `R`: 0.3 % of the volume of a sphere of `R = 8` voxels. Pairs closer
+/// than `2 bridge` voxels without touching become contacts too (they carry no force).
+pub fn slice_bridged<T: Label + TryFrom<u32>>(spheres: &[Sphere], k: usize, ny: usize, nx: usize, bridge: f64) -> Vec<T> {
+    let bridge = bridge.max(0.0);
     let mut lab = vec![T::default(); ny * nx];
     let mut pow = vec![f64::INFINITY; ny * nx];
+    // Per voxel: inside an undilated sphere (bit 0), number of dilated spheres containing it
+    // (saturating, from bit 1): a bridged voxel needs two.
+    let mut cover = if bridge > 0.0 { vec![0u8; ny * nx] } else { Vec::new() };
     let z = k as f64;
     for s in spheres {
+        let rd = s.radius + bridge;
         let dz = z - s.centre.z;
-        let r2 = s.radius * s.radius - dz * dz;
+        let r2 = rd * rd - dz * dz;
         if r2 < 0.0 {
             continue;
         }
@@ -142,12 +167,25 @@ pub fn slice<T: Label + TryFrom<u32>>(spheres: &[Sphere], k: usize, ny: usize, n
             }
             for i in i0..=i1 as usize {
                 let dx = i as f64 - s.centre.x;
-                let p = dx * dx + dy * dy + dz * dz - s.radius * s.radius;
+                let d2 = dx * dx + dy * dy + dz * dz;
+                let p = d2 - s.radius * s.radius;
                 let idx = j * nx + i;
+                if bridge > 0.0 {
+                    let c = &mut cover[idx];
+                    *c = c.saturating_add(2) | (p <= 0.0) as u8;
+                }
                 if p < pow[idx] {
                     pow[idx] = p;
                     lab[idx] = l;
                 }
+            }
+        }
+    }
+    if bridge > 0.0 {
+        // Keep voxels inside a sphere, or in the dilations of at least two.
+        for (l, c) in lab.iter_mut().zip(&cover) {
+            if c & 1 == 0 && *c < 4 {
+                *l = T::default();
             }
         }
     }
@@ -156,21 +194,32 @@ pub fn slice<T: Label + TryFrom<u32>>(spheres: &[Sphere], k: usize, ny: usize, n
 
 /// The whole phantom in memory, `[nz, ny, nx]`.
 pub fn voxelise<T: Label + TryFrom<u32>>(spheres: &[Sphere], shape: [usize; 3]) -> LabelVolume<T> {
+    voxelise_bridged(spheres, shape, 0.0)
+}
+
+/// The whole phantom in memory with the necks of [`slice_bridged`] filled.
+pub fn voxelise_bridged<T: Label + TryFrom<u32>>(spheres: &[Sphere], shape: [usize; 3], bridge: f64) -> LabelVolume<T> {
     let [nz, ny, nx] = shape;
     let mut data = Vec::with_capacity(nz * ny * nx);
-    let by = buckets(spheres, nz);
+    let by = buckets_reaching(spheres, nz, bridge.max(0.0));
     for (k, b) in by.iter().enumerate() {
-        data.extend(slice::<T>(b, k, ny, nx));
+        data.extend(slice_bridged::<T>(b, k, ny, nx, bridge));
     }
     LabelVolume { shape, data }
 }
 
 /// The spheres crossing each z-slice.
 pub fn buckets(spheres: &[Sphere], nz: usize) -> Vec<Vec<Sphere>> {
+    buckets_reaching(spheres, nz, 0.0)
+}
+
+/// The spheres whose dilation by `extra` voxels crosses each z-slice.
+fn buckets_reaching(spheres: &[Sphere], nz: usize, extra: f64) -> Vec<Vec<Sphere>> {
     let mut by = vec![Vec::new(); nz];
     for s in spheres {
-        let k0 = (s.centre.z - s.radius).ceil().max(0.0) as usize;
-        let k1 = (s.centre.z + s.radius).floor();
+        let r = s.radius + extra;
+        let k0 = (s.centre.z - r).ceil().max(0.0) as usize;
+        let k1 = (s.centre.z + r).floor();
         if k1 < 0.0 {
             continue;
         }
@@ -184,12 +233,17 @@ pub fn buckets(spheres: &[Sphere], nz: usize) -> Vec<Vec<Sphere>> {
 /// Writes the phantom as a multi-page 16-bit TIFF, one page per z-slice, generating one slice at
 /// a time (so a 512³ phantom needs no 512³ buffer).
 pub fn write_tiff_u16(path: &std::path::Path, spheres: &[Sphere], shape: [usize; 3]) -> Result<(), String> {
+    write_tiff_u16_bridged(path, spheres, shape, 0.0)
+}
+
+/// As [`write_tiff_u16`], with the necks of [`slice_bridged`] filled.
+pub fn write_tiff_u16_bridged(path: &std::path::Path, spheres: &[Sphere], shape: [usize; 3], bridge: f64) -> Result<(), String> {
     let [nz, ny, nx] = shape;
     let f = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut enc = tiff::encoder::TiffEncoder::new(std::io::BufWriter::new(f)).map_err(|e| e.to_string())?;
-    let by = buckets(spheres, nz);
+    let by = buckets_reaching(spheres, nz, bridge.max(0.0));
     for (k, b) in by.iter().enumerate() {
-        let s = slice::<u16>(b, k, ny, nx);
+        let s = slice_bridged::<u16>(b, k, ny, nx, bridge);
         enc.write_image::<tiff::encoder::colortype::Gray16>(nx as u32, ny as u32, &s).map_err(|e| e.to_string())?;
     }
     Ok(())
