@@ -142,7 +142,7 @@ fn tiff_written_here_matches_memory_and_tables_round_trip() {
     for (a, b) in c.iter().zip(&f.contacts) {
         assert_eq!(a.id, b.id);
         assert!((a.normal.unwrap() - b.normal).norm() < 1e-12);
-        assert!((a.area.unwrap() - b.area).abs() < 1e-12 * b.area);
+        assert!((a.area.unwrap() - b.area).abs() <= 1e-12 * b.area, "contact {}: area {:?} vs {}", b.id, a.area, b.area);
     }
     let text = std::fs::read_to_string(out.join("contacts.csv")).unwrap();
     assert!(text.contains("phantom.tif") && text.contains("voxel_size: 6.5e-6 m"), "provenance header");

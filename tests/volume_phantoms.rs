@@ -23,6 +23,7 @@ struct Errors {
     normal: f64,
     iface_normal: f64,
     point: f64,
+    /// Signed: (extracted − true) / true.
     area_rel: f64,
     volume_rel: f64,
     centroid: f64,
@@ -54,7 +55,7 @@ fn two_sphere_errors_with(r: f64, dir: Vec3, shift: Vec3, p: &VolumeParams) -> E
         normal: angle_deg(&c.normal, &t.normal),
         iface_normal: angle_deg(&c.interface_normal, &t.normal),
         point: (c.point - t.point).norm(),
-        area_rel: (c.area - t.area).abs() / t.area,
+        area_rel: (c.area - t.area) / t.area,
         volume_rel,
         centroid,
     }
@@ -81,28 +82,35 @@ fn two_spheres_errors_shrink_with_voxel_size() {
         let mut mean_n = 0.0;
         let mut mean_i = 0.0;
         let mut cnt = 0.0;
+        let mut areas = Vec::new();
         for d in directions() {
             for sh in shifts {
                 let e = two_sphere_errors(r, d, sh);
-                for (k, v) in [e.normal, e.iface_normal, e.point, e.area_rel, e.volume_rel, e.centroid].into_iter().enumerate() {
+                for (k, v) in [e.normal, e.iface_normal, e.point, e.area_rel.abs(), e.volume_rel, e.centroid].into_iter().enumerate() {
                     w[k] = w[k].max(v);
                 }
                 mean_n += e.normal;
                 mean_i += e.iface_normal;
                 cnt += 1.0;
+                areas.push((d, e.area_rel));
             }
         }
+        let area_mean = areas.iter().map(|a| a.1).sum::<f64>() / cnt;
+        // Faces of an axis parallel to the interface (a normal with a zero component) sit at one
+        // sub-voxel offset only, so their share of the curvature ring is all or nothing: the
+        // oblique interfaces average over offsets.
+        let area_oblique = areas.iter().filter(|(d, _)| d.iter().all(|v| v.abs() > 0.05 * d.norm())).map(|a| a.1.abs()).fold(0.0, f64::max);
         println!(
-            "R = {r:>4} voxels: max errors: normal {:.2}° (interface faces only {:.2}°; means {:.2}° vs {:.2}°), point {:.3} vx, area {:.1}%, volume {:.2}%, centroid {:.3} vx",
-            w[0], w[1], mean_n / cnt, mean_i / cnt, w[2], 100.0 * w[3], 100.0 * w[4], w[5]
+            "R = {r:>4} voxels: max errors: normal {:.2}° (interface faces only {:.2}°; means {:.2}° vs {:.2}°), point {:.3} vx, area {:.1}% (mean {:+.1}%, oblique max {:.1}%), volume {:.2}%, centroid {:.3} vx",
+            w[0], w[1], mean_n / cnt, mean_i / cnt, w[2], 100.0 * w[3], 100.0 * area_mean, 100.0 * area_oblique, 100.0 * w[4], w[5]
         );
-        worst_by_r.push((r, w, mean_n / cnt, mean_i / cnt));
+        worst_by_r.push((r, w, mean_n / cnt, mean_i / cnt, area_mean, area_oblique));
     }
     // The bound: normal error under 3° at 10 voxels per radius.
     let at10 = worst_by_r[1].1;
     assert!(at10[0] < 3.0, "normal error {:.2}° at R = 10 voxels", at10[0]);
     assert!(at10[0] < 1.5, "normal error {:.2}° at R = 10 voxels: the ball estimate regressed", at10[0]);
-    for (r, w, mn, mi) in &worst_by_r {
+    for (r, w, mn, mi, _, _) in &worst_by_r {
         // Voxel counting: volume within a few % even at 6 voxels per radius; centroid within
         // a fraction of a voxel; contact point within a voxel.
         assert!(w[4] < 0.05, "volume error {} at R = {r}", w[4]);
@@ -114,10 +122,49 @@ fn two_spheres_errors_shrink_with_voxel_size() {
     // Errors shrink as the voxels get smaller (R in voxels grows).
     assert!(worst_by_r[2].1[0] < worst_by_r[0].1[0], "normal error does not shrink");
     assert!(worst_by_r[2].1[4] < worst_by_r[0].1[4], "volume error does not shrink");
-    // The voxel interface also covers the ring around the true disc where the two surfaces are
-    // less than about a voxel apart, so the area is biased high; the bias shrinks with the voxel.
+    // Area with the curvature ring removed: mean bias a few % (it was +47, +28, +19 % at R = 6,
+    // 10, 16 without), oblique interfaces within 15 % at R = 16 (the scatter is the grid: a
+    // disc of ~70 voxel faces); errors shrink with the voxel.
+    let (m10, m16) = (worst_by_r[1].4, worst_by_r[2].4);
+    assert!(m10.abs() < 0.12 && m16.abs() < 0.06, "area bias {m10} at R = 10, {m16} at R = 16");
+    assert!(worst_by_r[2].5 < 0.15, "oblique area error {} at R = 16", worst_by_r[2].5);
+    assert!(worst_by_r[2].5 < worst_by_r[0].5, "area error does not shrink");
     assert!(worst_by_r[2].1[3] < 0.4, "area error {}", worst_by_r[2].1[3]);
-    assert!(worst_by_r[2].1[3] < worst_by_r[0].1[3], "area error does not shrink");
+    // Without the correction the same spheres are biased high by the ring.
+    let mut raw = unit();
+    raw.area_curvature_correction = false;
+    let biased: f64 = directions().iter().map(|d| two_sphere_errors_with(16.0, *d, shifts[1], &raw).area_rel).sum::<f64>() / 6.0;
+    assert!(biased > 0.12, "uncorrected mean area error {biased} at R = 16");
+}
+
+#[test]
+fn curvature_correction_makes_wall_contact_areas_unbiased() {
+    // A sphere pushed through the xmin face (at i = −½) by t voxels: the exact contact is the
+    // disc of radius² R² − (R − t)² on that plane.
+    let mut p = unit();
+    p.domain_boundaries = vec![(Face::XMin, "wall".into())];
+    for r in [8.0, 16.0] {
+        let mut errs = Vec::new();
+        let mut raw_errs = Vec::new();
+        for (t, (dy, dz)) in [(0.1, (0.0, 0.0)), (0.05, (0.3, 0.7)), (0.15, (0.5, 0.25)), (0.08, (0.9, 0.1)), (0.12, (0.61, 0.37))] {
+            let t = t * r;
+            let n = (2.0 * r + 6.0) as usize;
+            let c = Vec3::new(r - t - 0.5, n as f64 / 2.0 + dy, n as f64 / 2.0 + dz);
+            let s = [phantom::Sphere { label: 1, centre: c, radius: r }];
+            let v = phantom::voxelise::<u16>(&s, [n, n, n]);
+            let exact = std::f64::consts::PI * (r * r - (r - t) * (r - t));
+            for (corr, out) in [(true, &mut errs), (false, &mut raw_errs)] {
+                p.area_curvature_correction = corr;
+                let f = extract(&v, &p);
+                assert_eq!(f.contacts.len(), 1);
+                out.push((f.contacts[0].area - exact) / exact);
+            }
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        println!("R = {r}: wall contact area error, corrected: mean {:+.3} (each {errs:.3?}); uncorrected: mean {:+.3}", mean(&errs), mean(&raw_errs));
+        assert!(mean(&errs).abs() < 0.1, "R = {r}: corrected mean {}", mean(&errs));
+        assert!(mean(&raw_errs) > 0.2, "R = {r}: uncorrected mean {}", mean(&raw_errs));
+    }
 }
 
 #[test]
@@ -205,6 +252,8 @@ fn cuboids_give_exact_moments_area_and_normal() {
     paint(&mut v, 9, (7, 10), (3, 7), (4, 7));
     let mut p = VolumeParams::new(2e-6);
     p.origin = Vec3::new(1e-3, -2e-3, 5e-4);
+    // Flat faces in contact: no curvature ring to remove.
+    p.area_curvature_correction = false;
     let f = extract(&v, &p);
     let h = 2e-6;
     let g = &f.grains[0];
@@ -401,3 +450,4 @@ fn bridged_voxelisation_joins_touching_spheres_on_their_tangent_plane() {
     }
     assert!(joined > 0);
 }
+
