@@ -265,3 +265,38 @@ fn compressed_and_bigtiff_pages_decode_identically() {
         assert_eq!(f.contacts, want.contacts, "{name}");
     }
 }
+
+#[test]
+fn cli_area_correction_flag() {
+    // `grainforce fabric` writes the library's areas: curvature-corrected by default, face counts
+    // with --no-area-correction.
+    let d = tempfile::tempdir().unwrap();
+    let (path, _) = phantom_tiff(d.path());
+    let units = InputUnits::default();
+    for (flag, correct) in [(None, true), (Some("--no-area-correction"), false)] {
+        let out = d.path().join(format!("out_{correct}"));
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_grainforce"));
+        cmd.arg("fabric").arg(&path).args(["--voxel-size", "6.5um", "--origin", "1e-3,2e-3,-3e-3", "-q", "-o"]).arg(&out);
+        if let Some(f) = flag {
+            cmd.arg(f);
+        }
+        let st = cmd.output().unwrap();
+        assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+        let mut p = params();
+        p.area_curvature_correction = correct;
+        let lib = extract_fabric(&path, &p, &no_progress).unwrap();
+        let c = read_contacts(&out.join("contacts.csv"), Dim::Three, &units).unwrap();
+        assert_eq!(c.len(), lib.contacts.len());
+        assert!(!c.is_empty());
+        for (a, b) in c.iter().zip(&lib.contacts) {
+            assert!((a.area.unwrap() - b.area).abs() <= 1e-12 * b.area, "{flag:?}: contact {}: {:?} vs {}", b.id, a.area, b.area);
+        }
+        let sum: f64 = lib.contacts.iter().map(|c| c.area).sum();
+        let raw: f64 = lib.contacts.iter().map(|c| c.faces as f64 * 6.5e-6 * 6.5e-6 / c.normal.abs().sum()).sum();
+        if correct {
+            assert!(sum < 0.9 * raw, "the correction removes the ring: {sum} vs {raw}");
+        } else {
+            assert!((sum - raw).abs() < 1e-9 * raw);
+        }
+    }
+}

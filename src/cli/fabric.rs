@@ -33,6 +33,7 @@ pub(super) fn run(a: FabricArgs) -> Result<i32, CliError> {
     p.dataset = a.dataset.clone();
     p.min_area_voxels = a.min_area;
     p.exclude_cut = a.exclude_cut;
+    p.area_curvature_correction = !a.no_area_correction;
     for b in &a.boundary {
         let (face, name) = pair(b, "--boundary")?;
         let face: Face = face.parse().map_err(|e| CliError::usage(anyhow::anyhow!("--boundary '{b}': {e}")))?;

@@ -391,6 +391,13 @@ pub struct FabricArgs {
     /// Leave out grains cut by the field of view (they cannot be balanced).
     #[arg(long)]
     pub exclude_cut: bool,
+    /// Contact areas as face counts only, without removing the curvature ring.
+    ///
+    /// By default the area is (F − π R*) h² / ‖n‖₁: the F shared faces less the ring that two
+    /// convex grains closer than a voxel add (R* = 1/(1/R_a + 1/R_b) from the equivalent radii).
+    /// Use this flag for grains in contact along flat faces, which have no such ring.
+    #[arg(long)]
+    pub no_area_correction: bool,
     /// Output format.
     #[arg(long, value_enum, default_value = "csv")]
     pub format: FabricFormat,
