@@ -561,11 +561,13 @@ impl Plan {
 /// → −4 % at 16; a sphere against a domain face: +33 % → −4 % at 16). What remains is of higher
 /// order: against a flat face the exact ring is `π (R − t − ¼)` for an overlap `t`, a little less
 /// than `π R`. Single contacts scatter by ~10 % around that (the grid's aliasing of a disc of
-/// ~100 faces; all-or-nothing for an interface normal to a grid axis). The equivalent radius stands for the
-/// radius of curvature, which is right for spheres and roughly right for rounded grains; for
-/// flat faces in contact (cuboids, crushed grains) there is no ring and the correction removes
-/// area that is real: turn it off ([`VolumeParams::area_curvature_correction`]). A contact of
-/// fewer than `π R*` faces, consistent with two grains that only touch, gets area 0.
+/// ~100 faces; all or nothing for an interface normal to a grid axis).
+///
+/// The equivalent radius stands for the radius of curvature, which is right for spheres and
+/// roughly right for rounded grains; for flat faces in contact (cuboids, crushed grains) there is
+/// no ring and the correction removes area that is real: turn it off
+/// ([`VolumeParams::area_curvature_correction`]). A contact of fewer than `π R*` faces,
+/// consistent with two grains that only touch, gets area 0.
 pub fn contact_area(faces: u64, r_star: f64, norm1: f64, correct: bool) -> f64 {
     let f = faces as f64;
     let f = if correct && r_star.is_finite() { (f - std::f64::consts::PI * r_star).max(0.0) } else { f };

@@ -120,7 +120,7 @@ pub fn slice<T: Label + TryFrom<u32>>(spheres: &[Sphere], k: usize, ny: usize, n
     slice_bridged(spheres, k, ny, nx, 0.0)
 }
 
-/// As [`slice`], and a voxel whose centre lies within `bridge` voxels of the surfaces of two or
+/// As [`slice()`], and a voxel whose centre lies within `bridge` voxels of the surfaces of two or
 /// more spheres (outside all of them) is solid too, labelled by the same smallest-power rule.
 ///
 /// This is the neck that partial-volume blurring fills between touching grains in a CT image:
