@@ -67,7 +67,7 @@
 //! 0.13, 0.11, 0.11, 0.085 (RMS).
 //!
 //! `cargo test --test phantom_solve -- --nocapture` prints the errors; the larger variant
-//! (`R = 24`) is `#[ignore]`d.
+//! (`R = 24` and `32`) is `#[ignore]`d.
 
 use std::collections::HashMap;
 use std::path::Path;
