@@ -208,12 +208,17 @@ fn full_manifest_reads() {
     assert_eq!(m.strain_std, Some(1e-5));
     assert!(matches!(m.increments[0].stress, StressSpec::Strain { format: StrainFormat::Hexrd, .. }));
     match &m.increments[1].fabric {
-        FabricSpec::Volume { dataset, voxel_size, .. } => {
+        FabricSpec::Volume { dataset, voxel_size, area_correction, .. } => {
             assert_eq!(dataset.as_deref(), Some("/labels"));
             assert!(close(*voxel_size, 6.5e-6));
+            assert!(*area_correction, "on by default");
         }
         f => panic!("{f:?}"),
     }
+    // `area_correction = false` turns the curvature correction of the contact areas off.
+    let off = FULL.replacen("voxel_size = \"6.5um\"\n", "voxel_size = \"6.5um\"\narea_correction = false\n", 1);
+    let m = Manifest::from_toml(Path::new("full.toml"), &off).unwrap();
+    assert!(matches!(m.increments[1].fabric, FabricSpec::Volume { area_correction: false, .. }));
 }
 
 #[test]

@@ -116,13 +116,14 @@ pub fn load_increment(m: &Manifest, inc: &IncrementSpec) -> Result<LoadedIncreme
             need_file(m, inc, "fabric", path)?;
             h5tables::read_h5_fabric(path, m.dim, &m.units, boundaries, &m.path)?
         }
-        FabricSpec::Volume { labels, dataset, voxel_size, origin } => {
+        FabricSpec::Volume { labels, dataset, voxel_size, origin, area_correction } => {
             need_file(m, inc, "labels", labels)?;
             // Each declared boundary with an axis-aligned outward normal is that face of the imaged
             // domain (outward −x: xmin, …): the grains touching the face touch the boundary.
             let mut p = crate::fabric::volume::VolumeParams::new(*voxel_size);
             p.origin = *origin;
             p.dataset = dataset.clone();
+            p.area_curvature_correction = *area_correction;
             for b in &boundaries {
                 let face = ["xmin", "xmax", "ymin", "ymax", "zmin", "zmax"].iter().enumerate().find(|(k, _)| {
                     let mut n = crate::tensor::Vec3::zeros();

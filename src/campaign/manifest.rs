@@ -138,6 +138,9 @@ pub enum FabricSpec {
         voxel_size: f64,
         /// Position of the first voxel's centre, m.
         origin: Vec3,
+        /// Remove the curvature ring from the contact areas (`area_correction`, default true;
+        /// false for flat-faced grains: see `fabric::volume::VolumeParams`).
+        area_correction: bool,
     },
 }
 
@@ -324,6 +327,8 @@ struct RawIncrement {
     voxel_size: Option<toml::Value>,
     #[serde(default)]
     origin: Option<Vec<f64>>,
+    #[serde(default)]
+    area_correction: Option<bool>,
     #[serde(default)]
     stress: Option<String>,
     #[serde(default)]
@@ -907,7 +912,7 @@ fn increment_spec(
                 None => Vec3::zeros(),
                 Some(o) => vec_of(o, dim, units.length()).map_err(|m| e(InputErrorKind::Value, "origin", m))?,
             };
-            FabricSpec::Volume { labels: l, dataset: r.labels_dataset.clone(), voxel_size, origin }
+            FabricSpec::Volume { labels: l, dataset: r.labels_dataset.clone(), voxel_size, origin, area_correction: r.area_correction.unwrap_or(true) }
         }
         (None, None, None, None) => {
             return Err(e(InputErrorKind::Format, "", format!("increment {id} has no fabric: give grains and contacts (tables), fabric (an .h5 tables file) or labels (a labelled volume)")))
@@ -927,7 +932,7 @@ fn increment_spec(
         }
     };
     if !matches!(fabric, FabricSpec::Volume { .. }) {
-        for (key, given) in [("labels_dataset", r.labels_dataset.is_some()), ("voxel_size", r.voxel_size.is_some()), ("origin", r.origin.is_some())] {
+        for (key, given) in [("labels_dataset", r.labels_dataset.is_some()), ("voxel_size", r.voxel_size.is_some()), ("origin", r.origin.is_some()), ("area_correction", r.area_correction.is_some())] {
             if given {
                 return Err(e(InputErrorKind::Format, key, format!("{key} is for a labelled volume (labels = …)")));
             }
