@@ -447,31 +447,15 @@ pub fn contact_blocks(sys: &System) -> Vec<Vec<usize>> {
 /// force, moment or stress rows (each grain–grain contact lies in two blocks). Unknowns that no
 /// grain row touches (none in a valid system) get a block of their own.
 pub fn grain_blocks(sys: &System) -> Vec<Vec<usize>> {
-    let k = sys.k.as_ref();
-    let (cp, ri) = (k.symbolic().col_ptr(), k.symbolic().row_idx());
-    let ng = sys.grain_row.len();
-    let mut blocks: Vec<Vec<usize>> = vec![Vec::new(); ng];
+    let mut blocks: Vec<Vec<usize>> = vec![Vec::new(); sys.grain_row.len()];
     let mut orphans = Vec::new();
-    for &(first, n) in sys.contact_unknowns.iter().filter(|c| c.1 > 0) {
-        // The grains of the contact, from the rows of its first unknown (all its unknowns share
-        // them).
-        let mut grains: [usize; 2] = [usize::MAX; 2];
-        for p in cp[first]..cp[first + 1] {
-            let row = sys.rows[ri[p]];
-            if matches!(row.kind, RowKind::BoundaryTotal(_)) {
-                continue;
-            }
-            if grains[0] == usize::MAX {
-                grains[0] = row.owner;
-            } else if grains[0] != row.owner && grains[1] == usize::MAX {
-                grains[1] = row.owner;
-            }
-        }
+    for (grains, unknowns) in contact_grains(sys) {
         if grains[0] == usize::MAX {
-            orphans.push((first..first + n as usize).collect());
+            orphans.push(unknowns.collect());
+            continue;
         }
         for g in grains.into_iter().filter(|&g| g != usize::MAX) {
-            blocks[g].extend(first..first + n as usize);
+            blocks[g].extend(unknowns.clone());
         }
     }
     blocks.retain(|b| !b.is_empty());

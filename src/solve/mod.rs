@@ -392,7 +392,7 @@ pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport
 /// condition it reports, `√(λ_max / min_G λ_min(G_UU))`, is a lower bound on `cond(WK)` (the
 /// solve raises it to the Krylov lower bound of [`iterative::IterativeOutcome::condition_lower_bound`]
 /// where that is larger).
-pub fn analyse_local(sys: &System, fabric: &Fabric, w: &[f64], limit: f64) -> RankReport {
+pub fn analyse_local(sys: &System, w: &[f64], limit: f64) -> RankReport {
     use rayon::prelude::*;
     let n = sys.unknowns.len();
     if n == 0 {
@@ -401,13 +401,6 @@ pub fn analyse_local(sys: &System, fabric: &Fabric, w: &[f64], limit: f64) -> Ra
     let kw = weighted(sys, w);
     let lmax = power_iteration(&kw, 30);
     let thresh = lmax / (limit * limit);
-    let mut grain_contacts = vec![Vec::new(); fabric.grains.len()];
-    for (ci, c) in fabric.contacts.iter().enumerate() {
-        grain_contacts[c.a].push(ci);
-        if let crate::fabric::Partner::Grain(b) = c.b {
-            grain_contacts[b].push(ci);
-        }
-    }
     let (cp, ri, val) = (kw.symbolic().col_ptr(), kw.symbolic().row_idx(), kw.val());
     let dot = |i: usize, j: usize| -> f64 {
         // Sorted row indices: a merge.
@@ -425,14 +418,11 @@ pub fn analyse_local(sys: &System, fabric: &Fabric, w: &[f64], limit: f64) -> Ra
         }
         s
     };
-    // Per grain: (smallest eigenvalue or pivot bound, null directions' unknowns).
-    let per: Vec<(f64, Vec<Vec<(usize, f64)>>)> = grain_contacts
+    // Per grain (its contacts' unknowns, as the Schwarz preconditioner groups them): the smallest
+    // eigenvalue or a pivot bound, and the null directions' unknowns.
+    let per: Vec<(f64, Vec<Vec<(usize, f64)>>)> = iterative::grain_blocks(sys)
         .par_iter()
-        .map(|cs| {
-            let u: Vec<usize> = cs.iter().flat_map(|&ci| {
-                let (first, k) = sys.contact_unknowns[ci];
-                first..first + k as usize
-            }).collect();
+        .map(|u| {
             let k = u.len();
             if k == 0 {
                 return (f64::INFINITY, vec![]);
@@ -581,11 +571,11 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
     };
     let iterative = params.method == Method::LeastSquares && backend == Backend::Iterative;
     let normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
-    let rank = if params.skip_analysis {
+    let mut rank = if params.skip_analysis {
         None
     } else {
         let r = if iterative {
-            analyse_local(sys, fabric, &w, params.rank_condition_limit)
+            analyse_local(sys, &w, params.rank_condition_limit)
         } else {
             analyse_normal(sys, normal.as_ref().expect("formed for the analysis"), params.rank_condition_limit)
         };
@@ -595,7 +585,6 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         }
         Some(r)
     };
-    let mut rank = rank;
     let (x, iterations, conic_status) = match params.method {
         Method::LeastSquares => match backend {
             Backend::Auto => unreachable!("resolved above"),
@@ -905,7 +894,7 @@ mod tests {
         let (rank, exact) = dense::rank_and_condition(&sys, &w, 1e-10);
         assert_eq!(rank, sys.unknowns.len());
         let full = analyse(&sys, &w, 1e8);
-        let local = analyse_local(&sys, &syn.fabric, &w, 1e8);
+        let local = analyse_local(&sys, &w, 1e8);
         assert!(full.full_rank && local.full_rank && local.local && !full.local);
         assert_eq!(local.rank, sys.unknowns.len());
         assert!(local.condition <= exact * (1.0 + 1e-9) && local.condition > 1.0, "{} vs {exact}", local.condition);
