@@ -158,6 +158,7 @@ impl Settings {
         if let Method::Conic { friction } = p.method {
             v.push(("friction".into(), friction.map_or("none (no tension only)".into(), |f| format!("{f}"))));
             v.push(("tikhonov".into(), format!("{}", p.tikhonov)));
+            v.push(("conic_solver".into(), format!("{:?}", p.conic_solver).to_lowercase()));
         }
         v.push(("backend".into(), format!("{:?}", p.backend).to_lowercase()));
         v.push(("weighting".into(), format!("{:?}", p.weighting).to_lowercase()));

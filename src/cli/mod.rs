@@ -93,6 +93,9 @@ pub struct RunArgs {
     /// Linear-algebra backend of the least-squares solve.
     #[arg(long, value_enum)]
     pub backend: Option<BackendArg>,
+    /// Solver of --method conic (default auto: clarabel up to 20,000 unknowns, ADMM beyond).
+    #[arg(long, value_enum)]
+    pub conic_solver: Option<ConicSolverArg>,
     /// Tikhonov regularisation weight (scaled units) for --method conic.
     #[arg(long, value_name = "TAU")]
     pub tikhonov: Option<f64>,
@@ -133,7 +136,7 @@ impl RunArgs {
     /// The solver parameters: the flags over the manifest's `[solver]`; `None` if no flag is given.
     pub fn solver(&self, defaults: &crate::solve::SolveParams) -> Result<Option<crate::solve::SolveParams>, String> {
         use crate::solve::{Backend, Method, Weighting};
-        if self.method.is_none() && self.friction.is_none() && self.backend.is_none() && self.tikhonov.is_none() && !self.unweighted {
+        if self.method.is_none() && self.friction.is_none() && self.backend.is_none() && self.conic_solver.is_none() && self.tikhonov.is_none() && !self.unweighted {
             return Ok(None);
         }
         let mut p = *defaults;
@@ -161,6 +164,9 @@ impl RunArgs {
                 BackendArg::Dense => Backend::DenseSvd,
                 BackendArg::Iterative => Backend::Iterative,
             };
+        }
+        if let Some(c) = self.conic_solver {
+            p.conic_solver = c.resolve();
         }
         if let Some(t) = self.tikhonov {
             if !(t.is_finite() && t >= 0.0) {
@@ -512,6 +518,27 @@ pub enum BackendArg {
     Iterative,
 }
 
+/// The solver of the conic estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ConicSolverArg {
+    /// `clarabel` up to 20,000 unknowns (≈ 2,000 grains), `admm` beyond.
+    Auto,
+    /// Interior point (clarabel): the reference, to 1e-11.
+    Clarabel,
+    /// Operator splitting (ADMM) with CG x-updates: no factorisation (10⁴ grains and more).
+    Admm,
+}
+
+impl ConicSolverArg {
+    fn resolve(self) -> crate::solve::ConicSolver {
+        match self {
+            ConicSolverArg::Auto => crate::solve::ConicSolver::Auto,
+            ConicSolverArg::Clarabel => crate::solve::ConicSolver::Clarabel,
+            ConicSolverArg::Admm => crate::solve::ConicSolver::Admm,
+        }
+    }
+}
+
 /// Solver options shared by `solve` and `run`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SolverArgs {
@@ -525,6 +552,9 @@ pub struct SolverArgs {
     /// Linear-algebra backend of the least-squares solve.
     #[arg(long, value_enum, default_value = "auto")]
     pub backend: BackendArg,
+    /// Solver of --method conic.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub conic_solver: ConicSolverArg,
     /// Tikhonov regularisation weight (scaled units) for --method conic.
     #[arg(long, value_name = "TAU", default_value_t = 0.0)]
     pub tikhonov: f64,
@@ -563,6 +593,7 @@ impl SolverArgs {
             },
             weighting: if self.unweighted { Weighting::Unit } else { Weighting::Measurement },
             tikhonov: self.tikhonov,
+            conic_solver: self.conic_solver.resolve(),
             ..SolveParams::default()
         })
     }

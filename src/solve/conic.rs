@@ -34,7 +34,6 @@ pub struct ConicOutput {
 /// Solves the conic problem; `w` are the row weights, `friction` μ (`None` = no-tension only).
 pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, tikhonov: f64) -> Result<ConicOutput, SolveError> {
     let n = sys.unknowns.len();
-    let nsd = sys.dim.n();
     let (eq_rows, st_rows) = sys.split_rows();
     let ks = select_rows(sys.k.as_ref(), &st_rows, Some(w));
     let ke = select_rows(sys.k.as_ref(), &eq_rows, None);
@@ -85,76 +84,24 @@ pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, ti
         b.extend(bs.iter().map(|v| -v));
         cones.push(SupportedConeT::SecondOrderConeT(1 + bs.len()));
     }
-    let mut missing = Vec::new();
-    let fs = sys.force_scale;
-    for (ci, c) in fabric.contacts.iter().enumerate() {
-        let (first, nu) = sys.contact_unknowns[ci];
-        if nu == 0 {
-            continue; // fully prescribed: nothing to constrain
-        }
-        let fp = sys.prescribed_force[ci] / fs;
-        let dirs: Vec<(usize, Vec3)> = (first..first + nu as usize).map(|j| (j, sys.directions[j] / fs)).collect();
-        if nu == 1 && sys.unknowns[first].kind == UnknownKind::Normal {
-            // Smooth boundary: s = −λ ≥ 0.
-            let row = b.len();
-            ti.push(row);
-            tj.push(first);
-            tv.push(1.0);
-            b.push(0.0);
-            cones.push(SupportedConeT::NonnegativeConeT(1));
-            continue;
-        }
-        let Some(nrm) = fabric.normal(c) else {
-            missing.push(ci);
-            continue;
-        };
-        let mut push_row = |m: Vec3| {
-            // s = m·f = m·(D x + f_p)  ⇒  A row = −m·D, b = m·f_p.
-            let row = b.len();
-            for &(j, d) in &dirs {
-                let a = -m.dot(&d);
-                if a != 0.0 {
-                    ti.push(row);
-                    tj.push(j);
-                    tv.push(a);
-                }
-            }
-            b.push(m.dot(&fp));
-        };
-        let tangents: Vec<Vec3> = match sys.dim {
-            Dim::Three => {
-                let (t1, t2) = tangent_basis(&nrm);
-                vec![t1, t2]
-            }
-            Dim::Two => vec![Vec3::new(-nrm.y, nrm.x, 0.0)],
-        };
-        match friction {
-            None => {
-                push_row(-nrm);
-                cones.push(SupportedConeT::NonnegativeConeT(1));
-            }
-            Some(mu) if mu == 0.0 => {
-                for t in &tangents {
-                    push_row(*t);
-                }
-                cones.push(SupportedConeT::ZeroConeT(tangents.len()));
-                push_row(-nrm);
-                cones.push(SupportedConeT::NonnegativeConeT(1));
-            }
-            Some(mu) => {
-                push_row(-nrm * mu);
-                for t in &tangents {
-                    push_row(*t);
-                }
-                cones.push(SupportedConeT::SecondOrderConeT(nsd));
+    let cr = cone_rows(sys, fabric, friction)?;
+    for r in 0..cr.len() {
+        let row = b.len();
+        for (j, a) in cr.row(r) {
+            if a != 0.0 {
+                // s = coef·x + offset  ⇒  A row = −coef, b = offset.
+                ti.push(row);
+                tj.push(j);
+                tv.push(-a);
             }
         }
+        b.push(cr.offset[r]);
     }
-    if !missing.is_empty() {
-        return Err(SolveError::MissingNormals {
-            method: "conic".into(),
-            n: missing.len(),
-            first: fabric.describe_contact(missing[0]),
+    for &(kind, len) in &cr.cones {
+        cones.push(match kind {
+            ConeKind::Zero => SupportedConeT::ZeroConeT(len),
+            ConeKind::NonNegative => SupportedConeT::NonnegativeConeT(len),
+            ConeKind::SecondOrder => SupportedConeT::SecondOrderConeT(len),
         });
     }
     let m = b.len();
@@ -191,4 +138,127 @@ fn tikhonov_p(n: usize, tau: f64) -> CscMatrix<f64> {
     }
     let colptr: Vec<usize> = (0..=n).chain(std::iter::once(n)).collect();
     CscMatrix::new(n + 1, n + 1, colptr, (0..n).collect(), vec![tau; n])
+}
+
+/// The kind of one cone block of [`ConeRows`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConeKind {
+    /// `s = 0` (frictionless tangential components).
+    Zero,
+    /// `s ≥ 0` componentwise (no tension, smooth boundaries).
+    NonNegative,
+    /// `s₀ ≥ ‖(s₁, …)‖` (Coulomb: `μ f_n ≥ |f_t|`).
+    SecondOrder,
+}
+
+/// The contact constraints of the physically admissible estimator as `s = C x + c ∈ 𝒦`, one small
+/// block per contact (a row involves only its own contact's unknowns): the rows are stored densely
+/// over the contact's unknowns, and consecutive rows form the cones of `cones`.
+#[derive(Debug, Clone, Default)]
+pub struct ConeRows {
+    /// First unknown of each row.
+    pub first: Vec<usize>,
+    /// How many unknowns each row spans (its contact's).
+    pub count: Vec<u8>,
+    /// Start of each row's coefficients in `coef`.
+    pub start: Vec<usize>,
+    /// Coefficients, row after row.
+    pub coef: Vec<f64>,
+    /// `c`: the prescribed part (scaled).
+    pub offset: Vec<f64>,
+    /// Consecutive cone blocks over the rows: kind and length.
+    pub cones: Vec<(ConeKind, usize)>,
+}
+
+impl ConeRows {
+    /// Rows.
+    pub fn len(&self) -> usize {
+        self.offset.len()
+    }
+
+    /// Whether there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.offset.is_empty()
+    }
+
+    /// Row `r` as (unknown, coefficient) pairs.
+    pub fn row(&self, r: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
+        let (f, s) = (self.first[r], self.start[r]);
+        (0..self.count[r] as usize).map(move |k| (f + k, self.coef[s + k]))
+    }
+
+    fn push(&mut self, first: usize, coef: impl Iterator<Item = f64>, offset: f64) {
+        self.first.push(first);
+        self.start.push(self.coef.len());
+        let before = self.coef.len();
+        self.coef.extend(coef);
+        self.count.push((self.coef.len() - before) as u8);
+        self.offset.push(offset);
+    }
+}
+
+/// Builds the contact constraints for friction μ (`None`: no tension only; `Some(0)`:
+/// frictionless): per contact with normal `n` and tangent basis `(t1, t2)`, the Coulomb cone on
+/// `(μ f_n, f·t1, f·t2)` with `f_n = −f·n`; `f_n ≥ 0` alone without friction; `f·t = 0` and
+/// `f_n ≥ 0` when frictionless; `−λ ≥ 0` for a smooth boundary's `f = λ n_B`. With `f = D x + f_p`
+/// (directions and prescribed part, scaled), a row `m·f` is `(m·D) x + m·f_p`.
+pub fn cone_rows(sys: &System, fabric: &Fabric, friction: Option<f64>) -> Result<ConeRows, SolveError> {
+    let mut cr = ConeRows::default();
+    let mut missing = Vec::new();
+    let fs = sys.force_scale;
+    for (ci, c) in fabric.contacts.iter().enumerate() {
+        let (first, nu) = sys.contact_unknowns[ci];
+        if nu == 0 {
+            continue; // fully prescribed: nothing to constrain
+        }
+        let fp = sys.prescribed_force[ci] / fs;
+        let dirs: Vec<Vec3> = (first..first + nu as usize).map(|j| sys.directions[j] / fs).collect();
+        if nu == 1 && sys.unknowns[first].kind == UnknownKind::Normal {
+            // Smooth boundary: s = −λ ≥ 0.
+            cr.push(first, std::iter::once(-1.0), 0.0);
+            cr.cones.push((ConeKind::NonNegative, 1));
+            continue;
+        }
+        let Some(nrm) = fabric.normal(c) else {
+            missing.push(ci);
+            continue;
+        };
+        let mut push_row = |m: Vec3| cr.push(first, dirs.iter().map(|d| m.dot(d)), m.dot(&fp));
+        let tangents: Vec<Vec3> = match sys.dim {
+            Dim::Three => {
+                let (t1, t2) = tangent_basis(&nrm);
+                vec![t1, t2]
+            }
+            Dim::Two => vec![Vec3::new(-nrm.y, nrm.x, 0.0)],
+        };
+        match friction {
+            None => {
+                push_row(-nrm);
+                cr.cones.push((ConeKind::NonNegative, 1));
+            }
+            Some(mu) if mu == 0.0 => {
+                for t in &tangents {
+                    push_row(*t);
+                }
+                push_row(-nrm);
+                cr.cones.push((ConeKind::Zero, tangents.len()));
+                cr.cones.push((ConeKind::NonNegative, 1));
+            }
+            Some(mu) => {
+                push_row(-nrm * mu);
+                for t in &tangents {
+                    push_row(*t);
+                }
+                cr.cones.push((ConeKind::SecondOrder, 1 + tangents.len()));
+            }
+        }
+    }
+    if !missing.is_empty() {
+        return Err(SolveError::MissingNormals {
+            method: "conic".into(),
+            n: missing.len(),
+            first: fabric.describe_contact(missing[0]),
+        });
+    }
+    Ok(cr)
 }

@@ -15,6 +15,7 @@
 //! names the contacts that span the null space instead of returning garbage. [`dense`] is the
 //! dense SVD path of the paper (Remark 6), for small systems and cross-checks.
 
+pub mod admm;
 pub mod conic;
 pub mod dense;
 pub mod iterative;
@@ -80,6 +81,22 @@ pub enum Backend {
 /// 3D).
 pub const AUTO_ITERATIVE_UNKNOWNS: usize = 60_000;
 
+/// Solver of the conic estimator ([`Method::Conic`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConicSolver {
+    /// [`ConicSolver::Clarabel`] up to [`AUTO_ADMM_UNKNOWNS`] unknowns, [`ConicSolver::Admm`]
+    /// beyond (where the interior-point factorisations take minutes).
+    Auto,
+    /// Interior point (`clarabel`, [`conic`]): the reference answer, to 1e-11.
+    Clarabel,
+    /// Operator splitting ([`admm`]): no factorisation, CG x-updates; to 1e-7 relative residuals
+    /// by default; the rank check is [`analyse_local`].
+    Admm,
+}
+
+/// [`ConicSolver::Auto`] switches to ADMM above this many unknowns (≈ 2,000 grains in 3D).
+pub const AUTO_ADMM_UNKNOWNS: usize = 20_000;
+
 /// How rows are weighted.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Weighting {
@@ -106,6 +123,8 @@ pub struct SolveParams {
     pub rank_condition_limit: f64,
     /// Skip the rank analysis (when the caller has done it on the same fabric).
     pub skip_analysis: bool,
+    /// Solver of the conic estimator.
+    pub conic_solver: ConicSolver,
 }
 
 impl Default for SolveParams {
@@ -117,6 +136,7 @@ impl Default for SolveParams {
             tikhonov: 0.0,
             rank_condition_limit: 1e8,
             skip_analysis: false,
+            conic_solver: ConicSolver::Auto,
         }
     }
 }
@@ -569,7 +589,14 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         Backend::Auto => Backend::Normal,
         b => b,
     };
-    let iterative = params.method == Method::LeastSquares && backend == Backend::Iterative;
+    let admm = matches!(params.method, Method::Conic { .. })
+        && match params.conic_solver {
+            ConicSolver::Auto => n > AUTO_ADMM_UNKNOWNS,
+            ConicSolver::Clarabel => false,
+            ConicSolver::Admm => true,
+        };
+    // Neither the iterative least squares nor ADMM factorises: their rank check is local.
+    let iterative = (params.method == Method::LeastSquares && backend == Backend::Iterative) || admm;
     let normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
     let mut rank = if params.skip_analysis {
         None
@@ -610,6 +637,17 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         Method::Equilibrium => {
             let (x, it) = equilibrium(sys, &w);
             (x, it, None)
+        }
+        Method::Conic { friction } if admm => {
+            let out = admm::solve(sys, fabric, &w, friction, params.tikhonov, &admm::AdmmParams::default())?;
+            if !out.converged {
+                return Err(SolveError::Conic {
+                    status: format!("ADMM did not converge in {} iterations (primal residual {:.1e}, dual {:.1e})", out.iterations, out.primal_residual, out.dual_residual),
+                    hint: ": the problem may be infeasible (check the friction coefficient, the boundary totals and the contact normals), or use --conic-solver clarabel".into(),
+                });
+            }
+            let status = format!("Solved (ADMM: {} iterations, {} CG steps, residuals {:.1e} / {:.1e})", out.iterations, out.inner_iterations, out.primal_residual, out.dual_residual);
+            (out.x, out.iterations, Some(status))
         }
         Method::Conic { friction } => {
             let out = conic::solve(sys, fabric, &w, friction, params.tikhonov)?;
@@ -710,7 +748,7 @@ pub fn equilibrium(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
     (z, it)
 }
 
-fn diag_of(h: &faer::sparse::SparseColMat<usize, f64>, j: usize) -> f64 {
+pub(crate) fn diag_of(h: &faer::sparse::SparseColMat<usize, f64>, j: usize) -> f64 {
     let (cp, ri, v) = (h.symbolic().col_ptr(), h.symbolic().row_idx(), h.val());
     (cp[j]..cp[j + 1]).find(|&p| ri[p] == j).map_or(0.0, |p| v[p])
 }

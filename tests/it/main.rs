@@ -8,3 +8,4 @@ mod campaign_run;
 mod cli_solve;
 mod generated;
 mod contact_points;
+mod admm;

@@ -1,0 +1,112 @@
+//! The ADMM conic solver against the interior-point reference (clarabel) and against exact
+//! admissible networks: same answer, every constraint kept.
+
+use crate::common::*;
+use grainforce::assemble::{assemble, AssembleParams, System};
+use grainforce::fabric::{Dim, Fabric};
+use grainforce::solve::admm::{self, AdmmOutput, AdmmParams};
+use grainforce::solve::{row_weights, solve, ConicSolver, Method, Solution, SolveParams, Weighting};
+use grainforce::synth::{generate, perturb_stresses, Noise, NoiseStd, SynthParams};
+use grainforce::tensor::Vec3;
+
+fn conic(sys: &System, fabric: &Fabric, mu: Option<f64>, solver: ConicSolver) -> Solution {
+    let p = SolveParams { method: Method::Conic { friction: mu }, conic_solver: solver, ..Default::default() };
+    solve(sys, fabric, &p).unwrap_or_else(|e| panic!("{solver:?} μ={mu:?}: {e}"))
+}
+
+fn rel_diff(a: &[Vec3], b: &[Vec3]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).norm_squared()).sum();
+    let den: f64 = b.iter().map(|y| y.norm_squared()).sum();
+    (num / den).sqrt()
+}
+
+/// Largest violation of `|f_t| ≤ μ f_n` (and `f_n ≥ 0`) over the contacts, relative to the largest
+/// force.
+fn cone_violation(fabric: &Fabric, forces: &[Vec3], mu: Option<f64>) -> f64 {
+    let fmax = forces.iter().map(|f| f.norm()).fold(0.0, f64::max);
+    let mut worst = 0.0f64;
+    for (c, f) in fabric.contacts.iter().zip(forces) {
+        let Some(n) = fabric.normal(c) else { continue };
+        let fnorm = -f.dot(&n);
+        let ft = (f + n * fnorm).norm();
+        let v = match mu {
+            Some(mu) => ft - mu * fnorm,
+            None => -fnorm,
+        };
+        worst = worst.max(v);
+    }
+    worst / fmax
+}
+
+/// Largest |K_e x − b_e| (scaled rows).
+fn equilibrium_residual(sys: &System, x: &[f64]) -> f64 {
+    let kx = sys.apply(x);
+    (0..kx.len()).filter(|&i| sys.rows[i].kind.is_equilibrium()).map(|i| (kx[i] - sys.b[i]).abs()).fold(0.0, f64::max)
+}
+
+/// ADMM to tight tolerances on the same system as clarabel.
+fn admm_tight(sys: &System, fabric: &Fabric, mu: Option<f64>) -> (Vec<Vec3>, AdmmOutput) {
+    let w = row_weights(sys, Weighting::Measurement);
+    let params = AdmmParams { eps_rel: 1e-8, ..AdmmParams::default() };
+    let out = admm::solve(sys, fabric, &w, mu, 0.0, &params).unwrap();
+    assert!(out.converged, "μ={mu:?}: ADMM did not converge in {} iterations", out.iterations);
+    (sys.forces(&out.x), out)
+}
+
+#[test]
+fn admm_matches_clarabel_with_noise_in_2d_and_3d() {
+    // Noisy stresses: the constraints are active at many contacts, so the two solvers must agree on
+    // a non-trivial optimum, not just on the (admissible) truth.
+    for (dim, n, mu) in [(Dim::Three, 200, Some(0.5)), (Dim::Three, 150, None), (Dim::Three, 150, Some(0.0)), (Dim::Two, 200, Some(0.3))] {
+        let p = SynthParams { dim, n_grains: n, friction: mu.unwrap_or(0.5), seed: 5, ..SynthParams::default() };
+        let syn = generate(&p).unwrap();
+        let mut pn = p.clone();
+        pn.noise = Some(Noise { std: NoiseStd::Relative(0.05) });
+        let noisy = perturb_stresses(&syn, &pn, 17).unwrap();
+        let sys = assemble(&syn.fabric, &noisy, &AssembleParams::default());
+        let reference = conic(&sys, &syn.fabric, mu, ConicSolver::Clarabel);
+        let (forces, out) = admm_tight(&sys, &syn.fabric, mu);
+        let d = rel_diff(&forces, &reference.forces);
+        let v = cone_violation(&syn.fabric, &forces, mu);
+        let imbalance = equilibrium_residual(&sys, &out.x);
+        eprintln!(
+            "{dim:?} {n} grains μ={mu:?}: ADMM vs clarabel {d:.2e}, cone violation {v:.1e}, equilibrium residual {imbalance:.1e} (clarabel {:.1e}), {} iterations, {} CG steps",
+            reference.equilibrium_residual, out.iterations, out.inner_iterations
+        );
+        assert!(d < 1e-5, "{dim:?} μ={mu:?}: ADMM differs from clarabel by {d:.2e}");
+        assert!(v < 1e-6, "{dim:?} μ={mu:?}: cone violated by {v:.2e} of the largest force");
+        // Equilibrium is kept exactly (projection onto K_e x = b_e), not to the ADMM tolerance.
+        assert!(imbalance < 1e-10, "equilibrium residual {imbalance:.2e}");
+    }
+}
+
+#[test]
+fn admm_recovers_exact_admissible_networks() {
+    // Noise-free stresses of an admissible network: the truth is the unique optimum (zero misfit).
+    let p = SynthParams { dim: Dim::Three, n_grains: 250, friction: 0.5, seed: 3, ..SynthParams::default() };
+    let syn = generate(&p).unwrap();
+    let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    let (forces, out) = admm_tight(&sys, &syn.fabric, Some(0.5));
+    let err = max_rel_error(&forces, &syn.true_forces);
+    eprintln!("250 grains, noise-free: max force error {err:.2e}, {} iterations", out.iterations);
+    assert!(err < 1e-5, "max force error {err:.2e}");
+    // Through `solve` with its default (looser) tolerance, the status says which solver ran.
+    let sol = conic(&sys, &syn.fabric, Some(0.5), ConicSolver::Admm);
+    assert!(sol.conic_status.as_deref().unwrap_or("").contains("ADMM"), "{:?}", sol.conic_status);
+    assert!(max_rel_error(&sol.forces, &syn.true_forces) < 1e-4);
+    // Small systems: auto is the interior point.
+    let auto = conic(&sys, &syn.fabric, Some(0.5), ConicSolver::Auto);
+    assert!(!auto.conic_status.as_deref().unwrap_or("").contains("ADMM"), "{:?}", auto.conic_status);
+}
+
+#[test]
+fn admm_reports_non_convergence_instead_of_a_wrong_answer() {
+    let p = SynthParams { dim: Dim::Three, n_grains: 100, friction: 0.5, seed: 3, ..SynthParams::default() };
+    let syn = generate(&p).unwrap();
+    let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    let w = row_weights(&sys, Weighting::Measurement);
+    let out = admm::solve(&sys, &syn.fabric, &w, Some(0.5), 0.0, &AdmmParams { max_iterations: 2, ..AdmmParams::default() }).unwrap();
+    assert!(!out.converged);
+    assert_eq!(out.iterations, 2);
+    assert!(out.primal_residual > 0.0 && out.dual_residual > 0.0);
+}
