@@ -102,3 +102,38 @@ fn solve_reports_bad_input_with_exit_2() {
     assert!(err.contains("c.csv:2: column 'grain_b': contact 1 names grain 3 which is not in the grains table"), "{err}");
     assert!(!d.join("f.csv").exists());
 }
+
+#[test]
+fn conic_solvers_agree_on_dem_tables() {
+    // YADE's triaxial state, no-tension estimator: the interior point (reference) and ADMM from the
+    // command line give the same forces, and the summary says which solver ran.
+    let s = load_dem("triaxial3d-300-step01.json");
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    tables::write_grains(&d.join("grains.csv"), &s.fabric, "dem").unwrap();
+    tables::write_contacts(&d.join("contacts.csv"), &s.fabric, "dem").unwrap();
+    tables::write_stress(&d.join("stress.csv"), &s.fabric, &s.stresses, "dem").unwrap();
+    tables::write_boundaries(&d.join("boundaries.toml"), &s.fabric, "dem").unwrap();
+    let mut forces = Vec::new();
+    for solver in ["clarabel", "admm"] {
+        let out = bin()
+            .current_dir(d)
+            .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "--boundaries", "boundaries.toml"])
+            .args(["--method", "conic", "--conic-solver", solver, "-o", &format!("f_{solver}.csv"), "--summary", &format!("s_{solver}.json")])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{solver}: {}", String::from_utf8_lossy(&out.stderr));
+        let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join(format!("s_{solver}.json"))).unwrap()).unwrap();
+        let status = js["conic_status"].as_str().unwrap_or("").to_string();
+        eprintln!("{solver}: {status}");
+        assert_eq!(status.contains("ADMM"), solver == "admm", "{solver}: {status}");
+        forces.push(read_forces(&d.join(format!("f_{solver}.csv"))));
+    }
+    let num: f64 = forces[0].iter().zip(&forces[1]).map(|(a, b)| (a - b).norm_squared()).sum();
+    let den: f64 = forces[0].iter().map(|a| a.norm_squared()).sum();
+    let d = (num / den).sqrt();
+    eprintln!("ADMM vs clarabel on the DEM tables: {d:.2e}; ADMM vs YADE {:.2e}", max_rel_error(&forces[1], &s.truth));
+    assert!(d < 1e-4, "ADMM vs clarabel on the DEM tables: {d:.2e}");
+    // Both are close to YADE's forces (noise-free stresses: the truth is admissible).
+    assert!(max_rel_error(&forces[1], &s.truth) < 1e-3);
+}
