@@ -16,7 +16,7 @@ use crate::campaign::increment::{read_inputs, IncrementInputs};
 use crate::error::{InputError, InputErrorKind};
 use crate::fabric::Dim;
 use crate::output::atomic::write_atomic;
-use crate::solve::iterative::{IterativeParams, IterativeSystem, WeightedOperator};
+use crate::solve::iterative::{IterativeParams, IterativeSystem};
 use crate::solve::{row_weights, Weighting};
 use crate::synth::{generate, Admissibility, Noise, NoiseStd, SynthParams};
 
@@ -134,9 +134,12 @@ fn parse_value(s: &str) -> Option<f64> {
 
 /// Writes `K.mtx` (`WK`), `b.mtx` (`Wb`), `w.mtx` and, if given, `x.mtx` into `dir`.
 pub fn export_system(dir: &Path, sys: &System, w: &[f64], x: Option<&[f64]>, comment: &str) -> Result<(), crate::output::atomic::WriteError> {
-    let op = WeightedOperator::new(sys, w);
+    // By columns, as Matrix Market's coordinate format is written (the solver's own copies are
+    // u32-indexed and private).
+    let all: Vec<usize> = (0..sys.rows.len()).collect();
+    let wk = crate::solve::sparse::select_rows(sys.k.as_ref(), &all, Some(w));
     let bw: Vec<f64> = sys.b.iter().zip(w).map(|(b, w)| b * w).collect();
-    write_atomic(&dir.join("K.mtx"), |f| write_mtx_sparse(f, op.csc.as_ref(), &format!("{comment}\nW K: the weighted, scaled GEM matrix")))?;
+    write_atomic(&dir.join("K.mtx"), |f| write_mtx_sparse(f, wk.as_ref(), &format!("{comment}\nW K: the weighted, scaled GEM matrix")))?;
     write_atomic(&dir.join("b.mtx"), |f| write_mtx_vector(f, &bw, &format!("{comment}\nW b: the weighted, scaled right-hand side")))?;
     write_atomic(&dir.join("w.mtx"), |f| write_mtx_vector(f, w, &format!("{comment}\nW: the row weights")))?;
     if let Some(x) = x {

@@ -27,11 +27,9 @@
 //! order) and dot products are summed over fixed chunks in a fixed order, so the answer is
 //! bit-identical with 1 or 2 (or any number of) rayon threads.
 
-use faer::sparse::SparseColMatRef;
 use rayon::prelude::*;
 
 use crate::assemble::{RowKind, System};
-use crate::solve::sparse::{select_rows, Csr};
 
 /// Chunk length of the deterministic parallel reductions.
 const CHUNK: usize = 4096;
@@ -181,61 +179,157 @@ pub fn noise_level(sys: &System, w: &[f64]) -> Option<f64> {
 
 /// The weighted operator `WK` stored both by columns (for `(WK)ᵀ r`) and by rows (for `WK p`), so
 /// that both products are parallel gathers.
+///
+/// The iterations are memory-bound (each one streams both copies once), so the copies hold
+/// `u32` row and column indices (12 B per non-zero and copy instead of faer's 16 B): 4·10⁹ rows
+/// or unknowns would need ~10⁹ grains, far beyond any packing that fits in memory. A contact's
+/// columns are not stored as one block with a shared row pattern: with unknowns along the global
+/// axes, component `k` touches only the force row `k`, two moment rows and three stress rows of
+/// each grain, so the union pattern of a contact's three columns is twice each column's and a
+/// blocked copy would stream more bytes, not fewer.
 pub struct WeightedOperator {
-    /// `WK` by columns.
-    pub csc: faer::sparse::SparseColMat<usize, f64>,
-    /// `WK` by rows.
-    pub csr: Csr,
+    nrows: usize,
+    ncols: usize,
+    /// By columns: `col_ptr[j]..col_ptr[j + 1]` index `row_idx`/`col_val` (rows increasing).
+    col_ptr: Vec<usize>,
+    row_idx: Vec<u32>,
+    col_val: Vec<f64>,
+    /// By rows: `row_ptr[i]..row_ptr[i + 1]` index `col_idx`/`row_val` (columns increasing).
+    row_ptr: Vec<usize>,
+    col_idx: Vec<u32>,
+    row_val: Vec<f64>,
 }
 
 impl WeightedOperator {
-    /// `WK` for the system and weights.
+    /// `WK` for the system and weights (`w` one weight per row).
+    ///
+    /// # Panics
+    /// Only if the system has 2³² rows or unknowns or more (see the type's documentation).
     pub fn new(sys: &System, w: &[f64]) -> WeightedOperator {
-        let all: Vec<usize> = (0..sys.rows.len()).collect();
-        let csc = select_rows(sys.k.as_ref(), &all, Some(w));
-        let csr = Csr::from_csc(csc.as_ref());
-        WeightedOperator { csc, csr }
+        let a = sys.k.as_ref();
+        let (m, n) = (a.nrows(), a.ncols());
+        assert!(m <= u32::MAX as usize && n <= u32::MAX as usize, "WeightedOperator: {m} rows × {n} columns exceed u32 indices");
+        let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
+        // faer's columns are sorted, without duplicates (its checked constructor), as the
+        // assembly builds them.
+        let col_ptr = cp[..=n].to_vec();
+        let (lo, hi) = (cp[0], cp[n]);
+        let row_idx: Vec<u32> = ri[lo..hi].par_iter().map(|&r| r as u32).collect();
+        let col_val: Vec<f64> = ri[lo..hi].par_iter().zip(&v[lo..hi]).map(|(&r, &x)| x * w[r]).collect();
+        let col_ptr: Vec<usize> = col_ptr.iter().map(|p| p - lo).collect();
+        // Transpose by counting: entries of each row in increasing column order.
+        let nnz = row_idx.len();
+        let mut row_ptr = vec![0usize; m + 1];
+        for &r in &row_idx {
+            row_ptr[r as usize + 1] += 1;
+        }
+        for i in 0..m {
+            row_ptr[i + 1] += row_ptr[i];
+        }
+        let mut next = row_ptr[..m].to_vec();
+        let mut col_idx = vec![0u32; nnz];
+        let mut row_val = vec![0.0; nnz];
+        for j in 0..n {
+            for p in col_ptr[j]..col_ptr[j + 1] {
+                let r = row_idx[p] as usize;
+                col_idx[next[r]] = j as u32;
+                row_val[next[r]] = col_val[p];
+                next[r] += 1;
+            }
+        }
+        WeightedOperator { nrows: m, ncols: n, col_ptr, row_idx, col_val, row_ptr, col_idx, row_val }
     }
 
     /// Rows.
     pub fn nrows(&self) -> usize {
-        self.csc.nrows()
+        self.nrows
     }
 
     /// Columns (unknowns).
     pub fn ncols(&self) -> usize {
-        self.csc.ncols()
+        self.ncols
+    }
+
+    /// Stored non-zeros (explicit zeros of `K` included).
+    pub fn nnz(&self) -> usize {
+        self.col_val.len()
+    }
+
+    /// Memory of both copies, bytes.
+    pub fn bytes(&self) -> usize {
+        2 * 12 * self.nnz() + 8 * (self.col_ptr.len() + self.row_ptr.len())
+    }
+
+    /// Column `j`: its rows (increasing) and values.
+    pub fn column(&self, j: usize) -> (&[u32], &[f64]) {
+        let r = self.col_ptr[j]..self.col_ptr[j + 1];
+        (&self.row_idx[r.clone()], &self.col_val[r])
+    }
+
+    /// `WK` as a faer matrix (a fresh copy, for code that needs one, e.g. export).
+    pub fn to_csc(&self) -> faer::sparse::SparseColMat<usize, f64> {
+        let row_idx: Vec<usize> = self.row_idx.iter().map(|&r| r as usize).collect();
+        let symbolic = faer::sparse::SymbolicSparseColMat::new_checked(self.nrows, self.ncols, self.col_ptr.clone(), None, row_idx);
+        faer::sparse::SparseColMat::new(symbolic, self.col_val.clone())
     }
 
     /// `y = WK x` (parallel over rows).
     pub fn apply(&self, x: &[f64], y: &mut [f64]) {
-        let c = &self.csr;
-        y.par_chunks_mut(CHUNK).enumerate().for_each(|(k, ch)| {
-            for (o, yi) in ch.iter_mut().enumerate() {
-                let i = k * CHUNK + o;
-                let mut s = 0.0;
-                for q in c.row_ptr[i]..c.row_ptr[i + 1] {
-                    s += c.val[q] * x[c.col[q]];
+        self.apply_norm2(x, y);
+    }
+
+    /// `y = WK x`, returning `‖y‖²` computed in the same pass (summed over the fixed chunks of
+    /// [`dot`], in order: the same bits as `dot(y, y)`).
+    pub fn apply_norm2(&self, x: &[f64], y: &mut [f64]) -> f64 {
+        let (rp, ci, v) = (&self.row_ptr, &self.col_idx, &self.row_val);
+        let parts: Vec<f64> = y
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .map(|(k, ch)| {
+                let mut acc = 0.0;
+                for (o, yi) in ch.iter_mut().enumerate() {
+                    let i = k * CHUNK + o;
+                    let (p0, p1) = (rp[i], rp[i + 1]);
+                    let mut s = 0.0;
+                    for (c, a) in ci[p0..p1].iter().zip(&v[p0..p1]) {
+                        s += a * x[*c as usize];
+                    }
+                    *yi = s;
+                    acc += s * s;
                 }
-                *yi = s;
-            }
-        });
+                acc
+            })
+            .collect();
+        parts.iter().sum()
     }
 
     /// `x = (WK)ᵀ y` (parallel over columns).
     pub fn apply_t(&self, y: &[f64], x: &mut [f64]) {
-        let a = self.csc.as_ref();
-        let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
-        x.par_chunks_mut(CHUNK).enumerate().for_each(|(k, ch)| {
-            for (o, xj) in ch.iter_mut().enumerate() {
-                let j = k * CHUNK + o;
-                let mut s = 0.0;
-                for p in cp[j]..cp[j + 1] {
-                    s += v[p] * y[ri[p]];
+        self.apply_t_norm2(y, x);
+    }
+
+    /// `x = (WK)ᵀ y`, returning `‖x‖²` computed in the same pass (fixed chunks, as [`dot`]).
+    pub fn apply_t_norm2(&self, y: &[f64], x: &mut [f64]) -> f64 {
+        let (cp, ri, v) = (&self.col_ptr, &self.row_idx, &self.col_val);
+        let parts: Vec<f64> = x
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .map(|(k, ch)| {
+                let mut acc = 0.0;
+                for (o, xj) in ch.iter_mut().enumerate() {
+                    let j = k * CHUNK + o;
+                    let (p0, p1) = (cp[j], cp[j + 1]);
+                    let mut s = 0.0;
+                    for (r, a) in ri[p0..p1].iter().zip(&v[p0..p1]) {
+                        s += a * y[*r as usize];
+                    }
+                    *xj = s;
+                    acc += s * s;
                 }
-                *xj = s;
-            }
-        });
+                acc
+            })
+            .collect();
+        parts.iter().sum()
     }
 }
 
@@ -263,7 +357,6 @@ impl BlockPreconditioner {
     /// column dot products).
     pub fn new(op: &WeightedOperator, blocks: Vec<Vec<usize>>) -> BlockPreconditioner {
         let n = op.ncols();
-        let a = op.csc.as_ref();
         let mut bstart = Vec::with_capacity(blocks.len() + 1);
         let mut fstart = Vec::with_capacity(blocks.len() + 1);
         bstart.push(0);
@@ -273,7 +366,7 @@ impl BlockPreconditioner {
             fstart.push(fstart.last().unwrap() + b.len() * b.len());
         }
         let index: Vec<usize> = blocks.concat();
-        let factors: Vec<(Vec<f64>, bool)> = blocks.par_iter().map(|b| block_factor(a, b)).collect();
+        let factors: Vec<(Vec<f64>, bool)> = blocks.par_iter().map(|b| block_factor(op, b)).collect();
         let shifted = factors.iter().filter(|f| f.1).count();
         let factor: Vec<f64> = factors.into_iter().flat_map(|f| f.0).collect();
         let mut cover_ptr = vec![0usize; n + 1];
@@ -350,9 +443,9 @@ impl BlockPreconditioner {
 }
 
 /// The Cholesky factor of `H_BB` for the unknowns `b`, and whether a shift was needed.
-fn block_factor(a: SparseColMatRef<'_, usize, f64>, b: &[usize]) -> (Vec<f64>, bool) {
+fn block_factor(op: &WeightedOperator, b: &[usize]) -> (Vec<f64>, bool) {
     let m = b.len();
-    let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
+    let (cp, ri, v) = (&op.col_ptr, &op.row_idx, &op.col_val);
     let mut h = vec![0.0; m * m];
     for (jj, &j) in b.iter().enumerate() {
         for (ii, &i) in b.iter().enumerate().take(jj + 1) {
@@ -585,10 +678,9 @@ impl IterativeSystem {
         IterativeSystem { op, w: w.to_vec(), precond, params: *params }
     }
 
-    /// Memory held (operator twice, preconditioner), bytes.
+    /// Memory held (operator twice, weights, preconditioner), bytes.
     pub fn bytes(&self) -> usize {
-        let nnz = self.op.csr.val.len();
-        2 * 16 * nnz + 8 * (self.op.nrows() + 2 * self.op.ncols()) + self.precond.as_ref().map_or(0, |p| p.bytes())
+        self.op.bytes() + 8 * self.w.len() + self.precond.as_ref().map_or(0, |p| p.bytes())
     }
 
     /// Least squares for the right-hand side `b` (scaled, unweighted), from zero.
@@ -611,6 +703,10 @@ impl IterativeSystem {
         self.cgls(b, None, params)
     }
 
+    /// The CGLS loop. Per iteration it streams `WK` twice (by rows for `q = WK p` with `‖q‖²`
+    /// fused, by columns for `s = (WK)ᵀ r` with `‖s‖²` fused) and makes two vector passes: `r −= α q`
+    /// and the fused `x += α p; p = z + β p` (the update of `x` is deferred to the pass that
+    /// updates `p`, which reads `p` anyway). Without a preconditioner `z` is `s` itself (no copy).
     fn cgls(&self, b: &[f64], x0: Option<&[f64]>, params: &IterativeParams) -> IterativeOutcome {
         let (m, n) = (self.op.nrows(), self.op.ncols());
         let bw: Vec<f64> = b.iter().zip(&self.w).map(|(b, w)| b * w).collect();
@@ -622,20 +718,30 @@ impl IterativeSystem {
             axpy(-1.0, &q, &mut r);
         }
         let mut s = vec![0.0; n];
-        self.op.apply_t(&r, &mut s);
-        let mut s0 = vec![0.0; n];
-        self.op.apply_t(&bw, &mut s0);
-        let s0_norm = dot(&s0, &s0).sqrt().max(f64::MIN_POSITIVE);
-        drop(s0);
+        let ss = self.op.apply_t_norm2(&r, &mut s);
+        // ‖(WK)ᵀ W b‖: the first `s` itself when starting from zero.
+        let s0_norm = match x0 {
+            None => ss.sqrt(),
+            Some(_) => {
+                let mut s0 = vec![0.0; n];
+                self.op.apply_t_norm2(&bw, &mut s0).sqrt()
+            }
+        }
+        .max(f64::MIN_POSITIVE);
         let mut local = vec![0.0; self.precond.as_ref().map_or(0, |p| p.scratch_len())];
-        let mut z = vec![0.0; n];
-        let precondition = |s: &[f64], z: &mut [f64], local: &mut [f64]| match &self.precond {
-            Some(p) => p.apply(s, z, local),
-            None => z.copy_from_slice(s),
+        // z = M⁻¹ s, only with a preconditioner (otherwise z is s).
+        let mut z = if self.precond.is_some() { vec![0.0; n] } else { Vec::new() };
+        let precondition = |s: &[f64], ss: f64, z: &mut [f64], local: &mut [f64]| -> f64 {
+            match &self.precond {
+                Some(p) => {
+                    p.apply(s, z, local);
+                    dot(s, z)
+                }
+                None => ss,
+            }
         };
-        precondition(&s, &mut z, &mut local);
-        let mut p = z.clone();
-        let mut gamma = dot(&s, &z);
+        let mut gamma = precondition(&s, ss, &mut z, &mut local);
+        let mut p = if self.precond.is_some() { z.clone() } else { s.clone() };
         let threshold = match params.tolerance {
             Tolerance::Relative(rtol) => rtol * dot(&bw, &bw).sqrt(),
             Tolerance::Noise { sigma, factor } => factor * sigma * (n as f64).sqrt(),
@@ -647,19 +753,16 @@ impl IterativeSystem {
         let mut converged = gamma == 0.0;
         let (mut alphas, mut betas) = (Vec::new(), Vec::new());
         while !converged && it < params.max_iterations {
-            self.op.apply(&p, &mut q);
-            let qq = dot(&q, &q);
+            let qq = self.op.apply_norm2(&p, &mut q);
             if !(qq > 0.0) {
                 converged = true;
                 break;
             }
             let alpha = gamma / qq;
             alphas.push(alpha);
-            axpy(alpha, &p, &mut x);
             axpy(-alpha, &q, &mut r);
-            self.op.apply_t(&r, &mut s);
-            precondition(&s, &mut z, &mut local);
-            let gnew = dot(&s, &z);
+            let ss = self.op.apply_t_norm2(&r, &mut s);
+            let gnew = precondition(&s, ss, &mut z, &mut local);
             it += 1;
             // ‖x_k − x_{k+1}‖²_H = α_k γ_k: the window sum estimates ‖e_{k−d+1}‖²_H.
             terms.push_back(alpha * gamma);
@@ -669,6 +772,7 @@ impl IterativeSystem {
             if terms.len() == d || gnew == 0.0 {
                 estimate = terms.iter().sum::<f64>().sqrt();
                 if estimate <= threshold || gnew == 0.0 {
+                    axpy(alpha, &p, &mut x);
                     converged = true;
                     break;
                 }
@@ -676,14 +780,19 @@ impl IterativeSystem {
             let beta = gnew / gamma;
             betas.push(beta);
             gamma = gnew;
-            p.par_chunks_mut(CHUNK).zip(z.par_chunks(CHUNK)).for_each(|(pc, zc)| pc.iter_mut().zip(zc).for_each(|(a, b)| *a = b + beta * *a));
+            let zs: &[f64] = if self.precond.is_some() { &z } else { &s };
+            x.par_chunks_mut(CHUNK).zip(p.par_chunks_mut(CHUNK)).zip(zs.par_chunks(CHUNK)).for_each(|((xc, pc), zc)| {
+                for ((xi, pi), zi) in xc.iter_mut().zip(pc.iter_mut()).zip(zc) {
+                    *xi += alpha * *pi;
+                    *pi = zi + beta * *pi;
+                }
+            });
         }
         // The true normal residual of the returned iterate (r is recurred: recompute it).
         self.op.apply(&x, &mut q);
         r.copy_from_slice(&bw);
         axpy(-1.0, &q, &mut r);
-        self.op.apply_t(&r, &mut s);
-        let normal_residual = dot(&s, &s).sqrt() / s0_norm;
+        let normal_residual = self.op.apply_t_norm2(&r, &mut s).sqrt() / s0_norm;
         betas.truncate(alphas.len().saturating_sub(1));
         let condition_lower_bound = if self.precond.is_none() { ritz_condition(&alphas, &betas) } else { None };
         IterativeOutcome { x, iterations: it, error_estimate: estimate, threshold, normal_residual, converged, condition_lower_bound }
