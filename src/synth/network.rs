@@ -21,6 +21,10 @@ use crate::tensor::{tangent_basis, Vec3};
 /// contact.
 pub(crate) struct Equilibrium {
     pub n_rows: usize,
+    /// Rows of each grain's block (rows `g·rows_per_grain ..`); the walls' rows follow the
+    /// `n_grains` blocks.
+    pub rows_per_grain: usize,
+    pub n_grains: usize,
     /// First variable of each contact, and one past the last (len = contacts + 1).
     pub var_start: Vec<usize>,
     /// Basis vectors of each variable.
@@ -42,6 +46,17 @@ impl Equilibrium {
         for c in 0..self.n_vars() {
             for k in self.col_ptr[c]..self.col_ptr[c + 1] {
                 out[self.row_idx[k]] += self.val[k] * x[c];
+            }
+        }
+        out
+    }
+
+    /// `|K| |x|` (row sums of the magnitudes of the terms): the scale of each row's round-off.
+    fn apply_abs(&self, x: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.n_rows];
+        for c in 0..self.n_vars() {
+            for k in self.col_ptr[c]..self.col_ptr[c + 1] {
+                out[self.row_idx[k]] += (self.val[k] * x[c]).abs();
             }
         }
         out
@@ -125,7 +140,7 @@ pub(crate) fn build(p: &SynthParams, packing: &Packing, contacts: &[GeoContact],
         let snn = wall.normal.dot(&(p.boundary_stress * wall.normal));
         rhs[n_grains * rpg + w] = -snn * wall.area / f0;
     }
-    Equilibrium { n_rows, var_start, basis, col_ptr, row_idx, val, rhs }
+    Equilibrium { n_rows, rows_per_grain: rpg, n_grains, var_start, basis, col_ptr, row_idx, val, rhs }
 }
 
 /// Mean-field guess `f_α = σ · n_α A_α` (the traction of the boundary stress on the grain's
@@ -321,12 +336,107 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     parts.iter().sum()
 }
 
+/// The block row scaling of [`project`]: for each grain, `W_p = Λ^{-1/2} Uᵀ` from the eigen
+/// decomposition `U Λ Uᵀ` of its diagonal block `(K_F K_Fᵀ)_pp` (force and moment rows), with
+/// the eigenvalues below `1e-12 λ_max` (a grain with too few contacts to span its rows) replaced
+/// by `λ_max`, so that `W` stays non-singular without amplifying round-off; each wall row is
+/// scaled by `1/√(K_F K_Fᵀ)_rr`. `W K_F` is then the block-Jacobi preconditioned operator: its
+/// rows of each grain are orthonormal where they are independent.
+struct BlockScaling {
+    /// Rows per grain block.
+    b: usize,
+    /// Rows covered by the grain blocks (`n_grains · b`).
+    grain_rows: usize,
+    /// `W_p`, row-major `b × b` per grain.
+    w: Vec<f64>,
+    /// Scale of each wall row.
+    wall: Vec<f64>,
+}
+
+impl BlockScaling {
+    /// From the free columns of `K` by rows (`row_ptr`, `col_idx`, `rval`; columns increasing
+    /// within each row).
+    fn new(eq: &Equilibrium, row_ptr: &[usize], col_idx: &[usize], rval: &[f64]) -> BlockScaling {
+        let b = eq.rows_per_grain;
+        let grain_rows = eq.n_grains * b;
+        let row_dot = |i: usize, j: usize| -> f64 {
+            let (mut p, mut q) = (row_ptr[i], row_ptr[j]);
+            let mut s = 0.0;
+            while p < row_ptr[i + 1] && q < row_ptr[j + 1] {
+                match col_idx[p].cmp(&col_idx[q]) {
+                    std::cmp::Ordering::Less => p += 1,
+                    std::cmp::Ordering::Greater => q += 1,
+                    std::cmp::Ordering::Equal => {
+                        s += rval[p] * rval[q];
+                        p += 1;
+                        q += 1;
+                    }
+                }
+            }
+            s
+        };
+        let mut w = vec![0.0; grain_rows * b];
+        w.par_chunks_mut(b * b).enumerate().for_each(|(g, wg)| {
+            let base = g * b;
+            let gm = nalgebra::DMatrix::<f64>::from_fn(b, b, |i, j| row_dot(base + i, base + j));
+            let e = nalgebra::SymmetricEigen::new(gm);
+            let lmax = e.eigenvalues.iter().fold(0.0f64, |m, v| m.max(*v));
+            for k in 0..b {
+                let l = e.eigenvalues[k];
+                // A rattler's empty block: any non-singular scaling (its rows are zero).
+                let d = if lmax <= 0.0 { 1.0 } else if l > 1e-12 * lmax { 1.0 / l.sqrt() } else { 1.0 / lmax.sqrt() };
+                for i in 0..b {
+                    wg[k * b + i] = d * e.eigenvectors[(i, k)];
+                }
+            }
+        });
+        let wall = (grain_rows..eq.n_rows)
+            .map(|r| {
+                let d = row_dot(r, r);
+                if d > 0.0 {
+                    1.0 / d.sqrt()
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        BlockScaling { b, grain_rows, w, wall }
+    }
+
+    /// `W v` (`transpose`: `Wᵀ v`).
+    fn apply(&self, v: &[f64], transpose: bool) -> Vec<f64> {
+        let b = self.b;
+        let mut out = vec![0.0; v.len()];
+        let (og, ow) = out.split_at_mut(self.grain_rows);
+        og.par_chunks_mut(b).zip(v[..self.grain_rows].par_chunks(b)).zip(self.w.par_chunks(b * b)).for_each(|((o, vg), wg)| {
+            for i in 0..b {
+                let mut s = 0.0;
+                for k in 0..b {
+                    s += if transpose { wg[k * b + i] } else { wg[i * b + k] } * vg[k];
+                }
+                o[i] = s;
+            }
+        });
+        for ((o, v), w) in ow.iter_mut().zip(&v[self.grain_rows..]).zip(&self.wall) {
+            *o = v * w;
+        }
+        out
+    }
+}
+
 /// Minimal-norm correction onto `K x = rhs`, moving only the `free` variables:
 /// `x ← x + Δ`, `Δ = argmin ‖Δ‖ subject to K_F Δ = rhs − K x`, i.e. `Δ = K_Fᵀ y` with
-/// `K_F K_Fᵀ y = rhs − K x`, found by CGLS on the row-scaled least-squares problem (rows are
-/// dependent where a grain has fewer unknowns than rows, e.g. one contact; CGLS from zero stays in
-/// range(K_Fᵀ) and so gives the minimal-norm correction), with iterative refinement on the true
-/// residual until it is at round-off.
+/// `K_F K_Fᵀ y = rhs − K x`, found by CGLS on the block-row-scaled least-squares problem
+/// `min ‖W(K_F Δ − res)‖` ([`BlockScaling`]: block Jacobi on `K_F K_Fᵀ`; rows are dependent where
+/// a grain has fewer unknowns than rows, e.g. one contact; CGLS from zero stays in
+/// `range(K_Fᵀ Wᵀ)` = `range(K_Fᵀ)` and so gives the minimal-norm correction whatever the
+/// non-singular `W`), with iterative refinement on the true residual until every row is at
+/// round-off: `|res_r| ≤ 32 ε (|rhs_r| + Σ_j |K_rj x_j| + max_j |x_j|)`.
+///
+/// Each CGLS stops when the 2-norm of its recurred scaled residual is a tenth of the root mean
+/// square of the rows' scaled round-off levels, or at `1e-13` of its initial normal residual, or
+/// when it stalls; then the true residual is recomputed (the refinement corrects the
+/// recurrence's drift).
 pub(crate) fn project(eq: &Equilibrium, mut x: Vec<f64>, free: &[bool]) -> Result<Vec<f64>, SynthError> {
     let nv = eq.n_vars();
     let nr = eq.n_rows;
@@ -355,7 +465,8 @@ pub(crate) fn project(eq: &Equilibrium, mut x: Vec<f64>, free: &[bool]) -> Resul
             }
         }
     }
-    let diag: Vec<f64> = (0..nr).map(|r| rval[row_ptr[r]..row_ptr[r + 1]].iter().map(|v| v * v).sum()).collect();
+    let empty: Vec<bool> = (0..nr).map(|r| row_ptr[r] == row_ptr[r + 1]).collect();
+    let scaling = BlockScaling::new(eq, &row_ptr, &col_idx, &rval);
     let kt = |y: &[f64]| -> Vec<f64> {
         (0..nv)
             .into_par_iter()
@@ -363,33 +474,38 @@ pub(crate) fn project(eq: &Equilibrium, mut x: Vec<f64>, free: &[bool]) -> Resul
             .collect()
     };
     let k_mul = |u: &[f64]| -> Vec<f64> { (0..nr).into_par_iter().map(|r| (row_ptr[r]..row_ptr[r + 1]).map(|k| rval[k] * u[col_idx[k]]).sum()).collect() };
+    let a_mul = |u: &[f64]| -> Vec<f64> { scaling.apply(&k_mul(u), false) };
+    let at_mul = |r: &[f64]| -> Vec<f64> { kt(&scaling.apply(r, true)) };
     let scale = eq.rhs.iter().fold(1.0f64, |m, v| m.max(v.abs()));
     let mut best = f64::INFINITY;
     for _outer in 0..8 {
         let kx = eq.apply(&x);
         let res: Vec<f64> = eq.rhs.iter().zip(&kx).map(|(b, k)| b - k).collect();
         for r in 0..nr {
-            if diag[r] == 0.0 && res[r].abs() > 1e-12 * scale {
+            if empty[r] && res[r].abs() > 1e-12 * scale {
                 return Err(SynthError::Infeasible(format!("equilibrium row {r} has no free contact to balance it (a wall without contacts?)")));
             }
         }
-        let rn = res.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let xs = x.iter().fold(1.0f64, |m, v| m.max(v.abs()));
-        if rn <= 1e-15 * xs || rn >= best {
+        // Round-off level of each row at the current x: of its own terms, and of the largest
+        // force (a grain with one contact must end with a zero force, which CGLS reaches only to
+        // within the round-off of the network's forces).
+        let xs = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let floor: Vec<f64> = eq.apply_abs(&x).iter().zip(&eq.rhs).map(|(a, b)| 32.0 * f64::EPSILON * (a + b.abs() + xs)).collect();
+        let at_floor = res.iter().zip(&floor).zip(&empty).all(|((r, f), e)| *e || r.abs() <= *f);
+        let rn = res.iter().zip(&empty).fold(0.0f64, |m, (v, e)| if *e { m } else { m.max(v.abs()) });
+        let xs = xs.max(1.0);
+        if at_floor || rn <= 1e-15 * xs || rn >= best {
             break;
         }
         best = rn;
-        // CGLS on the row-scaled least-squares problem min ‖D^{-1/2}(K_F Δ − res)‖ from Δ = 0:
-        // its iterates stay in range(K_Fᵀ), so it converges to the minimal-norm correction, and
-        // unlike CG on K_F K_Fᵀ it does not blow up on the tiny inconsistency left where
-        // contacts were fixed at zero.
-        let w: Vec<f64> = diag.iter().map(|d| if *d > 0.0 { 1.0 / d.sqrt() } else { 0.0 }).collect();
-        let mut rr: Vec<f64> = res.iter().zip(&w).map(|(r, w)| r * w).collect();
-        let a_mul = |u: &[f64]| -> Vec<f64> { k_mul(u).iter().zip(&w).map(|(v, w)| v * w).collect() };
-        let at_mul = |r: &[f64]| -> Vec<f64> {
-            let rw: Vec<f64> = r.iter().zip(&w).map(|(r, w)| r * w).collect();
-            kt(&rw)
-        };
+        // CGLS on min ‖W(K_F Δ − res)‖ from Δ = 0: its iterates stay in range(K_Fᵀ), so it
+        // converges to the minimal-norm correction, and unlike CG on K_F K_Fᵀ it does not blow up
+        // on the tiny inconsistency left where contacts were fixed at zero.
+        // Stop when the scaled residual is a tenth of the round-off level of a typical row
+        // (root mean square of the scaled floors): a row-by-row bound in the 2-norm.
+        let wf = scaling.apply(&floor, false);
+        let target = 0.1 * (dot(&wf, &wf) / nr.max(1) as f64).sqrt();
+        let mut rr = scaling.apply(&res, false);
         let mut dx = vec![0.0; nv];
         let mut sv = at_mul(&rr);
         let mut pv = sv.clone();
@@ -409,6 +525,9 @@ pub(crate) fn project(eq: &Equilibrium, mut x: Vec<f64>, free: &[bool]) -> Resul
             let alpha = gamma / qq;
             dx.par_iter_mut().zip(pv.par_iter()).for_each(|(x, p)| *x += alpha * p);
             rr.par_iter_mut().zip(q.par_iter()).for_each(|(r, q)| *r -= alpha * q);
+            if dot(&rr, &rr).sqrt() <= target {
+                break;
+            }
             sv = at_mul(&rr);
             let gamma_new = dot(&sv, &sv);
             let beta = gamma_new / gamma;
@@ -428,4 +547,3 @@ pub(crate) fn project(eq: &Equilibrium, mut x: Vec<f64>, free: &[bool]) -> Resul
     }
     Ok(x)
 }
-
