@@ -3,7 +3,9 @@
 instead, and compare with grainforce's answer.
 
     grainforce export-system --synth 10000 --noise 0.05 -o sys10k
+    grainforce export-system --synth 100000 --lattice --noise 0.05 -o lat100k
     python3 benches/compare.py sys10k [more dirs...]
+    python3 benches/compare.py --no-lsqr lat100k   # CHOLMOD only (LSQR takes ~15 min at 10^5)
 
 For each directory (K.mtx = W K, b.mtx = W b, x.mtx = grainforce's answer, scaled unknowns):
 - scipy.sparse.linalg.lsqr with atol = btol = 1e-12 (unpreconditioned LSQR);
@@ -35,7 +37,7 @@ def rel(a, b):
     return np.linalg.norm(a - b) / np.linalg.norm(b)
 
 
-def main(dirs):
+def main(dirs, run_lsqr=True):
     print(f"scipy {scipy.__version__}; CHOLMOD: {'scikit-sparse' if cholesky_AAt else 'not available'}")
     for d in dirs:
         t = time.perf_counter()
@@ -48,12 +50,14 @@ def main(dirs):
         t_read = time.perf_counter() - t
         m, n = k.shape
         print(f"{d}: {m} rows x {n} unknowns, {k.nnz} non-zeros (read {t_read:.1f} s)")
-        t, c = time.perf_counter(), time.process_time()
-        out = lsqr(k, b, atol=1e-12, btol=1e-12, iter_lim=100 * n)
-        t_lsqr, c_lsqr = time.perf_counter() - t, time.process_time() - c
-        x, istop, itn = out[0], out[1], out[2]
-        diff = f"{rel(x, xg):.2e}" if xg is not None else "-"
-        print(f"  scipy lsqr     {t_lsqr:9.2f} s (cpu {c_lsqr:.2f} s)  {itn:6d} iterations (istop {istop})  rel. diff to grainforce {diff}")
+        x = None
+        if run_lsqr:
+            t, c = time.perf_counter(), time.process_time()
+            out = lsqr(k, b, atol=1e-12, btol=1e-12, iter_lim=100 * n)
+            t_lsqr, c_lsqr = time.perf_counter() - t, time.process_time() - c
+            x, istop, itn = out[0], out[1], out[2]
+            diff = f"{rel(x, xg):.2e}" if xg is not None else "-"
+            print(f"  scipy lsqr     {t_lsqr:9.2f} s (cpu {c_lsqr:.2f} s)  {itn:6d} iterations (istop {istop})  rel. diff to grainforce {diff}")
         if cholesky_AAt is not None:
             t, c = time.perf_counter(), time.process_time()
             kt = sp.csc_matrix(k.T)
@@ -65,11 +69,14 @@ def main(dirs):
             c_all = time.process_time() - c
             diff = f"{rel(xc, xg):.2e}" if xg is not None else "-"
             print(f"  CHOLMOD K^T K  {t_fac + t_sol:9.2f} s (cpu {c_all:.2f} s)  (analysis+factor {t_fac:.2f} s, solve {t_sol:.2f} s)  rel. diff to grainforce {diff}")
-            if xg is not None:
+            if x is not None:
                 print(f"  lsqr vs CHOLMOD rel. diff {rel(x, xc):.2e}")
 
 
 if __name__ == "__main__":
-    if len(sys.argv) < 2:
+    args = sys.argv[1:]
+    run_lsqr = "--no-lsqr" not in args
+    dirs = [a for a in args if a != "--no-lsqr"]
+    if not dirs:
         sys.exit(__doc__)
-    main(sys.argv[1:])
+    main(dirs, run_lsqr)

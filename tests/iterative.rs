@@ -248,3 +248,46 @@ fn malformed_matrix_market_names_the_file_and_line() {
     let e = read_mtx(&dir.path().join("missing.mtx")).unwrap_err();
     assert_eq!(e.kind, InputErrorKind::Io);
 }
+
+#[test]
+fn weighted_operator_products_match_the_weighted_matrix() {
+    // The u32-indexed copies against W K formed entry by entry from faer's K: y = WK x,
+    // x = (WK)ᵀ y, and the fused squared norms equal to the norms of the results.
+    use grainforce::solve::iterative::WeightedOperator;
+    let sys = system(Dim::Three, 300, 5, Some(0.05));
+    let w = random_weights(sys.rows.len(), 9);
+    let op = WeightedOperator::new(&sys, &w);
+    let k = sys.k.as_ref();
+    let (m, n) = (k.nrows(), k.ncols());
+    assert_eq!((op.nrows(), op.ncols(), op.nnz()), (m, n, k.val().len()));
+    let x: Vec<f64> = random_weights(n, 2).iter().map(|v| v - 1.2).collect();
+    let y: Vec<f64> = random_weights(m, 4).iter().map(|v| v - 1.2).collect();
+    let (cp, ri, v) = (k.symbolic().col_ptr(), k.symbolic().row_idx(), k.val());
+    let (mut kx, mut kty) = (vec![0.0; m], vec![0.0; n]);
+    for j in 0..n {
+        for p in cp[j]..cp[j + 1] {
+            kx[ri[p]] += w[ri[p]] * v[p] * x[j];
+            kty[j] += w[ri[p]] * v[p] * y[ri[p]];
+        }
+    }
+    let (mut a, mut at) = (vec![0.0; m], vec![0.0; n]);
+    let aa = op.apply_norm2(&x, &mut a);
+    let atat = op.apply_t_norm2(&y, &mut at);
+    let close = |p: &[f64], q: &[f64]| p.iter().zip(q).all(|(p, q)| (p - q).abs() <= 1e-13 * (1.0 + q.abs()));
+    assert!(close(&a, &kx) && close(&at, &kty));
+    assert!((aa - a.iter().map(|v| v * v).sum::<f64>()).abs() <= 1e-12 * aa);
+    assert!((atat - at.iter().map(|v| v * v).sum::<f64>()).abs() <= 1e-12 * atat);
+    let (mut b, mut bt) = (vec![0.0; m], vec![0.0; n]);
+    op.apply(&x, &mut b);
+    op.apply_t(&y, &mut bt);
+    assert_eq!((a, at), (b, bt), "apply/apply_t are the fused products without the norms");
+    // to_csc is W K with K's pattern.
+    let c = op.to_csc();
+    assert_eq!(c.symbolic().col_ptr(), cp);
+    assert_eq!(c.symbolic().row_idx(), ri);
+    for j in 0..n {
+        for p in cp[j]..cp[j + 1] {
+            assert_eq!(c.val()[p], w[ri[p]] * v[p]);
+        }
+    }
+}

@@ -18,7 +18,7 @@ use crate::fabric::Dim;
 use crate::output::atomic::write_atomic;
 use crate::solve::iterative::{IterativeParams, IterativeSystem};
 use crate::solve::{row_weights, Weighting};
-use crate::synth::{generate, Admissibility, Noise, NoiseStd, SynthParams};
+use crate::synth::{generate, perturb_stresses, simple_cubic_3d, Admissibility, Noise, NoiseStd, SynthParams};
 
 /// Writes a sparse matrix as Matrix Market `coordinate real general` (1-based, column order).
 pub fn write_mtx_sparse(w: &mut dyn Write, a: SparseColMatRef<'_, usize, f64>, comment: &str) -> io::Result<()> {
@@ -158,8 +158,23 @@ pub(super) fn run(a: ExportArgs) -> Result<i32, CliError> {
                 d => return Err(CliError::usage(anyhow::anyhow!("--dim {d}: must be 2 or 3"))),
             };
             let p = SynthParams { dim, n_grains: n, seed: a.seed, admissibility: Admissibility::EquilibriumOnly, noise: a.noise.map(|f| Noise { std: NoiseStd::Relative(f) }), ..SynthParams::default() };
-            let syn = generate(&p).map_err(CliError::failed)?;
-            (assemble(&syn.fabric, &syn.stresses, &AssembleParams::default()), format!("generated packing: {n} grains, {}D, seed {}, noise {:?}", a.dim, a.seed, a.noise))
+            if a.lattice {
+                if dim != Dim::Three {
+                    return Err(CliError::usage(anyhow::anyhow!("--lattice is 3D only (omit --dim or give --dim 3)")));
+                }
+                // The lattice of `grainforce bench --lattice`: same side, spacing, stress and
+                // noise stream, so that the exported system is the one benchmarked.
+                let side = ((n as f64).cbrt().round() as usize).max(1);
+                let mut syn = simple_cubic_3d(side, side, side, 2.0 * p.mean_radius, [-1e5, -1.6e5, -1e5]).map_err(CliError::failed)?;
+                if p.noise.is_some() {
+                    syn.stresses = perturb_stresses(&syn, &p, a.seed + 500).map_err(CliError::failed)?;
+                }
+                let origin = format!("simple cubic lattice: {side}³ = {} grains, seed {}, noise {:?}", side * side * side, a.seed, a.noise);
+                (assemble(&syn.fabric, &syn.stresses, &AssembleParams::default()), origin)
+            } else {
+                let syn = generate(&p).map_err(CliError::failed)?;
+                (assemble(&syn.fabric, &syn.stresses, &AssembleParams::default()), format!("generated packing: {n} grains, {}D, seed {}, noise {:?}", a.dim, a.seed, a.noise))
+            }
         }
         None => {
             let need = |p: &Option<PathBuf>, flag: &str| p.clone().ok_or_else(|| CliError::usage(anyhow::anyhow!("{flag} is required (or give --synth N)")));

@@ -219,6 +219,10 @@ pub struct ExportArgs {
     /// Gaussian noise on the generated stresses, as a fraction of the mean grain stress.
     #[arg(long, value_name = "FRACTION", requires = "synth")]
     pub noise: Option<f64>,
+    /// With --synth N: a simple cubic lattice of ≈ N equal spheres (side round(∛N)) between
+    /// smooth walls, as `grainforce bench --lattice` solves, instead of a random packing (3D only).
+    #[arg(long, requires = "synth")]
+    pub lattice: bool,
     /// Weigh every equation equally instead of by the stresses' `std` column.
     #[arg(long)]
     pub unweighted: bool,
