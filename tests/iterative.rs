@@ -291,3 +291,41 @@ fn weighted_operator_products_match_the_weighted_matrix() {
         }
     }
 }
+
+#[test]
+fn export_system_lattice_is_the_benchmarked_lattice() {
+    // `export-system --synth 27 --lattice --noise 0.05` writes W K and W b of the 3×3×3 simple
+    // cubic lattice that `grainforce bench --lattice` solves (same spacing, stress and noise
+    // stream), so that compare.py runs on the benchmarked system.
+    use grainforce::cli::export::{read_mtx, Mtx};
+    let dir = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_grainforce"))
+        .args(["export-system", "--synth", "27", "--lattice", "--noise", "0.05", "--no-solution", "--quiet", "-o"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let p = SynthParams { dim: Dim::Three, n_grains: 27, seed: 1, admissibility: Admissibility::EquilibriumOnly, noise: Some(Noise { std: NoiseStd::Relative(0.05) }), ..SynthParams::default() };
+    let mut syn = grainforce::synth::simple_cubic_3d(3, 3, 3, 2.0 * p.mean_radius, [-1e5, -1.6e5, -1e5]).unwrap();
+    syn.stresses = grainforce::synth::perturb_stresses(&syn, &p, 501).unwrap();
+    let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    let w = row_weights(&sys, Weighting::Measurement);
+    let Mtx::Sparse(k) = read_mtx(&dir.path().join("K.mtx")).unwrap() else { panic!("K.mtx is sparse") };
+    let Mtx::Dense(_, 1, b) = read_mtx(&dir.path().join("b.mtx")).unwrap() else { panic!("b.mtx is a column") };
+    assert_eq!((k.nrows(), k.ncols()), (sys.rows.len(), sys.unknowns.len()));
+    assert_eq!(k.symbolic().col_ptr(), sys.k.symbolic().col_ptr());
+    assert_eq!(k.symbolic().row_idx(), sys.k.symbolic().row_idx());
+    for (p, (&r, &v)) in sys.k.symbolic().row_idx().iter().zip(sys.k.val()).enumerate() {
+        assert_eq!(k.val()[p], w[r] * v, "entry {p}");
+    }
+    assert!(b.iter().zip(&sys.b).zip(&w).all(|((x, y), w)| *x == y * w));
+    assert!(!dir.path().join("x.mtx").exists());
+    // 2D has no lattice here: a usage error, not a panic.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_grainforce"))
+        .args(["export-system", "--synth", "27", "--lattice", "--dim", "2", "--quiet", "-o"])
+        .arg(dir.path().join("d2"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--lattice is 3D only"));
+}

@@ -538,3 +538,40 @@ fn debug_one() {
         Err(e) => eprintln!("{e} {:?}", t.elapsed()),
     }
 }
+
+#[test]
+fn projection_is_the_minimal_norm_correction() {
+    // The block-scaled CGLS of `network::project` against the dense pseudo-inverse: from an
+    // arbitrary start x0, the projection must land on K x = rhs at round-off, with the correction
+    // Δ = x − x0 equal to K⁺(rhs − K x0), the minimal-norm one (whatever the row scaling).
+    for dim in [Dim::Three, Dim::Two] {
+        let p = SynthParams { admissibility: Admissibility::EquilibriumOnly, ..params(dim, 60, 0.5) };
+        let p = SynthParams { boundary_stress: plane_stress(p.dim, &p.boundary_stress), ..p };
+        let packing = pack::pack(&p, 0).unwrap();
+        let contacts = pack::detect_contacts(dim, &packing, p.gap_tol);
+        let walls = box_walls(dim, &packing.lo, &packing.hi, p.thickness);
+        let l0 = p.mean_radius;
+        let smax = (0..3).map(|i| p.boundary_stress[(i, i)].abs()).fold(0.0, f64::max);
+        let f0 = if dim == Dim::Two { smax * l0 * p.thickness } else { smax * l0 * l0 };
+        let eq = network::build(&p, &packing, &contacts, &walls, f0, l0);
+        let nv = eq.basis.len();
+        let x0: Vec<f64> = (0..nv).map(|j| 1.0 + 0.5 * ((j as f64) * 0.37).sin()).collect();
+        let x = network::project(&eq, x0.clone(), &vec![true; nv]).unwrap();
+        let mut k = nalgebra::DMatrix::<f64>::zeros(eq.n_rows, nv);
+        for c in 0..nv {
+            for q in eq.col_ptr[c]..eq.col_ptr[c + 1] {
+                k[(eq.row_idx[q], c)] += eq.val[q];
+            }
+        }
+        let xv = nalgebra::DVector::from_vec(x.clone());
+        let x0v = nalgebra::DVector::from_vec(x0);
+        let rhs = nalgebra::DVector::from_vec(eq.rhs.clone());
+        let res = &rhs - &k * &xv;
+        let scale = rhs.amax().max(xv.amax());
+        assert!(res.amax() <= 1e-13 * scale, "{dim:?}: residual {:e} of {scale:e}", res.amax());
+        let delta_ref = k.clone().pseudo_inverse(1e-10).unwrap() * (&rhs - &k * &x0v);
+        let delta = &xv - &x0v;
+        let d = (&delta - &delta_ref).norm() / delta_ref.norm();
+        assert!(d < 1e-9, "{dim:?}: correction differs from K⁺ res by {d:e}");
+    }
+}
