@@ -379,7 +379,17 @@ impl BlockScaling {
         w.par_chunks_mut(b * b).enumerate().for_each(|(g, wg)| {
             let base = g * b;
             let gm = nalgebra::DMatrix::<f64>::from_fn(b, b, |i, j| row_dot(base + i, base + j));
-            let e = nalgebra::SymmetricEigen::new(gm);
+            // A non-finite block (impossible from a finite packing) would stall the eigen
+            // iteration: keep the identity scaling and let the residual checks report it.
+            let e = match gm.iter().all(|v| v.is_finite()).then(|| nalgebra::SymmetricEigen::try_new(gm, f64::EPSILON, 1000)).flatten() {
+                Some(e) => e,
+                None => {
+                    for k in 0..b {
+                        wg[k * b + k] = 1.0;
+                    }
+                    return;
+                }
+            };
             let lmax = e.eigenvalues.iter().fold(0.0f64, |m, v| m.max(*v));
             for k in 0..b {
                 let l = e.eigenvalues[k];
