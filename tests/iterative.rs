@@ -248,3 +248,84 @@ fn malformed_matrix_market_names_the_file_and_line() {
     let e = read_mtx(&dir.path().join("missing.mtx")).unwrap_err();
     assert_eq!(e.kind, InputErrorKind::Io);
 }
+
+#[test]
+fn weighted_operator_products_match_the_weighted_matrix() {
+    // The u32-indexed copies against W K formed entry by entry from faer's K: y = WK x,
+    // x = (WK)ᵀ y, and the fused squared norms equal to the norms of the results.
+    use grainforce::solve::iterative::WeightedOperator;
+    let sys = system(Dim::Three, 300, 5, Some(0.05));
+    let w = random_weights(sys.rows.len(), 9);
+    let op = WeightedOperator::new(&sys, &w);
+    let k = sys.k.as_ref();
+    let (m, n) = (k.nrows(), k.ncols());
+    assert_eq!((op.nrows(), op.ncols(), op.nnz()), (m, n, k.val().len()));
+    let x: Vec<f64> = random_weights(n, 2).iter().map(|v| v - 1.2).collect();
+    let y: Vec<f64> = random_weights(m, 4).iter().map(|v| v - 1.2).collect();
+    let (cp, ri, v) = (k.symbolic().col_ptr(), k.symbolic().row_idx(), k.val());
+    let (mut kx, mut kty) = (vec![0.0; m], vec![0.0; n]);
+    for j in 0..n {
+        for p in cp[j]..cp[j + 1] {
+            kx[ri[p]] += w[ri[p]] * v[p] * x[j];
+            kty[j] += w[ri[p]] * v[p] * y[ri[p]];
+        }
+    }
+    let (mut a, mut at) = (vec![0.0; m], vec![0.0; n]);
+    let aa = op.apply_norm2(&x, &mut a);
+    let atat = op.apply_t_norm2(&y, &mut at);
+    let close = |p: &[f64], q: &[f64]| p.iter().zip(q).all(|(p, q)| (p - q).abs() <= 1e-13 * (1.0 + q.abs()));
+    assert!(close(&a, &kx) && close(&at, &kty));
+    assert!((aa - a.iter().map(|v| v * v).sum::<f64>()).abs() <= 1e-12 * aa);
+    assert!((atat - at.iter().map(|v| v * v).sum::<f64>()).abs() <= 1e-12 * atat);
+    let (mut b, mut bt) = (vec![0.0; m], vec![0.0; n]);
+    op.apply(&x, &mut b);
+    op.apply_t(&y, &mut bt);
+    assert_eq!((a, at), (b, bt), "apply/apply_t are the fused products without the norms");
+    // to_csc is W K with K's pattern.
+    let c = op.to_csc();
+    assert_eq!(c.symbolic().col_ptr(), cp);
+    assert_eq!(c.symbolic().row_idx(), ri);
+    for j in 0..n {
+        for p in cp[j]..cp[j + 1] {
+            assert_eq!(c.val()[p], w[ri[p]] * v[p]);
+        }
+    }
+}
+
+#[test]
+fn export_system_lattice_is_the_benchmarked_lattice() {
+    // `export-system --synth 27 --lattice --noise 0.05` writes W K and W b of the 3×3×3 simple
+    // cubic lattice that `grainforce bench --lattice` solves (same spacing, stress and noise
+    // stream), so that compare.py runs on the benchmarked system.
+    use grainforce::cli::export::{read_mtx, Mtx};
+    let dir = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_grainforce"))
+        .args(["export-system", "--synth", "27", "--lattice", "--noise", "0.05", "--no-solution", "--quiet", "-o"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let p = SynthParams { dim: Dim::Three, n_grains: 27, seed: 1, admissibility: Admissibility::EquilibriumOnly, noise: Some(Noise { std: NoiseStd::Relative(0.05) }), ..SynthParams::default() };
+    let mut syn = grainforce::synth::simple_cubic_3d(3, 3, 3, 2.0 * p.mean_radius, [-1e5, -1.6e5, -1e5]).unwrap();
+    syn.stresses = grainforce::synth::perturb_stresses(&syn, &p, 501).unwrap();
+    let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    let w = row_weights(&sys, Weighting::Measurement);
+    let Mtx::Sparse(k) = read_mtx(&dir.path().join("K.mtx")).unwrap() else { panic!("K.mtx is sparse") };
+    let Mtx::Dense(_, 1, b) = read_mtx(&dir.path().join("b.mtx")).unwrap() else { panic!("b.mtx is a column") };
+    assert_eq!((k.nrows(), k.ncols()), (sys.rows.len(), sys.unknowns.len()));
+    assert_eq!(k.symbolic().col_ptr(), sys.k.symbolic().col_ptr());
+    assert_eq!(k.symbolic().row_idx(), sys.k.symbolic().row_idx());
+    for (p, (&r, &v)) in sys.k.symbolic().row_idx().iter().zip(sys.k.val()).enumerate() {
+        assert_eq!(k.val()[p], w[r] * v, "entry {p}");
+    }
+    assert!(b.iter().zip(&sys.b).zip(&w).all(|((x, y), w)| *x == y * w));
+    assert!(!dir.path().join("x.mtx").exists());
+    // 2D has no lattice here: a usage error, not a panic.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_grainforce"))
+        .args(["export-system", "--synth", "27", "--lattice", "--dim", "2", "--quiet", "-o"])
+        .arg(dir.path().join("d2"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--lattice is 3D only"));
+}
