@@ -99,20 +99,17 @@ struct Operators<'a> {
     shift: f64,
 }
 
-fn operator_of(a: faer::sparse::SparseColMat<usize, f64>) -> WeightedOperator {
-    WeightedOperator { csr: Csr::from_csc(a.as_ref()), csc: a }
-}
-
 impl<'a> Operators<'a> {
     fn new(sys: &System, w: &[f64], cr: &'a ConeRows, shift: f64) -> Operators<'a> {
         let (eq_rows, st_rows) = sys.split_rows();
-        let ks = operator_of(select_rows(sys.k.as_ref(), &st_rows, Some(w)));
-        let ke = operator_of(select_rows(sys.k.as_ref(), &eq_rows, None));
+        let ks = WeightedOperator::from_csc(select_rows(sys.k.as_ref(), &st_rows, Some(w)).as_ref(), None);
+        let ke_csc = select_rows(sys.k.as_ref(), &eq_rows, None);
+        let ke = WeightedOperator::from_csc(ke_csc.as_ref(), None);
         let bs: Vec<f64> = st_rows.iter().map(|&i| sys.b[i] * w[i]).collect();
         let be: Vec<f64> = eq_rows.iter().map(|&i| sys.b[i]).collect();
         let e_factor = (!eq_rows.is_empty()).then(|| {
             // K_eK_eᵀ = (K_eᵀ)ᵀ(K_eᵀ): K_e's rows are the columns of K_eᵀ.
-            let c = &ke.csr;
+            let c = Csr::from_csc(ke_csc.as_ref());
             let cols: Vec<Vec<(usize, f64)>> = (0..eq_rows.len()).map(|i| (c.row_ptr[i]..c.row_ptr[i + 1]).map(|q| (c.col[q], c.val[q])).collect()).collect();
             let ket = from_columns(sys.unknowns.len(), eq_rows.len(), cols);
             let e = normal_upper(ket.as_ref(), None, 0.0);
@@ -245,9 +242,7 @@ pub fn solve_rows(sys: &System, w: &[f64], cr: &ConeRows, tikhonov: f64, params:
     let (ms, me) = (ops.bs.len(), ops.be.len());
     // The objective's curvature (median diagonal of K_sᵀW_s²K_s) sets the penalty's scale.
     let hbar = {
-        let a = ops.ks.csc.as_ref();
-        let (cp, v) = (a.symbolic().col_ptr(), a.val());
-        let mut d: Vec<f64> = (0..n).map(|j| v[cp[j]..cp[j + 1]].iter().map(|x| x * x).sum::<f64>()).filter(|d| *d > 0.0).collect();
+        let mut d: Vec<f64> = (0..n).map(|j| ops.ks.column(j).1.iter().map(|x| x * x).sum::<f64>()).filter(|d| *d > 0.0).collect();
         if d.is_empty() {
             1.0
         } else {

@@ -206,7 +206,14 @@ impl WeightedOperator {
     /// # Panics
     /// Only if the system has 2³² rows or unknowns or more (see the type's documentation).
     pub fn new(sys: &System, w: &[f64]) -> WeightedOperator {
-        let a = sys.k.as_ref();
+        Self::from_csc(sys.k.as_ref(), Some(w))
+    }
+
+    /// `W A` for any sorted CSC matrix `A` (e.g. a selection of rows of `K`); `None`: `W = I`.
+    ///
+    /// # Panics
+    /// Only if `A` has 2³² rows or columns or more.
+    pub fn from_csc(a: faer::sparse::SparseColMatRef<'_, usize, f64>, w: Option<&[f64]>) -> WeightedOperator {
         let (m, n) = (a.nrows(), a.ncols());
         assert!(m <= u32::MAX as usize && n <= u32::MAX as usize, "WeightedOperator: {m} rows × {n} columns exceed u32 indices");
         let (cp, ri, v) = (a.symbolic().col_ptr(), a.symbolic().row_idx(), a.val());
@@ -215,7 +222,7 @@ impl WeightedOperator {
         let col_ptr = cp[..=n].to_vec();
         let (lo, hi) = (cp[0], cp[n]);
         let row_idx: Vec<u32> = ri[lo..hi].par_iter().map(|&r| r as u32).collect();
-        let col_val: Vec<f64> = ri[lo..hi].par_iter().zip(&v[lo..hi]).map(|(&r, &x)| x * w[r]).collect();
+        let col_val: Vec<f64> = ri[lo..hi].par_iter().zip(&v[lo..hi]).map(|(&r, &x)| w.map_or(x, |w| x * w[r])).collect();
         let col_ptr: Vec<usize> = col_ptr.iter().map(|p| p - lo).collect();
         // Transpose by counting: entries of each row in increasing column order.
         let nnz = row_idx.len();
