@@ -419,7 +419,10 @@ pub fn analyse_local(sys: &System, w: &[f64], limit: f64) -> RankReport {
         return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![], local: true };
     }
     let kw = weighted(sys, w);
-    let lmax = power_iteration(&kw, 30);
+    // λ_max only sets the dependence threshold λ_max/limit² (limit² ~ 1e16: a few per cent
+    // do not matter) and a lower bound on the condition, which the solve raises with CG's own Ritz
+    // values: 12 steps, not 30 (30 cost ≈ 0.7 s at 10⁵ grains, a tenth of the whole solve).
+    let lmax = power_iteration(&kw, 12);
     let thresh = lmax / (limit * limit);
     let (cp, ri, val) = (kw.symbolic().col_ptr(), kw.symbolic().row_idx(), kw.val());
     let dot = |i: usize, j: usize| -> f64 {
