@@ -26,13 +26,12 @@
 use rayon::prelude::*;
 
 use super::conic::{cone_rows, ConeKind, ConeRows};
-use super::iterative::WeightedOperator;
+use super::iterative::{axpy, dot, WeightedOperator, CHUNK};
 use super::sparse::{from_columns, normal_upper, select_rows, Csr, Factor};
 use super::{diag_of, SolveError};
 use crate::assemble::System;
 use crate::fabric::Fabric;
 
-const CHUNK: usize = 4096;
 
 /// Options of the ADMM solve.
 #[derive(Debug, Clone, Copy)]
@@ -367,16 +366,6 @@ pub fn project(cr: &ConeRows, v: &mut [f64]) {
 
 fn norm_inf(v: &[f64]) -> f64 {
     v.par_chunks(CHUNK).map(|c| c.iter().fold(0.0f64, |m, x| m.max(x.abs()))).reduce(|| 0.0, f64::max)
-}
-
-/// Deterministic dot product: fixed chunks, partial sums added in order.
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let parts: Vec<f64> = a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)).map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>()).collect();
-    parts.iter().sum()
-}
-
-fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
-    y.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(yc, xc)| yc.iter_mut().zip(xc).for_each(|(a, b)| *a += alpha * b));
 }
 
 #[cfg(test)]

@@ -30,9 +30,10 @@
 use rayon::prelude::*;
 
 use crate::assemble::{RowKind, System};
+use super::sparse::sorted_dot;
 
 /// Chunk length of the deterministic parallel reductions.
-const CHUNK: usize = 4096;
+pub(crate) const CHUNK: usize = 4096;
 
 /// Which preconditioner.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -288,26 +289,7 @@ impl WeightedOperator {
     /// `y = WK x`, returning `‖y‖²` computed in the same pass (summed over the fixed chunks of
     /// [`dot`], in order: the same bits as `dot(y, y)`).
     pub fn apply_norm2(&self, x: &[f64], y: &mut [f64]) -> f64 {
-        let (rp, ci, v) = (&self.row_ptr, &self.col_idx, &self.row_val);
-        let parts: Vec<f64> = y
-            .par_chunks_mut(CHUNK)
-            .enumerate()
-            .map(|(k, ch)| {
-                let mut acc = 0.0;
-                for (o, yi) in ch.iter_mut().enumerate() {
-                    let i = k * CHUNK + o;
-                    let (p0, p1) = (rp[i], rp[i + 1]);
-                    let mut s = 0.0;
-                    for (c, a) in ci[p0..p1].iter().zip(&v[p0..p1]) {
-                        s += a * x[*c as usize];
-                    }
-                    *yi = s;
-                    acc += s * s;
-                }
-                acc
-            })
-            .collect();
-        parts.iter().sum()
+        compressed_product(&self.row_ptr, &self.col_idx, &self.row_val, x, y)
     }
 
     /// `x = (WK)ᵀ y` (parallel over columns).
@@ -317,27 +299,33 @@ impl WeightedOperator {
 
     /// `x = (WK)ᵀ y`, returning `‖x‖²` computed in the same pass (fixed chunks, as [`dot`]).
     pub fn apply_t_norm2(&self, y: &[f64], x: &mut [f64]) -> f64 {
-        let (cp, ri, v) = (&self.col_ptr, &self.row_idx, &self.col_val);
-        let parts: Vec<f64> = x
-            .par_chunks_mut(CHUNK)
-            .enumerate()
-            .map(|(k, ch)| {
-                let mut acc = 0.0;
-                for (o, xj) in ch.iter_mut().enumerate() {
-                    let j = k * CHUNK + o;
-                    let (p0, p1) = (cp[j], cp[j + 1]);
-                    let mut s = 0.0;
-                    for (r, a) in ri[p0..p1].iter().zip(&v[p0..p1]) {
-                        s += a * y[*r as usize];
-                    }
-                    *xj = s;
-                    acc += s * s;
-                }
-                acc
-            })
-            .collect();
-        parts.iter().sum()
+        compressed_product(&self.col_ptr, &self.row_idx, &self.col_val, y, x)
     }
+}
+
+/// `out_i = Σ_p val[p] · v[idx[p]]` over `ptr[i]..ptr[i + 1]` (rows of a CSR or, for the
+/// transpose, columns of a CSC), in parallel over fixed chunks of `out`; returns `‖out‖²` summed
+/// chunk by chunk in order (the same bits as [`dot`]`(out, out)`).
+fn compressed_product(ptr: &[usize], idx: &[u32], val: &[f64], v: &[f64], out: &mut [f64]) -> f64 {
+    let parts: Vec<f64> = out
+        .par_chunks_mut(CHUNK)
+        .enumerate()
+        .map(|(k, ch)| {
+            let mut acc = 0.0;
+            for (o, oi) in ch.iter_mut().enumerate() {
+                let i = k * CHUNK + o;
+                let (p0, p1) = (ptr[i], ptr[i + 1]);
+                let mut s = 0.0;
+                for (c, a) in idx[p0..p1].iter().zip(&val[p0..p1]) {
+                    s += a * v[*c as usize];
+                }
+                *oi = s;
+                acc += s * s;
+            }
+            acc
+        })
+        .collect();
+    parts.iter().sum()
 }
 
 /// A block preconditioner `M⁻¹ = Σ_B R_Bᵀ H_BB⁻¹ R_B` over (possibly overlapping) blocks of
@@ -456,20 +444,7 @@ fn block_factor(op: &WeightedOperator, b: &[usize]) -> (Vec<f64>, bool) {
     let mut h = vec![0.0; m * m];
     for (jj, &j) in b.iter().enumerate() {
         for (ii, &i) in b.iter().enumerate().take(jj + 1) {
-            // Sorted sparse columns: merge.
-            let (mut p, mut q) = (cp[i], cp[j]);
-            let mut s = 0.0;
-            while p < cp[i + 1] && q < cp[j + 1] {
-                match ri[p].cmp(&ri[q]) {
-                    std::cmp::Ordering::Less => p += 1,
-                    std::cmp::Ordering::Greater => q += 1,
-                    std::cmp::Ordering::Equal => {
-                        s += v[p] * v[q];
-                        p += 1;
-                        q += 1;
-                    }
-                }
-            }
+            let s = sorted_dot(&ri[cp[i]..cp[i + 1]], &v[cp[i]..cp[i + 1]], &ri[cp[j]..cp[j + 1]], &v[cp[j]..cp[j + 1]]);
             h[ii + jj * m] = s;
             h[jj + ii * m] = s;
         }
@@ -647,13 +622,13 @@ pub fn aggregate_blocks(sys: &System, levels: usize) -> Vec<Vec<usize>> {
 }
 
 /// Deterministic dot product: fixed chunks summed in parallel, partial sums added in order.
-fn dot(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     let parts: Vec<f64> = a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)).map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>()).collect();
     parts.iter().sum()
 }
 
 /// `y += α x` (parallel; elementwise, so deterministic).
-fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+pub(crate) fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
     y.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(yc, xc)| yc.iter_mut().zip(xc).for_each(|(a, b)| *a += alpha * b));
 }
 

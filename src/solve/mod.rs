@@ -425,22 +425,7 @@ pub fn analyse_local(sys: &System, w: &[f64], limit: f64) -> RankReport {
     let lmax = power_iteration(&kw, 12);
     let thresh = lmax / (limit * limit);
     let (cp, ri, val) = (kw.symbolic().col_ptr(), kw.symbolic().row_idx(), kw.val());
-    let dot = |i: usize, j: usize| -> f64 {
-        // Sorted row indices: a merge.
-        let (mut p, mut q, mut s) = (cp[i], cp[j], 0.0);
-        while p < cp[i + 1] && q < cp[j + 1] {
-            match ri[p].cmp(&ri[q]) {
-                std::cmp::Ordering::Less => p += 1,
-                std::cmp::Ordering::Greater => q += 1,
-                std::cmp::Ordering::Equal => {
-                    s += val[p] * val[q];
-                    p += 1;
-                    q += 1;
-                }
-            }
-        }
-        s
-    };
+    let dot = |i: usize, j: usize| -> f64 { sparse::sorted_dot(&ri[cp[i]..cp[i + 1]], &val[cp[i]..cp[i + 1]], &ri[cp[j]..cp[j + 1]], &val[cp[j]..cp[j + 1]]) };
     // Per grain (its contacts' unknowns, as the Schwarz preconditioner groups them): the smallest
     // eigenvalue or a pivot bound, and the null directions' unknowns.
     let per: Vec<(f64, Vec<Vec<(usize, f64)>>)> = iterative::grain_blocks(sys)

@@ -47,6 +47,24 @@ impl Csr {
     }
 }
 
+/// `Σ a_k b_k` over the indices two sparse vectors share, each given by increasing indices and
+/// their values (a merge; summed in index order, so the result is reproducible).
+pub fn sorted_dot<I: Ord>(ia: &[I], va: &[f64], ib: &[I], vb: &[f64]) -> f64 {
+    let (mut p, mut q, mut s) = (0, 0, 0.0);
+    while p < ia.len() && q < ib.len() {
+        match ia[p].cmp(&ib[q]) {
+            std::cmp::Ordering::Less => p += 1,
+            std::cmp::Ordering::Greater => q += 1,
+            std::cmp::Ordering::Equal => {
+                s += va[p] * vb[q];
+                p += 1;
+                q += 1;
+            }
+        }
+    }
+    s
+}
+
 /// The upper triangle of `Aᵀ diag(w²) A + shift·I` as a CSC matrix (Gustavson's algorithm,
 /// column by column in parallel; each column is computed in a fixed order, so the result is
 /// identical whatever the thread count). `w = None` means unit weights.

@@ -360,20 +360,8 @@ impl BlockScaling {
         let b = eq.rows_per_grain;
         let grain_rows = eq.n_grains * b;
         let row_dot = |i: usize, j: usize| -> f64 {
-            let (mut p, mut q) = (row_ptr[i], row_ptr[j]);
-            let mut s = 0.0;
-            while p < row_ptr[i + 1] && q < row_ptr[j + 1] {
-                match col_idx[p].cmp(&col_idx[q]) {
-                    std::cmp::Ordering::Less => p += 1,
-                    std::cmp::Ordering::Greater => q += 1,
-                    std::cmp::Ordering::Equal => {
-                        s += rval[p] * rval[q];
-                        p += 1;
-                        q += 1;
-                    }
-                }
-            }
-            s
+            let (ri, rj) = (row_ptr[i]..row_ptr[i + 1], row_ptr[j]..row_ptr[j + 1]);
+            crate::solve::sparse::sorted_dot(&col_idx[ri.clone()], &rval[ri], &col_idx[rj.clone()], &rval[rj])
         };
         let mut w = vec![0.0; grain_rows * b];
         w.par_chunks_mut(b * b).enumerate().for_each(|(g, wg)| {
