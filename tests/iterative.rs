@@ -329,3 +329,78 @@ fn export_system_lattice_is_the_benchmarked_lattice() {
     assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--lattice is 3D only"));
 }
+
+/// A 3D packing with every kind of column the matrix-free operator must leave stored: unmeasured
+/// grains (6-row blocks), prescribed components, a rough wall with a known total, smooth walls.
+fn mixed_system(n: usize, seed: u64) -> System {
+    let p = SynthParams { dim: Dim::Three, n_grains: n, seed, admissibility: Admissibility::EquilibriumOnly, noise: Some(Noise { std: NoiseStd::Relative(0.05) }), ..SynthParams::default() };
+    let mut syn = generate(&p).expect("generated packing");
+    for g in (0..syn.stresses.stress.len()).step_by(7) {
+        syn.stresses.stress[g] = None;
+        syn.stresses.std[g] = None;
+    }
+    for c in syn.fabric.contacts.iter_mut().step_by(11) {
+        c.prescribed[1] = Some(0.25);
+    }
+    syn.fabric.boundaries[0].smooth = false;
+    assemble(&syn.fabric, &syn.stresses, &AssembleParams::default())
+}
+
+#[test]
+fn matrix_free_operator_matches_the_stored_one() {
+    // y = WK x and x = (WK)ᵀ y from the recomputed blocks (in the internal order, mapped back)
+    // against the stored copies, with their fused squared norms, on the plain generated packing and
+    // on one with every irregular column kind.
+    use grainforce::solve::iterative::WeightedOperator;
+    use grainforce::solve::matfree::MatrixFreeOperator;
+    for (name, sys) in [("plain", system(Dim::Three, 400, 8, Some(0.05))), ("mixed", mixed_system(400, 8))] {
+        let (m, n) = (sys.rows.len(), sys.unknowns.len());
+        let w = random_weights(m, 3);
+        let stored = WeightedOperator::new(&sys, &w);
+        let free = MatrixFreeOperator::new(&sys, &w).expect("3D, mostly grain-grain contacts");
+        assert_eq!((free.nrows(), free.ncols()), (m, n));
+        // Most unknowns are recomputed, and (mixed) some are not.
+        assert!(free.regular_unknowns() > n / 2, "{name}: {} of {n}", free.regular_unknowns());
+        if name == "mixed" {
+            assert!(free.regular_unknowns() < n - n / 10, "{name}: {} of {n}", free.regular_unknowns());
+        }
+        for seed in [1u64, 2] {
+            let x: Vec<f64> = random_weights(n, seed).iter().map(|v| v - 1.2).collect();
+            let y: Vec<f64> = random_weights(m, seed + 10).iter().map(|v| v - 1.2).collect();
+            let (mut y1, mut y2) = (vec![0.0; m], vec![0.0; m]);
+            let (n1, n2) = (stored.apply_norm2(&x, &mut y1), free.apply_norm2(&x, &mut y2));
+            let (mut x1, mut x2) = (vec![0.0; n], vec![0.0; n]);
+            let (t1, t2) = (stored.apply_t_norm2(&y, &mut x1), free.apply_t_norm2(&y, &mut x2));
+            assert!(rel_diff(&y2, &y1) < 1e-14, "{name}: WK x {:.1e}", rel_diff(&y2, &y1));
+            assert!(rel_diff(&x2, &x1) < 1e-14, "{name}: (WK)ᵀ y {:.1e}", rel_diff(&x2, &x1));
+            assert!((n2 - n1).abs() <= 1e-13 * n1 && (t2 - t1).abs() <= 1e-13 * t1, "{name}: norms {n1} {n2} {t1} {t2}");
+        }
+    }
+    // 2D is left to the stored operator.
+    let sys2 = system(Dim::Two, 200, 3, None);
+    assert!(MatrixFreeOperator::new(&sys2, &vec![1.0; sys2.rows.len()]).is_none());
+}
+
+#[test]
+fn matrix_free_cgls_gives_the_stored_answer_and_the_qr_answer() {
+    // The CGLS in the operator's internal order against the stored operator (system order) and
+    // the sparse QR reference, to 1e-9, on the packing with every irregular column kind; and the
+    // same bits with one or two threads.
+    let sys = mixed_system(300, 4);
+    let w = row_weights(&sys, Weighting::Measurement);
+    let params = IterativeParams::default();
+    let free = IterativeSystem::new(&sys, &w, &params);
+    assert!(matches!(free.op, grainforce::solve::iterative::Operator::MatrixFree(_)));
+    let stored = IterativeSystem::new_stored(&sys, &w, &params);
+    assert!(matches!(stored.op, grainforce::solve::iterative::Operator::Stored(_)));
+    let (a, b) = (free.solve(&sys.b), stored.solve(&sys.b));
+    assert!(a.converged && b.converged);
+    let reference = lsq_qr(&sys, &w);
+    assert!(rel_diff(&a.x, &reference) < 1e-9, "free vs QR {:.1e}", rel_diff(&a.x, &reference));
+    assert!(rel_diff(&a.x, &b.x) < 1e-9, "free vs stored {:.1e}", rel_diff(&a.x, &b.x));
+    // A warm start from the answer stops at once, in the system's order.
+    let again = free.solve_from(&sys.b, Some(&a.x));
+    assert!(again.iterations < 15 && rel_diff(&again.x, &a.x) < 1e-9, "{} it.", again.iterations);
+    let run = |threads| rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| free.solve(&sys.b));
+    assert_eq!(run(1).x, run(2).x);
+}

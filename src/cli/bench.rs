@@ -74,11 +74,12 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         PreconditionerArg::Aggregate => PreconditionerKind::AggregateSchwarz { levels: 1 },
     };
     println!(
-        "grainforce bench: 3D generated {} (seed {}, noise {}), least squares; {} rayon threads; iterative preconditioner {pk:?}",
+        "grainforce bench: 3D generated {} (seed {}, noise {}), least squares; {} rayon threads; iterative preconditioner {pk:?}; CGLS operator {}",
         if a.lattice { "simple cubic lattices" } else { "random packings" },
         a.seed,
         a.noise,
-        rayon::current_num_threads()
+        rayon::current_num_threads(),
+        if a.stored_operator || pk != PreconditionerKind::None { "stored" } else { "matrix-free where regular" }
     );
     println!("times in seconds; 'it' = CGLS iterations; 'noise' = stopped at 1e-3 of the noise-induced uncertainty, 'tight' = |e|_H <= 1e-12 |Wb|; diff = relative difference to the direct answer; e2e = assembly + `solve` with the iterative backend (local rank check + CGLS to the noise)");
     println!(
@@ -133,7 +134,7 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         // Iterative path.
         let t = Instant::now();
         let ip = IterativeParams { preconditioner: pk, ..IterativeParams::default() };
-        let it_sys = IterativeSystem::new(&sys, &w, &ip);
+        let it_sys = if a.stored_operator { IterativeSystem::new_stored(&sys, &w, &ip) } else { IterativeSystem::new(&sys, &w, &ip) };
         let t_iset = t.elapsed().as_secs_f64();
         let (mut noisy, mut t_noise, mut t_re) = (None, None, None);
         if let Some(sigma) = noise_level(&sys, &w) {

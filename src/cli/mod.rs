@@ -354,6 +354,10 @@ pub struct BenchArgs {
     /// instead of random polydisperse packings.
     #[arg(long)]
     pub lattice: bool,
+    /// Store `WK` for the CGLS (both compressed copies) instead of the matrix-free operator, to
+    /// compare the two (e2e, the `solve` path, always uses the matrix-free one in 3D).
+    #[arg(long)]
+    pub stored_operator: bool,
 }
 
 /// Preconditioner of the iterative least-squares solve.

@@ -30,6 +30,7 @@
 use rayon::prelude::*;
 
 use crate::assemble::{RowKind, System};
+use super::matfree::MatrixFreeOperator;
 use super::sparse::sorted_dot;
 
 /// Chunk length of the deterministic parallel reductions.
@@ -632,13 +633,116 @@ pub(crate) fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
     y.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).for_each(|(yc, xc)| yc.iter_mut().zip(xc).for_each(|(a, b)| *a += alpha * b));
 }
 
+/// `WK` as the CGLS applies it: stored ([`WeightedOperator`]) or matrix-free
+/// ([`MatrixFreeOperator`]); both give the same products to round-off.
+pub enum Operator {
+    /// Both compressed copies of `WK`.
+    Stored(WeightedOperator),
+    /// The regular contacts' blocks recomputed at each product.
+    MatrixFree(MatrixFreeOperator),
+}
+
+impl Operator {
+    /// Rows.
+    pub fn nrows(&self) -> usize {
+        match self {
+            Operator::Stored(o) => o.nrows(),
+            Operator::MatrixFree(o) => o.nrows(),
+        }
+    }
+
+    /// Columns (unknowns).
+    pub fn ncols(&self) -> usize {
+        match self {
+            Operator::Stored(o) => o.ncols(),
+            Operator::MatrixFree(o) => o.ncols(),
+        }
+    }
+
+    /// Memory held, bytes.
+    pub fn bytes(&self) -> usize {
+        match self {
+            Operator::Stored(o) => o.bytes(),
+            Operator::MatrixFree(o) => o.bytes(),
+        }
+    }
+
+    /// `y = WK x`.
+    pub fn apply(&self, x: &[f64], y: &mut [f64]) {
+        self.apply_norm2(x, y);
+    }
+
+    /// `y = WK x`, returning `‖y‖²` (deterministic: fixed chunks in a fixed order).
+    pub fn apply_norm2(&self, x: &[f64], y: &mut [f64]) -> f64 {
+        match self {
+            Operator::Stored(o) => o.apply_norm2(x, y),
+            Operator::MatrixFree(o) => o.apply_norm2(x, y),
+        }
+    }
+
+    /// `x = (WK)ᵀ y`.
+    pub fn apply_t(&self, y: &[f64], x: &mut [f64]) {
+        self.apply_t_norm2(y, x);
+    }
+
+    /// `x = (WK)ᵀ y`, returning `‖x‖²` (deterministic).
+    pub fn apply_t_norm2(&self, y: &[f64], x: &mut [f64]) -> f64 {
+        match self {
+            Operator::Stored(o) => o.apply_t_norm2(y, x),
+            Operator::MatrixFree(o) => o.apply_t_norm2(y, x),
+        }
+    }
+
+    // The CGLS works in the operator's internal order (the identity for the stored operator).
+
+    /// `W b` in the internal order.
+    fn weighted_rhs(&self, b: &[f64], w: &[f64]) -> Vec<f64> {
+        match self {
+            Operator::Stored(_) => b.iter().zip(w).map(|(b, w)| b * w).collect(),
+            Operator::MatrixFree(o) => o.rows_to_internal(b, Some(w)),
+        }
+    }
+
+    fn cols_in(&self, x: &[f64]) -> Vec<f64> {
+        match self {
+            Operator::Stored(_) => x.to_vec(),
+            Operator::MatrixFree(o) => o.cols_to_internal(x),
+        }
+    }
+
+    fn cols_out(&self, xi: Vec<f64>) -> Vec<f64> {
+        match self {
+            Operator::Stored(_) => xi,
+            Operator::MatrixFree(o) => {
+                let mut x = vec![0.0; xi.len()];
+                o.cols_from_internal(&xi, &mut x);
+                x
+            }
+        }
+    }
+
+    fn int_norm2(&self, x: &[f64], y: &mut [f64]) -> f64 {
+        match self {
+            Operator::Stored(o) => o.apply_norm2(x, y),
+            Operator::MatrixFree(o) => o.apply_internal_norm2(x, y),
+        }
+    }
+
+    fn int_t_norm2(&self, y: &[f64], x: &mut [f64]) -> f64 {
+        match self {
+            Operator::Stored(o) => o.apply_t_norm2(y, x),
+            Operator::MatrixFree(o) => o.apply_t_internal_norm2(y, x),
+        }
+    }
+}
+
 /// An iterative least-squares solver for one fabric and weighting: `WK` and the preconditioner
 /// are built once ([`IterativeSystem::new`], the set-up) and reused for every right-hand side on
 /// the same contact graph (Monte-Carlo draws, outlier re-solves, increments whose fabric is
 /// unchanged).
 pub struct IterativeSystem {
     /// `WK`.
-    pub op: WeightedOperator,
+    pub op: Operator,
     /// The row weights `W`.
     pub w: Vec<f64>,
     /// The preconditioner (`None` for plain CGLS).
@@ -649,15 +753,36 @@ pub struct IterativeSystem {
 
 impl IterativeSystem {
     /// Forms `WK` and builds the preconditioner.
+    ///
+    /// Without a preconditioner the operator is matrix-free where the system allows it
+    /// ([`MatrixFreeOperator`]: 3D, mostly grain–grain contacts); the block preconditioners read
+    /// stored columns, so with one `WK` is stored.
     pub fn new(sys: &System, w: &[f64], params: &IterativeParams) -> IterativeSystem {
-        let op = WeightedOperator::new(sys, w);
-        let precond = match params.preconditioner {
-            PreconditionerKind::None => None,
-            PreconditionerKind::BlockJacobi => Some(BlockPreconditioner::new(&op, contact_blocks(sys))),
-            PreconditionerKind::GrainSchwarz => Some(BlockPreconditioner::new(&op, grain_blocks(sys))),
-            PreconditionerKind::AggregateSchwarz { levels } => Some(BlockPreconditioner::new(&op, aggregate_blocks(sys, levels))),
+        let stored = |sys: &System| WeightedOperator::new(sys, w);
+        let (op, precond) = match params.preconditioner {
+            PreconditionerKind::None => (MatrixFreeOperator::new(sys, w).map_or_else(|| Operator::Stored(stored(sys)), Operator::MatrixFree), None),
+            kind => {
+                let op = stored(sys);
+                let blocks = match kind {
+                    PreconditionerKind::BlockJacobi => contact_blocks(sys),
+                    PreconditionerKind::GrainSchwarz => grain_blocks(sys),
+                    PreconditionerKind::AggregateSchwarz { levels } => aggregate_blocks(sys, levels),
+                    PreconditionerKind::None => unreachable!("handled above"),
+                };
+                let p = BlockPreconditioner::new(&op, blocks);
+                (Operator::Stored(op), Some(p))
+            }
         };
         IterativeSystem { op, w: w.to_vec(), precond, params: *params }
+    }
+
+    /// As [`IterativeSystem::new`] with `WK` always stored (the reference for the matrix-free
+    /// operator, and for benchmarks of the two).
+    pub fn new_stored(sys: &System, w: &[f64], params: &IterativeParams) -> IterativeSystem {
+        if params.preconditioner != PreconditionerKind::None {
+            return Self::new(sys, w, params);
+        }
+        IterativeSystem { op: Operator::Stored(WeightedOperator::new(sys, w)), w: w.to_vec(), precond: None, params: *params }
     }
 
     /// Memory held (operator twice, weights, preconditioner), bytes.
@@ -691,22 +816,22 @@ impl IterativeSystem {
     /// updates `p`, which reads `p` anyway). Without a preconditioner `z` is `s` itself (no copy).
     fn cgls(&self, b: &[f64], x0: Option<&[f64]>, params: &IterativeParams) -> IterativeOutcome {
         let (m, n) = (self.op.nrows(), self.op.ncols());
-        let bw: Vec<f64> = b.iter().zip(&self.w).map(|(b, w)| b * w).collect();
-        let mut x = x0.map_or_else(|| vec![0.0; n], <[f64]>::to_vec);
+        let bw: Vec<f64> = self.op.weighted_rhs(b, &self.w);
+        let mut x = x0.map_or_else(|| vec![0.0; n], |x0| self.op.cols_in(x0));
         let mut r = bw.clone();
         let mut q = vec![0.0; m];
         if x0.is_some() {
-            self.op.apply(&x, &mut q);
+            self.op.int_norm2(&x, &mut q);
             axpy(-1.0, &q, &mut r);
         }
         let mut s = vec![0.0; n];
-        let ss = self.op.apply_t_norm2(&r, &mut s);
+        let ss = self.op.int_t_norm2(&r, &mut s);
         // ‖(WK)ᵀ W b‖: the first `s` itself when starting from zero.
         let s0_norm = match x0 {
             None => ss.sqrt(),
             Some(_) => {
                 let mut s0 = vec![0.0; n];
-                self.op.apply_t_norm2(&bw, &mut s0).sqrt()
+                self.op.int_t_norm2(&bw, &mut s0).sqrt()
             }
         }
         .max(f64::MIN_POSITIVE);
@@ -735,7 +860,7 @@ impl IterativeSystem {
         let mut converged = gamma == 0.0;
         let (mut alphas, mut betas) = (Vec::new(), Vec::new());
         while !converged && it < params.max_iterations {
-            let qq = self.op.apply_norm2(&p, &mut q);
+            let qq = self.op.int_norm2(&p, &mut q);
             if !(qq > 0.0) {
                 converged = true;
                 break;
@@ -743,7 +868,7 @@ impl IterativeSystem {
             let alpha = gamma / qq;
             alphas.push(alpha);
             axpy(-alpha, &q, &mut r);
-            let ss = self.op.apply_t_norm2(&r, &mut s);
+            let ss = self.op.int_t_norm2(&r, &mut s);
             let gnew = precondition(&s, ss, &mut z, &mut local);
             it += 1;
             // ‖x_k − x_{k+1}‖²_H = α_k γ_k: the window sum estimates ‖e_{k−d+1}‖²_H.
@@ -771,13 +896,13 @@ impl IterativeSystem {
             });
         }
         // The true normal residual of the returned iterate (r is recurred: recompute it).
-        self.op.apply(&x, &mut q);
+        self.op.int_norm2(&x, &mut q);
         r.copy_from_slice(&bw);
         axpy(-1.0, &q, &mut r);
-        let normal_residual = self.op.apply_t_norm2(&r, &mut s).sqrt() / s0_norm;
+        let normal_residual = self.op.int_t_norm2(&r, &mut s).sqrt() / s0_norm;
         betas.truncate(alphas.len().saturating_sub(1));
         let condition_lower_bound = if self.precond.is_none() { ritz_condition(&alphas, &betas) } else { None };
-        IterativeOutcome { x, iterations: it, error_estimate: estimate, threshold, normal_residual, converged, condition_lower_bound }
+        IterativeOutcome { x: self.op.cols_out(x), iterations: it, error_estimate: estimate, threshold, normal_residual, converged, condition_lower_bound }
     }
 }
 

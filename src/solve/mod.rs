@@ -19,6 +19,7 @@ pub mod admm;
 pub mod conic;
 pub mod dense;
 pub mod iterative;
+pub mod matfree;
 pub mod ordering;
 pub mod sparse;
 
