@@ -643,6 +643,39 @@ pub enum Operator {
 }
 
 impl Operator {
+    /// `WK` for the CGLS without a preconditioner: matrix-free where the system allows it
+    /// ([`MatrixFreeOperator::new`]), else stored.
+    pub fn new(sys: &System, w: &[f64]) -> Operator {
+        MatrixFreeOperator::new(sys, w).map_or_else(|| Operator::Stored(WeightedOperator::new(sys, w)), Operator::MatrixFree)
+    }
+
+    /// An estimate (from below) of `λ_max((WK)ᵀWK)` by `iters` steps of the power iteration, from
+    /// a fixed pseudo-random start (deterministic).
+    pub fn lambda_max(&self, iters: usize) -> f64 {
+        let (m, n) = (self.nrows(), self.ncols());
+        let mut st = 0x2545_F491_4F6C_DD1Du64;
+        let mut v: Vec<f64> = (0..n)
+            .map(|_| {
+                st ^= st << 13;
+                st ^= st >> 7;
+                st ^= st << 17;
+                (st >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+            })
+            .collect();
+        let mut kv = vec![0.0; m];
+        let mut lam = 0.0;
+        for _ in 0..iters {
+            let nv = dot(&v, &v).sqrt();
+            if !(nv > 0.0) {
+                return 0.0;
+            }
+            v.par_chunks_mut(CHUNK).for_each(|c| c.iter_mut().for_each(|a| *a /= nv));
+            lam = self.int_norm2(&v, &mut kv);
+            self.int_t_norm2(&kv, &mut v);
+        }
+        lam
+    }
+
     /// Rows.
     pub fn nrows(&self) -> usize {
         match self {
@@ -760,7 +793,7 @@ impl IterativeSystem {
     pub fn new(sys: &System, w: &[f64], params: &IterativeParams) -> IterativeSystem {
         let stored = |sys: &System| WeightedOperator::new(sys, w);
         let (op, precond) = match params.preconditioner {
-            PreconditionerKind::None => (MatrixFreeOperator::new(sys, w).map_or_else(|| Operator::Stored(stored(sys)), Operator::MatrixFree), None),
+            PreconditionerKind::None => (Operator::new(sys, w), None),
             kind => {
                 let op = stored(sys);
                 let blocks = match kind {

@@ -456,13 +456,23 @@ impl MatrixFreeOperator {
                         }
                         Column::Regular { c, k } => {
                             let v = self.contact_t(&self.contacts[c as usize], y);
-                            // The contact's components that fall in this chunk.
-                            let mut kk = k as usize;
-                            while kk < 3 && o < out.len() {
-                                out[o] = v[kk];
-                                acc += v[kk] * v[kk];
-                                o += 1;
-                                kk += 1;
+                            // The contact's components that fall in this chunk (all three but at
+                            // chunk ends; written out, as a loop becomes a call to memcpy).
+                            let k = k as usize;
+                            if k == 0 && o + 3 <= out.len() {
+                                out[o] = v[0];
+                                out[o + 1] = v[1];
+                                out[o + 2] = v[2];
+                                acc += v[0] * v[0];
+                                acc += v[1] * v[1];
+                                acc += v[2] * v[2];
+                                o += 3;
+                            } else {
+                                for &vk in &v[k..(k + out.len() - o).min(3)] {
+                                    out[o] = vk;
+                                    acc += vk * vk;
+                                    o += 1;
+                                }
                             }
                         }
                     }

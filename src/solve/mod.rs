@@ -414,19 +414,27 @@ pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport
 /// solve raises it to the Krylov lower bound of [`iterative::IterativeOutcome::condition_lower_bound`]
 /// where that is larger).
 pub fn analyse_local(sys: &System, w: &[f64], limit: f64) -> RankReport {
+    if sys.unknowns.is_empty() {
+        return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![], local: true };
+    }
+    analyse_local_with(sys, w, limit, &iterative::Operator::new(sys, w))
+}
+
+/// [`analyse_local`] with the operator `WK` of the iterative solve that follows (its set-up is
+/// shared: `λ_max` comes from its parallel products).
+pub fn analyse_local_with(sys: &System, w: &[f64], limit: f64, op: &iterative::Operator) -> RankReport {
     use rayon::prelude::*;
     let n = sys.unknowns.len();
     if n == 0 {
         return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![], local: true };
     }
-    let kw = weighted(sys, w);
     // λ_max only sets the dependence threshold λ_max/limit² (limit² ~ 1e16: a few per cent
     // do not matter) and a lower bound on the condition, which the solve raises with CG's own Ritz
     // values: 12 steps, not 30 (30 cost ≈ 0.7 s at 10⁵ grains, a tenth of the whole solve).
-    let lmax = power_iteration(&kw, 12);
+    let lmax = op.lambda_max(12);
     let thresh = lmax / (limit * limit);
-    let (cp, ri, val) = (kw.symbolic().col_ptr(), kw.symbolic().row_idx(), kw.val());
-    let dot = |i: usize, j: usize| -> f64 { sparse::sorted_dot(&ri[cp[i]..cp[i + 1]], &val[cp[i]..cp[i + 1]], &ri[cp[j]..cp[j + 1]], &val[cp[j]..cp[j + 1]]) };
+    let k = sys.k.as_ref();
+    let (cp, ri, val) = (k.symbolic().col_ptr(), k.symbolic().row_idx(), k.val());
     // Per grain (its contacts' unknowns, as the Schwarz preconditioner groups them): the smallest
     // eigenvalue or a pivot bound, and the null directions' unknowns.
     let per: Vec<(f64, Vec<Vec<(usize, f64)>>)> = iterative::grain_blocks(sys)
@@ -436,12 +444,35 @@ pub fn analyse_local(sys: &System, w: &[f64], limit: f64) -> RankReport {
             if k == 0 {
                 return (f64::INFINITY, vec![]);
             }
+            // G = Σ_r (W K)_{r,U}ᵀ (W K)_{r,U} row by row: the columns' entries sorted by row, and
+            // each row's outer product (a grain's rows are shared by all its contacts' columns, a
+            // neighbour's rows by the few columns of the contacts with it).
+            let mut entries: Vec<(usize, usize, f64)> = Vec::with_capacity(12 * k);
+            for (a, &j) in u.iter().enumerate() {
+                for p in cp[j]..cp[j + 1] {
+                    entries.push((ri[p], a, val[p] * w[ri[p]]));
+                }
+            }
+            entries.sort_unstable_by_key(|e| (e.0, e.1));
             let mut g = nalgebra::DMatrix::<f64>::zeros(k, k);
+            let mut s0 = 0;
+            while s0 < entries.len() {
+                let r = entries[s0].0;
+                let mut s1 = s0;
+                while s1 < entries.len() && entries[s1].0 == r {
+                    s1 += 1;
+                }
+                for x in s0..s1 {
+                    let (_, a, va) = entries[x];
+                    for &(_, b, vb) in &entries[s0..=x] {
+                        g[(a, b)] += va * vb;
+                    }
+                }
+                s0 = s1;
+            }
             for a in 0..k {
-                for b in 0..=a {
-                    let v = dot(u[a], u[b]);
-                    g[(a, b)] = v;
-                    g[(b, a)] = v;
+                for b in 0..a {
+                    g[(b, a)] = g[(a, b)];
                 }
             }
             // Cheap first: the Cholesky pivots bound λ_min from above (λ_min ≤ min pivot); only
@@ -587,10 +618,20 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
     // Neither the iterative least squares nor ADMM factorises: their rank check is local.
     let iterative = (params.method == Method::LeastSquares && backend == Backend::Iterative) || admm;
     let normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
+    // The iterative least squares' operator, built once for the rank check and the solve.
+    let it_sys = (params.method == Method::LeastSquares && backend == Backend::Iterative).then(|| {
+        let mut ip = iterative::IterativeParams::default();
+        if let Some(sigma) = iterative::noise_level(sys, &w) {
+            ip.tolerance = iterative::Tolerance::Noise { sigma, factor: 1e-3 };
+        }
+        iterative::IterativeSystem::new(sys, &w, &ip)
+    });
     let mut rank = if params.skip_analysis {
         None
     } else {
-        let r = if iterative {
+        let r = if let Some(it) = &it_sys {
+            analyse_local_with(sys, &w, params.rank_condition_limit, &it.op)
+        } else if iterative {
             analyse_local(sys, &w, params.rank_condition_limit)
         } else {
             analyse_normal(sys, normal.as_ref().expect("formed for the analysis"), params.rank_condition_limit)
@@ -611,11 +652,7 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
             }
             Backend::DenseSvd => (dense::lsq(sys, &w, dense::DENSE_LIMIT)?.0, 0, None),
             Backend::Iterative => {
-                let mut ip = iterative::IterativeParams::default();
-                if let Some(sigma) = iterative::noise_level(sys, &w) {
-                    ip.tolerance = iterative::Tolerance::Noise { sigma, factor: 1e-3 };
-                }
-                let out = iterative::lsq_iterative(sys, &w, &ip);
+                let out = it_sys.as_ref().expect("built above for the iterative backend").solve(&sys.b);
                 // The local check's condition is a lower bound; so is the Krylov one, often tighter.
                 if let (Some(r), Some(c)) = (rank.as_mut(), out.condition_lower_bound) {
                     r.condition = r.condition.max(c);
