@@ -19,7 +19,9 @@
 use std::path::Path;
 
 use crate::error::{InputError, InputErrorKind};
+use crate::fabric::tables::TableCache;
 use crate::fabric::{h5tables, tables, Dim, Fabric, GrainId, GrainStresses};
+use crate::output::netcdf::ContactKey;
 use crate::strain::matching::{
     fit_transform, fit_transform_global, match_grains, FitReport, FrameTransformSpec, MatchPoint, MatchReport, RigidTransform, Side,
 };
@@ -98,6 +100,11 @@ fn need_file(m: &Manifest, inc: &IncrementSpec, key: &str, path: &Path) -> Resul
 
 /// Loads the fabric and stresses of `inc` (no solve).
 pub fn load_increment(m: &Manifest, inc: &IncrementSpec) -> Result<LoadedIncrement, InputError> {
+    load_increment_cached(m, inc, &TableCache::disabled())
+}
+
+/// [`load_increment`], the fabric tables parsed through `cache`: the same result.
+pub fn load_increment_cached(m: &Manifest, inc: &IncrementSpec, cache: &TableCache) -> Result<LoadedIncrement, InputError> {
     // The manifest's boundaries, with this increment's known totals.
     let mut boundaries = m.boundaries.clone();
     for (name, f) in &inc.boundary_force {
@@ -106,11 +113,71 @@ pub fn load_increment(m: &Manifest, inc: &IncrementSpec) -> Result<LoadedIncreme
         })?;
         b.total_force = Some(*f);
     }
-    let fabric = match &inc.fabric {
+    let fabric = load_fabric(m, inc, boundaries, cache)?;
+    let mut report = LoadReport::default();
+    let stresses = match &inc.stress {
+        StressSpec::None => {
+            report.stress_source = "none".into();
+            GrainStresses::none(fabric.grains.len())
+        }
+        StressSpec::Table(p) => {
+            need_file(m, inc, "stress", p)?;
+            report.stress_source = format!("stress table {}", p.display());
+            if h5tables::is_h5(p) {
+                h5tables::read_h5_stress(p, &fabric, &m.units)?
+            } else {
+                tables::read_stress(p, &fabric, &m.units)?
+            }
+        }
+        StressSpec::Strain { path, format, strain_std } => {
+            need_file(m, inc, "strain", path)?;
+            report.stress_source = format!("{format} strain file {}", path.display());
+            strains_to_stresses(m, inc, &fabric, path, *format, *strain_std, &mut report)?
+        }
+    };
+    Ok(LoadedIncrement { id: inc.id, fabric, stresses, report })
+}
+
+/// The grain ids and contact keys that the records of `incs` will hold if they load and solve:
+/// the union over their fabrics, each distinct fabric read once (through `cache`, where the
+/// increments will find it again). A fabric that cannot be read adds nothing (its increments
+/// will fail and hold nothing). `None` where a fabric is a labelled volume: segmenting it twice
+/// would cost more than knowing the union early saves.
+pub fn expected_keys(m: &Manifest, incs: &[&IncrementSpec], cache: &TableCache) -> Option<(Vec<i64>, Vec<ContactKey>)> {
+    let mut distinct: Vec<&IncrementSpec> = Vec::new();
+    for inc in incs {
+        match &inc.fabric {
+            FabricSpec::Volume { .. } => return None,
+            f => {
+                if !distinct.iter().any(|d| &d.fabric == f) {
+                    distinct.push(inc);
+                }
+            }
+        }
+    }
+    let mut grains: Vec<i64> = Vec::new();
+    let mut contacts: Vec<ContactKey> = Vec::new();
+    for inc in distinct {
+        // The keys do not depend on the boundaries' totals: the declared boundaries will do.
+        if let Ok(f) = load_fabric(m, inc, m.boundaries.clone(), cache) {
+            grains.extend(f.grains.iter().map(|g| g.id.0));
+            contacts.extend(f.contacts.iter().map(|c| ContactKey::of(&f, c)));
+            grains.sort_unstable();
+            grains.dedup();
+            contacts.sort();
+            contacts.dedup();
+        }
+    }
+    Some((grains, contacts))
+}
+
+/// The fabric of `inc` with `boundaries`.
+fn load_fabric(m: &Manifest, inc: &IncrementSpec, boundaries: Vec<crate::fabric::Boundary>, cache: &TableCache) -> Result<Fabric, InputError> {
+    Ok(match &inc.fabric {
         FabricSpec::Tables { grains, contacts } => {
             need_file(m, inc, "grains", grains)?;
             need_file(m, inc, "contacts", contacts)?;
-            tables::read_increment(grains, contacts, None, boundaries, &m.path, m.dim, &m.units)?.0
+            cache.fabric(grains, contacts, boundaries, &m.path, m.dim, &m.units)?
         }
         FabricSpec::Hdf5 { path } => {
             need_file(m, inc, "fabric", path)?;
@@ -141,29 +208,7 @@ pub fn load_increment(m: &Manifest, inc: &IncrementSpec) -> Result<LoadedIncreme
             })?;
             vf.to_fabric(m.dim, boundaries)?
         }
-    };
-    let mut report = LoadReport::default();
-    let stresses = match &inc.stress {
-        StressSpec::None => {
-            report.stress_source = "none".into();
-            GrainStresses::none(fabric.grains.len())
-        }
-        StressSpec::Table(p) => {
-            need_file(m, inc, "stress", p)?;
-            report.stress_source = format!("stress table {}", p.display());
-            if h5tables::is_h5(p) {
-                h5tables::read_h5_stress(p, &fabric, &m.units)?
-            } else {
-                tables::read_stress(p, &fabric, &m.units)?
-            }
-        }
-        StressSpec::Strain { path, format, strain_std } => {
-            need_file(m, inc, "strain", path)?;
-            report.stress_source = format!("{format} strain file {}", path.display());
-            strains_to_stresses(m, inc, &fabric, path, *format, *strain_std, &mut report)?
-        }
-    };
-    Ok(LoadedIncrement { id: inc.id, fabric, stresses, report })
+    })
 }
 
 /// The campaign's quality filters restricted to what `format` can give (HEXRD: completeness and

@@ -22,19 +22,20 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
 use std::time::Instant;
 
-use rayon::prelude::*;
-
 use super::increment::{process, process_solved, IncrementResult, VolumeSpec};
-use super::load::{load_increment, LoadedIncrement};
+use super::load::{expected_keys, load_increment_cached, LoadedIncrement};
 use super::manifest::{parse_ids, IncrementSpec, Manifest};
 use crate::diagnostics;
 use crate::error::InputError;
 use crate::output::netcdf::{
-    read_increment, read_index, status, write_results, write_results_from, ContactRecordOut, GrainRecord, IncrementRecord, IncrementSource, NetcdfError, ResultsFile,
-    ResultsMeta,
+    read_increment, read_index, status, write_checkpoint, write_results_from, ContactRecordOut, GrainRecord, IncrementRecord, IncrementSource, LiveResults, NetcdfError,
+    ResultsFile, ResultsMeta,
 };
+use crate::fabric::tables::TableCache;
 use crate::output::netcdf::{ExtraKind, ExtraVariable};
 use crate::solve::{Method, SolveError, SolveParams};
 use crate::tensor::Vec3;
@@ -412,7 +413,13 @@ fn checkpoint_path(dir: &Path, id: i64) -> PathBuf {
 
 /// Processes one increment into its record; never fails: a failure is the record's status.
 pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings) -> IncrementRecord {
-    let loaded = match load_increment(m, spec) {
+    process_increment_cached(m, spec, settings, &TableCache::disabled())
+}
+
+/// [`process_increment`], reading the fabric tables through `cache` (a run's increments often
+/// share one fabric).
+pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &Settings, cache: &TableCache) -> IncrementRecord {
+    let loaded = match load_increment_cached(m, spec, cache) {
         Ok(l) => l,
         Err(e) => return failed_record(spec, status::INPUT_ERROR, e.to_string()),
     };
@@ -630,32 +637,70 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     std::fs::create_dir_all(&dir).map_err(|e| RunError::Io { path: dir.clone(), message: format!("cannot create the checkpoint directory: {e}") })?;
 
     let todo: Vec<&IncrementSpec> = specs.iter().copied().filter(|s| !done.contains_key(&s.id)).collect();
-    progress.start(todo.len(), done.len());
-    // Each worker writes its increment's checkpoint and keeps only the summary row: memory does
-    // not grow with the number of increments.
-    let work = || -> Result<Vec<RunRow>, RunError> {
-        todo.par_iter()
-            .with_max_len(1)
-            .map(|spec| {
-                let rec = process_increment(m, spec, &settings);
-                let one = ResultsFile::from_increments(meta.clone(), dim, vec![rec])?;
-                let path = checkpoint_path(&dir, spec.id);
-                write_results(&path, &one)?;
-                let row = RunRow::of_record(&one.increments[0], false);
-                drop(one);
-                progress.done(&row);
-                Ok(row)
-            })
-            .collect()
+    let cache = TableCache::new();
+    // A fresh run writes its output while it computes, in id order, into a file laid out for
+    // the union of the fabrics' grains and contacts (known before any solve; the file is put in
+    // place only if that union is exactly the increments', see `LiveResults`). A run that
+    // reuses increments, or whose fabrics are volumes to segment, writes it at the end.
+    let live = if done.is_empty() && !todo.is_empty() {
+        expected_keys(m, &todo, &cache).and_then(|(g, c)| LiveResults::create(output, &live_temp_path(&dir), &meta, dim, g, c).ok())
+    } else {
+        None
     };
-    let computed = match opts.threads {
+    progress.start(todo.len(), done.len());
+    let sink = Sink::new(live);
+    // Increments are handed out in id order, one at a time, to whichever worker is free, so
+    // that they finish nearly in order (the output is written in order) and the workers finish
+    // together. Each worker writes its increment's checkpoint and keeps only the summary row:
+    // memory does not grow with the number of increments.
+    let next = AtomicUsize::new(0);
+    let failure: Mutex<Option<RunError>> = Mutex::new(None);
+    let computed: Mutex<Vec<RunRow>> = Mutex::new(Vec::with_capacity(todo.len()));
+    let worker = || loop {
+        if failure.lock().unwrap_or_else(|p| p.into_inner()).is_some() {
+            return;
+        }
+        let i = next.fetch_add(1, Ordering::SeqCst);
+        let Some(spec) = todo.get(i) else { return };
+        let step = || -> Result<(RunRow, IncrementRecord), RunError> {
+            let rec = process_increment_cached(m, spec, &settings, &cache);
+            let mut one = ResultsFile::from_increments(meta.clone(), dim, vec![rec])?;
+            write_checkpoint(&checkpoint_path(&dir, spec.id), &one)?;
+            let rec = one.increments.pop().expect("one increment");
+            Ok((RunRow::of_record(&rec, false), rec))
+        };
+        match step() {
+            Ok((row, rec)) => {
+                sink.push(i, rec, &dir, spec.id);
+                progress.done(&row);
+                computed.lock().unwrap_or_else(|p| p.into_inner()).push(row);
+            }
+            Err(e) => {
+                failure.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert(e);
+                return;
+            }
+        }
+    };
+    let work = || {
+        let n = rayon::current_num_threads().clamp(1, todo.len().max(1));
+        rayon::scope(|s| {
+            for _ in 0..n {
+                s.spawn(|_| worker());
+            }
+        });
+    };
+    match opts.threads {
         Some(t) => rayon::ThreadPoolBuilder::new()
             .num_threads(t)
             .build()
             .map_err(|e| RunError::Threads { threads: t, message: e.to_string() })?
-            .install(work)?,
-        None => work()?,
-    };
+            .install(work),
+        None => work(),
+    }
+    if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+        return Err(e);
+    }
+    let computed = computed.into_inner().unwrap_or_else(|p| p.into_inner());
     progress.finish();
 
     for row in &computed {
@@ -663,13 +708,113 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     }
     rows.extend(computed);
     rows.sort_by_key(|r| r.id);
-    // The final file, streamed from the checkpoints (and the reused sources) one increment at a
-    // time: the same content as `write_results` of all the records at once.
-    let sources: Vec<IncrementSource> = done.into_values().collect();
-    write_results_from(output, &meta, dim, &sources)?;
+    // The output written during the run, if every increment went in and its layout is exact;
+    // otherwise the final file, streamed from the checkpoints (and the reused sources) one
+    // increment at a time: the same content as `write_results` of all the records at once.
+    let in_place = match sink.into_live() {
+        Some(live) if live.written().len() == todo.len() => live.finish().ok().flatten().is_some(),
+        _ => false,
+    };
+    if !in_place {
+        let sources: Vec<IncrementSource> = done.into_values().collect();
+        write_results_from(output, &meta, dim, &sources)?;
+    }
     // The output is in place: the checkpoints are no longer needed.
     let _ = std::fs::remove_dir_all(&dir);
     Ok(RunReport { output: output.to_path_buf(), rows, seconds: t0.elapsed().as_secs_f64() })
+}
+
+/// The temporary name of the output written during a run: in the checkpoint directory (so that a
+/// killed run leaves nothing beside the output, and the next run clears it), without the `.nc`
+/// extension of the checkpoints that `--resume` reads.
+fn live_temp_path(dir: &Path) -> PathBuf {
+    dir.join("output.nc.tmp")
+}
+
+/// At most this many finished increments wait in memory for an earlier one to be written to the
+/// output; beyond, they are read back from their checkpoints when their turn comes (memory stays
+/// flat whatever one slow increment holds up).
+const MAX_WAITING: usize = 4;
+
+/// An increment waiting for its turn in the output.
+enum Waiting {
+    Record(IncrementRecord),
+    Checkpoint(PathBuf),
+}
+
+/// The output written during the run: the finished increments wait here until all those before
+/// them (in the order handed out) are written, and whichever worker finds the next one ready
+/// writes it.
+struct Sink {
+    /// Position (in the order handed out) → the finished increment.
+    waiting: Mutex<BTreeMap<usize, Waiting>>,
+    /// The file and the position it needs next; `None` once given up (or never started).
+    writer: Mutex<Option<LiveResults>>,
+    next: AtomicUsize,
+    alive: std::sync::atomic::AtomicBool,
+}
+
+impl Sink {
+    fn new(live: Option<LiveResults>) -> Sink {
+        let alive = live.is_some();
+        Sink { waiting: Mutex::new(BTreeMap::new()), writer: Mutex::new(live), next: AtomicUsize::new(0), alive: alive.into() }
+    }
+
+    /// Hands in the increment at position `i`, then writes whatever is ready unless another
+    /// worker is doing so (it then writes this one too).
+    fn push(&self, i: usize, rec: IncrementRecord, dir: &Path, id: i64) {
+        if !self.alive.load(Ordering::SeqCst) {
+            return;
+        }
+        {
+            let mut w = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
+            let item = if w.len() >= MAX_WAITING { Waiting::Checkpoint(checkpoint_path(dir, id)) } else { Waiting::Record(rec) };
+            w.insert(i, item);
+        }
+        loop {
+            let Ok(mut writer) = self.writer.try_lock() else {
+                // The worker holding it looks again after letting go (below).
+                return;
+            };
+            loop {
+                let k = self.next.load(Ordering::SeqCst);
+                let Some(item) = self.waiting.lock().unwrap_or_else(|p| p.into_inner()).remove(&k) else { break };
+                let ok = match writer.as_mut() {
+                    Some(live) => {
+                        let rec = match item {
+                            Waiting::Record(r) => Some(r),
+                            Waiting::Checkpoint(p) => read_increment(&p, 0).ok(),
+                        };
+                        // An increment outside the expected layout, or a failed write: the output
+                        // is written from the checkpoints at the end instead.
+                        match rec {
+                            Some(r) => live.fits(&r) && live.put(&r).is_ok(),
+                            None => false,
+                        }
+                    }
+                    None => false,
+                };
+                if !ok {
+                    *writer = None;
+                    self.alive.store(false, Ordering::SeqCst);
+                    self.waiting.lock().unwrap_or_else(|p| p.into_inner()).clear();
+                    return;
+                }
+                self.next.store(k + 1, Ordering::SeqCst);
+            }
+            drop(writer);
+            // An increment handed in after the last look, while this worker held the writer,
+            // would otherwise wait for the next one to finish.
+            let k = self.next.load(Ordering::SeqCst);
+            if !self.waiting.lock().unwrap_or_else(|p| p.into_inner()).contains_key(&k) {
+                return;
+            }
+        }
+    }
+
+    fn into_live(self) -> Option<LiveResults> {
+        self.writer.into_inner().unwrap_or_else(|p| p.into_inner())
+    }
 }
 
 /// `--resume` reuses results only if they were made the same way.

@@ -455,6 +455,126 @@ pub fn read_increment(
     Ok((fabric, s))
 }
 
+/// A file as last seen: its path, length and modification time. A table read while the file had
+/// this identity is reused only while it still has it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct FileStamp {
+    path: PathBuf,
+    len: u64,
+    modified: std::time::SystemTime,
+}
+
+impl FileStamp {
+    /// `None` where the file's metadata cannot be read (it is then read, and fails, as usual).
+    fn of(path: &Path) -> Option<FileStamp> {
+        let md = std::fs::metadata(path).ok()?;
+        Some(FileStamp { path: path.to_path_buf(), len: md.len(), modified: md.modified().ok()? })
+    }
+}
+
+/// A parsed table and what it was parsed with.
+#[derive(Clone)]
+enum Parsed {
+    Grains(Dim, InputUnits, std::sync::Arc<(Vec<Grain>, Vec<usize>)>),
+    Contacts(Dim, InputUnits, std::sync::Arc<Vec<ContactRecord>>),
+}
+
+/// The last few grains and contacts tables parsed, by path, length and modification time, so
+/// that the increments of a campaign that share one fabric (common: one CT scan, many load
+/// steps) parse its tables once. A file whose length or modification time has changed since is
+/// read again; errors are not kept (the file is read again, and fails again, each time). The
+/// fabric is still built and validated per increment ([`Fabric::new`]) from the parsed records,
+/// with that increment's boundaries, exactly as [`read_increment`] does.
+pub struct TableCache {
+    entries: std::sync::Mutex<Vec<(FileStamp, Parsed)>>,
+    capacity: usize,
+}
+
+impl TableCache {
+    /// A cache of the last four tables.
+    pub fn new() -> TableCache {
+        TableCache { entries: std::sync::Mutex::new(Vec::new()), capacity: 4 }
+    }
+
+    /// A cache that keeps nothing (every read parses the file).
+    pub fn disabled() -> TableCache {
+        TableCache { entries: std::sync::Mutex::new(Vec::new()), capacity: 0 }
+    }
+
+    fn get(&self, stamp: &FileStamp, want: impl Fn(&Parsed) -> bool) -> Option<Parsed> {
+        let mut e = self.entries.lock().unwrap_or_else(|p| p.into_inner());
+        let k = e.iter().position(|(s, p)| s == stamp && want(p))?;
+        // Most recently used last.
+        let hit = e.remove(k);
+        let out = hit.1.clone();
+        e.push(hit);
+        Some(out)
+    }
+
+    fn put(&self, stamp: FileStamp, parsed: Parsed) {
+        if self.capacity == 0 {
+            return;
+        }
+        let mut e = self.entries.lock().unwrap_or_else(|p| p.into_inner());
+        e.retain(|(s, _)| s.path != stamp.path);
+        if e.len() >= self.capacity {
+            e.remove(0);
+        }
+        e.push((stamp, parsed));
+    }
+
+    /// [`read_grains`], parsed once per file identity.
+    pub fn grains(&self, path: &Path, dim: Dim, units: &InputUnits) -> Result<std::sync::Arc<(Vec<Grain>, Vec<usize>)>, InputError> {
+        let stamp = FileStamp::of(path);
+        if let Some(st) = &stamp {
+            if let Some(Parsed::Grains(_, _, g)) = self.get(st, |p| matches!(p, Parsed::Grains(d, u, _) if *d == dim && u == units)) {
+                return Ok(g);
+            }
+        }
+        let g = std::sync::Arc::new(read_grains(path, dim, units)?);
+        // Kept only if the file did not change while it was read.
+        if let Some(st) = stamp.filter(|st| FileStamp::of(path).as_ref() == Some(st)) {
+            self.put(st, Parsed::Grains(dim, *units, g.clone()));
+        }
+        Ok(g)
+    }
+
+    /// [`read_contacts`], parsed once per file identity.
+    pub fn contacts(&self, path: &Path, dim: Dim, units: &InputUnits) -> Result<std::sync::Arc<Vec<ContactRecord>>, InputError> {
+        let stamp = FileStamp::of(path);
+        if let Some(st) = &stamp {
+            if let Some(Parsed::Contacts(_, _, c)) = self.get(st, |p| matches!(p, Parsed::Contacts(d, u, _) if *d == dim && u == units)) {
+                return Ok(c);
+            }
+        }
+        let c = std::sync::Arc::new(read_contacts(path, dim, units)?);
+        if let Some(st) = stamp.filter(|st| FileStamp::of(path).as_ref() == Some(st)) {
+            self.put(st, Parsed::Contacts(dim, *units, c.clone()));
+        }
+        Ok(c)
+    }
+
+    /// [`read_increment`] without a stress table, the tables parsed through the cache: the same
+    /// fabric, or the same error, as `read_increment(grains, contacts, None, …)` gives.
+    pub fn fabric(&self, grains: &Path, contacts: &Path, boundaries: Vec<Boundary>, boundaries_source: &Path, dim: Dim, units: &InputUnits) -> Result<Fabric, InputError> {
+        let g = self.grains(grains, dim, units)?;
+        let c = self.contacts(contacts, dim, units)?;
+        let sources = FabricSources {
+            grains: grains.to_path_buf(),
+            contacts: contacts.to_path_buf(),
+            boundaries: boundaries_source.to_path_buf(),
+            grain_lines: g.1.clone(),
+        };
+        Fabric::new(dim, g.0.clone(), (*c).clone(), boundaries, &sources)
+    }
+}
+
+impl Default for TableCache {
+    fn default() -> Self {
+        TableCache::new()
+    }
+}
+
 /// Writes `grains.csv` in SI (m, m³).
 pub fn write_grains(path: &Path, fabric: &Fabric, header_comment: &str) -> Result<(), WriteError> {
     write_atomic(path, |w| {

@@ -35,8 +35,8 @@ mod tests;
 
 pub use merge::{merge, MergePlan};
 pub use read::{read_increment, read_index, read_results, ResultsIndex};
-pub use stream::{write_results_from, IncrementSource, StreamedFile};
-pub use write::write_results;
+pub use stream::{write_results_from, IncrementSource, LiveResults, StreamedFile};
+pub use write::{write_checkpoint, write_results};
 
 /// The value of the global attribute `grainforce_format`, which marks a grainforce results file
 /// and its layout version (bumped on any incompatible change of names or dimensions).

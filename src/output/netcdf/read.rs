@@ -9,7 +9,7 @@ use std::path::Path;
 
 use ::netcdf::{AttributeValue, File, NcTypeDescriptor};
 
-use super::write::{nc, EXTRA_ATTR};
+use super::write::{nc, CHECKPOINT_BOUNDARIES, CHECKPOINT_BOUNDARY_INDEX, EXTRA_ATTR};
 use super::{
     ContactKey, ContactRecordOut, ExtraKind, ExtraVariable, GrainRecord, IncrementRecord, NcStr,
     NetcdfError, ResultsFile, ResultsMeta, FORMAT,
@@ -436,7 +436,11 @@ impl Reader<'_> {
         let grain_ids: Vec<i64> = self.values("grain", &["grain"])?;
         let ga: Vec<i64> = self.values("contact_grain_a", &["contact"])?;
         let gb: Vec<i64> = self.values("contact_grain_b", &["contact"])?;
-        let bn = self.strings("contact_boundary", "contact")?;
+        let bn = if self.file.variable(CHECKPOINT_BOUNDARY_INDEX).is_some() {
+            self.checkpoint_boundaries()?
+        } else {
+            self.strings("contact_boundary", "contact")?
+        };
         if ga.len() != nk || gb.len() != nk || bn.len() != nk {
             return Err(layout(
                 path,
@@ -468,6 +472,41 @@ impl Reader<'_> {
             ));
         }
         Ok((grain_ids, contacts))
+    }
+
+    /// The boundary name of every contact (empty for a grain–grain contact) of a checkpoint
+    /// ([`write_checkpoint`](super::write_checkpoint)): `contact_boundary_index` into the names of
+    /// the global attribute `grainforce_checkpoint_boundaries`.
+    fn checkpoint_boundaries(&self) -> Result<Vec<String>, NetcdfError> {
+        let index: Vec<i32> = self.values(CHECKPOINT_BOUNDARY_INDEX, &["contact"])?;
+        let names: Vec<String> = match self.global_value(CHECKPOINT_BOUNDARIES)? {
+            None => Vec::new(),
+            Some(AttributeValue::Str(s)) => vec![s],
+            Some(AttributeValue::Strs(v)) => v,
+            Some(other) => {
+                return Err(layout(
+                    self.path,
+                    "",
+                    format!("global attribute '{CHECKPOINT_BOUNDARIES}' should be text, found {other:?}"),
+                ))
+            }
+        };
+        index
+            .iter()
+            .enumerate()
+            .map(|(k, &i)| match i {
+                -1 => Ok(String::new()),
+                i if i >= 0 && (i as usize) < names.len() => Ok(names[i as usize].clone()),
+                i => Err(layout(
+                    self.path,
+                    CHECKPOINT_BOUNDARY_INDEX,
+                    format!(
+                        "value {i} at contact {k}: expected -1 or an index below {} (the names of '{CHECKPOINT_BOUNDARIES}')",
+                        names.len()
+                    ),
+                )),
+            })
+            .collect()
     }
 
     /// The increment ids (the `increment` coordinate), checked to be strictly increasing.

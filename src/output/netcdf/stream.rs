@@ -11,13 +11,15 @@
 //! number of increments; the file is identical in content to the one `write_results` writes for
 //! the same increments held in memory.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use ::netcdf::File;
+use ::netcdf::{File, FileMut};
 
 use super::read::{open, Reader};
-use super::write::{validate_increment, validate_layout, write_atomically, Layout};
+use super::write::{
+    create, validate_increment, validate_layout, write_atomically, Form, KeyIndex, Layout, Writer,
+};
 use super::{invalid, ContactKey, IncrementRecord, NetcdfError, ResultsMeta};
 
 /// One increment to copy into a streamed results file, and where it is read from.
@@ -191,12 +193,11 @@ pub fn write_results_from(
         contacts: &contacts,
     };
     validate_layout(path, &layout)?;
-    let gi: HashMap<i64, usize> = grain_ids.iter().enumerate().map(|(i, &g)| (g, i)).collect();
-    let ci: HashMap<&ContactKey, usize> = contacts.iter().enumerate().map(|(i, c)| (c, i)).collect();
+    let ix = KeyIndex::of(&grain_ids, &contacts);
 
     // Pass 2: one increment at a time. The last source stays open: a part holding several
     // increments in a row is opened once.
-    write_atomically(path, &layout, |w| {
+    write_atomically(path, &layout, Form::Full, |w| {
         let mut current: Option<Open> = None;
         for (k, s) in order.iter().enumerate() {
             if current.as_ref().is_none_or(|o| o.path != s.path) {
@@ -206,8 +207,8 @@ pub fn write_results_from(
             }
             let src = current.as_ref().expect("opened above");
             let rec = src.increment(s.id, s.position)?;
-            validate_increment(path, meta, &rec, &gi, &ci)?;
-            w.put_increment(k, &rec, &gi, &ci)?;
+            validate_increment(path, meta, &rec, &ix)?;
+            w.put_increment(k, &rec, &ix)?;
         }
         Ok(())
     })?;
@@ -216,4 +217,192 @@ pub fn write_results_from(
         grains: grain_ids.len(),
         contacts: contacts.len(),
     })
+}
+
+/// A results file written while a run computes, one increment at a time as each is done (in
+/// increasing id order), so that writing the output overlaps the computation instead of
+/// following it.
+///
+/// The layout (the `grain` and `contact` coordinates) is fixed when the file is created, before
+/// the increments are known: the caller gives the union it expects (e.g. of the fabrics of the
+/// increments to run). The file is what [`write_results_from`] writes for the same increments if
+/// and only if that union is exactly the union of the increments written: every increment must
+/// fit in it ([`LiveResults::fits`]), and every grain and contact of it must be present in at
+/// least one increment ([`LiveResults::exact`]); [`LiveResults::finish`] checks both and puts
+/// the file in place only then. Otherwise the caller drops it (the temporary is removed) and
+/// writes the output another way.
+///
+/// Every call takes [`super::library_lock`] for its own duration only, so other files (the
+/// checkpoints) are written between them.
+pub struct LiveResults {
+    path: PathBuf,
+    tmp: PathBuf,
+    meta: ResultsMeta,
+    dim: usize,
+    grain_ids: Vec<i64>,
+    contacts: Vec<ContactKey>,
+    ix: KeyIndex,
+    file: Option<FileMut>,
+    ids: Vec<i64>,
+    seen_grains: Vec<bool>,
+    seen_contacts: Vec<bool>,
+}
+
+impl LiveResults {
+    /// Creates the file at the temporary path `tmp` (renamed to `path` by [`Self::finish`]), with
+    /// the metadata `meta`, the spatial dimension `dim` and the union `grain_ids`, `contacts`
+    /// (sorted and deduplicated here). `tmp` must be on the file system of `path`.
+    pub fn create(
+        path: &Path,
+        tmp: &Path,
+        meta: &ResultsMeta,
+        dim: usize,
+        mut grain_ids: Vec<i64>,
+        mut contacts: Vec<ContactKey>,
+    ) -> Result<LiveResults, NetcdfError> {
+        grain_ids.sort_unstable();
+        grain_ids.dedup();
+        contacts.sort();
+        contacts.dedup();
+        let layout = Layout {
+            meta,
+            dim,
+            grain_ids: &grain_ids,
+            contacts: &contacts,
+        };
+        validate_layout(path, &layout)?;
+        let _serialised = super::library_lock();
+        super::quiet_hdf5();
+        // Each chunk is written once: as in the streamed write.
+        let _cache = super::SmallChunkCache::new();
+        let _ = std::fs::remove_file(tmp);
+        let file = match create(tmp, &layout, Form::Full) {
+            Ok(w) => w.into_file(),
+            Err(e) => {
+                let _ = std::fs::remove_file(tmp);
+                return Err(e);
+            }
+        };
+        let ix = KeyIndex::of(&grain_ids, &contacts);
+        Ok(LiveResults {
+            path: path.to_path_buf(),
+            tmp: tmp.to_path_buf(),
+            meta: meta.clone(),
+            dim,
+            seen_grains: vec![false; grain_ids.len()],
+            seen_contacts: vec![false; contacts.len()],
+            grain_ids,
+            contacts,
+            ix,
+            file: Some(file),
+            ids: Vec::new(),
+        })
+    }
+
+    /// Whether `rec` can be written next: its id is above those written, it is valid for the
+    /// file's declarations, and its grains and contacts are all in the file's union.
+    pub fn fits(&self, rec: &IncrementRecord) -> bool {
+        self.file.is_some()
+            && self.ids.last().is_none_or(|&last| rec.id > last)
+            && validate_increment(&self.path, &self.meta, rec, &self.ix).is_ok()
+    }
+
+    /// The ids written so far, in order.
+    pub fn written(&self) -> &[i64] {
+        &self.ids
+    }
+
+    /// Writes `rec` as the next increment. An increment that does not [fit](Self::fits) is an
+    /// error (and nothing is written).
+    pub fn put(&mut self, rec: &IncrementRecord) -> Result<(), NetcdfError> {
+        if let Some(&last) = self.ids.last() {
+            if rec.id <= last {
+                return Err(invalid(
+                    &self.path,
+                    format!("increment {} written after increment {last}", rec.id),
+                ));
+            }
+        }
+        validate_increment(&self.path, &self.meta, rec, &self.ix)?;
+        let Some(file) = self.file.take() else {
+            return Err(invalid(&self.path, "the file was closed after an earlier error"));
+        };
+        let _serialised = super::library_lock();
+        super::quiet_hdf5();
+        let mut w = Writer::of_file(
+            &self.tmp,
+            file,
+            &self.meta,
+            self.dim,
+            self.grain_ids.len(),
+            self.contacts.len(),
+        );
+        let res = w.put_increment(self.ids.len(), rec, &self.ix);
+        let file = w.into_file();
+        match res {
+            Ok(()) => {
+                self.file = Some(file);
+                self.ids.push(rec.id);
+                for g in &rec.grains {
+                    self.seen_grains[self.ix.grains[&g.id]] = true;
+                }
+                for c in &rec.contacts {
+                    self.seen_contacts[self.ix.contacts[&c.key]] = true;
+                }
+                Ok(())
+            }
+            Err(e) => {
+                // A half-written slice: the file is given up.
+                drop(file);
+                let _ = std::fs::remove_file(&self.tmp);
+                Err(e)
+            }
+        }
+    }
+
+    /// Every grain and contact of the union is present in an increment written: the file is the
+    /// one [`write_results_from`] writes for these increments.
+    pub fn exact(&self) -> bool {
+        self.seen_grains.iter().all(|&s| s) && self.seen_contacts.iter().all(|&s| s)
+    }
+
+    /// Closes the file and renames it to the output path, if it is [exact](Self::exact);
+    /// otherwise removes it and gives `None`.
+    pub fn finish(mut self) -> Result<Option<StreamedFile>, NetcdfError> {
+        let Some(file) = self.file.take() else {
+            return Ok(None);
+        };
+        if !self.exact() {
+            let _serialised = super::library_lock();
+            drop(file);
+            let _ = std::fs::remove_file(&self.tmp);
+            return Ok(None);
+        }
+        let closed = {
+            let _serialised = super::library_lock();
+            super::quiet_hdf5();
+            super::write::nc(&self.path, file.close(), || "close".into())
+        };
+        if let Err(e) = closed {
+            let _ = std::fs::remove_file(&self.tmp);
+            return Err(e);
+        }
+        crate::output::atomic::finish_atomic(&self.tmp, &self.path)?;
+        Ok(Some(StreamedFile {
+            increment_ids: std::mem::take(&mut self.ids),
+            grains: self.grain_ids.len(),
+            contacts: self.contacts.len(),
+        }))
+    }
+}
+
+impl Drop for LiveResults {
+    /// A file not finished is removed.
+    fn drop(&mut self) {
+        if let Some(file) = self.file.take() {
+            let _serialised = super::library_lock();
+            drop(file);
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
 }

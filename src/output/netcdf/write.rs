@@ -83,6 +83,10 @@ pub(crate) fn is_name(s: &str) -> bool {
 /// The increments are written one slice of the `increment` dimension at a time, by the same code
 /// as the streaming [`write_results_from`](super::write_results_from), so both give the same file.
 pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
+    write_form(path, r, Form::Full)
+}
+
+fn write_form(path: &Path, r: &ResultsFile, form: Form) -> Result<(), NetcdfError> {
     validate(path, r)?;
     let _serialised = super::library_lock();
     super::quiet_hdf5();
@@ -94,13 +98,93 @@ pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
         grain_ids: &r.grain_ids,
         contacts: &r.contacts,
     };
-    let (gi, ci) = (r.grain_index(), r.contact_index());
-    write_atomically(path, &layout, |w| {
+    let ix = KeyIndex::of(&r.grain_ids, &r.contacts);
+    write_atomically(path, &layout, form, |w| {
         for (k, inc) in r.increments.iter().enumerate() {
-            w.put_increment(k, inc, &gi, &ci)?;
+            w.put_increment(k, inc, &ix)?;
         }
         Ok(())
     })
+}
+
+/// Writes `r` to `path` as a checkpoint: the results file of [`write_results`] but for two
+/// things that make it several times cheaper to write and that no reader sees
+/// ([`read_results`](super::read_results), [`read_index`](super::read_index) and
+/// [`read_increment`](super::read_increment) give the same values back).
+///
+/// - The contacts' boundaries are an integer variable `contact_boundary_index(contact)` (−1 for a
+///   grain–grain contact) into the global attribute `grainforce_checkpoint_boundaries` (the
+///   boundary names, sorted), instead of the `NC_STRING` variables `contact_boundary` and
+///   `contact_label`. Why: HDF5 writes a variable-length string by reading the fill value's heap
+///   object back and removing it, element by element (`H5HG_remove`, a `memmove` of the heap
+///   collection each), 0.12 s per 30,000 contacts and variable, and netCDF refuses `NC_NOFILL`
+///   for strings; a checkpoint is written for every increment.
+/// - No deflate: a checkpoint lives until the run's output is in place, and compressing the same
+///   values again in the output is what the output's size needs.
+///
+/// The output of a run ([`write_results_from`](super::write_results_from),
+/// [`LiveResults`](super::LiveResults)) is always a full results file.
+pub fn write_checkpoint(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
+    write_form(path, r, Form::Checkpoint)
+}
+
+/// What a [`Writer`] writes: a results file as documented, or a checkpoint
+/// ([`write_checkpoint`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Form {
+    /// The documented results file (`docs/results-file.md`, `schemas/results.cdl`).
+    Full,
+    /// Contact boundaries as indices, no labels, no deflate.
+    Checkpoint,
+}
+
+/// The global attribute of a checkpoint that lists the boundary names `contact_boundary_index`
+/// points into.
+pub(crate) const CHECKPOINT_BOUNDARIES: &str = "grainforce_checkpoint_boundaries";
+
+/// The variable of a checkpoint that replaces `contact_boundary` and `contact_label`.
+pub(crate) const CHECKPOINT_BOUNDARY_INDEX: &str = "contact_boundary_index";
+
+/// The contact and grain indices of a file's layout, by key (what [`Writer::put_increment`]
+/// scatters with).
+pub(super) struct KeyIndex {
+    pub(super) grains: HashMap<i64, usize>,
+    pub(super) contacts: HashMap<ContactKey, usize>,
+}
+
+impl KeyIndex {
+    pub(super) fn of(grain_ids: &[i64], contacts: &[ContactKey]) -> KeyIndex {
+        KeyIndex {
+            grains: grain_ids.iter().enumerate().map(|(i, &g)| (g, i)).collect(),
+            contacts: contacts.iter().enumerate().map(|(i, c)| (c.clone(), i)).collect(),
+        }
+    }
+}
+
+/// Creates a results file of `form` at `tmp` and defines everything of `layout` (with its
+/// coordinates written). The caller holds [`super::library_lock`]; on error the caller removes
+/// `tmp`.
+pub(super) fn create<'p>(
+    tmp: &'p Path,
+    layout: &Layout<'p>,
+    form: Form,
+) -> Result<Writer<'p>, NetcdfError> {
+    let file = nc(
+        tmp,
+        ::netcdf::create_with(tmp, ::netcdf::Options::NETCDF4),
+        || "create".into(),
+    )?;
+    let mut w = Writer {
+        path: tmp,
+        file,
+        meta: layout.meta,
+        form,
+        d: layout.dim,
+        ng: layout.grain_ids.len(),
+        nk: layout.contacts.len(),
+    };
+    w.define(layout)?;
+    Ok(w)
 }
 
 /// Creates the file (a temporary beside `path`), defines everything of `layout` and writes its
@@ -110,25 +194,13 @@ pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
 pub(super) fn write_atomically(
     path: &Path,
     layout: &Layout<'_>,
+    form: Form,
     increments: impl FnOnce(&mut Writer<'_>) -> Result<(), NetcdfError>,
 ) -> Result<(), NetcdfError> {
     let tmp = temp_path_for(path);
     let _ = std::fs::remove_file(&tmp);
     let res = (|| {
-        let file = nc(
-            &tmp,
-            ::netcdf::create_with(&tmp, ::netcdf::Options::NETCDF4),
-            || "create".into(),
-        )?;
-        let mut w = Writer {
-            path: &tmp,
-            file,
-            meta: layout.meta,
-            d: layout.dim,
-            ng: layout.grain_ids.len(),
-            nk: layout.contacts.len(),
-        };
-        w.define(layout)?;
+        let mut w = create(&tmp, layout, form)?;
         increments(&mut w)?;
         let Writer { file, .. } = w;
         nc(&tmp, file.close(), || "close".into())
@@ -187,10 +259,9 @@ fn validate(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
             ),
         ));
     }
-    let gi = r.grain_index();
-    let ci = r.contact_index();
+    let ix = KeyIndex::of(&r.grain_ids, &r.contacts);
     for inc in &r.increments {
-        validate_increment(path, &r.meta, inc, &gi, &ci)?;
+        validate_increment(path, &r.meta, inc, &ix)?;
     }
     Ok(())
 }
@@ -249,15 +320,15 @@ pub(super) fn validate_layout(path: &Path, l: &Layout<'_>) -> Result<(), NetcdfE
     Ok(())
 }
 
-/// Checks one increment against the file's declarations and keys (`gi`, `ci`: the index of
-/// every grain id and contact key of the file).
+/// Checks one increment against the file's declarations and keys (`ix`: the index of every
+/// grain id and contact key of the file).
 pub(super) fn validate_increment(
     path: &Path,
     m: &ResultsMeta,
     inc: &IncrementRecord,
-    gi: &HashMap<i64, usize>,
-    ci: &HashMap<&ContactKey, usize>,
+    ix: &KeyIndex,
 ) -> Result<(), NetcdfError> {
+    let (gi, ci) = (&ix.grains, &ix.contacts);
     let bad = |m: String| Err(invalid(path, m));
     let declared = |kind: ExtraKind, key: &str| {
         m.extra_variables
@@ -365,12 +436,41 @@ pub(super) struct Writer<'p> {
     path: &'p Path,
     file: FileMut,
     meta: &'p ResultsMeta,
+    form: Form,
     d: usize,
     ng: usize,
     nk: usize,
 }
 
 const ROW_COL: [&str; 3] = ["x", "y", "z"];
+
+impl<'p> Writer<'p> {
+    /// A writer of the full form for `file`, already defined with a layout of these sizes (what
+    /// [`create`] gave and [`Writer::into_file`] took back).
+    pub(super) fn of_file(
+        tmp: &'p Path,
+        file: FileMut,
+        meta: &'p ResultsMeta,
+        dim: usize,
+        ng: usize,
+        nk: usize,
+    ) -> Writer<'p> {
+        Writer {
+            path: tmp,
+            file,
+            meta,
+            form: Form::Full,
+            d: dim,
+            ng,
+            nk,
+        }
+    }
+
+    /// The open file.
+    pub(super) fn into_file(self) -> FileMut {
+        self.file
+    }
+}
 
 impl Writer<'_> {
     fn global(&mut self, name: &str, v: impl Into<AttributeValue>) -> Result<(), NetcdfError> {
@@ -402,7 +502,7 @@ impl Writer<'_> {
         let mut var = nc(path, self.file.add_variable::<T>(name, dims), || {
             ctx("define")
         })?;
-        if dims.len() >= 2 {
+        if dims.len() >= 2 && self.form == Form::Full {
             // Deflate is deterministic and shrinks the mostly-NaN union arrays a lot.
             nc(path, var.set_compression(4, true), || {
                 ctx("set compression")
@@ -541,12 +641,6 @@ impl Writer<'_> {
         }
         let ga: Vec<i64> = l.contacts.iter().map(|c| c.grain_a).collect();
         let gb: Vec<i64> = l.contacts.iter().map(|c| c.grain_b.unwrap_or(-1)).collect();
-        let bn: Vec<String> = l
-            .contacts
-            .iter()
-            .map(|c| c.boundary.clone().unwrap_or_default())
-            .collect();
-        let cl: Vec<String> = l.contacts.iter().map(|c| c.to_string()).collect();
         self.def::<i64>(
             "contact_grain_a",
             &["contact"],
@@ -564,21 +658,62 @@ impl Writer<'_> {
             None,
         )?;
         self.put("contact_grain_b", vec![0..nk], &gb)?;
-        self.def_strings(
-            "contact_boundary",
-            "contact",
-            attrs(
-                "1",
-                "name of the boundary exerting the contact force; empty for a grain-grain contact",
-            ),
-        )?;
-        self.put_strings("contact_boundary", 0..nk, &bn)?;
-        self.def_strings(
-            "contact_label",
-            "contact",
-            attrs("1", "contact label grain_a-grain_b or grain_a-boundary"),
-        )?;
-        self.put_strings("contact_label", 0..nk, &cl)?;
+        match self.form {
+            Form::Full => {
+                let bn: Vec<String> = l
+                    .contacts
+                    .iter()
+                    .map(|c| c.boundary.clone().unwrap_or_default())
+                    .collect();
+                let cl: Vec<String> = l.contacts.iter().map(|c| c.to_string()).collect();
+                self.def_strings(
+                    "contact_boundary",
+                    "contact",
+                    attrs(
+                        "1",
+                        "name of the boundary exerting the contact force; empty for a grain-grain contact",
+                    ),
+                )?;
+                self.put_strings("contact_boundary", 0..nk, &bn)?;
+                self.def_strings(
+                    "contact_label",
+                    "contact",
+                    attrs("1", "contact label grain_a-grain_b or grain_a-boundary"),
+                )?;
+                self.put_strings("contact_label", 0..nk, &cl)?;
+            }
+            Form::Checkpoint => {
+                let names: Vec<String> = l
+                    .contacts
+                    .iter()
+                    .filter_map(|c| c.boundary.clone())
+                    .collect::<std::collections::BTreeSet<String>>()
+                    .into_iter()
+                    .collect();
+                let index: Vec<i32> = l
+                    .contacts
+                    .iter()
+                    .map(|c| {
+                        c.boundary.as_ref().map_or(-1, |b| {
+                            names.binary_search(b).map_or(-1, |k| k as i32)
+                        })
+                    })
+                    .collect();
+                if !names.is_empty() {
+                    self.global(CHECKPOINT_BOUNDARIES, AttributeValue::Strs(names))?;
+                }
+                self.def::<i32>(
+                    CHECKPOINT_BOUNDARY_INDEX,
+                    &["contact"],
+                    attrs(
+                        "1",
+                        "index into the global attribute grainforce_checkpoint_boundaries of the boundary exerting the contact force; -1 for a grain-grain contact",
+                    ),
+                    None,
+                )?;
+                self.put(CHECKPOINT_BOUNDARY_INDEX, vec![0..nk], &index)?;
+            }
+        }
 
         // Per increment.
         let inc = ["increment"];
@@ -767,9 +902,9 @@ impl Writer<'_> {
         &mut self,
         k: usize,
         inc: &IncrementRecord,
-        gi: &HashMap<i64, usize>,
-        ci: &HashMap<&ContactKey, usize>,
+        ix: &KeyIndex,
     ) -> Result<(), NetcdfError> {
+        let (gi, ci) = (&ix.grains, &ix.contacts);
         let (d, ng, nk) = (self.d, self.ng, self.nk);
         self.put_at("increment", k, &[], &[inc.id])?;
         self.put_at(
