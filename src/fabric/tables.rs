@@ -455,20 +455,27 @@ pub fn read_increment(
     Ok((fabric, s))
 }
 
-/// A file as last seen: its path, length and modification time. A table read while the file had
-/// this identity is reused only while it still has it.
+/// A file as last seen: its path, length, modification time and (on Unix) inode. A table read
+/// while the file had this identity is reused only while it still has it. (A file rewritten in
+/// place to the same length within the file system's timestamp granularity, a few milliseconds,
+/// would not be seen to change: not a concern within one run, whose inputs do not change.)
 #[derive(Debug, Clone, PartialEq, Eq)]
 struct FileStamp {
     path: PathBuf,
     len: u64,
     modified: std::time::SystemTime,
+    inode: u64,
 }
 
 impl FileStamp {
     /// `None` where the file's metadata cannot be read (it is then read, and fails, as usual).
     fn of(path: &Path) -> Option<FileStamp> {
         let md = std::fs::metadata(path).ok()?;
-        Some(FileStamp { path: path.to_path_buf(), len: md.len(), modified: md.modified().ok()? })
+        #[cfg(unix)]
+        let inode = std::os::unix::fs::MetadataExt::ino(&md);
+        #[cfg(not(unix))]
+        let inode = 0;
+        Some(FileStamp { path: path.to_path_buf(), len: md.len(), modified: md.modified().ok()?, inode })
     }
 }
 
@@ -778,6 +785,40 @@ mod tests {
         expect_err(g, "contact,grain_a,grain_b,x,y,z\n1,1,floor,0.5,0,0\n", "boundary 'floor' which is not declared", Some(2));
         expect_err(g, "contact,grain_a,grain_b,x,y,z,nx,ny,nz\n1,1,2,0.5,0,0,2,0,0\n", "normal of length 2", Some(2));
         expect_err(g, "contact,grain_a,grain_b,x,y,z,nx,ny,nz\n1,1,2,0.5,0,0,0,0,0\n", "normal of length 0", Some(2));
+    }
+
+    #[test]
+    fn the_table_cache_gives_what_reading_gives_and_rereads_a_changed_file() {
+        let d = tempfile::tempdir().unwrap();
+        let g = write(d.path(), "grains.csv", "grain,x,y,z,volume\n1,0,0,0,4.0\n2,2.0,0,0,4.0\n");
+        let c = write(d.path(), "contacts.csv", "contact,grain_a,grain_b,x,y,z\n10,1,2,1,0,0\n11,2,top,3,0,0\n");
+        let top = |f: Option<Vec3>| vec![Boundary { name: "top".into(), normal: Vec3::x(), smooth: true, total_force: f, area: None }];
+        let cache = TableCache::new();
+        let read = |b| read_increment(&g, &c, None, b, Path::new("b.toml"), Dim::Three, &mm()).unwrap().0;
+        let cached = |b| cache.fabric(&g, &c, b, Path::new("b.toml"), Dim::Three, &mm()).unwrap();
+        assert_eq!(cached(top(None)), read(top(None)));
+        // A second increment on the same tables, with its own boundary totals: parsed once,
+        // built with its boundaries.
+        let f = Some(Vec3::new(-5.0, 0.0, 0.0));
+        assert_eq!(cached(top(f)), read(top(f)));
+        assert_eq!(cache.entries.lock().unwrap().len(), 2, "one grains and one contacts table");
+        // Other units: parsed again (not the cached SI values).
+        let si = cache.fabric(&g, &c, top(None), Path::new("b.toml"), Dim::Three, &InputUnits::default()).unwrap();
+        assert_eq!(si.grains[1].centroid.x, 2.0);
+        // The file changes (length and time): read again.
+        std::fs::write(&g, "grain,x,y,z,volume\n1,0,0,0,4.0\n2,7.50,0,0,4.0\n").unwrap();
+        assert_eq!(cached(top(None)).grains[1].centroid.x, 7.5e-3);
+        assert_eq!(cached(top(None)), read(top(None)));
+        // Errors are the reader's, and are not kept.
+        std::fs::write(&g, "grain,x,y,z,volume\n1,0,0,0,4.0\n1,7.500,0,0,4.0\n").unwrap();
+        let e = cache.fabric(&g, &c, top(None), Path::new("b.toml"), Dim::Three, &mm()).unwrap_err();
+        assert_eq!(e.to_string(), read_increment(&g, &c, None, top(None), Path::new("b.toml"), Dim::Three, &mm()).unwrap_err().to_string());
+        std::fs::write(&g, "grain,x,y,z,volume\n1,0,0,0,4.0\n2,9.0000,0,0,4.0\n").unwrap();
+        assert_eq!(cached(top(None)).grains[1].centroid.x, 9e-3);
+        // A disabled cache keeps nothing.
+        let none = TableCache::disabled();
+        none.fabric(&g, &c, top(None), Path::new("b.toml"), Dim::Three, &mm()).unwrap();
+        assert!(none.entries.lock().unwrap().is_empty());
     }
 
     #[test]

@@ -399,3 +399,59 @@ fn demo_runs_end_to_end_on_a_small_campaign() {
     let o = run(&d, &["check", "campaign.toml"]);
     assert!(o.status.code() != Some(2), "{}", text(&o));
 }
+
+/// The records of every increment of `dir/campaign.toml`, computed one by one and written at
+/// once: what a run's output must hold whichever way it is written.
+fn records_written_at_once(dir: &Path) -> ResultsFile {
+    use grainforce::campaign::manifest::Manifest;
+    use grainforce::campaign::run::{process_increment, results_meta, RunOptions, Settings};
+    let m = Manifest::read(&dir.join("campaign.toml")).unwrap();
+    let settings = Settings::of(&m, &RunOptions::default());
+    let recs = m.increments.iter().map(|spec| process_increment(&m, spec, &settings)).collect();
+    ResultsFile::from_increments(results_meta(&m, &settings, "test"), m.dim.n(), recs).unwrap()
+}
+
+#[test]
+fn the_output_written_during_the_run_holds_what_the_records_written_at_once_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // Increment 10 fails (its stress table is missing) on the shared fabric: the output is
+    // written during the run. Both threads counts give it.
+    let extra = "\n[[increment]]\nid = 10\ngrains = \"fabric/grains.csv\"\ncontacts = \"fabric/contacts.csv\"\nstress = \"missing/stress.csv\"\n";
+    write_campaign(d, Dim::Three, 100, &loads(Dim::Three, 3), extra);
+    let expected = records_written_at_once(d);
+    assert_eq!(expected.increment_ids(), vec![0, 1, 2, 10]);
+    // The manifest named as the records' was read (messages name the files by it).
+    let manifest = d.join("campaign.toml");
+    let manifest = manifest.to_str().unwrap();
+    for threads in ["1", "2"] {
+        let o = run(d, &["run", manifest, "-o", "live.nc", "--threads", threads, "-q"]);
+        assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+        let got = read_results(&d.join("live.nc")).unwrap();
+        for (a, b) in got.increments.iter().zip(&expected.increments) {
+            assert_eq!(a.message, b.message, "increment {}", a.id);
+        }
+        assert!(got.same_data(&expected), "--threads {threads}: the output differs from the records written at once");
+        assert!(!d.join("live.nc.parts").exists());
+    }
+
+    // Increment 11 fails on a fabric of its own that has a grain no other has: the union the
+    // output was laid out for is not the increments' (grain 99999 is in no record), so the
+    // output is written from the checkpoints at the end, and still holds the same.
+    let mut grains = std::fs::read_to_string(d.join("fabric/grains.csv")).unwrap();
+    grains += "99999,0.0,0.0,0.0,1e-12\n";
+    std::fs::create_dir_all(d.join("fabric2")).unwrap();
+    std::fs::write(d.join("fabric2/grains.csv"), grains).unwrap();
+    let mut toml = std::fs::read_to_string(d.join("campaign.toml")).unwrap();
+    toml += "\n[[increment]]\nid = 11\ngrains = \"fabric2/grains.csv\"\ncontacts = \"fabric/contacts.csv\"\nstress = \"missing/stress.csv\"\n";
+    std::fs::write(d.join("campaign.toml"), toml).unwrap();
+    let expected = records_written_at_once(d);
+    assert!(!expected.grain_ids.contains(&99999));
+    let o = run(d, &["run", manifest, "-o", "late.nc", "--threads", "2", "-q"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let got = read_results(&d.join("late.nc")).unwrap();
+    assert_eq!(got.increment_ids(), vec![0, 1, 2, 10, 11]);
+    assert!(got.same_data(&expected), "the output written at the end differs from the records written at once");
+    let leftovers: Vec<_> = walk(d).into_iter().filter(|p| p.to_string_lossy().ends_with(".tmp")).collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}

@@ -990,3 +990,127 @@ fn large_campaign_timing() {
         std::fs::metadata(&p).unwrap().len() as f64 / 1e6
     );
 }
+
+/// The variable names of a file.
+fn variable_names(p: &Path) -> Vec<String> {
+    let f = ::netcdf::open(p).unwrap();
+    f.variables().map(|v| v.name()).collect()
+}
+
+#[test]
+fn a_checkpoint_reads_back_as_written_and_streams_into_the_same_file() {
+    for dim in [3, 2] {
+        let dir = tempfile::tempdir().unwrap();
+        let r = sample(dim, &[1, 2, 3]);
+        // One checkpoint per increment, as a run writes them.
+        let mut sources = Vec::new();
+        for inc in &r.increments {
+            let one = ResultsFile::from_increments(r.meta.clone(), dim, vec![inc.clone()]).unwrap();
+            let p = tmp(&dir, &format!("increment_{}.nc", inc.id));
+            write_checkpoint(&p, &one).unwrap();
+            // Read back exactly: keys rebuilt from the boundary indices, values untouched.
+            let back = read_results(&p).unwrap();
+            assert!(back.same_content(&one), "{dim}D increment {}", inc.id);
+            let ix = read_index(&p).unwrap();
+            assert_eq!((&ix.grain_ids, &ix.contacts), (&one.grain_ids, &one.contacts));
+            assert!(read_increment(&p, 0).unwrap().content_eq(inc, dim));
+            // What makes it cheap: no per-contact strings, no deflate.
+            let names = variable_names(&p);
+            assert!(names.contains(&"contact_boundary_index".to_string()), "{names:?}");
+            assert!(!names.contains(&"contact_label".to_string()) && !names.contains(&"contact_boundary".to_string()), "{names:?}");
+            {
+                let _serialised = library_lock();
+                let h = hdf5_metno::File::open(&p).unwrap();
+                assert!(h.dataset("contact_force").unwrap().filters().is_empty(), "checkpoints are not deflated");
+            }
+            sources.push(IncrementSource { id: inc.id, path: p, position: 0 });
+        }
+        // The output streamed from checkpoints is the documented file, identical in content to
+        // the one written from memory.
+        let whole = tmp(&dir, "whole.nc");
+        write_results(&whole, &r).unwrap();
+        let streamed = tmp(&dir, "streamed.nc");
+        write_results_from(&streamed, &r.meta, dim, &sources).unwrap();
+        assert_same_file_content(&whole, &streamed);
+        assert!(variable_names(&streamed).contains(&"contact_label".to_string()));
+        let _serialised = library_lock();
+        let h = hdf5_metno::File::open(&streamed).unwrap();
+        assert!(!h.dataset("contact_force").unwrap().filters().is_empty(), "the output is deflated");
+    }
+}
+
+#[test]
+fn a_checkpoint_with_a_bad_boundary_index_is_a_layout_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = tmp(&dir, "c.nc");
+    write_checkpoint(&p, &sample(3, &[1])).unwrap();
+    {
+        let mut f = ::netcdf::append(&p).unwrap();
+        let mut v = f.variable_mut("contact_boundary_index").unwrap();
+        v.put_values(&[7i32], [0..1]).unwrap();
+    }
+    let e = read_index(&p).unwrap_err().to_string();
+    assert!(e.contains("c.nc") && e.contains("contact_boundary_index") && e.contains("value 7 at contact 0"), "{e}");
+}
+
+#[test]
+fn live_results_give_the_streamed_file_when_the_union_is_exact() {
+    for dim in [3, 2] {
+        let dir = tempfile::tempdir().unwrap();
+        let r = sample(dim, &[1, 2, 3]);
+        let whole = tmp(&dir, "whole.nc");
+        write_results(&whole, &r).unwrap();
+        let out = tmp(&dir, "live.nc");
+        let t = tmp(&dir, "live.tmp");
+        // The union given unsorted, with repeats: sorted here.
+        let mut g = r.grain_ids.clone();
+        g.reverse();
+        g.push(r.grain_ids[0]);
+        let mut c = r.contacts.clone();
+        c.reverse();
+        let mut live = LiveResults::create(&out, &t, &r.meta, dim, g, c).unwrap();
+        assert!(t.exists() && !out.exists());
+        for inc in &r.increments {
+            assert!(live.fits(inc));
+            live.put(inc).unwrap();
+            // Not in increasing order: does not fit, and is refused.
+            assert!(!live.fits(inc));
+            assert!(live.put(inc).unwrap_err().to_string().contains("written after"));
+        }
+        assert_eq!(live.written(), &[10, 20, 30]);
+        assert!(live.exact());
+        let w = live.finish().unwrap().expect("exact union: the file is in place");
+        assert_eq!((w.increment_ids, w.grains, w.contacts), (vec![10, 20, 30], r.grain_ids.len(), r.contacts.len()));
+        assert!(!t.exists());
+        assert_same_file_content(&whole, &out);
+        assert!(read_results(&out).unwrap().same_content(&r), "{dim}D");
+    }
+}
+
+#[test]
+fn live_results_with_a_wrong_union_leave_no_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = sample(3, &[2, 3]);
+    let out = tmp(&dir, "live.nc");
+    let t = tmp(&dir, "live.tmp");
+    // A contact that no increment has: the file would differ from a run's, so it is not kept.
+    let mut c = r.contacts.clone();
+    c.push(ContactKey::grains(3, 4));
+    let mut live = LiveResults::create(&out, &t, &r.meta, 3, r.grain_ids.clone(), c).unwrap();
+    for inc in &r.increments {
+        live.put(inc).unwrap();
+    }
+    assert!(!live.exact());
+    assert!(live.finish().unwrap().is_none());
+    assert!(!out.exists() && !t.exists());
+    // An increment with a contact outside the union does not fit, and is not written.
+    let mut live = LiveResults::create(&out, &t, &r.meta, 3, r.grain_ids.clone(), r.contacts.clone()).unwrap();
+    let inc1 = increment(1, 3);
+    assert!(!live.fits(&inc1));
+    let e = live.put(&inc1).unwrap_err().to_string();
+    assert!(e.contains("contact 3-4 is not in contacts"), "{e}");
+    assert!(live.written().is_empty());
+    // Dropped unfinished: the temporary goes.
+    drop(live);
+    assert!(!out.exists() && !t.exists());
+}
