@@ -807,14 +807,15 @@ mod tests {
         assert_eq!(si.grains[1].centroid.x, 2.0);
         // The file changes (length and time): read again.
         std::fs::write(&g, "grain,x,y,z,volume\n1,0,0,0,4.0\n2,7.50,0,0,4.0\n").unwrap();
-        assert_eq!(cached(top(None)).grains[1].centroid.x, 7.5e-3);
+        assert_eq!(cached(top(None)).grains[1].centroid.x, 7.5 * mm().length());
         assert_eq!(cached(top(None)), read(top(None)));
         // Errors are the reader's, and are not kept.
         std::fs::write(&g, "grain,x,y,z,volume\n1,0,0,0,4.0\n1,7.500,0,0,4.0\n").unwrap();
         let e = cache.fabric(&g, &c, top(None), Path::new("b.toml"), Dim::Three, &mm()).unwrap_err();
         assert_eq!(e.to_string(), read_increment(&g, &c, None, top(None), Path::new("b.toml"), Dim::Three, &mm()).unwrap_err().to_string());
         std::fs::write(&g, "grain,x,y,z,volume\n1,0,0,0,4.0\n2,9.0000,0,0,4.0\n").unwrap();
-        assert_eq!(cached(top(None)).grains[1].centroid.x, 9e-3);
+        assert_eq!(cached(top(None)).grains[1].centroid.x, 9.0 * mm().length());
+        assert_eq!(cached(top(None)), read(top(None)));
         // A disabled cache keeps nothing.
         let none = TableCache::disabled();
         none.fabric(&g, &c, top(None), Path::new("b.toml"), Dim::Three, &mm()).unwrap();
