@@ -642,13 +642,9 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     // the union of the fabrics' grains and contacts (known before any solve; the file is put in
     // place only if that union is exactly the increments', see `LiveResults`). A run that
     // reuses increments, or whose fabrics are volumes to segment, writes it at the end.
-    let live = if done.is_empty() && !todo.is_empty() {
-        expected_keys(m, &todo, &cache).and_then(|(g, c)| LiveResults::create(output, &live_temp_path(&dir), &meta, dim, g, c).ok())
-    } else {
-        None
-    };
+    let layout = if done.is_empty() && !todo.is_empty() { expected_keys(m, &todo, &cache) } else { None };
     progress.start(todo.len(), done.len());
-    let sink = Sink::new(live);
+    let sink = Sink::new(layout.map(|(grains, contacts)| LivePlan { output, tmp: live_temp_path(&dir), meta: &meta, dim, grains, contacts }));
     // Increments are handed out in id order, one at a time, to whichever worker is free, so
     // that they finish nearly in order (the output is written in order) and the workers finish
     // together. Each worker writes its increment's checkpoint and keeps only the summary row:
@@ -742,22 +738,36 @@ enum Waiting {
     Checkpoint(PathBuf),
 }
 
+/// What the output written during the run is created with (by the first worker to finish an
+/// increment, so that defining it, which writes the contact labels, overlaps the computation).
+struct LivePlan<'a> {
+    output: &'a Path,
+    tmp: PathBuf,
+    meta: &'a ResultsMeta,
+    dim: usize,
+    grains: Vec<i64>,
+    contacts: Vec<crate::output::netcdf::ContactKey>,
+}
+
 /// The output written during the run: the finished increments wait here until all those before
 /// them (in the order handed out) are written, and whichever worker finds the next one ready
 /// writes it.
-struct Sink {
+struct Sink<'a> {
     /// Position (in the order handed out) → the finished increment.
     waiting: Mutex<BTreeMap<usize, Waiting>>,
-    /// The file and the position it needs next; `None` once given up (or never started).
+    /// The file, once created; `None` before, and once given up (or never planned).
     writer: Mutex<Option<LiveResults>>,
+    /// The file still to create.
+    plan: Mutex<Option<LivePlan<'a>>>,
+    /// The position the file needs next.
     next: AtomicUsize,
     alive: std::sync::atomic::AtomicBool,
 }
 
-impl Sink {
-    fn new(live: Option<LiveResults>) -> Sink {
-        let alive = live.is_some();
-        Sink { waiting: Mutex::new(BTreeMap::new()), writer: Mutex::new(live), next: AtomicUsize::new(0), alive: alive.into() }
+impl<'a> Sink<'a> {
+    fn new(plan: Option<LivePlan<'a>>) -> Sink<'a> {
+        let alive = plan.is_some();
+        Sink { waiting: Mutex::new(BTreeMap::new()), writer: Mutex::new(None), plan: Mutex::new(plan), next: AtomicUsize::new(0), alive: alive.into() }
     }
 
     /// Hands in the increment at position `i`, then writes whatever is ready unless another
@@ -776,6 +786,11 @@ impl Sink {
                 // The worker holding it looks again after letting go (below).
                 return;
             };
+            if writer.is_none() {
+                if let Some(p) = self.plan.lock().unwrap_or_else(|p| p.into_inner()).take() {
+                    *writer = LiveResults::create(p.output, &p.tmp, p.meta, p.dim, p.grains, p.contacts).ok();
+                }
+            }
             loop {
                 let k = self.next.load(Ordering::SeqCst);
                 let Some(item) = self.waiting.lock().unwrap_or_else(|p| p.into_inner()).remove(&k) else { break };
@@ -787,8 +802,9 @@ impl Sink {
                         };
                         // An increment outside the expected layout, or a failed write: the output
                         // is written from the checkpoints at the end instead.
+                        // (`put` checks that it fits.)
                         match rec {
-                            Some(r) => live.fits(&r) && live.put(&r).is_ok(),
+                            Some(r) => live.put(&r).is_ok(),
                             None => false,
                         }
                     }
