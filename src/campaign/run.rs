@@ -2,23 +2,32 @@
 //!
 //! [`run_campaign`] selects the increments (`--increments`, `--shard`), loads and solves each one
 //! ([`process_increment`]: inputs → stresses → `K f = b` → forces → diagnostics), turns it into an
-//! [`IncrementRecord`], writes it as a checkpoint, and at the end streams the checkpoints into
-//! one netCDF file ([`crate::output::netcdf::write_results_from`]).
+//! [`IncrementRecord`], writes it as a checkpoint, and puts it into the output.
 //!
 //! Faults: an increment that cannot be read or solved becomes a record with its status code and
 //! the reason (`status`, `status_message`) and the others go on. Nothing half-written is ever
 //! left at the output path: each finished increment is written at once, atomically, as a
-//! one-increment results file into the checkpoint directory `<output>.parts/`, and the record is
-//! dropped (the driver keeps only the small [`RunRow`]s of the summary, so memory stays flat over
-//! hundreds of increments); at the end the checkpoints (and the increments reused by `--resume`)
-//! are streamed, one increment at a time, into a temporary file that is renamed to the output
-//! ([`crate::output::netcdf::write_results_from`]), and the checkpoints are removed. A killed run
-//! leaves only the checkpoints, and `--resume` ([`RunOptions::resume`]) takes up the increments
-//! found there (and in an existing output file) instead of computing them again; increments whose
-//! status is not ok are computed again.
+//! one-increment checkpoint ([`write_checkpoint`]: a results file without the per-contact strings
+//! and without deflate, cheap to write) into the checkpoint directory `<output>.parts/`, and the
+//! record is dropped once in the output (the driver keeps only the small [`RunRow`]s of the
+//! summary, so memory stays flat over hundreds of increments). A killed run leaves only the
+//! checkpoints, and `--resume` ([`RunOptions::resume`]) takes up the increments found there (and
+//! in an existing output file) instead of computing them again; increments whose status is not ok
+//! are computed again.
 //!
-//! Every increment is computed sequentially on one thread of the pool (rayon over increments), so
-//! the file does not depend on the number of threads.
+//! The output. Increments are handed to the workers one at a time in id order, so they finish
+//! nearly in order. In a run that reuses nothing, the output is written while the run computes
+//! ([`LiveResults`], in the checkpoint directory until it is complete): laid out for the union of
+//! the grains and contacts of the increments' fabrics (read first, through the [`TableCache`] the
+//! increments then read them from), each finished increment is written into it as soon as those
+//! before it are, by whichever worker finds it ready. It is renamed to the output only if every
+//! increment went in and that union is exactly the increments' (an increment that fails holds no
+//! grains or contacts); otherwise, and with `--resume` or fabrics segmented from volumes, the
+//! checkpoints (and the increments reused) are streamed, one at a time, into the output at the end
+//! ([`crate::output::netcdf::write_results_from`]). Both give the same file.
+//!
+//! Every increment is computed sequentially on one thread of the pool, so the file does not
+//! depend on the number of threads.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};

@@ -15,8 +15,11 @@
 //!
 //! For campaigns too large to hold in memory, [`write_results_from`] writes a file from increments
 //! held in other results files (checkpoints, parts), reading one increment at a time
-//! ([`read_index`], [`read_increment`]); [`MergePlan`] merges parts that way. Both give files
-//! identical in content to [`write_results`] on the same increments.
+//! ([`read_index`], [`read_increment`]); [`MergePlan`] merges parts that way; [`LiveResults`]
+//! writes the increments one at a time as a run produces them, into a layout fixed beforehand.
+//! All give files identical in content to [`write_results`] on the same increments.
+//! [`write_checkpoint`] writes the cheaper form a run's checkpoints take (contact boundaries as
+//! indices, no labels, no deflate), which the readers read like any results file.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;

@@ -18,7 +18,7 @@ use ::netcdf::{File, FileMut};
 
 use super::read::{open, Reader};
 use super::write::{
-    create, validate_increment, validate_layout, write_atomically, Form, KeyIndex, Layout, Writer,
+    create, locate_increment, validate_layout, write_atomically, Form, Layout, Writer,
 };
 use super::{invalid, ContactKey, IncrementRecord, NetcdfError, ResultsMeta};
 
@@ -193,7 +193,6 @@ pub fn write_results_from(
         contacts: &contacts,
     };
     validate_layout(path, &layout)?;
-    let ix = KeyIndex::of(&grain_ids, &contacts);
 
     // Pass 2: one increment at a time. The last source stays open: a part holding several
     // increments in a row is opened once.
@@ -207,8 +206,8 @@ pub fn write_results_from(
             }
             let src = current.as_ref().expect("opened above");
             let rec = src.increment(s.id, s.position)?;
-            validate_increment(path, meta, &rec, &ix)?;
-            w.put_increment(k, &rec, &ix)?;
+            let at = locate_increment(path, meta, &rec, &grain_ids, &contacts)?;
+            w.put_increment(k, &rec, &at)?;
         }
         Ok(())
     })?;
@@ -241,7 +240,6 @@ pub struct LiveResults {
     dim: usize,
     grain_ids: Vec<i64>,
     contacts: Vec<ContactKey>,
-    ix: KeyIndex,
     file: Option<FileMut>,
     ids: Vec<i64>,
     seen_grains: Vec<bool>,
@@ -283,7 +281,6 @@ impl LiveResults {
                 return Err(e);
             }
         };
-        let ix = KeyIndex::of(&grain_ids, &contacts);
         Ok(LiveResults {
             path: path.to_path_buf(),
             tmp: tmp.to_path_buf(),
@@ -293,7 +290,6 @@ impl LiveResults {
             seen_contacts: vec![false; contacts.len()],
             grain_ids,
             contacts,
-            ix,
             file: Some(file),
             ids: Vec::new(),
         })
@@ -304,7 +300,7 @@ impl LiveResults {
     pub fn fits(&self, rec: &IncrementRecord) -> bool {
         self.file.is_some()
             && self.ids.last().is_none_or(|&last| rec.id > last)
-            && validate_increment(&self.path, &self.meta, rec, &self.ix).is_ok()
+            && locate_increment(&self.path, &self.meta, rec, &self.grain_ids, &self.contacts).is_ok()
     }
 
     /// The ids written so far, in order.
@@ -323,7 +319,7 @@ impl LiveResults {
                 ));
             }
         }
-        validate_increment(&self.path, &self.meta, rec, &self.ix)?;
+        let at = locate_increment(&self.path, &self.meta, rec, &self.grain_ids, &self.contacts)?;
         let Some(file) = self.file.take() else {
             return Err(invalid(&self.path, "the file was closed after an earlier error"));
         };
@@ -337,17 +333,17 @@ impl LiveResults {
             self.grain_ids.len(),
             self.contacts.len(),
         );
-        let res = w.put_increment(self.ids.len(), rec, &self.ix);
+        let res = w.put_increment(self.ids.len(), rec, &at);
         let file = w.into_file();
         match res {
             Ok(()) => {
                 self.file = Some(file);
                 self.ids.push(rec.id);
-                for g in &rec.grains {
-                    self.seen_grains[self.ix.grains[&g.id]] = true;
+                for &p in &at.grains {
+                    self.seen_grains[p] = true;
                 }
-                for c in &rec.contacts {
-                    self.seen_contacts[self.ix.contacts[&c.key]] = true;
+                for &p in &at.contacts {
+                    self.seen_contacts[p] = true;
                 }
                 Ok(())
             }

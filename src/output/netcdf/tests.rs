@@ -1114,3 +1114,27 @@ fn live_results_with_a_wrong_union_leave_no_file() {
     drop(live);
     assert!(!out.exists() && !t.exists());
 }
+
+#[test]
+fn records_out_of_order_are_placed_by_key() {
+    // Sorted records are placed by a merge walk, others by hashing: the same file.
+    let dir = tempfile::tempdir().unwrap();
+    let r = sample(3, &[1, 2, 3]);
+    let mut shuffled = r.clone();
+    for inc in &mut shuffled.increments {
+        inc.grains.reverse();
+        inc.contacts.rotate_left(2);
+    }
+    let (a, b) = (tmp(&dir, "sorted.nc"), tmp(&dir, "shuffled.nc"));
+    write_results(&a, &r).unwrap();
+    write_results(&b, &shuffled).unwrap();
+    assert_same_file_content(&a, &b);
+    // The merge walk itself: positions of a strictly increasing subset, nothing otherwise.
+    let layout = [2i64, 3, 5, 8, 13];
+    assert_eq!(super::write::merge_positions(&layout, [3i64, 8, 13].iter()), Some(vec![1, 3, 4]));
+    assert_eq!(super::write::merge_positions(&layout, [2i64].iter()), Some(vec![0]));
+    assert_eq!(super::write::merge_positions(&layout, [8i64, 3].iter()), None, "not increasing");
+    assert_eq!(super::write::merge_positions(&layout, [3i64, 3].iter()), None, "repeated");
+    assert_eq!(super::write::merge_positions(&layout, [4i64].iter()), None, "absent");
+    assert_eq!(super::write::merge_positions(&layout, [21i64].iter()), None, "beyond the end");
+}

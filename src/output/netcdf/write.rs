@@ -87,7 +87,7 @@ pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
 }
 
 fn write_form(path: &Path, r: &ResultsFile, form: Form) -> Result<(), NetcdfError> {
-    validate(path, r)?;
+    let positions = validate(path, r)?;
     let _serialised = super::library_lock();
     super::quiet_hdf5();
     // As in the streaming write: each chunk (one increment) is written once.
@@ -98,10 +98,9 @@ fn write_form(path: &Path, r: &ResultsFile, form: Form) -> Result<(), NetcdfErro
         grain_ids: &r.grain_ids,
         contacts: &r.contacts,
     };
-    let ix = KeyIndex::of(&r.grain_ids, &r.contacts);
     write_atomically(path, &layout, form, |w| {
-        for (k, inc) in r.increments.iter().enumerate() {
-            w.put_increment(k, inc, &ix)?;
+        for (k, (inc, at)) in r.increments.iter().zip(&positions).enumerate() {
+            w.put_increment(k, inc, at)?;
         }
         Ok(())
     })
@@ -145,20 +144,33 @@ pub(crate) const CHECKPOINT_BOUNDARIES: &str = "grainforce_checkpoint_boundaries
 /// The variable of a checkpoint that replaces `contact_boundary` and `contact_label`.
 pub(crate) const CHECKPOINT_BOUNDARY_INDEX: &str = "contact_boundary_index";
 
-/// The contact and grain indices of a file's layout, by key (what [`Writer::put_increment`]
-/// scatters with).
-pub(super) struct KeyIndex {
-    pub(super) grains: HashMap<i64, usize>,
-    pub(super) contacts: HashMap<ContactKey, usize>,
+/// Where the grains and contacts of one increment go along the file's `grain` and `contact`
+/// dimensions, in the increment's order ([`locate_increment`]).
+pub(super) struct Positions {
+    pub(super) grains: Vec<usize>,
+    pub(super) contacts: Vec<usize>,
 }
 
-impl KeyIndex {
-    pub(super) fn of(grain_ids: &[i64], contacts: &[ContactKey]) -> KeyIndex {
-        KeyIndex {
-            grains: grain_ids.iter().enumerate().map(|(i, &g)| (g, i)).collect(),
-            contacts: contacts.iter().enumerate().map(|(i, c)| (c.clone(), i)).collect(),
+/// The position in `layout` (strictly increasing) of each of `keys`, found by one merge walk
+/// (no hashing), if `keys` is strictly increasing too and every key is in `layout`; `None`
+/// otherwise (the caller then finds out which, by hashing).
+pub(super) fn merge_positions<'k, T: Ord + 'k>(layout: &[T], keys: impl ExactSizeIterator<Item = &'k T>) -> Option<Vec<usize>> {
+    let mut out = Vec::with_capacity(keys.len());
+    let mut j = 0;
+    let mut prev: Option<&T> = None;
+    for k in keys {
+        if prev.is_some_and(|p| p >= k) {
+            return None;
         }
+        j += layout[j..].partition_point(|x| x < k);
+        if layout.get(j) != Some(k) {
+            return None;
+        }
+        out.push(j);
+        j += 1;
+        prev = Some(k);
     }
+    Some(out)
 }
 
 /// Creates a results file of `form` at `tmp` and defines everything of `layout` (with its
@@ -240,7 +252,8 @@ pub(crate) fn nc<T>(
     })
 }
 
-fn validate(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
+/// Checks `r` and gives where each increment's grains and contacts go.
+fn validate(path: &Path, r: &ResultsFile) -> Result<Vec<Positions>, NetcdfError> {
     validate_layout(
         path,
         &Layout {
@@ -259,11 +272,10 @@ fn validate(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
             ),
         ));
     }
-    let ix = KeyIndex::of(&r.grain_ids, &r.contacts);
-    for inc in &r.increments {
-        validate_increment(path, &r.meta, inc, &ix)?;
-    }
-    Ok(())
+    r.increments
+        .iter()
+        .map(|inc| locate_increment(path, &r.meta, inc, &r.grain_ids, &r.contacts))
+        .collect()
 }
 
 /// Checks what a file declares before any increment: dimension, ids and keys strictly increasing,
@@ -320,15 +332,17 @@ pub(super) fn validate_layout(path: &Path, l: &Layout<'_>) -> Result<(), NetcdfE
     Ok(())
 }
 
-/// Checks one increment against the file's declarations and keys (`ix`: the index of every
-/// grain id and contact key of the file).
-pub(super) fn validate_increment(
+/// Checks one increment against the file's declarations and keys (`grain_ids`, `contacts`: the
+/// file's coordinates, strictly increasing) and gives where its grains and contacts go. A record in
+/// canonical order (as [`ResultsFile::from_increments`] and the readers give them) is placed by a
+/// merge walk; any other is checked by hashing, which names the grain or contact at fault.
+pub(super) fn locate_increment(
     path: &Path,
     m: &ResultsMeta,
     inc: &IncrementRecord,
-    ix: &KeyIndex,
-) -> Result<(), NetcdfError> {
-    let (gi, ci) = (&ix.grains, &ix.contacts);
+    grain_ids: &[i64],
+    contacts: &[ContactKey],
+) -> Result<Positions, NetcdfError> {
     let bad = |m: String| Err(invalid(path, m));
     let declared = |kind: ExtraKind, key: &str| {
         m.extra_variables
@@ -348,20 +362,7 @@ pub(super) fn validate_increment(
     {
         return bad(format!("increment {}: extra value '{k}' is not declared in meta.extra_variables as per-increment", inc.id));
     }
-    let mut seen = HashSet::new();
     for g in &inc.grains {
-        if !gi.contains_key(&g.id) {
-            return bad(format!(
-                "increment {}: grain {} is not in grain_ids",
-                inc.id, g.id
-            ));
-        }
-        if !seen.insert(g.id) {
-            return bad(format!(
-                "increment {}: grain {} appears twice",
-                inc.id, g.id
-            ));
-        }
         if let Some(k) = g.extra.keys().find(|k| !declared(ExtraKind::Grain, k)) {
             return bad(format!(
                 "increment {} grain {}: extra value '{k}' is not declared as per-grain",
@@ -369,20 +370,7 @@ pub(super) fn validate_increment(
             ));
         }
     }
-    let mut seen = HashSet::new();
     for c in &inc.contacts {
-        if !ci.contains_key(&c.key) {
-            return bad(format!(
-                "increment {}: contact {} is not in contacts",
-                inc.id, c.key
-            ));
-        }
-        if !seen.insert(&c.key) {
-            return bad(format!(
-                "increment {}: contact {} appears twice",
-                inc.id, c.key
-            ));
-        }
         if let Some(k) = c.extra.keys().find(|k| !declared(ExtraKind::Contact, k)) {
             return bad(format!(
                 "increment {} contact {}: extra value '{k}' is not declared as per-contact",
@@ -390,7 +378,55 @@ pub(super) fn validate_increment(
             ));
         }
     }
-    Ok(())
+    let grains = match merge_positions(grain_ids, inc.grains.iter().map(|g| &g.id)) {
+        Some(p) => p,
+        None => {
+            let gi: HashMap<i64, usize> = grain_ids.iter().enumerate().map(|(i, &g)| (g, i)).collect();
+            let mut seen = HashSet::new();
+            let mut out = Vec::with_capacity(inc.grains.len());
+            for g in &inc.grains {
+                let Some(&p) = gi.get(&g.id) else {
+                    return bad(format!(
+                        "increment {}: grain {} is not in grain_ids",
+                        inc.id, g.id
+                    ));
+                };
+                if !seen.insert(g.id) {
+                    return bad(format!(
+                        "increment {}: grain {} appears twice",
+                        inc.id, g.id
+                    ));
+                }
+                out.push(p);
+            }
+            out
+        }
+    };
+    let contacts = match merge_positions(contacts, inc.contacts.iter().map(|c| &c.key)) {
+        Some(p) => p,
+        None => {
+            let ci: HashMap<&ContactKey, usize> = contacts.iter().enumerate().map(|(i, c)| (c, i)).collect();
+            let mut seen = HashSet::new();
+            let mut out = Vec::with_capacity(inc.contacts.len());
+            for c in &inc.contacts {
+                let Some(&p) = ci.get(&c.key) else {
+                    return bad(format!(
+                        "increment {}: contact {} is not in contacts",
+                        inc.id, c.key
+                    ));
+                };
+                if !seen.insert(&c.key) {
+                    return bad(format!(
+                        "increment {}: contact {} appears twice",
+                        inc.id, c.key
+                    ));
+                }
+                out.push(p);
+            }
+            out
+        }
+    };
+    Ok(Positions { grains, contacts })
 }
 
 /// What a file declares before its increments: the metadata, the spatial dimension and the
@@ -895,16 +931,16 @@ impl Writer<'_> {
         Ok(())
     }
 
-    /// Writes increment `inc` as the slice at position `k` of every per-increment variable; `gi`
-    /// and `ci` give the index of each grain id and contact key along `grain` and `contact`.
+    /// Writes increment `inc` as the slice at position `k` of every per-increment variable; `at`
+    /// gives the index of each of its grains and contacts along `grain` and `contact`
+    /// ([`locate_increment`]).
     /// Holds one increment's slices (the size of the unions) and nothing else.
     pub(super) fn put_increment(
         &mut self,
         k: usize,
         inc: &IncrementRecord,
-        ix: &KeyIndex,
+        at: &Positions,
     ) -> Result<(), NetcdfError> {
-        let (gi, ci) = (&ix.grains, &ix.contacts);
         let (d, ng, nk) = (self.d, self.ng, self.nk);
         self.put_at("increment", k, &[], &[inc.id])?;
         self.put_at(
@@ -951,8 +987,7 @@ impl Writer<'_> {
         let mut sr = vec![f64::NAN; ng * d * d];
         let mut misfit = vec![f64::NAN; ng];
         let mut flagged = vec![-1i8; ng];
-        for g in &inc.grains {
-            let p = gi[&g.id];
+        for (g, &p) in inc.grains.iter().zip(&at.grains) {
             present[p] = 1;
             put_vec(&mut centroid[p * d..(p + 1) * d], Some(&g.centroid));
             volume[p] = g.volume;
@@ -987,8 +1022,7 @@ impl Writer<'_> {
         let mut area = vec![f64::NAN; nk];
         let mut fnorm = vec![f64::NAN; nk];
         let mut ftan = vec![f64::NAN; nk];
-        for c in &inc.contacts {
-            let p = ci[&c.key];
+        for (c, &p) in inc.contacts.iter().zip(&at.contacts) {
             present[p] = 1;
             let s = p * d..(p + 1) * d;
             put_vec(&mut point[s.clone()], Some(&c.point));
@@ -1017,15 +1051,15 @@ impl Writer<'_> {
                 ExtraKind::Increment => (vec![get(&inc.extra)], vec![]),
                 ExtraKind::Grain => {
                     let mut v = vec![f64::NAN; ng];
-                    for g in &inc.grains {
-                        v[gi[&g.id]] = get(&g.extra);
+                    for (g, &p) in inc.grains.iter().zip(&at.grains) {
+                        v[p] = get(&g.extra);
                     }
                     (v, vec![ng])
                 }
                 ExtraKind::Contact => {
                     let mut v = vec![f64::NAN; nk];
-                    for c in &inc.contacts {
-                        v[ci[&c.key]] = get(&c.extra);
+                    for (c, &p) in inc.contacts.iter().zip(&at.contacts) {
+                        v[p] = get(&c.extra);
                     }
                     (v, vec![nk])
                 }
