@@ -676,8 +676,8 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
         };
         match step() {
             Ok((row, rec)) => {
-                sink.push(i, rec, &dir, spec.id);
                 progress.done(&row);
+                sink.push(i, rec, &dir, spec.id);
                 computed.lock().unwrap_or_else(|p| p.into_inner()).push(row);
             }
             Err(e) => {
