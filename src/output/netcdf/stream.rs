@@ -231,7 +231,7 @@ pub fn write_results_from(
 /// the file in place only then. Otherwise the caller drops it (the temporary is removed) and
 /// writes the output another way.
 ///
-/// Every call takes [`super::library_lock`] for its own duration only, so other files (the
+/// Every call takes the library lock (the netCDF module serialises whole-file work with it) for its own duration only, so other files (the
 /// checkpoints) are written between them.
 pub struct LiveResults {
     path: PathBuf,
