@@ -231,8 +231,8 @@ pub fn write_results_from(
 /// the file in place only then. Otherwise the caller drops it (the temporary is removed) and
 /// writes the output another way.
 ///
-/// Every call takes the library lock (the netCDF module serialises whole-file work with it) for its own duration only, so other files (the
-/// checkpoints) are written between them.
+/// Every call takes the netCDF module's library lock for its own duration only, so other files
+/// (the checkpoints) are written between them.
 pub struct LiveResults {
     path: PathBuf,
     tmp: PathBuf,
