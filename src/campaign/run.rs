@@ -686,13 +686,11 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
             }
         }
     };
+    // One worker loop per thread of the pool: a broadcast job runs on its own thread only, so a
+    // thread waiting inside a solve's parallel loop cannot pick up a second worker loop (which
+    // would hold its own increment back until that loop ran out of work).
     let work = || {
-        let n = rayon::current_num_threads().clamp(1, todo.len().max(1));
-        rayon::scope(|s| {
-            for _ in 0..n {
-                s.spawn(|_| worker());
-            }
-        });
+        rayon::broadcast(|_| worker());
     };
     match opts.threads {
         Some(t) => rayon::ThreadPoolBuilder::new()
