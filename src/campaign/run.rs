@@ -2,39 +2,49 @@
 //!
 //! [`run_campaign`] selects the increments (`--increments`, `--shard`), loads and solves each one
 //! ([`process_increment`]: inputs → stresses → `K f = b` → forces → diagnostics), turns it into an
-//! [`IncrementRecord`], writes it as a checkpoint, and at the end streams the checkpoints into
-//! one netCDF file ([`crate::output::netcdf::write_results_from`]).
+//! [`IncrementRecord`], writes it as a checkpoint, and puts it into the output.
 //!
 //! Faults: an increment that cannot be read or solved becomes a record with its status code and
 //! the reason (`status`, `status_message`) and the others go on. Nothing half-written is ever
 //! left at the output path: each finished increment is written at once, atomically, as a
-//! one-increment results file into the checkpoint directory `<output>.parts/`, and the record is
-//! dropped (the driver keeps only the small [`RunRow`]s of the summary, so memory stays flat over
-//! hundreds of increments); at the end the checkpoints (and the increments reused by `--resume`)
-//! are streamed, one increment at a time, into a temporary file that is renamed to the output
-//! ([`crate::output::netcdf::write_results_from`]), and the checkpoints are removed. A killed run
-//! leaves only the checkpoints, and `--resume` ([`RunOptions::resume`]) takes up the increments
-//! found there (and in an existing output file) instead of computing them again; increments whose
-//! status is not ok are computed again.
+//! one-increment checkpoint ([`write_checkpoint`]: a results file without the per-contact strings
+//! and without deflate, cheap to write) into the checkpoint directory `<output>.parts/`, and the
+//! record is dropped once in the output (the driver keeps only the small [`RunRow`]s of the
+//! summary, so memory stays flat over hundreds of increments). A killed run leaves only the
+//! checkpoints, and `--resume` ([`RunOptions::resume`]) takes up the increments found there (and
+//! in an existing output file) instead of computing them again; increments whose status is not ok
+//! are computed again.
 //!
-//! Every increment is computed sequentially on one thread of the pool (rayon over increments), so
-//! the file does not depend on the number of threads.
+//! The output. Increments are handed to the workers one at a time in id order, so they finish
+//! nearly in order. In a run that reuses nothing, the output is written while the run computes
+//! ([`LiveResults`], in the checkpoint directory until it is complete): laid out for the union of
+//! the grains and contacts of the increments' fabrics (read first, through the [`TableCache`] the
+//! increments then read them from), each finished increment is written into it as soon as those
+//! before it are, by whichever worker finds it ready. It is renamed to the output only if every
+//! increment went in and that union is exactly the increments' (an increment that fails holds no
+//! grains or contacts); otherwise, and with `--resume` or fabrics segmented from volumes, the
+//! checkpoints (and the increments reused) are streamed, one at a time, into the output at the end
+//! ([`crate::output::netcdf::write_results_from`]). Both give the same file.
+//!
+//! Every increment is computed sequentially on one thread of the pool, so the file does not
+//! depend on the number of threads.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
 use std::time::Instant;
 
-use rayon::prelude::*;
-
 use super::increment::{process, process_solved, IncrementResult, VolumeSpec};
-use super::load::{load_increment, LoadedIncrement};
+use super::load::{expected_keys, load_increment_cached, LoadedIncrement};
 use super::manifest::{parse_ids, IncrementSpec, Manifest};
 use crate::diagnostics;
 use crate::error::InputError;
 use crate::output::netcdf::{
-    read_increment, read_index, status, write_results, write_results_from, ContactRecordOut, GrainRecord, IncrementRecord, IncrementSource, NetcdfError, ResultsFile,
-    ResultsMeta,
+    read_increment, read_index, status, write_checkpoint, write_results_from, ContactRecordOut, GrainRecord, IncrementRecord, IncrementSource, LiveResults, NetcdfError,
+    ResultsFile, ResultsMeta,
 };
+use crate::fabric::tables::TableCache;
 use crate::output::netcdf::{ExtraKind, ExtraVariable};
 use crate::solve::{Method, SolveError, SolveParams};
 use crate::tensor::Vec3;
@@ -412,7 +422,13 @@ fn checkpoint_path(dir: &Path, id: i64) -> PathBuf {
 
 /// Processes one increment into its record; never fails: a failure is the record's status.
 pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings) -> IncrementRecord {
-    let loaded = match load_increment(m, spec) {
+    process_increment_cached(m, spec, settings, &TableCache::disabled())
+}
+
+/// [`process_increment`], reading the fabric tables through `cache` (a run's increments often
+/// share one fabric).
+pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &Settings, cache: &TableCache) -> IncrementRecord {
+    let loaded = match load_increment_cached(m, spec, cache) {
         Ok(l) => l,
         Err(e) => return failed_record(spec, status::INPUT_ERROR, e.to_string()),
     };
@@ -630,32 +646,64 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     std::fs::create_dir_all(&dir).map_err(|e| RunError::Io { path: dir.clone(), message: format!("cannot create the checkpoint directory: {e}") })?;
 
     let todo: Vec<&IncrementSpec> = specs.iter().copied().filter(|s| !done.contains_key(&s.id)).collect();
+    let cache = TableCache::new();
+    // A fresh run writes its output while it computes, in id order, into a file laid out for
+    // the union of the fabrics' grains and contacts (known before any solve; the file is put in
+    // place only if that union is exactly the increments', see `LiveResults`). A run that
+    // reuses increments, or whose fabrics are volumes to segment, writes it at the end.
+    let layout = if done.is_empty() && !todo.is_empty() { expected_keys(m, &todo, &cache) } else { None };
     progress.start(todo.len(), done.len());
-    // Each worker writes its increment's checkpoint and keeps only the summary row: memory does
-    // not grow with the number of increments.
-    let work = || -> Result<Vec<RunRow>, RunError> {
-        todo.par_iter()
-            .with_max_len(1)
-            .map(|spec| {
-                let rec = process_increment(m, spec, &settings);
-                let one = ResultsFile::from_increments(meta.clone(), dim, vec![rec])?;
-                let path = checkpoint_path(&dir, spec.id);
-                write_results(&path, &one)?;
-                let row = RunRow::of_record(&one.increments[0], false);
-                drop(one);
+    let sink = Sink::new(layout.map(|(grains, contacts)| LivePlan { output, tmp: live_temp_path(&dir), meta: &meta, dim, grains, contacts }));
+    // Increments are handed out in id order, one at a time, to whichever worker is free, so
+    // that they finish nearly in order (the output is written in order) and the workers finish
+    // together. Each worker writes its increment's checkpoint and keeps only the summary row:
+    // memory does not grow with the number of increments.
+    let next = AtomicUsize::new(0);
+    let failure: Mutex<Option<RunError>> = Mutex::new(None);
+    let computed: Mutex<Vec<RunRow>> = Mutex::new(Vec::with_capacity(todo.len()));
+    let worker = || loop {
+        if failure.lock().unwrap_or_else(|p| p.into_inner()).is_some() {
+            return;
+        }
+        let i = next.fetch_add(1, Ordering::SeqCst);
+        let Some(spec) = todo.get(i) else { return };
+        let step = || -> Result<(RunRow, IncrementRecord), RunError> {
+            let rec = process_increment_cached(m, spec, &settings, &cache);
+            let mut one = ResultsFile::from_increments(meta.clone(), dim, vec![rec])?;
+            write_checkpoint(&checkpoint_path(&dir, spec.id), &one)?;
+            let rec = one.increments.pop().expect("one increment");
+            Ok((RunRow::of_record(&rec, false), rec))
+        };
+        match step() {
+            Ok((row, rec)) => {
                 progress.done(&row);
-                Ok(row)
-            })
-            .collect()
+                sink.push(i, rec, &dir, spec.id);
+                computed.lock().unwrap_or_else(|p| p.into_inner()).push(row);
+            }
+            Err(e) => {
+                failure.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert(e);
+                return;
+            }
+        }
     };
-    let computed = match opts.threads {
+    // One worker loop per thread of the pool: a broadcast job runs on its own thread only, so a
+    // thread waiting inside a solve's parallel loop cannot pick up a second worker loop (which
+    // would hold its own increment back until that loop ran out of work).
+    let work = || {
+        rayon::broadcast(|_| worker());
+    };
+    match opts.threads {
         Some(t) => rayon::ThreadPoolBuilder::new()
             .num_threads(t)
             .build()
             .map_err(|e| RunError::Threads { threads: t, message: e.to_string() })?
-            .install(work)?,
-        None => work()?,
-    };
+            .install(work),
+        None => work(),
+    }
+    if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+        return Err(e);
+    }
+    let computed = computed.into_inner().unwrap_or_else(|p| p.into_inner());
     progress.finish();
 
     for row in &computed {
@@ -663,13 +711,133 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     }
     rows.extend(computed);
     rows.sort_by_key(|r| r.id);
-    // The final file, streamed from the checkpoints (and the reused sources) one increment at a
-    // time: the same content as `write_results` of all the records at once.
-    let sources: Vec<IncrementSource> = done.into_values().collect();
-    write_results_from(output, &meta, dim, &sources)?;
+    // The output written during the run, if every increment went in and its layout is exact;
+    // otherwise the final file, streamed from the checkpoints (and the reused sources) one
+    // increment at a time: the same content as `write_results` of all the records at once.
+    let in_place = match sink.into_live() {
+        Some(live) if live.written().len() == todo.len() => live.finish().ok().flatten().is_some(),
+        _ => false,
+    };
+    if !in_place {
+        let sources: Vec<IncrementSource> = done.into_values().collect();
+        write_results_from(output, &meta, dim, &sources)?;
+    }
     // The output is in place: the checkpoints are no longer needed.
     let _ = std::fs::remove_dir_all(&dir);
     Ok(RunReport { output: output.to_path_buf(), rows, seconds: t0.elapsed().as_secs_f64() })
+}
+
+/// The temporary name of the output written during a run: in the checkpoint directory (so that a
+/// killed run leaves nothing beside the output, and the next run clears it), without the `.nc`
+/// extension of the checkpoints that `--resume` reads.
+fn live_temp_path(dir: &Path) -> PathBuf {
+    dir.join("output.nc.tmp")
+}
+
+/// At most this many finished increments wait in memory for an earlier one to be written to the
+/// output; beyond, they are read back from their checkpoints when their turn comes (memory stays
+/// flat whatever one slow increment holds up).
+const MAX_WAITING: usize = 4;
+
+/// An increment waiting for its turn in the output.
+enum Waiting {
+    Record(IncrementRecord),
+    Checkpoint(PathBuf),
+}
+
+/// What the output written during the run is created with (by the first worker to finish an
+/// increment, so that defining it, which writes the contact labels, overlaps the computation).
+struct LivePlan<'a> {
+    output: &'a Path,
+    tmp: PathBuf,
+    meta: &'a ResultsMeta,
+    dim: usize,
+    grains: Vec<i64>,
+    contacts: Vec<crate::output::netcdf::ContactKey>,
+}
+
+/// The output written during the run: the finished increments wait here until all those before
+/// them (in the order handed out) are written, and whichever worker finds the next one ready
+/// writes it.
+struct Sink<'a> {
+    /// Position (in the order handed out) → the finished increment.
+    waiting: Mutex<BTreeMap<usize, Waiting>>,
+    /// The file, once created; `None` before, and once given up (or never planned).
+    writer: Mutex<Option<LiveResults>>,
+    /// The file still to create.
+    plan: Mutex<Option<LivePlan<'a>>>,
+    /// The position the file needs next.
+    next: AtomicUsize,
+    alive: std::sync::atomic::AtomicBool,
+}
+
+impl<'a> Sink<'a> {
+    fn new(plan: Option<LivePlan<'a>>) -> Sink<'a> {
+        let alive = plan.is_some();
+        Sink { waiting: Mutex::new(BTreeMap::new()), writer: Mutex::new(None), plan: Mutex::new(plan), next: AtomicUsize::new(0), alive: alive.into() }
+    }
+
+    /// Hands in the increment at position `i`, then writes whatever is ready unless another
+    /// worker is doing so (it then writes this one too).
+    fn push(&self, i: usize, rec: IncrementRecord, dir: &Path, id: i64) {
+        if !self.alive.load(Ordering::SeqCst) {
+            return;
+        }
+        {
+            let mut w = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
+            let item = if w.len() >= MAX_WAITING { Waiting::Checkpoint(checkpoint_path(dir, id)) } else { Waiting::Record(rec) };
+            w.insert(i, item);
+        }
+        loop {
+            let Ok(mut writer) = self.writer.try_lock() else {
+                // The worker holding it looks again after letting go (below).
+                return;
+            };
+            if writer.is_none() {
+                if let Some(p) = self.plan.lock().unwrap_or_else(|p| p.into_inner()).take() {
+                    *writer = LiveResults::create(p.output, &p.tmp, p.meta, p.dim, p.grains, p.contacts).ok();
+                }
+            }
+            loop {
+                let k = self.next.load(Ordering::SeqCst);
+                let Some(item) = self.waiting.lock().unwrap_or_else(|p| p.into_inner()).remove(&k) else { break };
+                let ok = match writer.as_mut() {
+                    Some(live) => {
+                        let rec = match item {
+                            Waiting::Record(r) => Some(r),
+                            Waiting::Checkpoint(p) => read_increment(&p, 0).ok(),
+                        };
+                        // An increment outside the expected layout, or a failed write: the output
+                        // is written from the checkpoints at the end instead.
+                        // (`put` checks that it fits.)
+                        match rec {
+                            Some(r) => live.put(&r).is_ok(),
+                            None => false,
+                        }
+                    }
+                    None => false,
+                };
+                if !ok {
+                    *writer = None;
+                    self.alive.store(false, Ordering::SeqCst);
+                    self.waiting.lock().unwrap_or_else(|p| p.into_inner()).clear();
+                    return;
+                }
+                self.next.store(k + 1, Ordering::SeqCst);
+            }
+            drop(writer);
+            // An increment handed in after the last look, while this worker held the writer,
+            // would otherwise wait for the next one to finish.
+            let k = self.next.load(Ordering::SeqCst);
+            if !self.waiting.lock().unwrap_or_else(|p| p.into_inner()).contains_key(&k) {
+                return;
+            }
+        }
+    }
+
+    fn into_live(self) -> Option<LiveResults> {
+        self.writer.into_inner().unwrap_or_else(|p| p.into_inner())
+    }
 }
 
 /// `--resume` reuses results only if they were made the same way.

@@ -83,7 +83,11 @@ pub(crate) fn is_name(s: &str) -> bool {
 /// The increments are written one slice of the `increment` dimension at a time, by the same code
 /// as the streaming [`write_results_from`](super::write_results_from), so both give the same file.
 pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
-    validate(path, r)?;
+    write_form(path, r, Form::Full)
+}
+
+fn write_form(path: &Path, r: &ResultsFile, form: Form) -> Result<(), NetcdfError> {
+    let positions = validate(path, r)?;
     let _serialised = super::library_lock();
     super::quiet_hdf5();
     // As in the streaming write: each chunk (one increment) is written once.
@@ -94,13 +98,105 @@ pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
         grain_ids: &r.grain_ids,
         contacts: &r.contacts,
     };
-    let (gi, ci) = (r.grain_index(), r.contact_index());
-    write_atomically(path, &layout, |w| {
-        for (k, inc) in r.increments.iter().enumerate() {
-            w.put_increment(k, inc, &gi, &ci)?;
+    write_atomically(path, &layout, form, |w| {
+        for (k, (inc, at)) in r.increments.iter().zip(&positions).enumerate() {
+            w.put_increment(k, inc, at)?;
         }
         Ok(())
     })
+}
+
+/// Writes `r` to `path` as a checkpoint: the results file of [`write_results`] but for two
+/// things that make it several times cheaper to write and that no reader sees
+/// ([`read_results`](super::read_results), [`read_index`](super::read_index) and
+/// [`read_increment`](super::read_increment) give the same values back).
+///
+/// - The contacts' boundaries are an integer variable `contact_boundary_index(contact)` (−1 for a
+///   grain–grain contact) into the global attribute `grainforce_checkpoint_boundaries` (the
+///   boundary names, sorted), instead of the `NC_STRING` variables `contact_boundary` and
+///   `contact_label`. Why: HDF5 writes a variable-length string by reading the fill value's heap
+///   object back and removing it, element by element (`H5HG_remove`, a `memmove` of the heap
+///   collection each), 0.12 s per 30,000 contacts and variable, and netCDF refuses `NC_NOFILL`
+///   for strings; a checkpoint is written for every increment.
+/// - No deflate: a checkpoint lives until the run's output is in place, and compressing the same
+///   values again in the output is what the output's size needs.
+///
+/// The output of a run ([`write_results_from`](super::write_results_from),
+/// [`LiveResults`](super::LiveResults)) is always a full results file.
+pub fn write_checkpoint(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
+    write_form(path, r, Form::Checkpoint)
+}
+
+/// What a [`Writer`] writes: a results file as documented, or a checkpoint
+/// ([`write_checkpoint`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Form {
+    /// The documented results file (`docs/results-file.md`, `schemas/results.cdl`).
+    Full,
+    /// Contact boundaries as indices, no labels, no deflate.
+    Checkpoint,
+}
+
+/// The global attribute of a checkpoint that lists the boundary names `contact_boundary_index`
+/// points into.
+pub(crate) const CHECKPOINT_BOUNDARIES: &str = "grainforce_checkpoint_boundaries";
+
+/// The variable of a checkpoint that replaces `contact_boundary` and `contact_label`.
+pub(crate) const CHECKPOINT_BOUNDARY_INDEX: &str = "contact_boundary_index";
+
+/// Where the grains and contacts of one increment go along the file's `grain` and `contact`
+/// dimensions, in the increment's order ([`locate_increment`]).
+pub(super) struct Positions {
+    pub(super) grains: Vec<usize>,
+    pub(super) contacts: Vec<usize>,
+}
+
+/// The position in `layout` (strictly increasing) of each of `keys`, found by one merge walk
+/// (no hashing), if `keys` is strictly increasing too and every key is in `layout`; `None`
+/// otherwise (the caller then finds out which, by hashing).
+pub(super) fn merge_positions<'k, T: Ord + 'k>(layout: &[T], keys: impl ExactSizeIterator<Item = &'k T>) -> Option<Vec<usize>> {
+    let mut out = Vec::with_capacity(keys.len());
+    let mut j = 0;
+    let mut prev: Option<&T> = None;
+    for k in keys {
+        if prev.is_some_and(|p| p >= k) {
+            return None;
+        }
+        j += layout[j..].partition_point(|x| x < k);
+        if layout.get(j) != Some(k) {
+            return None;
+        }
+        out.push(j);
+        j += 1;
+        prev = Some(k);
+    }
+    Some(out)
+}
+
+/// Creates a results file of `form` at `tmp` and defines everything of `layout` (with its
+/// coordinates written). The caller holds [`super::library_lock`]; on error the caller removes
+/// `tmp`.
+pub(super) fn create<'p>(
+    tmp: &'p Path,
+    layout: &Layout<'p>,
+    form: Form,
+) -> Result<Writer<'p>, NetcdfError> {
+    let file = nc(
+        tmp,
+        ::netcdf::create_with(tmp, ::netcdf::Options::NETCDF4),
+        || "create".into(),
+    )?;
+    let mut w = Writer {
+        path: tmp,
+        file,
+        meta: layout.meta,
+        form,
+        d: layout.dim,
+        ng: layout.grain_ids.len(),
+        nk: layout.contacts.len(),
+    };
+    w.define(layout)?;
+    Ok(w)
 }
 
 /// Creates the file (a temporary beside `path`), defines everything of `layout` and writes its
@@ -110,25 +206,13 @@ pub fn write_results(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
 pub(super) fn write_atomically(
     path: &Path,
     layout: &Layout<'_>,
+    form: Form,
     increments: impl FnOnce(&mut Writer<'_>) -> Result<(), NetcdfError>,
 ) -> Result<(), NetcdfError> {
     let tmp = temp_path_for(path);
     let _ = std::fs::remove_file(&tmp);
     let res = (|| {
-        let file = nc(
-            &tmp,
-            ::netcdf::create_with(&tmp, ::netcdf::Options::NETCDF4),
-            || "create".into(),
-        )?;
-        let mut w = Writer {
-            path: &tmp,
-            file,
-            meta: layout.meta,
-            d: layout.dim,
-            ng: layout.grain_ids.len(),
-            nk: layout.contacts.len(),
-        };
-        w.define(layout)?;
+        let mut w = create(&tmp, layout, form)?;
         increments(&mut w)?;
         let Writer { file, .. } = w;
         nc(&tmp, file.close(), || "close".into())
@@ -168,7 +252,8 @@ pub(crate) fn nc<T>(
     })
 }
 
-fn validate(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
+/// Checks `r` and gives where each increment's grains and contacts go.
+fn validate(path: &Path, r: &ResultsFile) -> Result<Vec<Positions>, NetcdfError> {
     validate_layout(
         path,
         &Layout {
@@ -187,12 +272,10 @@ fn validate(path: &Path, r: &ResultsFile) -> Result<(), NetcdfError> {
             ),
         ));
     }
-    let gi = r.grain_index();
-    let ci = r.contact_index();
-    for inc in &r.increments {
-        validate_increment(path, &r.meta, inc, &gi, &ci)?;
-    }
-    Ok(())
+    r.increments
+        .iter()
+        .map(|inc| locate_increment(path, &r.meta, inc, &r.grain_ids, &r.contacts))
+        .collect()
 }
 
 /// Checks what a file declares before any increment: dimension, ids and keys strictly increasing,
@@ -249,15 +332,17 @@ pub(super) fn validate_layout(path: &Path, l: &Layout<'_>) -> Result<(), NetcdfE
     Ok(())
 }
 
-/// Checks one increment against the file's declarations and keys (`gi`, `ci`: the index of
-/// every grain id and contact key of the file).
-pub(super) fn validate_increment(
+/// Checks one increment against the file's declarations and keys (`grain_ids`, `contacts`: the
+/// file's coordinates, strictly increasing) and gives where its grains and contacts go. A record in
+/// canonical order (as [`ResultsFile::from_increments`] and the readers give them) is placed by a
+/// merge walk; any other is checked by hashing, which names the grain or contact at fault.
+pub(super) fn locate_increment(
     path: &Path,
     m: &ResultsMeta,
     inc: &IncrementRecord,
-    gi: &HashMap<i64, usize>,
-    ci: &HashMap<&ContactKey, usize>,
-) -> Result<(), NetcdfError> {
+    grain_ids: &[i64],
+    contacts: &[ContactKey],
+) -> Result<Positions, NetcdfError> {
     let bad = |m: String| Err(invalid(path, m));
     let declared = |kind: ExtraKind, key: &str| {
         m.extra_variables
@@ -277,20 +362,7 @@ pub(super) fn validate_increment(
     {
         return bad(format!("increment {}: extra value '{k}' is not declared in meta.extra_variables as per-increment", inc.id));
     }
-    let mut seen = HashSet::new();
     for g in &inc.grains {
-        if !gi.contains_key(&g.id) {
-            return bad(format!(
-                "increment {}: grain {} is not in grain_ids",
-                inc.id, g.id
-            ));
-        }
-        if !seen.insert(g.id) {
-            return bad(format!(
-                "increment {}: grain {} appears twice",
-                inc.id, g.id
-            ));
-        }
         if let Some(k) = g.extra.keys().find(|k| !declared(ExtraKind::Grain, k)) {
             return bad(format!(
                 "increment {} grain {}: extra value '{k}' is not declared as per-grain",
@@ -298,20 +370,7 @@ pub(super) fn validate_increment(
             ));
         }
     }
-    let mut seen = HashSet::new();
     for c in &inc.contacts {
-        if !ci.contains_key(&c.key) {
-            return bad(format!(
-                "increment {}: contact {} is not in contacts",
-                inc.id, c.key
-            ));
-        }
-        if !seen.insert(&c.key) {
-            return bad(format!(
-                "increment {}: contact {} appears twice",
-                inc.id, c.key
-            ));
-        }
         if let Some(k) = c.extra.keys().find(|k| !declared(ExtraKind::Contact, k)) {
             return bad(format!(
                 "increment {} contact {}: extra value '{k}' is not declared as per-contact",
@@ -319,7 +378,55 @@ pub(super) fn validate_increment(
             ));
         }
     }
-    Ok(())
+    let grains = match merge_positions(grain_ids, inc.grains.iter().map(|g| &g.id)) {
+        Some(p) => p,
+        None => {
+            let gi: HashMap<i64, usize> = grain_ids.iter().enumerate().map(|(i, &g)| (g, i)).collect();
+            let mut seen = HashSet::new();
+            let mut out = Vec::with_capacity(inc.grains.len());
+            for g in &inc.grains {
+                let Some(&p) = gi.get(&g.id) else {
+                    return bad(format!(
+                        "increment {}: grain {} is not in grain_ids",
+                        inc.id, g.id
+                    ));
+                };
+                if !seen.insert(g.id) {
+                    return bad(format!(
+                        "increment {}: grain {} appears twice",
+                        inc.id, g.id
+                    ));
+                }
+                out.push(p);
+            }
+            out
+        }
+    };
+    let contacts = match merge_positions(contacts, inc.contacts.iter().map(|c| &c.key)) {
+        Some(p) => p,
+        None => {
+            let ci: HashMap<&ContactKey, usize> = contacts.iter().enumerate().map(|(i, c)| (c, i)).collect();
+            let mut seen = HashSet::new();
+            let mut out = Vec::with_capacity(inc.contacts.len());
+            for c in &inc.contacts {
+                let Some(&p) = ci.get(&c.key) else {
+                    return bad(format!(
+                        "increment {}: contact {} is not in contacts",
+                        inc.id, c.key
+                    ));
+                };
+                if !seen.insert(&c.key) {
+                    return bad(format!(
+                        "increment {}: contact {} appears twice",
+                        inc.id, c.key
+                    ));
+                }
+                out.push(p);
+            }
+            out
+        }
+    };
+    Ok(Positions { grains, contacts })
 }
 
 /// What a file declares before its increments: the metadata, the spatial dimension and the
@@ -365,12 +472,41 @@ pub(super) struct Writer<'p> {
     path: &'p Path,
     file: FileMut,
     meta: &'p ResultsMeta,
+    form: Form,
     d: usize,
     ng: usize,
     nk: usize,
 }
 
 const ROW_COL: [&str; 3] = ["x", "y", "z"];
+
+impl<'p> Writer<'p> {
+    /// A writer of the full form for `file`, already defined with a layout of these sizes (what
+    /// [`create`] gave and [`Writer::into_file`] took back).
+    pub(super) fn of_file(
+        tmp: &'p Path,
+        file: FileMut,
+        meta: &'p ResultsMeta,
+        dim: usize,
+        ng: usize,
+        nk: usize,
+    ) -> Writer<'p> {
+        Writer {
+            path: tmp,
+            file,
+            meta,
+            form: Form::Full,
+            d: dim,
+            ng,
+            nk,
+        }
+    }
+
+    /// The open file.
+    pub(super) fn into_file(self) -> FileMut {
+        self.file
+    }
+}
 
 impl Writer<'_> {
     fn global(&mut self, name: &str, v: impl Into<AttributeValue>) -> Result<(), NetcdfError> {
@@ -402,7 +538,7 @@ impl Writer<'_> {
         let mut var = nc(path, self.file.add_variable::<T>(name, dims), || {
             ctx("define")
         })?;
-        if dims.len() >= 2 {
+        if dims.len() >= 2 && self.form == Form::Full {
             // Deflate is deterministic and shrinks the mostly-NaN union arrays a lot.
             nc(path, var.set_compression(4, true), || {
                 ctx("set compression")
@@ -541,12 +677,6 @@ impl Writer<'_> {
         }
         let ga: Vec<i64> = l.contacts.iter().map(|c| c.grain_a).collect();
         let gb: Vec<i64> = l.contacts.iter().map(|c| c.grain_b.unwrap_or(-1)).collect();
-        let bn: Vec<String> = l
-            .contacts
-            .iter()
-            .map(|c| c.boundary.clone().unwrap_or_default())
-            .collect();
-        let cl: Vec<String> = l.contacts.iter().map(|c| c.to_string()).collect();
         self.def::<i64>(
             "contact_grain_a",
             &["contact"],
@@ -564,21 +694,62 @@ impl Writer<'_> {
             None,
         )?;
         self.put("contact_grain_b", vec![0..nk], &gb)?;
-        self.def_strings(
-            "contact_boundary",
-            "contact",
-            attrs(
-                "1",
-                "name of the boundary exerting the contact force; empty for a grain-grain contact",
-            ),
-        )?;
-        self.put_strings("contact_boundary", 0..nk, &bn)?;
-        self.def_strings(
-            "contact_label",
-            "contact",
-            attrs("1", "contact label grain_a-grain_b or grain_a-boundary"),
-        )?;
-        self.put_strings("contact_label", 0..nk, &cl)?;
+        match self.form {
+            Form::Full => {
+                let bn: Vec<String> = l
+                    .contacts
+                    .iter()
+                    .map(|c| c.boundary.clone().unwrap_or_default())
+                    .collect();
+                let cl: Vec<String> = l.contacts.iter().map(|c| c.to_string()).collect();
+                self.def_strings(
+                    "contact_boundary",
+                    "contact",
+                    attrs(
+                        "1",
+                        "name of the boundary exerting the contact force; empty for a grain-grain contact",
+                    ),
+                )?;
+                self.put_strings("contact_boundary", 0..nk, &bn)?;
+                self.def_strings(
+                    "contact_label",
+                    "contact",
+                    attrs("1", "contact label grain_a-grain_b or grain_a-boundary"),
+                )?;
+                self.put_strings("contact_label", 0..nk, &cl)?;
+            }
+            Form::Checkpoint => {
+                let names: Vec<String> = l
+                    .contacts
+                    .iter()
+                    .filter_map(|c| c.boundary.clone())
+                    .collect::<std::collections::BTreeSet<String>>()
+                    .into_iter()
+                    .collect();
+                let index: Vec<i32> = l
+                    .contacts
+                    .iter()
+                    .map(|c| {
+                        c.boundary.as_ref().map_or(-1, |b| {
+                            names.binary_search(b).map_or(-1, |k| k as i32)
+                        })
+                    })
+                    .collect();
+                if !names.is_empty() {
+                    self.global(CHECKPOINT_BOUNDARIES, AttributeValue::Strs(names))?;
+                }
+                self.def::<i32>(
+                    CHECKPOINT_BOUNDARY_INDEX,
+                    &["contact"],
+                    attrs(
+                        "1",
+                        "index into the global attribute grainforce_checkpoint_boundaries of the boundary exerting the contact force; -1 for a grain-grain contact",
+                    ),
+                    None,
+                )?;
+                self.put(CHECKPOINT_BOUNDARY_INDEX, vec![0..nk], &index)?;
+            }
+        }
 
         // Per increment.
         let inc = ["increment"];
@@ -760,15 +931,15 @@ impl Writer<'_> {
         Ok(())
     }
 
-    /// Writes increment `inc` as the slice at position `k` of every per-increment variable; `gi`
-    /// and `ci` give the index of each grain id and contact key along `grain` and `contact`.
+    /// Writes increment `inc` as the slice at position `k` of every per-increment variable; `at`
+    /// gives the index of each of its grains and contacts along `grain` and `contact`
+    /// ([`locate_increment`]).
     /// Holds one increment's slices (the size of the unions) and nothing else.
     pub(super) fn put_increment(
         &mut self,
         k: usize,
         inc: &IncrementRecord,
-        gi: &HashMap<i64, usize>,
-        ci: &HashMap<&ContactKey, usize>,
+        at: &Positions,
     ) -> Result<(), NetcdfError> {
         let (d, ng, nk) = (self.d, self.ng, self.nk);
         self.put_at("increment", k, &[], &[inc.id])?;
@@ -816,8 +987,7 @@ impl Writer<'_> {
         let mut sr = vec![f64::NAN; ng * d * d];
         let mut misfit = vec![f64::NAN; ng];
         let mut flagged = vec![-1i8; ng];
-        for g in &inc.grains {
-            let p = gi[&g.id];
+        for (g, &p) in inc.grains.iter().zip(&at.grains) {
             present[p] = 1;
             put_vec(&mut centroid[p * d..(p + 1) * d], Some(&g.centroid));
             volume[p] = g.volume;
@@ -852,8 +1022,7 @@ impl Writer<'_> {
         let mut area = vec![f64::NAN; nk];
         let mut fnorm = vec![f64::NAN; nk];
         let mut ftan = vec![f64::NAN; nk];
-        for c in &inc.contacts {
-            let p = ci[&c.key];
+        for (c, &p) in inc.contacts.iter().zip(&at.contacts) {
             present[p] = 1;
             let s = p * d..(p + 1) * d;
             put_vec(&mut point[s.clone()], Some(&c.point));
@@ -882,15 +1051,15 @@ impl Writer<'_> {
                 ExtraKind::Increment => (vec![get(&inc.extra)], vec![]),
                 ExtraKind::Grain => {
                     let mut v = vec![f64::NAN; ng];
-                    for g in &inc.grains {
-                        v[gi[&g.id]] = get(&g.extra);
+                    for (g, &p) in inc.grains.iter().zip(&at.grains) {
+                        v[p] = get(&g.extra);
                     }
                     (v, vec![ng])
                 }
                 ExtraKind::Contact => {
                     let mut v = vec![f64::NAN; nk];
-                    for c in &inc.contacts {
-                        v[ci[&c.key]] = get(&c.extra);
+                    for (c, &p) in inc.contacts.iter().zip(&at.contacts) {
+                        v[p] = get(&c.extra);
                     }
                     (v, vec![nk])
                 }
