@@ -288,7 +288,7 @@ impl WeightedOperator {
     }
 
     /// `y = WK x`, returning `‖y‖²` computed in the same pass (summed over the fixed chunks of
-    /// [`dot`], in order: the same bits as `dot(y, y)`).
+    /// `dot`, in order: the same bits as `dot(y, y)`).
     pub fn apply_norm2(&self, x: &[f64], y: &mut [f64]) -> f64 {
         compressed_product(&self.row_ptr, &self.col_idx, &self.row_val, x, y)
     }
@@ -298,7 +298,7 @@ impl WeightedOperator {
         self.apply_t_norm2(y, x);
     }
 
-    /// `x = (WK)ᵀ y`, returning `‖x‖²` computed in the same pass (fixed chunks, as [`dot`]).
+    /// `x = (WK)ᵀ y`, returning `‖x‖²` computed in the same pass (fixed chunks, as `dot`).
     pub fn apply_t_norm2(&self, y: &[f64], x: &mut [f64]) -> f64 {
         compressed_product(&self.col_ptr, &self.row_idx, &self.col_val, y, x)
     }

@@ -430,7 +430,7 @@ impl MatrixFreeOperator {
         total
     }
 
-    /// `x = (WK)ᵀ y` in the internal order, returning `‖x‖²` (fixed chunks of [`CHUNK`] unknowns,
+    /// `x = (WK)ᵀ y` in the internal order, returning `‖x‖²` (fixed chunks of 4,096 unknowns,
     /// in order).
     pub fn apply_t_internal_norm2(&self, y: &[f64], x: &mut [f64]) -> f64 {
         let parts: Vec<f64> = x
