@@ -62,3 +62,26 @@ fn macro_stress_identities_hold_on_yade_forces() {
     assert!((a - c).norm() / n < 1e-8, "{a} {c}");
     assert!((b - s.boundary_stress).norm() / n < 1e-9);
 }
+
+#[test]
+fn iterative_backend_recovers_yade_forces() {
+    // The iterative backend (matrix-free CGLS in its locality order, local rank check) on YADE's
+    // independent data: the same forces as the direct path, and YADE's to its consistency level.
+    use grainforce::solve::iterative::{IterativeParams, IterativeSystem, Operator};
+    use grainforce::solve::{row_weights, Backend, Weighting};
+    for name in ["triaxial3d-300-step00.json", "triaxial3d-300-step01.json"] {
+        let s = load_dem(name);
+        let sys = assemble(&s.fabric, &s.stresses, &AssembleParams::default());
+        let w = row_weights(&sys, Weighting::Unit);
+        let it = IterativeSystem::new(&sys, &w, &IterativeParams::default());
+        assert!(matches!(it.op, Operator::MatrixFree(_)), "{name}: the YADE packing is matrix-free");
+        let iter = solve(&sys, &s.fabric, &SolveParams { backend: Backend::Iterative, ..Default::default() }).unwrap();
+        let direct = solve(&sys, &s.fabric, &SolveParams { backend: Backend::Qr, ..Default::default() }).unwrap();
+        let d = max_rel_error(&iter.forces, &direct.forces);
+        let max = max_rel_error(&iter.forces, &s.truth);
+        eprintln!("{name}: iterative ({} it.) vs QR {d:.1e}, vs YADE {max:.1e}", iter.iterations);
+        assert!(d < 1e-9, "{name}: iterative vs QR {d:e}");
+        assert!(max < 1e-8, "{name}: iterative vs YADE {max:e}");
+        assert_eq!(iter.rank.as_ref().map(|r| r.local), Some(true));
+    }
+}
