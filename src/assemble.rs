@@ -236,7 +236,7 @@ fn block_layout(dim: Dim, measured: bool) -> &'static [RowKind] {
 
 /// The row of a grain block for force direction `d` at lever arm `l` (unscaled): force, moment
 /// `l × d` and stress `sym(d ⊗ l)` entries (METHOD.md's 12×3 block times `d`).
-fn block_entry(kind: RowKind, l: &Vec3, d: &Vec3) -> f64 {
+pub(crate) fn block_entry(kind: RowKind, l: &Vec3, d: &Vec3) -> f64 {
     match kind {
         RowKind::Force(k) => d[k as usize],
         RowKind::Moment(k) => l.cross(d)[k as usize],

@@ -226,26 +226,7 @@ impl WeightedOperator {
         let row_idx: Vec<u32> = ri[lo..hi].par_iter().map(|&r| r as u32).collect();
         let col_val: Vec<f64> = ri[lo..hi].par_iter().zip(&v[lo..hi]).map(|(&r, &x)| w.map_or(x, |w| x * w[r])).collect();
         let col_ptr: Vec<usize> = col_ptr.iter().map(|p| p - lo).collect();
-        // Transpose by counting: entries of each row in increasing column order.
-        let nnz = row_idx.len();
-        let mut row_ptr = vec![0usize; m + 1];
-        for &r in &row_idx {
-            row_ptr[r as usize + 1] += 1;
-        }
-        for i in 0..m {
-            row_ptr[i + 1] += row_ptr[i];
-        }
-        let mut next = row_ptr[..m].to_vec();
-        let mut col_idx = vec![0u32; nnz];
-        let mut row_val = vec![0.0; nnz];
-        for j in 0..n {
-            for p in col_ptr[j]..col_ptr[j + 1] {
-                let r = row_idx[p] as usize;
-                col_idx[next[r]] = j as u32;
-                row_val[next[r]] = col_val[p];
-                next[r] += 1;
-            }
-        }
+        let (row_ptr, col_idx, row_val) = transpose(m, &col_ptr, &row_idx, &col_val);
         WeightedOperator { nrows: m, ncols: n, col_ptr, row_idx, col_val, row_ptr, col_idx, row_val }
     }
 
@@ -302,6 +283,31 @@ impl WeightedOperator {
     pub fn apply_t_norm2(&self, y: &[f64], x: &mut [f64]) -> f64 {
         compressed_product(&self.col_ptr, &self.row_idx, &self.col_val, y, x)
     }
+}
+
+/// The CSR copy (`row_ptr`, column indices, values) of a CSC matrix with `m` rows, by counting:
+/// each row's entries in increasing column order.
+pub(crate) fn transpose(m: usize, col_ptr: &[usize], row_idx: &[u32], val: &[f64]) -> (Vec<usize>, Vec<u32>, Vec<f64>) {
+    let nnz = row_idx.len();
+    let mut row_ptr = vec![0usize; m + 1];
+    for &r in row_idx {
+        row_ptr[r as usize + 1] += 1;
+    }
+    for i in 0..m {
+        row_ptr[i + 1] += row_ptr[i];
+    }
+    let mut next = row_ptr[..m].to_vec();
+    let mut col_idx = vec![0u32; nnz];
+    let mut row_val = vec![0.0; nnz];
+    for j in 0..col_ptr.len().saturating_sub(1) {
+        for p in col_ptr[j]..col_ptr[j + 1] {
+            let r = row_idx[p] as usize;
+            col_idx[next[r]] = j as u32;
+            row_val[next[r]] = val[p];
+            next[r] += 1;
+        }
+    }
+    (row_ptr, col_idx, row_val)
 }
 
 /// `out_i = Σ_p val[p] · v[idx[p]]` over `ptr[i]..ptr[i + 1]` (rows of a CSR or, for the
@@ -653,15 +659,7 @@ impl Operator {
     /// a fixed pseudo-random start (deterministic).
     pub fn lambda_max(&self, iters: usize) -> f64 {
         let (m, n) = (self.nrows(), self.ncols());
-        let mut st = 0x2545_F491_4F6C_DD1Du64;
-        let mut v: Vec<f64> = (0..n)
-            .map(|_| {
-                st ^= st << 13;
-                st ^= st >> 7;
-                st ^= st << 17;
-                (st >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-            })
-            .collect();
+        let mut v = super::start_vector(n, 7);
         let mut kv = vec![0.0; m];
         let mut lam = 0.0;
         for _ in 0..iters {

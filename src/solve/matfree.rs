@@ -31,9 +31,10 @@
 
 use rayon::prelude::*;
 
-use super::iterative::CHUNK;
+use super::iterative::{transpose, CHUNK};
 use crate::assemble::{RowKind, System};
 use crate::fabric::Dim;
+use crate::tensor::Vec3;
 
 /// Grains per parallel task of the row product.
 const GRAIN_CHUNK: usize = 512;
@@ -98,33 +99,6 @@ pub struct MatrixFreeOperator {
     rest_col_val: Vec<f64>,
     /// Rows after the last grain block (boundary totals): only the remainder touches them.
     tail_start: usize,
-}
-
-/// The block entry of `kind` for unit force along axis `k` and signed scaled arm `sa`, sign `s`.
-fn block_entry(kind: RowKind, k: usize, sa: &[f64; 3], s: f64) -> f64 {
-    match kind {
-        RowKind::Force(i) => {
-            if i as usize == k {
-                s
-            } else {
-                0.0
-            }
-        }
-        // (sa × e_k)_i
-        RowKind::Moment(i) => {
-            let mut e = [0.0; 3];
-            e[k] = 1.0;
-            let c = [sa[1] * e[2] - sa[2] * e[1], sa[2] * e[0] - sa[0] * e[2], sa[0] * e[1] - sa[1] * e[0]];
-            c[i as usize]
-        }
-        RowKind::Stress(v) => {
-            let (i, j) = crate::tensor::VOIGT[v as usize];
-            let mut e = [0.0; 3];
-            e[k] = 1.0;
-            0.5 * (e[i] * sa[j] + e[j] * sa[i])
-        }
-        RowKind::BoundaryTotal(_) => 0.0,
-    }
 }
 
 impl MatrixFreeOperator {
@@ -248,24 +222,8 @@ impl MatrixFreeOperator {
             }
             rest_col_ptr.push(rest_row.len());
         }
-        let mut rest_row_ptr = vec![0usize; m + 1];
-        for &rr in &rest_row {
-            rest_row_ptr[rr as usize + 1] += 1;
-        }
-        for i in 0..m {
-            rest_row_ptr[i + 1] += rest_row_ptr[i];
-        }
-        let mut next = rest_row_ptr[..m].to_vec();
-        let mut rest_col = vec![0u32; rest_row.len()];
-        let mut rest_row_val = vec![0.0; rest_row.len()];
-        for (si, &jj) in stored_cols.iter().enumerate() {
-            for p in rest_col_ptr[si]..rest_col_ptr[si + 1] {
-                let rr = rest_row[p] as usize;
-                rest_col[next[rr]] = col_inv[jj];
-                rest_row_val[next[rr]] = rest_col_val[p];
-                next[rr] += 1;
-            }
-        }
+        let (rest_row_ptr, rest_si, rest_row_val) = transpose(m, &rest_col_ptr, &rest_row, &rest_col_val);
+        let rest_col: Vec<u32> = rest_si.iter().map(|&si| col_inv[stored_cols[si as usize]]).collect();
         Some(MatrixFreeOperator {
             nrows: m,
             ncols: n,
@@ -697,6 +655,7 @@ fn regular(kinds: &[RowKind], unknowns: &[crate::assemble::Unknown], block_of_ro
         sides.swap(0, 1);
     }
     let sa = [sides[0].3, sides[1].3.map(|x| -x)];
+    let axes = [Vec3::x(), Vec3::y(), Vec3::z()];
     // Every stored entry must be the block's, and every structural entry stored.
     for k in 0..3 {
         let col = j + k;
@@ -718,8 +677,9 @@ fn regular(kinds: &[RowKind], unknowns: &[crate::assemble::Unknown], block_of_ro
             } else {
                 return None;
             };
-            let s = if side == 0 { 1.0 } else { -1.0 };
-            let e = block_entry(kinds[r], k, &sa[side], s);
+            // The assembly's own entry for the unsigned arm and axis k, times the side's sign.
+            let (s, a) = (sides[side].2, sides[side].3);
+            let e = s * crate::assemble::block_entry(kinds[r], &Vec3::new(a[0], a[1], a[2]), &axes[k]);
             // (Written so that a NaN entry makes the contact irregular.)
             if !((e - v[p]).abs() <= 1e-13 * (1.0 + v[p].abs())) {
                 return None;

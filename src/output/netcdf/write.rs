@@ -380,53 +380,36 @@ pub(super) fn locate_increment(
     }
     let grains = match merge_positions(grain_ids, inc.grains.iter().map(|g| &g.id)) {
         Some(p) => p,
-        None => {
-            let gi: HashMap<i64, usize> = grain_ids.iter().enumerate().map(|(i, &g)| (g, i)).collect();
-            let mut seen = HashSet::new();
-            let mut out = Vec::with_capacity(inc.grains.len());
-            for g in &inc.grains {
-                let Some(&p) = gi.get(&g.id) else {
-                    return bad(format!(
-                        "increment {}: grain {} is not in grain_ids",
-                        inc.id, g.id
-                    ));
-                };
-                if !seen.insert(g.id) {
-                    return bad(format!(
-                        "increment {}: grain {} appears twice",
-                        inc.id, g.id
-                    ));
-                }
-                out.push(p);
-            }
-            out
-        }
+        None => hashed_positions(grain_ids, inc.grains.iter().map(|g| &g.id)).map_err(|(g, twice)| {
+            invalid(path, format!("increment {}: grain {g} {}", inc.id, if twice { "appears twice" } else { "is not in grain_ids" }))
+        })?,
     };
     let contacts = match merge_positions(contacts, inc.contacts.iter().map(|c| &c.key)) {
         Some(p) => p,
-        None => {
-            let ci: HashMap<&ContactKey, usize> = contacts.iter().enumerate().map(|(i, c)| (c, i)).collect();
-            let mut seen = HashSet::new();
-            let mut out = Vec::with_capacity(inc.contacts.len());
-            for c in &inc.contacts {
-                let Some(&p) = ci.get(&c.key) else {
-                    return bad(format!(
-                        "increment {}: contact {} is not in contacts",
-                        inc.id, c.key
-                    ));
-                };
-                if !seen.insert(&c.key) {
-                    return bad(format!(
-                        "increment {}: contact {} appears twice",
-                        inc.id, c.key
-                    ));
-                }
-                out.push(p);
-            }
-            out
-        }
+        None => hashed_positions(contacts, inc.contacts.iter().map(|c| &c.key)).map_err(|(c, twice)| {
+            invalid(path, format!("increment {}: contact {c} {}", inc.id, if twice { "appears twice" } else { "is not in contacts" }))
+        })?,
     };
     Ok(Positions { grains, contacts })
+}
+
+/// Where each of `keys` is in `union`, by hashing (records out of canonical order); the key at
+/// fault and whether it appears twice (else: it is not in `union`).
+fn hashed_positions<'u, 'k, K: Eq + std::hash::Hash + Clone>(union: &'u [K], keys: impl Iterator<Item = &'k K>) -> Result<Vec<usize>, (K, bool)>
+where
+    K: 'k,
+{
+    let at: HashMap<&K, usize> = union.iter().enumerate().map(|(i, k)| (k, i)).collect();
+    let mut seen = HashSet::new();
+    let mut out = Vec::new();
+    for k in keys {
+        let Some(&p) = at.get(k) else { return Err((k.clone(), false)) };
+        if !seen.insert(k) {
+            return Err((k.clone(), true));
+        }
+        out.push(p);
+    }
+    Ok(out)
 }
 
 /// What a file declares before its increments: the metadata, the spatial dimension and the
