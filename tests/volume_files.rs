@@ -20,12 +20,25 @@ fn params() -> VolumeParams {
 
 fn no_progress(_: usize, _: usize) {}
 
+/// Held while a child process is spawned and while an HDF5 file of this process is open. HDF5
+/// opens files without `O_CLOEXEC` and locks them with `flock`: a child spawned by another test
+/// meanwhile inherits the descriptor and keeps the lock, and the next `H5Fopen` of the file fails
+/// with "unable to lock file, errno = 11".
+static CHILD_OR_HDF5: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn child_or_hdf5() -> std::sync::MutexGuard<'static, ()> {
+    CHILD_OR_HDF5.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Runs the Python helper into a temporary directory. `None` (with a note) if tifffile or h5py
 /// is missing locally; in CI (`CI` set) a missing module is a failure.
 fn python_files() -> Option<(tempfile::TempDir, PathBuf)> {
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/python/make_label_tiff.py");
     let d = tempfile::tempdir().unwrap();
-    let out = Command::new("python3").arg(script).arg(d.path()).output();
+    let out = {
+        let _g = child_or_hdf5();
+        Command::new("python3").arg(script).arg(d.path()).output()
+    };
     match out {
         Ok(o) if o.status.success() => {
             let p = d.path().to_path_buf();
@@ -154,6 +167,7 @@ fn tiff_written_here_matches_memory_and_tables_round_trip() {
 
     // HDF5 output.
     let h5 = d.path().join("fabric.h5");
+    let _g = child_or_hdf5();
     f.write_h5(&h5).unwrap();
     let file = hdf5_metno::File::open(&h5).unwrap();
     let x: Vec<f64> = file.dataset("grains/x").unwrap().read_raw().unwrap();
@@ -280,7 +294,10 @@ fn cli_area_correction_flag() {
         if let Some(f) = flag {
             cmd.arg(f);
         }
-        let st = cmd.output().unwrap();
+        let st = {
+            let _g = child_or_hdf5();
+            cmd.output().unwrap()
+        };
         assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
         let mut p = params();
         p.area_curvature_correction = correct;

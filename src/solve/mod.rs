@@ -16,6 +16,7 @@
 //! dense SVD path of the paper (Remark 6), for small systems and cross-checks.
 
 pub mod admm;
+pub mod consensus;
 pub mod conic;
 pub mod dense;
 pub mod iterative;
@@ -665,14 +666,28 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
             (x, it, None)
         }
         Method::Conic { friction } if admm => {
-            let out = admm::solve(sys, fabric, &w, friction, params.tikhonov, &admm::AdmmParams::default())?;
+            // ADMM over grains where every cone is closed-form in its unknowns; otherwise the
+            // projector ADMM (prescribed components).
+            let ap = admm::AdmmParams::default();
+            // Over grains the dual residual is the change of the consensus, a weaker measure of
+            // optimality than the projector ADMM's stationarity: one decade tighter gives the
+            // same accuracy (1e-4 of the largest force on exact networks).
+            let cp = admm::AdmmParams { eps_rel: 0.1 * ap.eps_rel, ..ap };
+            let (out, by_grains) = match consensus::solve(sys, fabric, &w, friction, params.tikhonov, &cp)? {
+                Some(out) => (out, true),
+                None => (admm::solve(sys, fabric, &w, friction, params.tikhonov, &ap)?, false),
+            };
             if !out.converged {
                 return Err(SolveError::Conic {
                     status: format!("ADMM did not converge in {} iterations (primal residual {:.1e}, dual {:.1e})", out.iterations, out.primal_residual, out.dual_residual),
                     hint: ": the problem may be infeasible (check the friction coefficient, the boundary totals and the contact normals), or use --conic-solver clarabel".into(),
                 });
             }
-            let status = format!("Solved (ADMM: {} iterations, {} CG steps, residuals {:.1e} / {:.1e})", out.iterations, out.inner_iterations, out.primal_residual, out.dual_residual);
+            let status = if by_grains {
+                format!("Solved (ADMM over grains: {} iterations, residuals {:.1e} / {:.1e})", out.iterations, out.primal_residual, out.dual_residual)
+            } else {
+                format!("Solved (ADMM: {} iterations, {} CG steps, residuals {:.1e} / {:.1e})", out.iterations, out.inner_iterations, out.primal_residual, out.dual_residual)
+            };
             (out.x, out.iterations, Some(status))
         }
         Method::Conic { friction } => {

@@ -5,6 +5,7 @@ use crate::common::*;
 use grainforce::assemble::{assemble, AssembleParams, System};
 use grainforce::fabric::{Dim, Fabric};
 use grainforce::solve::admm::{self, AdmmOutput, AdmmParams};
+use grainforce::solve::consensus;
 use grainforce::solve::{row_weights, solve, ConicSolver, Method, Solution, SolveParams, Weighting};
 use grainforce::synth::{generate, perturb_stresses, Noise, NoiseStd, SynthParams};
 use grainforce::tensor::Vec3;
@@ -108,5 +109,87 @@ fn admm_reports_non_convergence_instead_of_a_wrong_answer() {
     let out = admm::solve(&sys, &syn.fabric, &w, Some(0.5), 0.0, &AdmmParams { max_iterations: 2, ..AdmmParams::default() }).unwrap();
     assert!(!out.converged);
     assert_eq!(out.iterations, 2);
+    assert!(out.primal_residual > 0.0 && out.dual_residual > 0.0);
+}
+
+/// ADMM over grains to tight tolerances.
+fn consensus_tight(sys: &System, fabric: &Fabric, mu: Option<f64>) -> (Vec<Vec3>, AdmmOutput) {
+    let w = row_weights(sys, Weighting::Measurement);
+    let params = AdmmParams { eps_rel: 1e-9, max_iterations: 200_000, ..AdmmParams::default() };
+    let out = consensus::solve(sys, fabric, &w, mu, 0.0, &params).unwrap().expect("every cone closed-form");
+    assert!(out.converged, "μ={mu:?}: ADMM over grains did not converge in {} iterations", out.iterations);
+    (sys.forces(&out.x), out)
+}
+
+#[test]
+fn admm_over_grains_matches_clarabel_with_noise_in_2d_and_3d() {
+    // As for the projector ADMM: noisy stresses, so that many cone constraints are active, and
+    // every cone kind (Coulomb, no tension only, frictionless; 3D and 2D; smooth walls with known
+    // totals as boundary nodes).
+    for (dim, n, mu) in [(Dim::Three, 200, Some(0.5)), (Dim::Three, 150, None), (Dim::Three, 150, Some(0.0)), (Dim::Two, 200, Some(0.3))] {
+        let p = SynthParams { dim, n_grains: n, friction: mu.unwrap_or(0.5), seed: 5, ..SynthParams::default() };
+        let syn = generate(&p).unwrap();
+        let mut pn = p.clone();
+        pn.noise = Some(Noise { std: NoiseStd::Relative(0.05) });
+        let noisy = perturb_stresses(&syn, &pn, 17).unwrap();
+        let sys = assemble(&syn.fabric, &noisy, &AssembleParams::default());
+        let reference = conic(&sys, &syn.fabric, mu, ConicSolver::Clarabel);
+        let (forces, out) = consensus_tight(&sys, &syn.fabric, mu);
+        let d = rel_diff(&forces, &reference.forces);
+        let v = cone_violation(&syn.fabric, &forces, mu);
+        let imbalance = equilibrium_residual(&sys, &out.x);
+        eprintln!("{dim:?} {n} grains μ={mu:?}: ADMM over grains vs clarabel {d:.2e}, cone violation {v:.1e}, equilibrium residual {imbalance:.1e}, {} iterations", out.iterations);
+        assert!(d < 1e-5, "{dim:?} μ={mu:?}: differs from clarabel by {d:.2e}");
+        // Every cone is kept exactly (closed-form projection), and equilibrium to the primal
+        // residual: K_e z − b_e = E_p(z − y_p) grain by grain.
+        assert!(v < 1e-12, "{dim:?} μ={mu:?}: cone violated by {v:.2e} of the largest force");
+        assert!(imbalance < 1e-7, "equilibrium residual {imbalance:.2e}");
+    }
+}
+
+#[test]
+fn admm_over_grains_recovers_exact_admissible_networks() {
+    let p = SynthParams { dim: Dim::Three, n_grains: 250, friction: 0.5, seed: 3, ..SynthParams::default() };
+    let syn = generate(&p).unwrap();
+    let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    let (forces, out) = consensus_tight(&sys, &syn.fabric, Some(0.5));
+    let err = max_rel_error(&forces, &syn.true_forces);
+    eprintln!("250 grains, noise-free: max force error {err:.2e}, {} iterations", out.iterations);
+    assert!(err < 1e-5, "max force error {err:.2e}");
+    // Through `solve` (--conic-solver admm), with the default tolerance.
+    let sol = conic(&sys, &syn.fabric, Some(0.5), ConicSolver::Admm);
+    assert!(sol.conic_status.as_deref().unwrap_or("").contains("ADMM over grains"), "{:?}", sol.conic_status);
+    let e = max_rel_error(&sol.forces, &syn.true_forces);
+    eprintln!("default tolerance: {e:.2e}, {:?}", sol.conic_status);
+    assert!(e < 1e-4, "{e:.2e}");
+}
+
+#[test]
+fn admm_over_grains_leaves_prescribed_components_to_the_projector_admm() {
+    // A prescribed component makes a contact's cone an affine slice, not closed-form in its
+    // unknowns: `consensus::solve` declines, and `solve` runs the projector ADMM instead.
+    let p = SynthParams { dim: Dim::Three, n_grains: 120, friction: 0.5, seed: 4, ..SynthParams::default() };
+    let mut syn = generate(&p).unwrap();
+    let k = syn.fabric.contacts.iter().position(|c| matches!(c.b, grainforce::fabric::Partner::Grain(_))).unwrap();
+    let f = syn.true_forces[k];
+    syn.fabric.contacts[k].prescribed[0] = Some(f.x);
+    let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    let w = row_weights(&sys, Weighting::Measurement);
+    assert!(consensus::solve(&sys, &syn.fabric, &w, Some(0.5), 0.0, &AdmmParams::default()).unwrap().is_none());
+    let sol = conic(&sys, &syn.fabric, Some(0.5), ConicSolver::Admm);
+    let status = sol.conic_status.as_deref().unwrap_or("");
+    assert!(status.contains("ADMM") && status.contains("CG steps"), "{status}");
+    assert!(max_rel_error(&sol.forces, &syn.true_forces) < 1e-4);
+}
+
+#[test]
+fn admm_over_grains_reports_non_convergence() {
+    let p = SynthParams { dim: Dim::Three, n_grains: 100, friction: 0.5, seed: 3, ..SynthParams::default() };
+    let syn = generate(&p).unwrap();
+    let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    let w = row_weights(&sys, Weighting::Measurement);
+    let out = consensus::solve(&sys, &syn.fabric, &w, Some(0.5), 0.0, &AdmmParams { max_iterations: 3, ..AdmmParams::default() }).unwrap().unwrap();
+    assert!(!out.converged);
+    assert_eq!(out.iterations, 3);
     assert!(out.primal_residual > 0.0 && out.dual_residual > 0.0);
 }

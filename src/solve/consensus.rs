@@ -1,0 +1,633 @@
+//! The physically admissible estimator by ADMM over grains (consensus ADMM): no factorisation and
+//! no global solve, so that one iteration costs a few dense products per grain.
+//!
+//! The problem is [`super::admm`]'s: `min ½‖W_s(K_s x − b_s)‖² + ½τ‖x‖²` subject to
+//! `K_e x = b_e` and every contact force in its cone. Each *node* (a grain, or a boundary with a
+//! known total) keeps its own copy `y_p` of the unknowns its rows touch; a contact's unknowns are
+//! shared by its two grains (or its grain and its boundary's node). The problem is then
+//!
+//! `min Σ_p [½‖A_p y_p − c_p‖² + ι{E_p y_p = e_p}] + Σ_c [½τ‖z_c‖² + ι_𝒦(z_c)]`  s.t. `y_p = z` on
+//! the unknowns of `p`,
+//!
+//! with `A_p, c_p` the node's weighted stress (or boundary-total) rows and `E_p, e_p` its force and
+//! moment balance (eqs. 1–2 of Andrade & Avila 2011, METHOD.md §2). With penalty `ρ`, relaxation
+//! `α` and scaled duals `u_p`, one iteration is (Boyd et al. 2011, §7.1):
+//! 1. per node, `y_p ← argmin ½‖A_p y − c_p‖² + ½ρ‖y − z + u_p‖²` over `E_p y = e_p`: a small
+//!    dense problem whose solution is affine in `z − u_p` (`y = g_p + ρ G_p (z − u_p)`, with
+//!    `G_p = Z(ZᵀA_pᵀA_pZ + ρI)⁻¹Zᵀ` over an orthonormal basis `Z` of the null space of `E_p`),
+//!    so every grain is in balance with its own copy at every iterate;
+//! 2. per contact, `z_c ← Π_𝒦(ρ Σ_p (ŷ_p + u_p) / (ρ n_c + τ))` with `ŷ = α y + (1 − α) z` and
+//!    `n_c` copies: the closed-form projection onto the contact's cone (a circular cone of
+//!    half-angle `atan μ` about the compressive normal; a half-space without friction; a ray when
+//!    frictionless; `λ ≤ 0` on a smooth boundary);
+//! 3. `u_p ← u_p + ŷ_p − z`.
+//!
+//! At convergence the copies agree, so `z` keeps every cone exactly and balances every grain to
+//! the primal residual: `K_e z − b_e = E_p (z − y_p)` grain by grain. It stops when the primal
+//! residual `‖y − z‖∞` and the dual residual `ρ‖z_k − z_{k−1}‖∞` are below `ε_abs + ε_rel·scale`;
+//! `ρ` is rebalanced from their ratio (the per-node matrices are rebuilt, in parallel).
+//!
+//! Applies when every contact's unknowns are its Cartesian components (or a smooth boundary's
+//! normal magnitude) with no prescribed part: then each cone is closed-form in the unknowns.
+//! Otherwise [`prepare`] returns `None` and [`super::admm`] (the projector ADMM) is used.
+
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+
+use super::admm::{AdmmOutput, AdmmParams};
+use super::sparse::Csr;
+use super::SolveError;
+use crate::assemble::{RowKind, System, UnknownKind};
+use crate::fabric::{Dim, Fabric};
+
+/// A contact's admissible set in its own unknowns (closed-form projections).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ContactCone {
+    /// No unknowns.
+    Empty,
+    /// Smooth boundary: the normal magnitude `λ ≤ 0` (compression).
+    NonPositive,
+    /// Coulomb: `|f − (f·a)a| ≤ μ f·a`, `a = −n` the compressive normal (unit, first `dim` entries).
+    Circular {
+        /// Compressive normal.
+        a: [f64; 3],
+        /// Friction coefficient.
+        mu: f64,
+    },
+    /// No tension: `f·a ≥ 0`.
+    HalfSpace {
+        /// Compressive normal.
+        a: [f64; 3],
+    },
+    /// Frictionless: `f = λa`, `λ ≥ 0`.
+    Ray {
+        /// Compressive normal.
+        a: [f64; 3],
+    },
+}
+
+impl ContactCone {
+    /// Projects `v` (the contact's unknowns) onto the set, in place.
+    pub fn project(&self, v: &mut [f64]) {
+        match *self {
+            ContactCone::Empty => {}
+            ContactCone::NonPositive => v[0] = v[0].min(0.0),
+            ContactCone::HalfSpace { a } => {
+                let s = dotn(&a, v);
+                if s < 0.0 {
+                    v.iter_mut().zip(a).for_each(|(x, a)| *x -= s * a);
+                }
+            }
+            ContactCone::Ray { a } => {
+                let s = dotn(&a, v).max(0.0);
+                v.iter_mut().zip(a).for_each(|(x, a)| *x = s * a);
+            }
+            ContactCone::Circular { a, mu } => {
+                let s = dotn(&a, v);
+                let mut t = [0.0; 3];
+                for (k, x) in v.iter().enumerate() {
+                    t[k] = x - s * a[k];
+                }
+                let tn = t.iter().map(|x| x * x).sum::<f64>().sqrt();
+                if tn <= mu * s {
+                    // inside
+                } else if mu * tn <= -s {
+                    // in the polar cone: the apex is nearest
+                    v.iter_mut().for_each(|x| *x = 0.0);
+                } else {
+                    // onto the generator through t: ((s + μ|t|)/(1 + μ²)) (a + μ t/|t|)
+                    let c = (s + mu * tn) / (1.0 + mu * mu);
+                    for (k, x) in v.iter_mut().enumerate() {
+                        *x = c * (a[k] + mu * t[k] / tn);
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn dotn(a: &[f64; 3], v: &[f64]) -> f64 {
+    v.iter().zip(a).map(|(x, a)| x * a).sum()
+}
+
+/// The closed-form cone of every contact, or `None` if some contact's unknowns are not its plain
+/// Cartesian components (prescribed parts) or lack a normal.
+pub fn contact_cones(sys: &System, fabric: &Fabric, friction: Option<f64>) -> Result<Option<Vec<ContactCone>>, SolveError> {
+    let nd = match sys.dim {
+        Dim::Three => 3,
+        Dim::Two => 2,
+    };
+    let fs = sys.force_scale;
+    let mut cones = Vec::with_capacity(fabric.contacts.len());
+    for (ci, c) in fabric.contacts.iter().enumerate() {
+        let (first, nu) = sys.contact_unknowns[ci];
+        if nu == 0 {
+            cones.push(ContactCone::Empty);
+            continue;
+        }
+        if sys.prescribed_force[ci].norm() != 0.0 {
+            return Ok(None);
+        }
+        if nu == 1 && sys.unknowns[first].kind == UnknownKind::Normal {
+            cones.push(ContactCone::NonPositive);
+            continue;
+        }
+        if nu as usize != nd {
+            return Ok(None);
+        }
+        for k in 0..nd {
+            let d = sys.directions[first + k] / fs;
+            let plain = sys.unknowns[first + k].kind == UnknownKind::Component(k as u8) && (0..3).all(|i| (d[i] - if i == k { 1.0 } else { 0.0 }).abs() <= 1e-14);
+            if !plain {
+                return Ok(None);
+            }
+        }
+        let Some(n) = fabric.normal(c) else {
+            return Err(SolveError::MissingNormals { method: "conic".into(), n: 1, first: fabric.describe_contact(ci) });
+        };
+        let mut a = [0.0; 3];
+        for k in 0..nd {
+            a[k] = -n[k];
+        }
+        let an = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if !(an > 0.0) {
+            return Err(SolveError::MissingNormals { method: "conic".into(), n: 1, first: fabric.describe_contact(ci) });
+        }
+        a.iter_mut().for_each(|x| *x /= an);
+        cones.push(match friction {
+            None => ContactCone::HalfSpace { a },
+            Some(mu) if mu == 0.0 => ContactCone::Ray { a },
+            Some(mu) => ContactCone::Circular { a, mu },
+        });
+    }
+    Ok(Some(cones))
+}
+
+/// One node's local problem, in the low-rank form of its update. With `Q` an orthonormal basis of
+/// the range of `E_pᵀ`, `Z` one of its complement (the null space of `E_p`), `W = ZZᵀA_pᵀ`,
+/// `B = A_pZ` and `S = (ρI + BBᵀ)⁻¹`, Woodbury's identity gives
+/// `ρ G v = v − Q(Qᵀv) − W S Wᵀv` and `g = y₀ + ρ⁻¹ W (d − S BBᵀ d)` with `d = c − A_p y₀`:
+/// O(n·(rank + rows)) per update, not O(n²).
+struct Node {
+    /// Global unknowns of the node's copy (increasing), its slots `slot..slot + cols.len()`.
+    cols: Vec<usize>,
+    slot: usize,
+    /// `[Q | W]` row by row (`n × WIDTH`, zero-padded): `Q` is `n × r`, `W` is `n × m`.
+    qw: Vec<f64>,
+    r: usize,
+    m: usize,
+    /// `BBᵀ = A_pW` and `S`, `m × m`.
+    bbt: DMatrix<f64>,
+    s: DMatrix<f64>,
+    /// `d = c − A_p y₀`, `y₀ = E_p⁺ e_p` and `g`.
+    d: DVector<f64>,
+    y0: Vec<f64>,
+    g: Vec<f64>,
+}
+
+impl Node {
+    fn rebuild(&mut self, rho: f64) {
+        let m = self.m;
+        let mut a = self.bbt.clone();
+        for i in 0..m {
+            a[(i, i)] += rho;
+        }
+        // SPD for ρ > 0.
+        self.s = a.cholesky().map(|c| c.inverse()).unwrap_or_else(|| DMatrix::zeros(m, m));
+        let t = &self.d - &self.s * (&self.bbt * &self.d);
+        let n = self.cols.len();
+        self.g.copy_from_slice(&self.y0);
+        for (i, gi) in self.g.iter_mut().enumerate().take(n) {
+            let row = &self.qw[i * WIDTH + self.r..i * WIDTH + self.r + m];
+            *gi += row.iter().zip(t.iter()).map(|(w, t)| w * t).sum::<f64>() / rho;
+        }
+    }
+
+    /// `y ← g + ρ G v`, the node's minimiser for `v = z − u` (over the node's slots): with the
+    /// rows `[Q | W]_i` stored together (`WIDTH` wide, zero-padded), one pass for the `r + m`
+    /// products and one for `y = g + v − [Q | W] [Qᵀv ; S Wᵀv]`.
+    fn update(&self, v: &[f64], y: &mut [f64]) {
+        let mut c = [0.0f64; WIDTH];
+        for (row, vi) in self.qw.chunks_exact(WIDTH).zip(v) {
+            for k in 0..WIDTH {
+                c[k] += row[k] * vi;
+            }
+        }
+        let mut sc = [0.0f64; WIDTH];
+        sc[..self.r].copy_from_slice(&c[..self.r]);
+        for k in 0..self.m {
+            sc[self.r + k] = (0..self.m).map(|l| self.s[(k, l)] * c[self.r + l]).sum();
+        }
+        for (((yi, row), vi), gi) in y.iter_mut().zip(self.qw.chunks_exact(WIDTH)).zip(v).zip(&self.g) {
+            let mut t = 0.0;
+            for k in 0..WIDTH {
+                t += row[k] * sc[k];
+            }
+            *yi = gi + vi - t;
+        }
+    }
+}
+
+/// Width of a node's `[Q | W]` rows: the rank of a grain's balance rows plus its measurement rows
+/// (at most 6 + 6 in 3D; a boundary has at most 4 total rows and no balance rows).
+const WIDTH: usize = 12;
+
+/// The prepared consensus problem: nodes, slots and the per-contact cones.
+pub struct Consensus {
+    nodes: Vec<Node>,
+    /// Node chunks `(first node, first slot)`, for parallel loops over disjoint slot ranges.
+    chunks: Vec<(usize, usize)>,
+    /// Global unknown of each slot.
+    slot_col: Vec<usize>,
+    /// Per unknown, its slots (CSR).
+    col_ptr: Vec<usize>,
+    col_slots: Vec<usize>,
+    cones: Vec<ContactCone>,
+    contact_unknowns: Vec<(usize, u8)>,
+    /// Contact chunks `(first contact, first unknown)`.
+    cchunks: Vec<(usize, usize)>,
+    n: usize,
+    /// The objective's curvature scale (median diagonal of `K_sᵀW_s²K_s`).
+    hbar: f64,
+    /// `‖K_sᵀW_s²b_s‖∞`: a fixed scale of the dual residual.
+    q_inf: f64,
+}
+
+const NODE_CHUNK: usize = 256;
+const CONTACT_CHUNK: usize = 1024;
+
+/// Builds the nodes' local problems, or `None` when the cones are not closed-form in the unknowns
+/// (see the module doc).
+pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) -> Result<Option<Consensus>, SolveError> {
+    let Some(cones) = contact_cones(sys, fabric, friction)? else { return Ok(None) };
+    let n = sys.unknowns.len();
+    let csr = Csr::from_csc(sys.k.as_ref());
+    // Group rows by node: grains (force, moment, stress rows) and boundaries with known totals.
+    let ngr = sys.grain_row.len();
+    let mut keyed: Vec<(usize, usize)> = (0..sys.rows.len())
+        .map(|i| {
+            let r = sys.rows[i];
+            let key = match r.kind {
+                RowKind::BoundaryTotal(_) => ngr + r.owner,
+                _ => r.owner,
+            };
+            (key, i)
+        })
+        .collect();
+    keyed.sort_unstable();
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    let mut last = usize::MAX;
+    for &(key, i) in &keyed {
+        if key != last {
+            groups.push(Vec::new());
+            last = key;
+        }
+        groups.last_mut().expect("pushed").push(i);
+    }
+    let mut q = vec![0.0; n];
+    for (i, r) in sys.rows.iter().enumerate() {
+        if !r.kind.is_equilibrium() {
+            for p in csr.row_ptr[i]..csr.row_ptr[i + 1] {
+                q[csr.col[p]] += csr.val[p] * w[i] * w[i] * sys.b[i];
+            }
+        }
+    }
+    let q_inf = q.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let mut diag = vec![0.0; n];
+    for (i, r) in sys.rows.iter().enumerate() {
+        if !r.kind.is_equilibrium() {
+            for p in csr.row_ptr[i]..csr.row_ptr[i + 1] {
+                diag[csr.col[p]] += (csr.val[p] * w[i]).powi(2);
+            }
+        }
+    }
+    let mut d: Vec<f64> = diag.into_iter().filter(|d| *d > 0.0).collect();
+    let hbar = if d.is_empty() {
+        1.0
+    } else {
+        let k = d.len() / 2;
+        *d.select_nth_unstable_by(k, f64::total_cmp).1
+    };
+    let mut nodes: Vec<Node> = groups
+        .par_iter()
+        .map(|rows| {
+            let mut cols: Vec<usize> = rows.iter().flat_map(|&i| csr.col[csr.row_ptr[i]..csr.row_ptr[i + 1]].iter().copied()).collect();
+            cols.sort_unstable();
+            cols.dedup();
+            let nl = cols.len();
+            let local_of = |j: usize| cols.binary_search(&j).expect("a column of the node's rows");
+            let (eq, ms): (Vec<usize>, Vec<usize>) = rows.iter().partition(|&&i| sys.rows[i].kind.is_equilibrium());
+            let mut a = DMatrix::zeros(ms.len(), nl);
+            let mut c = DVector::zeros(ms.len());
+            for (r, &i) in ms.iter().enumerate() {
+                for p in csr.row_ptr[i]..csr.row_ptr[i + 1] {
+                    a[(r, local_of(csr.col[p]))] = csr.val[p] * w[i];
+                }
+                c[r] = sys.b[i] * w[i];
+            }
+            // The SVD of E_p (padded with zero rows to at least n rows, so that V is complete):
+            // V's columns with σ > tol span the range of E_pᵀ.
+            let (q, r, y0) = if eq.is_empty() {
+                (DMatrix::zeros(nl, 0), 0, DVector::zeros(nl))
+            } else {
+                let rows_e = eq.len().max(nl);
+                let mut e = DMatrix::zeros(rows_e, nl);
+                let mut be = DVector::zeros(rows_e);
+                for (r, &i) in eq.iter().enumerate() {
+                    for p in csr.row_ptr[i]..csr.row_ptr[i + 1] {
+                        e[(r, local_of(csr.col[p]))] = csr.val[p];
+                    }
+                    be[r] = sys.b[i];
+                }
+                let svd = e.svd(true, true);
+                let (u, vt) = (svd.u.expect("requested"), svd.v_t.expect("requested"));
+                let smax = svd.singular_values.iter().fold(0.0f64, |m, s| m.max(*s));
+                let tol = 1e-10 * smax.max(f64::MIN_POSITIVE);
+                let mut y0 = DVector::zeros(nl);
+                let mut range = Vec::new();
+                for (k, &s) in svd.singular_values.iter().enumerate() {
+                    if s > tol {
+                        let v = vt.row(k).transpose();
+                        y0 += &v * (u.column(k).dot(&be) / s);
+                        range.push(v);
+                    }
+                }
+                let r = range.len();
+                let q = if range.is_empty() { DMatrix::zeros(nl, 0) } else { DMatrix::from_columns(&range) };
+                (q, r, y0)
+            };
+            // W = (I − QQᵀ)A_pᵀ, BBᵀ = A_p W, d = c − A_p y₀.
+            let at = a.transpose();
+            let wm = &at - &q * (q.transpose() * &at);
+            let bbt = &a * &wm;
+            let d = &c - &a * &y0;
+            let m = ms.len();
+            if r + m > WIDTH {
+                return Err(SolveError::Conic { status: format!("a node has {r} balance and {m} measurement rows (at most {WIDTH} in all)"), hint: ": use --conic-solver clarabel".into() });
+            }
+            let mut qw = vec![0.0; nl * WIDTH];
+            for i in 0..nl {
+                for k in 0..r {
+                    qw[i * WIDTH + k] = q[(i, k)];
+                }
+                for k in 0..m {
+                    qw[i * WIDTH + r + k] = wm[(i, k)];
+                }
+            }
+            Ok(Node { slot: 0, qw, r, m, s: DMatrix::zeros(m, m), bbt, d, g: vec![0.0; nl], y0: y0.as_slice().to_vec(), cols })
+        })
+        .collect::<Result<_, SolveError>>()?;
+    let mut slot = 0;
+    let mut chunks = Vec::new();
+    for (i, node) in nodes.iter_mut().enumerate() {
+        if i % NODE_CHUNK == 0 {
+            chunks.push((i, slot));
+        }
+        node.slot = slot;
+        slot += node.cols.len();
+    }
+    chunks.push((nodes.len(), slot));
+    let slot_col: Vec<usize> = nodes.iter().flat_map(|nd| nd.cols.iter().copied()).collect();
+    let mut col_ptr = vec![0usize; n + 1];
+    for &j in &slot_col {
+        col_ptr[j + 1] += 1;
+    }
+    for j in 0..n {
+        col_ptr[j + 1] += col_ptr[j];
+    }
+    let mut next = col_ptr.clone();
+    let mut col_slots = vec![0usize; slot_col.len()];
+    for (s, &j) in slot_col.iter().enumerate() {
+        col_slots[next[j]] = s;
+        next[j] += 1;
+    }
+    let mut cchunks = Vec::new();
+    for (ci, &(f, _)) in sys.contact_unknowns.iter().enumerate() {
+        if ci % CONTACT_CHUNK == 0 {
+            cchunks.push((ci, f));
+        }
+    }
+    cchunks.push((sys.contact_unknowns.len(), n));
+    Ok(Some(Consensus { nodes, chunks, slot_col, col_ptr, col_slots, cones, contact_unknowns: sys.contact_unknowns.clone(), cchunks, n, hbar, q_inf }))
+}
+
+/// Splits `v` into the slot ranges of the node chunks.
+fn split_chunks<'a>(v: &'a mut [f64], chunks: &[(usize, usize)]) -> Vec<&'a mut [f64]> {
+    let mut out = Vec::with_capacity(chunks.len());
+    let mut rest = v;
+    for win in chunks.windows(2) {
+        let (a, b) = std::mem::take(&mut rest).split_at_mut(win[1].1 - win[0].1);
+        out.push(a);
+        rest = b;
+    }
+    out
+}
+
+/// What one ADMM step measured.
+#[derive(Debug, Clone, Copy)]
+struct StepStats {
+    r_prim: f64,
+    r_dual: f64,
+    p_scale: f64,
+    d_scale: f64,
+}
+
+impl Consensus {
+    fn rebuild(&mut self, rho: f64) {
+        self.nodes.par_iter_mut().for_each(|nd| nd.rebuild(rho));
+    }
+
+    /// `z = Π_𝒦(ρ Σ w / (ρ n + τ))`, contact by contact (the consensus and cone step).
+    fn project_consensus(&self, w: &[f64], z: &mut [f64], rho: f64, tikhonov: f64) {
+        let mut parts = Vec::with_capacity(self.cchunks.len());
+        let mut rest: &mut [f64] = z;
+        for win in self.cchunks.windows(2) {
+            let (a, b) = std::mem::take(&mut rest).split_at_mut(win[1].1 - win[0].1);
+            parts.push(a);
+            rest = b;
+        }
+        let (cch, cu, cones, cp, cs) = (&self.cchunks, &self.contact_unknowns, &self.cones, &self.col_ptr, &self.col_slots);
+        parts.into_par_iter().enumerate().for_each(|(k, zc)| {
+            let (c0, f0) = cch[k];
+            let c1 = cch[k + 1].0;
+            for c in c0..c1 {
+                let (f, nu) = cu[c];
+                let nu = nu as usize;
+                let seg = &mut zc[f - f0..f - f0 + nu];
+                for (i, zi) in seg.iter_mut().enumerate() {
+                    let j = f + i;
+                    let (s0, s1) = (cp[j], cp[j + 1]);
+                    let sum: f64 = cs[s0..s1].iter().map(|&s| w[s]).sum();
+                    *zi = rho * sum / (rho * (s1 - s0) as f64 + tikhonov).max(f64::MIN_POSITIVE);
+                }
+                cones[c].project(seg);
+            }
+        });
+    }
+
+    /// One ADMM step in the Douglas–Rachford form. The state is `w = ŷ + u` per slot (what the
+    /// consensus step averages): `z = Π(avg w)` and `u = w − z` follow from it, then the local
+    /// updates `y = argmin(… z − u)` and `w' = w + α(y − z)`.
+    fn step(&self, w: &[f64], w_out: &mut [f64], z: &mut [f64], z_prev: &[f64], rho: f64, alpha: f64, tikhonov: f64) -> StepStats {
+        self.project_consensus(w, z, rho, tikhonov);
+        let ws = split_chunks(w_out, &self.chunks);
+        let (nodes, chunks, z) = (&self.nodes, &self.chunks, &*z);
+        let (rp, ymax, umax, dz) = ws
+            .into_par_iter()
+            .enumerate()
+            .map(|(ci, wc)| {
+                let (n0, s0) = chunks[ci];
+                let n1 = chunks[ci + 1].0;
+                let (mut v, mut y) = (Vec::new(), Vec::new());
+                let (mut rp, mut ym, mut um, mut dz) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+                for nd in &nodes[n0..n1] {
+                    let nl = nd.cols.len();
+                    let win = &w[nd.slot..nd.slot + nl];
+                    v.clear();
+                    v.extend(nd.cols.iter().zip(win).map(|(&j, wi)| 2.0 * z[j] - wi));
+                    y.resize(nl, 0.0);
+                    nd.update(&v, &mut y);
+                    let off = nd.slot - s0;
+                    for (i, &j) in nd.cols.iter().enumerate() {
+                        let (yi, zj) = (y[i], z[j]);
+                        wc[off + i] = win[i] + alpha * (yi - zj);
+                        rp = rp.max((yi - zj).abs());
+                        ym = ym.max(yi.abs());
+                        um = um.max((win[i] - zj).abs());
+                        dz = dz.max((zj - z_prev[j]).abs());
+                    }
+                }
+                (rp, ym, um, dz)
+            })
+            .reduce(|| (0.0, 0.0, 0.0, 0.0), |a, b| (a.0.max(b.0), a.1.max(b.1), a.2.max(b.2), a.3.max(b.3)));
+        let zmax = z.par_iter().map(|a| a.abs()).reduce(|| 0.0, f64::max);
+        StepStats { r_prim: rp, r_dual: rho * dz, p_scale: ymax.max(zmax).max(f64::MIN_POSITIVE), d_scale: self.q_inf.max(rho * umax).max(f64::MIN_POSITIVE) }
+    }
+
+    /// Solves; `tikhonov` τ. `ρ` starts at the objective's curvature scale.
+    pub fn solve(mut self, tikhonov: f64, params: &AdmmParams) -> AdmmOutput {
+        let (n, ns) = (self.n, self.slot_col.len());
+        let hbar = self.hbar;
+        let mut rho = hbar;
+        let (rho_min, rho_max) = (1e-6 * hbar, 1e6 * hbar);
+        self.rebuild(rho);
+        let alpha = params.relaxation;
+        let mut w = vec![0.0; ns];
+        let mut w_next = vec![0.0; ns];
+        let mut z = vec![0.0; n];
+        let mut z_prev = vec![0.0; n];
+        let (mut r_prim, mut r_dual) = (f64::INFINITY, f64::INFINITY);
+        let mut since_adapt = 0;
+        for k in 1..=params.max_iterations {
+            std::mem::swap(&mut z, &mut z_prev);
+            let st = self.step(&w, &mut w_next, &mut z, &z_prev, rho, alpha, tikhonov);
+            std::mem::swap(&mut w, &mut w_next);
+            r_prim = st.r_prim;
+            r_dual = st.r_dual;
+            if !r_prim.is_finite() || !r_dual.is_finite() {
+                return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false };
+            }
+            let prim_tol = params.eps_abs + params.eps_rel * st.p_scale;
+            let dual_tol = params.eps_abs + params.eps_rel * st.d_scale;
+            if r_prim <= prim_tol && r_dual <= dual_tol {
+                return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true };
+            }
+            // Rebalance ρ from the ratio of the relative residuals (as OSQP). The scaled duals
+            // u = w − z scale by ρ/ρ': w ← z' + (w − z')ρ/ρ', with z' the state's own consensus.
+            since_adapt += 1;
+            if since_adapt >= params.adapt_every {
+                let ratio = ((r_prim / st.p_scale) / (r_dual / st.d_scale).max(f64::MIN_POSITIVE)).sqrt();
+                if ratio.is_finite() && !(0.2..=5.0).contains(&ratio) {
+                    let new = (rho * ratio).clamp(rho_min, rho_max);
+                    self.project_consensus(&w, &mut z_prev, rho, tikhonov);
+                    let f = rho / new;
+                    let zc = &z_prev;
+                    w.par_iter_mut().zip(&self.slot_col).for_each(|(wi, &j)| *wi = zc[j] + (*wi - zc[j]) * f);
+                    rho = new;
+                    self.rebuild(rho);
+                    since_adapt = 0;
+                }
+            }
+        }
+        AdmmOutput { x: z, iterations: params.max_iterations, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false }
+    }
+}
+
+/// Solves the conic problem by ADMM over grains; `None` when some contact's cone is not
+/// closed-form in its unknowns (use [`super::admm::solve`]).
+pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, tikhonov: f64, params: &AdmmParams) -> Result<Option<AdmmOutput>, SolveError> {
+    Ok(prepare(sys, fabric, w, friction)?.map(|c| c.solve(tikhonov, params)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn inside(c: &ContactCone, v: &[f64], tol: f64) -> bool {
+        match *c {
+            ContactCone::Empty => true,
+            ContactCone::NonPositive => v[0] <= tol,
+            ContactCone::HalfSpace { a } => dotn(&a, v) >= -tol,
+            ContactCone::Ray { a } => {
+                let s = dotn(&a, v);
+                s >= -tol && v.iter().zip(a).all(|(x, a)| (x - s * a).abs() <= tol)
+            }
+            ContactCone::Circular { a, mu } => {
+                let s = dotn(&a, v);
+                let t: f64 = v.iter().zip(a).map(|(x, a)| (x - s * a).powi(2)).sum::<f64>().sqrt();
+                t <= mu * s + tol
+            }
+        }
+    }
+
+    /// The projection of a closed convex cone is characterised by: `p ∈ K`, `v − p ⊥ p`, and
+    /// `(v − p)·q ≤ 0` for every `q ∈ K` (the residual lies in the polar cone).
+    #[test]
+    fn cone_projections_are_the_nearest_points() {
+        let mut state = 0x9e3779b97f4a7c15u64;
+        let mut rnd = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let n = {
+            let v = [0.3, -0.8, 0.52];
+            let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2] as f64).sqrt();
+            [v[0] / l, v[1] / l, v[2] / l]
+        };
+        let cones = [ContactCone::Circular { a: n, mu: 0.5 }, ContactCone::Circular { a: n, mu: 2.0 }, ContactCone::HalfSpace { a: n }, ContactCone::Ray { a: n }, ContactCone::Circular { a: [0.6, 0.8, 0.0], mu: 0.3 }];
+        for c in &cones {
+            let dim = if matches!(c, ContactCone::Circular { a, .. } if a[2] == 0.0) { 2 } else { 3 };
+            let mut samples: Vec<Vec<f64>> = Vec::new();
+            for _ in 0..400 {
+                let mut q: Vec<f64> = (0..dim).map(|_| rnd()).collect();
+                c.project(&mut q);
+                samples.push(q);
+            }
+            for _ in 0..400 {
+                let v: Vec<f64> = (0..dim).map(|_| 3.0 * rnd()).collect();
+                let mut p = v.clone();
+                c.project(&mut p);
+                assert!(inside(c, &p, 1e-12), "{c:?}: {p:?} outside");
+                let r: Vec<f64> = v.iter().zip(&p).map(|(a, b)| a - b).collect();
+                let rp: f64 = r.iter().zip(&p).map(|(a, b)| a * b).sum();
+                assert!(rp.abs() < 1e-12, "{c:?}: residual not orthogonal ({rp:e})");
+                for q in &samples {
+                    let rq: f64 = r.iter().zip(q).map(|(a, b)| a * b).sum();
+                    assert!(rq <= 1e-12, "{c:?}: residual not in the polar cone ({rq:e})");
+                }
+                // Idempotent.
+                let mut pp = p.clone();
+                c.project(&mut pp);
+                assert!(pp.iter().zip(&p).all(|(a, b)| (a - b).abs() <= 1e-15));
+            }
+        }
+        let mut v = [2.0];
+        ContactCone::NonPositive.project(&mut v);
+        assert_eq!(v, [0.0]);
+        let mut v = [-2.0];
+        ContactCone::NonPositive.project(&mut v);
+        assert_eq!(v, [-2.0]);
+    }
+}
