@@ -67,6 +67,9 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
     if a.million {
         sizes.push(1_000_000);
     }
+    if a.conic {
+        return run_conic(&a, &sizes);
+    }
     let pk = match a.preconditioner {
         PreconditionerArg::None => PreconditionerKind::None,
         PreconditionerArg::Jacobi => PreconditionerKind::BlockJacobi,
@@ -204,6 +207,80 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         opt(fit(3), 2),
         opt(fit(4), 2)
     );
+    Ok(EXIT_OK)
+}
+
+/// `bench --conic`: per size, an equilibrium-only network with noisy stresses (so that many cone
+/// constraints are active), then the ADMM over grains as `solve --method conic --conic-solver
+/// admm` runs it (set-up and iterations; the local rank check is not timed), and clarabel up to
+/// `--clarabel-up-to` grains, with the two answers' relative difference.
+fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
+    use crate::solve::admm::AdmmParams;
+    use crate::solve::{conic, consensus};
+    let mu = (a.friction >= 0.0).then_some(a.friction);
+    println!(
+        "grainforce bench --conic: 3D random packings (seed {}, equilibrium-only, noise {}), hard equilibrium + Coulomb cones μ = {}; {} rayon threads",
+        a.seed,
+        a.noise,
+        a.friction,
+        rayon::current_num_threads()
+    );
+    println!("times in seconds; ADMM over grains to ε_rel = 1e-8 (as `solve`); diff = relative difference of the forces to clarabel's; imbalance = max |K_e x − b_e| (scaled)");
+    println!("{:>8} {:>8} {:>8} | {:>7} {:>6} | {:>6} {:>8} {:>8} {:>9} {:>9} {:>9} {:>9} | {:>8} {:>8} | {:>9}", "grains", "contacts", "unknowns", "gen", "asm", "set-up", "its", "admm", "ms/it", "prim", "dual", "imbalance", "clarabel", "diff", "peak RSS");
+    let mut pts = Vec::new();
+    for &n in sizes {
+        reset_peak();
+        let t = Instant::now();
+        let noise = (a.noise > 0.0).then_some(Noise { std: NoiseStd::Relative(a.noise) });
+        let p = SynthParams { dim: Dim::Three, n_grains: n, seed: a.seed, admissibility: Admissibility::EquilibriumOnly, noise, friction: a.friction, ..SynthParams::default() };
+        let syn = generate(&p).map_err(CliError::failed)?;
+        let t_gen = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+        let t_asm = t.elapsed().as_secs_f64();
+        let w = row_weights(&sys, Weighting::Measurement);
+        let d = AdmmParams::default();
+        let params = AdmmParams { eps_rel: 0.1 * d.eps_rel, max_iterations: a.max_iterations.unwrap_or(10 * d.max_iterations), ..d };
+        let t = Instant::now();
+        let prepared = consensus::prepare(&sys, &syn.fabric, &w, mu).map_err(CliError::failed)?.ok_or_else(|| CliError::failed(anyhow::anyhow!("a cone is not closed-form in its unknowns")))?;
+        let t_set = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let out = prepared.solve(0.0, &params);
+        let t_admm = t.elapsed().as_secs_f64();
+        let kx = sys.apply(&out.x);
+        let imbalance = (0..kx.len()).filter(|&i| sys.rows[i].kind.is_equilibrium()).map(|i| (kx[i] - sys.b[i]).abs()).fold(0.0, f64::max);
+        let (mut t_cl, mut diff) = (None, None);
+        if n <= a.clarabel_up_to {
+            let t = Instant::now();
+            if let Ok(c) = conic::solve(&sys, &syn.fabric, &w, mu, 0.0) {
+                t_cl = Some(t.elapsed().as_secs_f64());
+                diff = Some(rel_diff(&out.x, &c.x));
+            }
+        }
+        println!(
+            "{:>8} {:>8} {:>8} | {:>7.2} {:>6.2} | {:>6.2} {:>8} {:>8.2} {:>9.3} {:>9} {:>9} {:>9} | {:>8} {:>8} | {:>9}",
+            n,
+            syn.fabric.contacts.len(),
+            sys.unknowns.len(),
+            t_gen,
+            t_asm,
+            t_set,
+            format!("{}{}", out.iterations, if out.converged { "" } else { "*" }),
+            t_admm,
+            1e3 * t_admm / out.iterations.max(1) as f64,
+            sci(Some(out.primal_residual)),
+            sci(Some(out.dual_residual)),
+            sci(Some(imbalance)),
+            opt(t_cl, 2),
+            sci(diff),
+            gib(peak_rss())
+        );
+        if out.converged {
+            pts.push((n as f64, t_set + t_admm));
+        }
+    }
+    println!("(* = stopped at the iteration limit, not converged)");
+    println!("growth exponent p of the ADMM set-up + iterations (t ∝ N^p, converged sizes): {}", opt(growth_exponent(&pts), 2));
     Ok(EXIT_OK)
 }
 

@@ -358,6 +358,20 @@ pub struct BenchArgs {
     /// compare the two (e2e, the `solve` path, always uses the matrix-free one in 3D).
     #[arg(long)]
     pub stored_operator: bool,
+    /// Time the physically admissible estimator instead (hard equilibrium and Coulomb cones, the
+    /// ADMM over grains of `--conic-solver admm`) on equilibrium-only networks with noise.
+    #[arg(long)]
+    pub conic: bool,
+    /// With --conic: the friction coefficient μ.
+    #[arg(long, value_name = "MU", default_value_t = 0.5)]
+    pub friction: f64,
+    /// With --conic: also run the interior point (clarabel, the reference) up to this many grains.
+    #[arg(long, value_name = "GRAINS", default_value_t = 2_000)]
+    pub clarabel_up_to: usize,
+    /// With --conic: stop the ADMM after this many iterations (it then reports the residuals it
+    /// reached), to bound the time of the largest sizes.
+    #[arg(long, value_name = "N")]
+    pub max_iterations: Option<usize>,
 }
 
 /// Preconditioner of the iterative least-squares solve.
@@ -533,7 +547,7 @@ pub enum ConicSolverArg {
     Auto,
     /// Interior point (clarabel): the reference, to 1e-11.
     Clarabel,
-    /// Operator splitting (ADMM) with CG x-updates: no factorisation (10⁴ grains and more).
+    /// Operator splitting (ADMM over grains; no factorisation, for 10⁴ grains and more).
     Admm,
 }
 

@@ -91,8 +91,9 @@ pub enum ConicSolver {
     Auto,
     /// Interior point (`clarabel`, [`conic`]): the reference answer, to 1e-11.
     Clarabel,
-    /// Operator splitting ([`admm`]): no factorisation, CG x-updates; to 1e-7 relative residuals
-    /// by default; the rank check is [`analyse_local`].
+    /// Operator splitting without factorisation: ADMM over grains ([`consensus`], to 1e-8
+    /// relative residuals) where every cone is closed-form in its contact's unknowns, else the
+    /// projector ADMM ([`admm`], CG x-updates, to 1e-7); the rank check is [`analyse_local`].
     Admm,
 }
 
@@ -672,7 +673,9 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
             // Over grains the dual residual is the change of the consensus, a weaker measure of
             // optimality than the projector ADMM's stationarity: one decade tighter gives the
             // same accuracy (1e-4 of the largest force on exact networks).
-            let cp = admm::AdmmParams { eps_rel: 0.1 * ap.eps_rel, ..ap };
+            // Its iterations cost a few dense products per grain, ~10² times fewer operations than
+            // the projector's, so it may take ten times as many.
+            let cp = admm::AdmmParams { eps_rel: 0.1 * ap.eps_rel, max_iterations: 10 * ap.max_iterations, ..ap };
             let (out, by_grains) = match consensus::solve(sys, fabric, &w, friction, params.tikhonov, &cp)? {
                 Some(out) => (out, true),
                 None => (admm::solve(sys, fabric, &w, friction, params.tikhonov, &ap)?, false),
