@@ -99,14 +99,16 @@ struct Operators<'a> {
 }
 
 impl<'a> Operators<'a> {
-    fn new(sys: &System, w: &[f64], cr: &'a ConeRows, shift: f64) -> Operators<'a> {
+    fn new(sys: &System, w: &[f64], cr: &'a ConeRows, shift: f64) -> Result<Operators<'a>, SolveError> {
         let (eq_rows, st_rows) = sys.split_rows();
         let ks = WeightedOperator::from_csc(select_rows(sys.k.as_ref(), &st_rows, Some(w)).as_ref(), None);
         let ke_csc = select_rows(sys.k.as_ref(), &eq_rows, None);
         let ke = WeightedOperator::from_csc(ke_csc.as_ref(), None);
         let bs: Vec<f64> = st_rows.iter().map(|&i| sys.b[i] * w[i]).collect();
         let be: Vec<f64> = eq_rows.iter().map(|&i| sys.b[i]).collect();
-        let e_factor = (!eq_rows.is_empty()).then(|| {
+        let e_factor = if eq_rows.is_empty() {
+            None
+        } else {
             // K_eK_eᵀ = (K_eᵀ)ᵀ(K_eᵀ): K_e's rows are the columns of K_eᵀ.
             let c = Csr::from_csc(ke_csc.as_ref());
             let cols: Vec<Vec<(usize, f64)>> = (0..eq_rows.len()).map(|i| (c.row_ptr[i]..c.row_ptr[i + 1]).map(|q| (c.col[q], c.val[q])).collect()).collect();
@@ -115,8 +117,9 @@ impl<'a> Operators<'a> {
             let scale = (0..e.ncols()).map(|j| diag_of(&e, j)).fold(0.0f64, f64::max).max(f64::MIN_POSITIVE);
             // Rows are dependent where a grain has fewer unknowns than balance equations (one
             // contact): those pivots are regularised; K_eᵀ annihilates their directions.
-            Factor::ldlt(e.as_ref(), &vec![1i8; eq_rows.len()], 1e-12 * scale, 1e-8 * scale)
-        });
+            let f = Factor::ldlt(e.as_ref(), &vec![1i8; eq_rows.len()], 1e-12 * scale, 1e-8 * scale).map_err(|e| SolveError::Singular { what: "balance operator K_eK_eᵀ", pivot: e.pivot })?;
+            Some(f)
+        };
         let blocks: Vec<(usize, usize)> = sys.contact_unknowns.iter().filter(|&&(_, nu)| nu > 0).map(|&(f, nu)| (f, nu as usize)).collect();
         // CᵀC per contact: the cone rows of a contact span exactly its unknowns.
         let mut g = vec![[0.0; 9]; blocks.len()];
@@ -133,7 +136,7 @@ impl<'a> Operators<'a> {
                 }
             }
         }
-        Operators { ks, ke, bs, be, e_factor, cr, blocks, g, rho: 0.0, shift }
+        Ok(Operators { ks, ke, bs, be, e_factor, cr, blocks, g, rho: 0.0, shift })
     }
 
     /// `out = M v` (`t` is scratch of the stress-row count).
@@ -237,7 +240,7 @@ pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, ti
 /// [`solve`] on prepared cone rows.
 pub fn solve_rows(sys: &System, w: &[f64], cr: &ConeRows, tikhonov: f64, params: &AdmmParams) -> Result<AdmmOutput, SolveError> {
     let (n, mc) = (sys.unknowns.len(), cr.len());
-    let mut ops = Operators::new(sys, w, cr, 0.0);
+    let mut ops = Operators::new(sys, w, cr, 0.0)?;
     let (ms, me) = (ops.bs.len(), ops.be.len());
     // The objective's curvature (median diagonal of K_sᵀW_s²K_s) sets the penalty's scale.
     let hbar = {

@@ -233,6 +233,14 @@ pub enum SolveError {
         /// The first.
         first: String,
     },
+    /// A regularised factorisation still met a zero pivot (a degenerate system).
+    #[error("the {what} factorisation met a zero pivot ({pivot} in its ordering) despite its regularisation: the system is degenerate; check for zero-volume grains, coincident contacts or extreme magnitudes, or use --method lsq")]
+    Singular {
+        /// Which factorisation.
+        what: &'static str,
+        /// The pivot, in the factor's ordering.
+        pivot: usize,
+    },
     /// The system contains NaN or infinite values (input beyond the range of f64 after scaling).
     #[error("the assembled system has non-finite values (row {row}): check the input magnitudes and units")]
     NonFinite {
@@ -663,7 +671,7 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
             }
         },
         Method::Equilibrium => {
-            let (x, it) = equilibrium(sys, &w);
+            let (x, it) = equilibrium(sys, &w)?;
             (x, it, None)
         }
         Method::Conic { friction } if admm => {
@@ -749,7 +757,7 @@ pub fn lsq_normal(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
 /// Least squares on the stress rows subject to the equilibrium rows exactly:
 /// the KKT system `[[H_s, K_eᵀ], [K_e, 0]] [x; y] = [K_sᵀW_s²b_s; b_e]`, factorised as a
 /// regularised quasi-definite `LDLᵀ` and refined on the unregularised operator.
-pub fn equilibrium(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
+pub fn equilibrium(sys: &System, w: &[f64]) -> Result<(Vec<f64>, usize), SolveError> {
     let n = sys.unknowns.len();
     let (eq_rows, st_rows) = sys.split_rows();
     let ks = select_rows(sys.k.as_ref(), &st_rows, Some(w));
@@ -762,7 +770,7 @@ pub fn equilibrium(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
     let (rho, delta) = (1e-9 * scale, 1e-9);
     let kkt = kkt_upper(&hs, &ke, rho, delta);
     let signs: Vec<i8> = (0..n + me).map(|i| if i < n { 1 } else { -1 }).collect();
-    let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14 * scale, 1e-7 * scale);
+    let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14 * scale, 1e-7 * scale).map_err(|e| SolveError::Singular { what: "equilibrium KKT", pivot: e.pivot })?;
     // Right-hand side and refinement on the exact operator.
     let mut rhs = matvec_t(ks.as_ref(), &bs);
     rhs.extend_from_slice(&be);
@@ -789,7 +797,7 @@ pub fn equilibrium(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
         it += 1;
     }
     z.truncate(n);
-    (z, it)
+    Ok((z, it))
 }
 
 pub(crate) fn diag_of(h: &faer::sparse::SparseColMat<usize, f64>, j: usize) -> f64 {
@@ -911,7 +919,7 @@ mod tests {
         let kkt = kkt_upper(&ident, &sys.k, 1e-12, 1e-12);
         let me = sys.rows.len();
         let signs: Vec<i8> = (0..n + me).map(|i| if i < n { 1 } else { -1 }).collect();
-        let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14, 1e-8);
+        let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14, 1e-8).expect("δ > 0: a regularised quasi-definite LDLᵀ has no zero pivot");
         let mut z = vec![0.0; n + me];
         let mut rhs = x0.clone();
         rhs.extend(vec![0.0; me]);

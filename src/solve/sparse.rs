@@ -191,8 +191,9 @@ impl Factor {
 
     /// `LDLᵀ` of the symmetric quasi-definite matrix whose upper triangle is `h`; `signs[i]` is the
     /// expected sign of pivot i (+1 for primal, −1 for dual variables). Pivots of the wrong sign or
-    /// smaller than `eps` are replaced by `±delta`.
-    pub fn ldlt(h: SparseColMatRef<'_, usize, f64>, signs: &[i8], eps: f64, delta: f64) -> Factor {
+    /// smaller than `eps` are replaced by `±delta`. A zero pivot can remain only if `delta` is zero
+    /// (or the matrix is not finite): then the error names the pivot.
+    pub fn ldlt(h: SparseColMatRef<'_, usize, f64>, signs: &[i8], eps: f64, delta: f64) -> Result<Factor, NotPositive> {
         let symbolic = Self::analyse(h, None);
         let mut values = vec![0.0; symbolic.len_val()];
         let par = Par::Seq;
@@ -206,12 +207,10 @@ impl Factor {
             MemStack::new(&mut mem),
             Default::default(),
         );
-        let regularized = match res {
-            Ok(_) => 0,
-            Err(e) => panic!("regularised LDLT cannot meet a zero pivot: {e:?}"),
-        };
-        let regularized: usize = regularized;
-        Factor { symbolic, values, ldlt: true, regularized }
+        match res {
+            Ok(_) => Ok(Factor { symbolic, values, ldlt: true, regularized: 0 }),
+            Err(faer::linalg::solvers::LdltError::ZeroPivot { index }) => Err(NotPositive { pivot: index }),
+        }
     }
 
     /// Solves `H x = rhs` in place.
@@ -326,5 +325,17 @@ mod tests {
         // A matrix with a negative pivot is rejected.
         let ind = from_columns(2, 2, vec![vec![(0, 1.0)], vec![(0, 2.0), (1, 1.0)]]);
         assert!(Factor::llt(ind.as_ref()).is_err());
+    }
+
+    #[test]
+    fn ldlt_regularises_small_pivots_and_reports_a_zero_one() {
+        // [[1, 0], [0, 0]]: the second pivot is replaced by +δ when δ > 0 …
+        let h = from_columns(2, 2, vec![vec![(0, 1.0)], vec![(1, 0.0)]]);
+        let f = Factor::ldlt(h.as_ref(), &[1, 1], 1e-12, 1e-8).unwrap();
+        let mut rhs = vec![2.0, 1e-8];
+        f.solve_in_place(&mut rhs);
+        assert!((rhs[0] - 2.0).abs() < 1e-15 && (rhs[1] - 1.0).abs() < 1e-12, "{rhs:?}");
+        // … and is an error (not a panic) without regularisation.
+        assert!(Factor::ldlt(h.as_ref(), &[1, 1], 0.0, 0.0).is_err());
     }
 }
