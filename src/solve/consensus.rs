@@ -9,8 +9,9 @@
 //! `min Σ_p [½‖A_p y_p − c_p‖² + ι{E_p y_p = e_p}] + Σ_c [½τ‖z_c‖² + ι_𝒦(z_c)]`  s.t. `y_p = z` on
 //! the unknowns of `p`,
 //!
-//! with `A_p, c_p` the node's weighted stress (or boundary-total) rows and `E_p, e_p` its force and
-//! moment balance (eqs. 1–2 of Andrade & Avila 2011, METHOD.md §2). With penalty `ρ`, relaxation
+//! with `A_p, c_p` the node's weighted stress rows (Eq. 5 of Andrade & Avila 2011) or boundary
+//! totals and `E_p, e_p` its force and moment balance (Eqs. 1–2; METHOD.md, "The 12 equations of
+//! grain p"). With penalty `ρ`, relaxation
 //! `α` and scaled duals `u_p`, one iteration is (Boyd et al. 2011, §7.1):
 //! 1. per node, `y_p ← argmin ½‖A_p y − c_p‖² + ½ρ‖y − z + u_p‖²` over `E_p y = e_p`: a small
 //!    dense problem whose solution is affine in `z − u_p` (`y = g_p + ρ G_p (z − u_p)`, with
@@ -35,7 +36,7 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
 use super::admm::{AdmmOutput, AdmmParams};
-use super::sparse::Csr;
+use super::sparse::{occurrences, Csr};
 use super::SolveError;
 use crate::assemble::{RowKind, System, UnknownKind};
 use crate::fabric::{Dim, Fabric};
@@ -388,19 +389,7 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
     }
     chunks.push((nodes.len(), slot));
     let slot_col: Vec<usize> = nodes.iter().flat_map(|nd| nd.cols.iter().copied()).collect();
-    let mut col_ptr = vec![0usize; n + 1];
-    for &j in &slot_col {
-        col_ptr[j + 1] += 1;
-    }
-    for j in 0..n {
-        col_ptr[j + 1] += col_ptr[j];
-    }
-    let mut next = col_ptr.clone();
-    let mut col_slots = vec![0usize; slot_col.len()];
-    for (s, &j) in slot_col.iter().enumerate() {
-        col_slots[next[j]] = s;
-        next[j] += 1;
-    }
+    let (col_ptr, col_slots) = occurrences(&slot_col, n);
     let mut cchunks = Vec::new();
     for (ci, &(f, _)) in sys.contact_unknowns.iter().enumerate() {
         if ci % CONTACT_CHUNK == 0 {

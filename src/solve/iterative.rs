@@ -371,19 +371,7 @@ impl BlockPreconditioner {
         let factors: Vec<(Vec<f64>, bool)> = blocks.par_iter().map(|b| block_factor(op, b)).collect();
         let shifted = factors.iter().filter(|f| f.1).count();
         let factor: Vec<f64> = factors.into_iter().flat_map(|f| f.0).collect();
-        let mut cover_ptr = vec![0usize; n + 1];
-        for &j in &index {
-            cover_ptr[j + 1] += 1;
-        }
-        for j in 0..n {
-            cover_ptr[j + 1] += cover_ptr[j];
-        }
-        let mut next = cover_ptr.clone();
-        let mut cover = vec![0usize; index.len()];
-        for (pos, &j) in index.iter().enumerate() {
-            cover[next[j]] = pos;
-            next[j] += 1;
-        }
+        let (cover_ptr, cover) = super::sparse::occurrences(&index, n);
         BlockPreconditioner { bstart, index, fstart, factor, cover_ptr, cover, shifted }
     }
 

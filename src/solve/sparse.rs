@@ -47,6 +47,25 @@ impl Csr {
     }
 }
 
+/// Where each value `0..n` occurs in `items`: positions `pos[ptr[j]..ptr[j + 1]]` (increasing) of
+/// the entries equal to `j` (a counting sort, O(len + n)).
+pub fn occurrences(items: &[usize], n: usize) -> (Vec<usize>, Vec<usize>) {
+    let mut ptr = vec![0usize; n + 1];
+    for &j in items {
+        ptr[j + 1] += 1;
+    }
+    for j in 0..n {
+        ptr[j + 1] += ptr[j];
+    }
+    let mut next = ptr.clone();
+    let mut pos = vec![0usize; items.len()];
+    for (p, &j) in items.iter().enumerate() {
+        pos[next[j]] = p;
+        next[j] += 1;
+    }
+    (ptr, pos)
+}
+
 /// `Σ a_k b_k` over the indices two sparse vectors share, each given by increasing indices and
 /// their values (a merge; summed in index order, so the result is reproducible).
 pub fn sorted_dot<I: Ord>(ia: &[I], va: &[f64], ib: &[I], vb: &[f64]) -> f64 {

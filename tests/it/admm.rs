@@ -54,21 +54,31 @@ fn admm_tight(sys: &System, fabric: &Fabric, mu: Option<f64>) -> (Vec<Vec3>, Adm
     (sys.forces(&out.x), out)
 }
 
+/// The noisy cases both ADMMs are checked on against clarabel: 3D Coulomb, no tension only,
+/// frictionless, 2D Coulomb. Noisy stresses, so that the constraints are active at many contacts.
+fn noisy_cases() -> Vec<(Dim, usize, Option<f64>, Fabric, System)> {
+    [(Dim::Three, 200, Some(0.5)), (Dim::Three, 150, None), (Dim::Three, 150, Some(0.0)), (Dim::Two, 200, Some(0.3))]
+        .into_iter()
+        .map(|(dim, n, mu)| {
+            let p = SynthParams { dim, n_grains: n, friction: mu.unwrap_or(0.5), seed: 5, ..SynthParams::default() };
+            let syn = generate(&p).unwrap();
+            let mut pn = p.clone();
+            pn.noise = Some(Noise { std: NoiseStd::Relative(0.05) });
+            let noisy = perturb_stresses(&syn, &pn, 17).unwrap();
+            let sys = assemble(&syn.fabric, &noisy, &AssembleParams::default());
+            (dim, n, mu, syn.fabric, sys)
+        })
+        .collect()
+}
+
 #[test]
 fn admm_matches_clarabel_with_noise_in_2d_and_3d() {
-    // Noisy stresses: the constraints are active at many contacts, so the two solvers must agree on
-    // a non-trivial optimum, not just on the (admissible) truth.
-    for (dim, n, mu) in [(Dim::Three, 200, Some(0.5)), (Dim::Three, 150, None), (Dim::Three, 150, Some(0.0)), (Dim::Two, 200, Some(0.3))] {
-        let p = SynthParams { dim, n_grains: n, friction: mu.unwrap_or(0.5), seed: 5, ..SynthParams::default() };
-        let syn = generate(&p).unwrap();
-        let mut pn = p.clone();
-        pn.noise = Some(Noise { std: NoiseStd::Relative(0.05) });
-        let noisy = perturb_stresses(&syn, &pn, 17).unwrap();
-        let sys = assemble(&syn.fabric, &noisy, &AssembleParams::default());
-        let reference = conic(&sys, &syn.fabric, mu, ConicSolver::Clarabel);
-        let (forces, out) = admm_tight(&sys, &syn.fabric, mu);
+    // The two solvers must agree on a non-trivial optimum, not just on the (admissible) truth.
+    for (dim, n, mu, fabric, sys) in noisy_cases() {
+        let reference = conic(&sys, &fabric, mu, ConicSolver::Clarabel);
+        let (forces, out) = admm_tight(&sys, &fabric, mu);
         let d = rel_diff(&forces, &reference.forces);
-        let v = cone_violation(&syn.fabric, &forces, mu);
+        let v = cone_violation(&fabric, &forces, mu);
         let imbalance = equilibrium_residual(&sys, &out.x);
         eprintln!(
             "{dim:?} {n} grains μ={mu:?}: ADMM vs clarabel {d:.2e}, cone violation {v:.1e}, equilibrium residual {imbalance:.1e} (clarabel {:.1e}), {} iterations, {} CG steps",
@@ -123,20 +133,13 @@ fn consensus_tight(sys: &System, fabric: &Fabric, mu: Option<f64>) -> (Vec<Vec3>
 
 #[test]
 fn admm_over_grains_matches_clarabel_with_noise_in_2d_and_3d() {
-    // As for the projector ADMM: noisy stresses, so that many cone constraints are active, and
-    // every cone kind (Coulomb, no tension only, frictionless; 3D and 2D; smooth walls with known
-    // totals as boundary nodes).
-    for (dim, n, mu) in [(Dim::Three, 200, Some(0.5)), (Dim::Three, 150, None), (Dim::Three, 150, Some(0.0)), (Dim::Two, 200, Some(0.3))] {
-        let p = SynthParams { dim, n_grains: n, friction: mu.unwrap_or(0.5), seed: 5, ..SynthParams::default() };
-        let syn = generate(&p).unwrap();
-        let mut pn = p.clone();
-        pn.noise = Some(Noise { std: NoiseStd::Relative(0.05) });
-        let noisy = perturb_stresses(&syn, &pn, 17).unwrap();
-        let sys = assemble(&syn.fabric, &noisy, &AssembleParams::default());
-        let reference = conic(&sys, &syn.fabric, mu, ConicSolver::Clarabel);
-        let (forces, out) = consensus_tight(&sys, &syn.fabric, mu);
+    // As for the projector ADMM, with every cone kind (Coulomb, no tension only, frictionless; 3D
+    // and 2D; smooth walls with known totals as boundary nodes).
+    for (dim, n, mu, fabric, sys) in noisy_cases() {
+        let reference = conic(&sys, &fabric, mu, ConicSolver::Clarabel);
+        let (forces, out) = consensus_tight(&sys, &fabric, mu);
         let d = rel_diff(&forces, &reference.forces);
-        let v = cone_violation(&syn.fabric, &forces, mu);
+        let v = cone_violation(&fabric, &forces, mu);
         let imbalance = equilibrium_residual(&sys, &out.x);
         eprintln!("{dim:?} {n} grains μ={mu:?}: ADMM over grains vs clarabel {d:.2e}, cone violation {v:.1e}, equilibrium residual {imbalance:.1e}, {} iterations", out.iterations);
         assert!(d < 1e-5, "{dim:?} μ={mu:?}: differs from clarabel by {d:.2e}");
