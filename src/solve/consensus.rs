@@ -316,6 +316,10 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
             cols.sort_unstable();
             cols.dedup();
             let nl = cols.len();
+            if nl == 0 {
+                // Every force on it is prescribed (to zero): nothing to update.
+                return Ok(None);
+            }
             let local_of = |j: usize| cols.binary_search(&j).expect("a column of the node's rows");
             let (eq, ms): (Vec<usize>, Vec<usize>) = rows.iter().partition(|&&i| sys.rows[i].kind.is_equilibrium());
             let mut a = DMatrix::zeros(ms.len(), nl);
@@ -375,9 +379,12 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
                     qw[i * WIDTH + r + k] = wm[(i, k)];
                 }
             }
-            Ok(Node { slot: 0, qw, r, m, s: DMatrix::zeros(m, m), bbt, d, g: vec![0.0; nl], y0: y0.as_slice().to_vec(), cols })
+            Ok(Some(Node { slot: 0, qw, r, m, s: DMatrix::zeros(m, m), bbt, d, g: vec![0.0; nl], y0: y0.as_slice().to_vec(), cols }))
         })
-        .collect::<Result<_, SolveError>>()?;
+        .collect::<Result<Vec<Option<Node>>, SolveError>>()?
+        .into_iter()
+        .flatten()
+        .collect();
     let mut slot = 0;
     let mut chunks = Vec::new();
     for (i, node) in nodes.iter_mut().enumerate() {

@@ -196,3 +196,25 @@ fn admm_over_grains_reports_non_convergence() {
     assert_eq!(out.iterations, 3);
     assert!(out.primal_residual > 0.0 && out.dual_residual > 0.0);
 }
+
+#[test]
+fn admm_over_grains_takes_contacts_prescribed_to_zero() {
+    // Contacts known to be open (every component prescribed 0) have no unknowns and no cone; a
+    // grain whose contacts are all such keeps no copy. The answer still matches clarabel's.
+    let p = SynthParams { dim: Dim::Three, n_grains: 150, friction: 0.5, seed: 6, ..SynthParams::default() };
+    let mut syn = generate(&p).unwrap();
+    let mut pn = p.clone();
+    pn.noise = Some(Noise { std: NoiseStd::Relative(0.05) });
+    let noisy = perturb_stresses(&syn, &pn, 18).unwrap();
+    let open: Vec<usize> = (0..syn.fabric.contacts.len()).step_by(13).collect();
+    for &k in &open {
+        syn.fabric.contacts[k].prescribed = [Some(0.0); 3];
+    }
+    let sys = assemble(&syn.fabric, &noisy, &AssembleParams::default());
+    let reference = conic(&sys, &syn.fabric, Some(0.5), ConicSolver::Clarabel);
+    let (forces, out) = consensus_tight(&sys, &syn.fabric, Some(0.5));
+    let d = rel_diff(&forces, &reference.forces);
+    eprintln!("{} open contacts: ADMM over grains vs clarabel {d:.2e}, {} iterations", open.len(), out.iterations);
+    assert!(d < 1e-5, "differs from clarabel by {d:.2e}");
+    assert!(open.iter().all(|&k| forces[k] == Vec3::zeros()));
+}
