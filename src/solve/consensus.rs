@@ -29,8 +29,13 @@
 //! `ρ` is rebalanced from their ratio (the per-node matrices are rebuilt, in parallel).
 //!
 //! Applies when every contact's unknowns are its Cartesian components (or a smooth boundary's
-//! normal magnitude) with no prescribed part: then each cone is closed-form in the unknowns.
-//! Otherwise [`prepare`] returns `None` and [`super::admm`] (the projector ADMM) is used.
+//! normal magnitude) with no prescribed part, or it has none (every component prescribed to
+//! zero, an open contact): then each cone is closed-form in the unknowns. Otherwise [`prepare`]
+//! returns `None` and [`super::admm`] (the projector ADMM) is used.
+//!
+//! Its iteration count grows with the packing's diameter (information crosses one contact per
+//! iteration) and with how loosely the grains are held (contacts prescribed open):
+//! docs/benchmarks.md, "Session 6".
 
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
