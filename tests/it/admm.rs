@@ -218,3 +218,24 @@ fn admm_over_grains_takes_contacts_prescribed_to_zero() {
     assert!(d < 1e-5, "differs from clarabel by {d:.2e}");
     assert!(open.iter().all(|&k| forces[k] == Vec3::zeros()));
 }
+
+#[test]
+fn both_admms_agree_with_tikhonov() {
+    // With τ > 0 both splittings minimise ½‖W_s(K_s x − b_s)‖² + ½τ‖x‖² (clarabel's epigraph form,
+    // ‖·‖ + ½τ‖x‖², is another problem once τ > 0), so they are each other's reference.
+    let (_, _, mu, fabric, sys) = noisy_cases().swap_remove(0);
+    let w = row_weights(&sys, Weighting::Measurement);
+    let tau = 0.05;
+    let projector = admm::solve(&sys, &fabric, &w, mu, tau, &AdmmParams { eps_rel: 1e-8, ..AdmmParams::default() }).unwrap();
+    let grains = consensus::solve(&sys, &fabric, &w, mu, tau, &AdmmParams { eps_rel: 1e-9, max_iterations: 200_000, ..AdmmParams::default() }).unwrap().unwrap();
+    assert!(projector.converged, "projector ADMM: {} iterations", projector.iterations);
+    assert!(grains.converged, "ADMM over grains: {} iterations", grains.iterations);
+    let (a, b) = (sys.forces(&grains.x), sys.forces(&projector.x));
+    let d = rel_diff(&a, &b);
+    // And τ pulls the forces towards zero: the answer differs from the τ = 0 one.
+    let plain = consensus::solve(&sys, &fabric, &w, mu, 0.0, &AdmmParams { eps_rel: 1e-9, max_iterations: 200_000, ..AdmmParams::default() }).unwrap().unwrap();
+    let shrink = rel_diff(&a, &sys.forces(&plain.x));
+    eprintln!("τ = {tau}: ADMM over grains vs projector ADMM {d:.2e} ({} / {} iterations); change from τ = 0: {shrink:.2e}", grains.iterations, projector.iterations);
+    assert!(d < 1e-5, "{d:.2e}");
+    assert!(shrink > 1e-4, "τ had no effect ({shrink:.2e})");
+}
