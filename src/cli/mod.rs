@@ -96,7 +96,8 @@ pub struct RunArgs {
     /// Solver of --method conic (default auto: clarabel up to 20,000 unknowns, ADMM beyond).
     #[arg(long, value_enum)]
     pub conic_solver: Option<ConicSolverArg>,
-    /// Tikhonov regularisation weight (scaled units) for --method conic.
+    /// Tikhonov regularisation weight τ (scaled units) for --method conic: clarabel minimises
+    /// ‖misfit‖ + ½τ‖x‖², the ADMM solvers ½‖misfit‖² + ½τ‖x‖² (the same answer only at τ = 0).
     #[arg(long, value_name = "TAU")]
     pub tikhonov: Option<f64>,
     /// Weigh every equation equally instead of by the measurement uncertainties.
@@ -577,7 +578,8 @@ pub struct SolverArgs {
     /// Solver of --method conic.
     #[arg(long, value_enum, default_value = "auto")]
     pub conic_solver: ConicSolverArg,
-    /// Tikhonov regularisation weight (scaled units) for --method conic.
+    /// Tikhonov regularisation weight τ (scaled units) for --method conic: clarabel minimises
+    /// ‖misfit‖ + ½τ‖x‖², the ADMM solvers ½‖misfit‖² + ½τ‖x‖² (the same answer only at τ = 0).
     #[arg(long, value_name = "TAU", default_value_t = 0.0)]
     pub tikhonov: f64,
     /// Weigh every equation equally instead of by the stresses' `std` column.
