@@ -217,7 +217,10 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
 fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
     use crate::solve::admm::AdmmParams;
     use crate::solve::{conic, consensus};
-    let mu = (a.friction >= 0.0).then_some(a.friction);
+    if !(a.friction >= 0.0) {
+        return Err(CliError::usage(anyhow::anyhow!("--friction {}: must be ≥ 0", a.friction)));
+    }
+    let mu = Some(a.friction);
     println!(
         "grainforce bench --conic: 3D random packings (seed {}, equilibrium-only, noise {}), hard equilibrium + Coulomb cones μ = {}; {} rayon threads",
         a.seed,
@@ -239,8 +242,8 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
         let t_asm = t.elapsed().as_secs_f64();
         let w = row_weights(&sys, Weighting::Measurement);
-        let d = AdmmParams::default();
-        let params = AdmmParams { eps_rel: 0.1 * d.eps_rel, max_iterations: a.max_iterations.unwrap_or(10 * d.max_iterations), ..d };
+        let d = consensus::default_params();
+        let params = AdmmParams { max_iterations: a.max_iterations.unwrap_or(d.max_iterations), ..d };
         let t = Instant::now();
         let prepared = consensus::prepare(&sys, &syn.fabric, &w, mu).map_err(CliError::failed)?.ok_or_else(|| CliError::failed(anyhow::anyhow!("a cone is not closed-form in its unknowns")))?;
         let t_set = t.elapsed().as_secs_f64();

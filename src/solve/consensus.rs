@@ -125,6 +125,7 @@ pub fn contact_cones(sys: &System, fabric: &Fabric, friction: Option<f64>) -> Re
     };
     let fs = sys.force_scale;
     let mut cones = Vec::with_capacity(fabric.contacts.len());
+    let mut missing = Vec::new();
     for (ci, c) in fabric.contacts.iter().enumerate() {
         let (first, nu) = sys.contact_unknowns[ci];
         if nu == 0 {
@@ -148,16 +149,17 @@ pub fn contact_cones(sys: &System, fabric: &Fabric, friction: Option<f64>) -> Re
                 return Ok(None);
             }
         }
-        let Some(n) = fabric.normal(c) else {
-            return Err(SolveError::MissingNormals { method: "conic".into(), n: 1, first: fabric.describe_contact(ci) });
-        };
         let mut a = [0.0; 3];
-        for k in 0..nd {
-            a[k] = -n[k];
+        if let Some(n) = fabric.normal(c) {
+            for k in 0..nd {
+                a[k] = -n[k];
+            }
         }
         let an = a.iter().map(|x| x * x).sum::<f64>().sqrt();
         if !(an > 0.0) {
-            return Err(SolveError::MissingNormals { method: "conic".into(), n: 1, first: fabric.describe_contact(ci) });
+            missing.push(ci);
+            cones.push(ContactCone::Empty);
+            continue;
         }
         a.iter_mut().for_each(|x| *x /= an);
         cones.push(match friction {
@@ -165,6 +167,9 @@ pub fn contact_cones(sys: &System, fabric: &Fabric, friction: Option<f64>) -> Re
             Some(mu) if mu == 0.0 => ContactCone::Ray { a },
             Some(mu) => ContactCone::Circular { a, mu },
         });
+    }
+    if let Some(&first) = missing.first() {
+        return Err(SolveError::MissingNormals { method: "conic".into(), n: missing.len(), first: fabric.describe_contact(first) });
     }
     Ok(Some(cones))
 }
@@ -290,23 +295,18 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
         }
         groups.last_mut().expect("pushed").push(i);
     }
-    let mut q = vec![0.0; n];
+    // The misfit's gradient at zero, K_sᵀW_s²b_s, and its curvature diag(K_sᵀW_s²K_s).
+    let (mut q, mut diag) = (vec![0.0; n], vec![0.0; n]);
     for (i, r) in sys.rows.iter().enumerate() {
         if !r.kind.is_equilibrium() {
             for p in csr.row_ptr[i]..csr.row_ptr[i + 1] {
-                q[csr.col[p]] += csr.val[p] * w[i] * w[i] * sys.b[i];
+                let a = csr.val[p] * w[i];
+                q[csr.col[p]] += a * w[i] * sys.b[i];
+                diag[csr.col[p]] += a * a;
             }
         }
     }
     let q_inf = q.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    let mut diag = vec![0.0; n];
-    for (i, r) in sys.rows.iter().enumerate() {
-        if !r.kind.is_equilibrium() {
-            for p in csr.row_ptr[i]..csr.row_ptr[i + 1] {
-                diag[csr.col[p]] += (csr.val[p] * w[i]).powi(2);
-            }
-        }
-    }
     let mut d: Vec<f64> = diag.into_iter().filter(|d| *d > 0.0).collect();
     let hbar = if d.is_empty() {
         1.0
@@ -412,7 +412,8 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
     Ok(Some(Consensus { nodes, chunks, slot_col, col_ptr, col_slots, cones, contact_unknowns: sys.contact_unknowns.clone(), cchunks, n, hbar, q_inf }))
 }
 
-/// Splits `v` into the slot ranges of the node chunks.
+/// Splits `v` at the offsets of `chunks` (`(first item, first offset)` pairs, closed by the end):
+/// the slot ranges of the node chunks, or the unknown ranges of the contact chunks.
 fn split_chunks<'a>(v: &'a mut [f64], chunks: &[(usize, usize)]) -> Vec<&'a mut [f64]> {
     let mut out = Vec::with_capacity(chunks.len());
     let mut rest = v;
@@ -440,13 +441,7 @@ impl Consensus {
 
     /// `z = Π_𝒦(ρ Σ w / (ρ n + τ))`, contact by contact (the consensus and cone step).
     fn project_consensus(&self, w: &[f64], z: &mut [f64], rho: f64, tikhonov: f64) {
-        let mut parts = Vec::with_capacity(self.cchunks.len());
-        let mut rest: &mut [f64] = z;
-        for win in self.cchunks.windows(2) {
-            let (a, b) = std::mem::take(&mut rest).split_at_mut(win[1].1 - win[0].1);
-            parts.push(a);
-            rest = b;
-        }
+        let parts = split_chunks(z, &self.cchunks);
         let (cch, cu, cones, cp, cs) = (&self.cchunks, &self.contact_unknowns, &self.cones, &self.col_ptr, &self.col_slots);
         parts.into_par_iter().enumerate().for_each(|(k, zc)| {
             let (c0, f0) = cch[k];
@@ -540,6 +535,7 @@ impl Consensus {
                 let ratio = ((r_prim / st.p_scale) / (r_dual / st.d_scale).max(f64::MIN_POSITIVE)).sqrt();
                 if ratio.is_finite() && !(0.2..=5.0).contains(&ratio) {
                     let new = (rho * ratio).clamp(rho_min, rho_max);
+                    // z_prev is scratch here: the next step overwrites it.
                     self.project_consensus(&w, &mut z_prev, rho, tikhonov);
                     let f = rho / new;
                     let zc = &z_prev;
@@ -552,6 +548,15 @@ impl Consensus {
         }
         AdmmOutput { x: z, iterations: params.max_iterations, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false }
     }
+}
+
+/// The ADMM over grains' defaults, from the projector ADMM's: one decade tighter, because its dual
+/// residual (the change of the consensus) is a weaker measure of optimality than the projector's
+/// stationarity (with it both reach 1e-4 of the largest force on exact networks); and ten times
+/// the iterations, which cost ~10² times fewer operations each.
+pub fn default_params() -> AdmmParams {
+    let ap = AdmmParams::default();
+    AdmmParams { eps_rel: 0.1 * ap.eps_rel, max_iterations: 10 * ap.max_iterations, ..ap }
 }
 
 /// Solves the conic problem by ADMM over grains; `None` when some contact's cone is not

@@ -677,16 +677,9 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         Method::Conic { friction } if admm => {
             // ADMM over grains where every cone is closed-form in its unknowns; otherwise the
             // projector ADMM (prescribed components).
-            let ap = admm::AdmmParams::default();
-            // Over grains the dual residual is the change of the consensus, a weaker measure of
-            // optimality than the projector ADMM's stationarity: one decade tighter gives the
-            // same accuracy (1e-4 of the largest force on exact networks).
-            // Its iterations cost a few dense products per grain, ~10² times fewer operations than
-            // the projector's, so it may take ten times as many.
-            let cp = admm::AdmmParams { eps_rel: 0.1 * ap.eps_rel, max_iterations: 10 * ap.max_iterations, ..ap };
-            let (out, by_grains) = match consensus::solve(sys, fabric, &w, friction, params.tikhonov, &cp)? {
+            let (out, by_grains) = match consensus::solve(sys, fabric, &w, friction, params.tikhonov, &consensus::default_params())? {
                 Some(out) => (out, true),
-                None => (admm::solve(sys, fabric, &w, friction, params.tikhonov, &ap)?, false),
+                None => (admm::solve(sys, fabric, &w, friction, params.tikhonov, &admm::AdmmParams::default())?, false),
             };
             if !out.converged {
                 return Err(SolveError::Conic {

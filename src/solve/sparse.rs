@@ -150,8 +150,6 @@ pub struct Factor {
     symbolic: SymbolicCholesky<usize>,
     values: Vec<f64>,
     ldlt: bool,
-    /// Number of pivots that were regularised (LDLᵀ only).
-    pub regularized: usize,
 }
 
 /// A factorisation failed: the matrix is not (numerically) positive definite at this pivot.
@@ -205,7 +203,7 @@ impl Factor {
             Ok(_) => Ok(()),
             Err(faer::linalg::solvers::LltError::NonPositivePivot { index }) => Err(NotPositive { pivot: index }),
         };
-        outcome.map(|()| Factor { symbolic, values, ldlt: false, regularized: 0 })
+        outcome.map(|()| Factor { symbolic, values, ldlt: false })
     }
 
     /// `LDLᵀ` of the symmetric quasi-definite matrix whose upper triangle is `h`; `signs[i]` is the
@@ -227,7 +225,7 @@ impl Factor {
             Default::default(),
         );
         match res {
-            Ok(_) => Ok(Factor { symbolic, values, ldlt: true, regularized: 0 }),
+            Ok(_) => Ok(Factor { symbolic, values, ldlt: true }),
             Err(faer::linalg::solvers::LdltError::ZeroPivot { index }) => Err(NotPositive { pivot: index }),
         }
     }

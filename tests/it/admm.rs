@@ -91,12 +91,18 @@ fn admm_matches_clarabel_with_noise_in_2d_and_3d() {
     }
 }
 
-#[test]
-fn admm_recovers_exact_admissible_networks() {
-    // Noise-free stresses of an admissible network: the truth is the unique optimum (zero misfit).
+/// Noise-free stresses of an admissible network (μ = 0.5, 250 grains): the truth is the unique
+/// optimum (zero misfit).
+fn exact_network() -> (grainforce::synth::Synthetic, System) {
     let p = SynthParams { dim: Dim::Three, n_grains: 250, friction: 0.5, seed: 3, ..SynthParams::default() };
     let syn = generate(&p).unwrap();
     let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    (syn, sys)
+}
+
+#[test]
+fn admm_recovers_exact_admissible_networks() {
+    let (syn, sys) = exact_network();
     let (forces, out) = admm_tight(&sys, &syn.fabric, Some(0.5));
     let err = max_rel_error(&forces, &syn.true_forces);
     eprintln!("250 grains, noise-free: max force error {err:.2e}, {} iterations", out.iterations);
@@ -152,9 +158,7 @@ fn admm_over_grains_matches_clarabel_with_noise_in_2d_and_3d() {
 
 #[test]
 fn admm_over_grains_recovers_exact_admissible_networks() {
-    let p = SynthParams { dim: Dim::Three, n_grains: 250, friction: 0.5, seed: 3, ..SynthParams::default() };
-    let syn = generate(&p).unwrap();
-    let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    let (syn, sys) = exact_network();
     let (forces, out) = consensus_tight(&sys, &syn.fabric, Some(0.5));
     let err = max_rel_error(&forces, &syn.true_forces);
     eprintln!("250 grains, noise-free: max force error {err:.2e}, {} iterations", out.iterations);
@@ -238,4 +242,23 @@ fn both_admms_agree_with_tikhonov() {
     eprintln!("τ = {tau}: ADMM over grains vs projector ADMM {d:.2e} ({} / {} iterations); change from τ = 0: {shrink:.2e}", grains.iterations, projector.iterations);
     assert!(d < 1e-5, "{d:.2e}");
     assert!(shrink > 1e-4, "τ had no effect ({shrink:.2e})");
+}
+
+#[test]
+fn conic_solvers_name_every_contact_without_a_normal() {
+    // Both conic solvers need each contact's normal; the error counts all that lack one and names
+    // the first.
+    let p = SynthParams { dim: Dim::Three, n_grains: 60, friction: 0.5, seed: 2, ..SynthParams::default() };
+    let mut syn = generate(&p).unwrap();
+    let inner: Vec<usize> = (0..syn.fabric.contacts.len()).filter(|&k| matches!(syn.fabric.contacts[k].b, grainforce::fabric::Partner::Grain(_))).take(3).collect();
+    for &k in &inner {
+        syn.fabric.contacts[k].normal = None;
+    }
+    let first = syn.fabric.describe_contact(inner[0]);
+    let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+    for solver in [ConicSolver::Clarabel, ConicSolver::Admm] {
+        let p = SolveParams { method: Method::Conic { friction: Some(0.5) }, conic_solver: solver, ..Default::default() };
+        let e = solve(&sys, &syn.fabric, &p).err().expect("normals are missing").to_string();
+        assert!(e.contains("3 contact(s) have none") && e.contains(&first), "{solver:?}: {e}");
+    }
 }
