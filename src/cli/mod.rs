@@ -373,6 +373,10 @@ pub struct BenchArgs {
     /// reached), to bound the time of the largest sizes.
     #[arg(long, value_name = "N")]
     pub max_iterations: Option<usize>,
+    /// With --conic: rounds remembered by the Anderson acceleration of the ADMM (0 = plain ADMM,
+    /// to measure what the acceleration gains).
+    #[arg(long, value_name = "M")]
+    pub anderson_memory: Option<usize>,
 }
 
 /// Preconditioner of the iterative least-squares solve.

@@ -50,11 +50,16 @@ pub struct AdmmParams {
     pub relaxation: f64,
     /// Each x-update's CG stops at this fraction of the current dual residual.
     pub inner_fraction: f64,
+    /// Anderson acceleration of the ADMM over grains ([`super::consensus`]): rounds remembered
+    /// (0 = off). The projector ADMM does not use it.
+    pub anderson_memory: usize,
+    /// ADMM steps per round of that acceleration.
+    pub anderson_round: usize,
 }
 
 impl Default for AdmmParams {
     fn default() -> Self {
-        AdmmParams { eps_rel: 1e-7, eps_abs: 1e-12, max_iterations: 20_000, max_inner: 200, adapt_every: 100, relaxation: 1.6, inner_fraction: 0.05 }
+        AdmmParams { eps_rel: 1e-7, eps_abs: 1e-12, max_iterations: 20_000, max_inner: 200, adapt_every: 100, relaxation: 1.6, inner_fraction: 0.05, anderson_memory: 10, anderson_round: 20 }
     }
 }
 

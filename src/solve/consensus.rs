@@ -33,9 +33,11 @@
 //! zero, an open contact): then each cone is closed-form in the unknowns. Otherwise [`prepare`]
 //! returns `None` and [`super::admm`] (the projector ADMM) is used.
 //!
-//! Its iteration count grows with the packing's diameter (information crosses one contact per
-//! iteration) and with how loosely the grains are held (contacts prescribed open):
-//! docs/benchmarks.md, "Session 6".
+//! Plain, its iteration count grows with the packing's diameter (information crosses one contact
+//! per iteration) and with how loosely the grains are held (contacts prescribed open). Anderson
+//! acceleration between rounds of steps ([`Consensus::solve`]) removes most of those slow
+//! packing-wide modes: 6–10× fewer iterations on 10³–10⁴ grains (docs/benchmarks.md,
+//! "Session 7").
 
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
@@ -230,10 +232,10 @@ impl Node {
             sc[self.r + k] = (0..self.m).map(|l| self.s[(k, l)] * c[self.r + l]).sum();
         }
         for (((yi, row), vi), gi) in y.iter_mut().zip(self.qw.chunks_exact(WIDTH)).zip(v).zip(&self.g) {
-            let mut t = 0.0;
-            for k in 0..WIDTH {
-                t += row[k] * sc[k];
-            }
+            // A tree of partial sums: a running sum would chain 12 dependent additions per slot
+            // (measured 1.6× slower per iteration at 10k grains).
+            let p: [f64; WIDTH] = std::array::from_fn(|k| row[k] * sc[k]);
+            let t = ((p[0] + p[1]) + (p[2] + p[3])) + ((p[4] + p[5]) + (p[6] + p[7])) + ((p[8] + p[9]) + (p[10] + p[11]));
             *yi = gi + vi - t;
         }
     }
@@ -501,6 +503,16 @@ impl Consensus {
     }
 
     /// Solves; `tikhonov` τ. `ρ` starts at the objective's curvature scale.
+    ///
+    /// The ADMM steps are grouped in rounds of `anderson_round`; between rounds, Anderson
+    /// acceleration (type II, memory `anderson_memory`, 0 = off; Walker & Ni 2011, with the
+    /// safeguard of SCS 3, O'Donoghue 2021) extrapolates the state `w` from the last rounds'
+    /// residuals `G(w) − w`, `G` being a round of steps. Near the solution the active set has
+    /// settled and a round is an affine map whose slowest modes (packing-wide ones) the
+    /// extrapolation removes; accelerating the round rather than each step costs a round's fraction
+    /// of the vector work. A jump whose next residual is larger than the residual it started from
+    /// is undone, and the memory cleared; so is the memory whenever `ρ` changes (the map changes
+    /// with it). Memory: `2·anderson_memory + 4` vectors of the slots.
     pub fn solve(mut self, tikhonov: f64, params: &AdmmParams) -> AdmmOutput {
         let (n, ns) = (self.n, self.slot_col.len());
         let hbar = self.hbar;
@@ -508,45 +520,163 @@ impl Consensus {
         let (rho_min, rho_max) = (1e-6 * hbar, 1e6 * hbar);
         self.rebuild(rho);
         let alpha = params.relaxation;
+        let (memory, round) = (params.anderson_memory, params.anderson_round.max(1));
         let mut w = vec![0.0; ns];
         let mut w_next = vec![0.0; ns];
         let mut z = vec![0.0; n];
         let mut z_prev = vec![0.0; n];
         let (mut r_prim, mut r_dual) = (f64::INFINITY, f64::INFINITY);
         let mut since_adapt = 0;
-        for k in 1..=params.max_iterations {
-            std::mem::swap(&mut z, &mut z_prev);
-            let st = self.step(&w, &mut w_next, &mut z, &z_prev, rho, alpha, tikhonov);
-            std::mem::swap(&mut w, &mut w_next);
-            r_prim = st.r_prim;
-            r_dual = st.r_dual;
-            if !r_prim.is_finite() || !r_dual.is_finite() {
-                return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false };
-            }
-            let prim_tol = params.eps_abs + params.eps_rel * st.p_scale;
-            let dual_tol = params.eps_abs + params.eps_rel * st.d_scale;
-            if r_prim <= prim_tol && r_dual <= dual_tol {
-                return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true };
-            }
-            // Rebalance ρ from the ratio of the relative residuals (as OSQP). The scaled duals
-            // u = w − z scale by ρ/ρ': w ← z' + (w − z')ρ/ρ', with z' the state's own consensus.
-            since_adapt += 1;
-            if since_adapt >= params.adapt_every {
-                let ratio = ((r_prim / st.p_scale) / (r_dual / st.d_scale).max(f64::MIN_POSITIVE)).sqrt();
-                if ratio.is_finite() && !(0.2..=5.0).contains(&ratio) {
-                    let new = (rho * ratio).clamp(rho_min, rho_max);
-                    // z_prev is scratch here: the next step overwrites it.
-                    self.project_consensus(&w, &mut z_prev, rho, tikhonov);
-                    let f = rho / new;
-                    let zc = &z_prev;
-                    w.par_iter_mut().zip(&self.slot_col).for_each(|(wi, &j)| *wi = zc[j] + (*wi - zc[j]) * f);
-                    rho = new;
-                    self.rebuild(rho);
-                    since_adapt = 0;
+        let mut aa = Anderson::new(ns, memory);
+        let mut w_start = vec![0.0; ns];
+        let mut k = 0;
+        while k < params.max_iterations {
+            w_start.copy_from_slice(&w);
+            let mut rho_changed = false;
+            for _ in 0..round {
+                k += 1;
+                std::mem::swap(&mut z, &mut z_prev);
+                let st = self.step(&w, &mut w_next, &mut z, &z_prev, rho, alpha, tikhonov);
+                std::mem::swap(&mut w, &mut w_next);
+                r_prim = st.r_prim;
+                r_dual = st.r_dual;
+                if !r_prim.is_finite() || !r_dual.is_finite() {
+                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false };
+                }
+                let prim_tol = params.eps_abs + params.eps_rel * st.p_scale;
+                let dual_tol = params.eps_abs + params.eps_rel * st.d_scale;
+                if r_prim <= prim_tol && r_dual <= dual_tol {
+                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true };
+                }
+                // Rebalance ρ from the ratio of the relative residuals (as OSQP). The scaled duals
+                // u = w − z scale by ρ/ρ': w ← z' + (w − z')ρ/ρ', with z' the state's own consensus.
+                since_adapt += 1;
+                if since_adapt >= params.adapt_every {
+                    let ratio = ((r_prim / st.p_scale) / (r_dual / st.d_scale).max(f64::MIN_POSITIVE)).sqrt();
+                    if ratio.is_finite() && !(0.2..=5.0).contains(&ratio) {
+                        let new = (rho * ratio).clamp(rho_min, rho_max);
+                        // z_prev is scratch here: the next step overwrites it.
+                        self.project_consensus(&w, &mut z_prev, rho, tikhonov);
+                        let f = rho / new;
+                        let zc = &z_prev;
+                        w.par_iter_mut().zip(&self.slot_col).for_each(|(wi, &j)| *wi = zc[j] + (*wi - zc[j]) * f);
+                        rho = new;
+                        self.rebuild(rho);
+                        since_adapt = 0;
+                        rho_changed = true;
+                    }
+                }
+                if k >= params.max_iterations {
+                    break;
                 }
             }
+            if memory == 0 {
+                continue;
+            }
+            if rho_changed {
+                aa.clear();
+                continue;
+            }
+            // w = G(w_start): extrapolate, or undo the last jump.
+            aa.next(&w_start, &mut w);
         }
         AdmmOutput { x: z, iterations: params.max_iterations, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false }
+    }
+}
+
+/// Anderson acceleration (type II) of a fixed-point map `G`, with a safeguard.
+struct Anderson {
+    m: usize,
+    /// Ring buffers of `Δw` and `Δf` columns, and their count and next slot.
+    dw: Vec<Vec<f64>>,
+    df: Vec<Vec<f64>>,
+    len: usize,
+    head: usize,
+    /// `ΔFᵀΔF` over the ring slots.
+    gram: DMatrix<f64>,
+    /// The previous point and its residual.
+    w_prev: Vec<f64>,
+    f_prev: Vec<f64>,
+    have_prev: bool,
+    /// After a jump: the plain image `G(w)` it replaced and `‖G(w) − w‖`.
+    pending: Option<(Vec<f64>, f64)>,
+    f: Vec<f64>,
+}
+
+impl Anderson {
+    fn new(ns: usize, m: usize) -> Anderson {
+        Anderson { m, dw: Vec::new(), df: Vec::new(), len: 0, head: 0, gram: DMatrix::zeros(m, m), w_prev: vec![0.0; if m > 0 { ns } else { 0 }], f_prev: vec![0.0; if m > 0 { ns } else { 0 }], have_prev: false, pending: None, f: vec![0.0; if m > 0 { ns } else { 0 }] }
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+        self.head = 0;
+        self.have_prev = false;
+        self.pending = None;
+    }
+
+    /// Given `w0` and `g = G(w0)` (in `g`), replaces `g` with the next iterate.
+    fn next(&mut self, w0: &[f64], g: &mut Vec<f64>) {
+        use super::iterative::dot;
+        let f = &mut self.f;
+        f.par_iter_mut().zip(g.par_iter()).zip(w0.par_iter()).for_each(|((fi, gi), wi)| *fi = gi - wi);
+        let fnorm = dot(f, f).sqrt();
+        if let Some((g_plain, f_before)) = self.pending.take() {
+            if fnorm > f_before {
+                // The jump made things worse: continue from the plain image instead.
+                *g = g_plain;
+                self.clear();
+                return;
+            }
+        }
+        if self.have_prev {
+            // New columns Δw = w0 − w_prev, Δf = f − f_prev in the ring's head slot.
+            let s = self.head;
+            if self.dw.len() < self.m {
+                self.dw.push(vec![0.0; w0.len()]);
+                self.df.push(vec![0.0; w0.len()]);
+            }
+            let (dw, df) = (&mut self.dw[s], &mut self.df[s]);
+            dw.par_iter_mut().zip(w0.par_iter()).zip(self.w_prev.par_iter()).for_each(|((d, a), b)| *d = a - b);
+            df.par_iter_mut().zip(f.par_iter()).zip(self.f_prev.par_iter()).for_each(|((d, a), b)| *d = a - b);
+            self.head = (s + 1) % self.m;
+            self.len = (self.len + 1).min(self.m);
+            for t in 0..self.len {
+                let v = dot(&self.df[s], &self.df[t]);
+                self.gram[(s, t)] = v;
+                self.gram[(t, s)] = v;
+            }
+        }
+        self.w_prev.copy_from_slice(w0);
+        self.f_prev.copy_from_slice(f);
+        self.have_prev = true;
+        if self.len == 0 {
+            return;
+        }
+        // γ = argmin ‖f − ΔF γ‖ (normal equations, lightly regularised).
+        let l = self.len;
+        let mut a = self.gram.view((0, 0), (l, l)).into_owned();
+        let tr = (0..l).map(|i| a[(i, i)]).sum::<f64>();
+        for i in 0..l {
+            a[(i, i)] += 1e-10 * tr.max(f64::MIN_POSITIVE);
+        }
+        let rhs = DVector::from_iterator(l, (0..l).map(|t| dot(&self.df[t], f)));
+        let Some(ch) = a.cholesky() else { return };
+        let gamma = ch.solve(&rhs);
+        if !gamma.iter().all(|x| x.is_finite()) {
+            return;
+        }
+        self.pending = Some((g.clone(), fnorm));
+        // w_new = g − Σ_t γ_t (Δw_t + Δf_t).
+        let (dw, df) = (&self.dw, &self.df);
+        g.par_chunks_mut(4096).enumerate().for_each(|(c, gc)| {
+            let o = c * 4096;
+            for t in 0..l {
+                let (a, b) = (&dw[t][o..o + gc.len()], &df[t][o..o + gc.len()]);
+                let gt = gamma[t];
+                gc.iter_mut().zip(a).zip(b).for_each(|((x, p), q)| *x -= gt * (p + q));
+            }
+        });
     }
 }
 
@@ -584,6 +714,58 @@ mod tests {
                 t <= mu * s + tol
             }
         }
+    }
+
+    /// Anderson acceleration of an affine contraction `G(w) = Mw + c` with eigenvalues up to
+    /// 0.999: the plain iteration needs ~10⁴ steps for 1e-7, the accelerated one (memory ≥ the
+    /// dimension, so it acts as GMRES) reaches the exact fixed point `(I − M)⁻¹c` in a few.
+    #[test]
+    fn anderson_finds_the_fixed_point_of_an_affine_map() {
+        let lam = [0.999, 0.99, 0.95, 0.9, 0.5, 0.3, -0.4, 0.0];
+        let c = [1.0, -2.0, 0.5, 3.0, 1.0, -1.0, 2.0, 0.25];
+        let g = |w: &[f64]| -> Vec<f64> { w.iter().zip(lam.iter().zip(&c)).map(|(x, (l, c))| l * x + c).collect() };
+        let exact: Vec<f64> = lam.iter().zip(&c).map(|(l, c)| c / (1.0 - l)).collect();
+        let err = |w: &[f64]| w.iter().zip(&exact).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        let mut aa = Anderson::new(8, 10);
+        let mut w = vec![0.0; 8];
+        let mut steps = 0;
+        while err(&w) > 1e-7 && steps < 50 {
+            let mut next = g(&w);
+            aa.next(&w, &mut next);
+            w = next;
+            steps += 1;
+        }
+        assert!(err(&w) <= 1e-7, "error {:.2e} after {steps} steps", err(&w));
+        assert!(steps <= 15, "{steps} steps");
+        // The plain iteration is still far off after as many steps.
+        let mut p = vec![0.0; 8];
+        for _ in 0..steps {
+            p = g(&p);
+        }
+        assert!(err(&p) > 100.0, "plain error {:.2e}", err(&p));
+    }
+
+    /// A jump whose residual is larger than the residual it started from is undone: the next
+    /// iterate is the plain image the jump replaced, and the memory starts again.
+    #[test]
+    fn anderson_undoes_a_jump_that_made_things_worse() {
+        let mut aa = Anderson::new(2, 5);
+        let (w0, w1) = (vec![0.0, 0.0], vec![1.0, 0.0]);
+        let mut g0 = vec![1.0, 0.0];
+        aa.next(&w0, &mut g0);
+        assert_eq!(g0, vec![1.0, 0.0], "no history: the plain image");
+        let mut g1 = vec![1.5, 0.0];
+        aa.next(&w1, &mut g1);
+        assert!(aa.pending.is_some(), "a jump was made");
+        let (plain, before) = aa.pending.clone().unwrap();
+        assert_eq!(plain, vec![1.5, 0.0]);
+        assert!((before - 0.5).abs() < 1e-15);
+        // From the jump's point, a residual of 1 > 0.5.
+        let w2 = g1.clone();
+        let mut g2 = vec![w2[0] + 1.0, w2[1]];
+        aa.next(&w2, &mut g2);
+        assert_eq!(g2, plain);
+        assert!(aa.pending.is_none() && aa.len == 0 && !aa.have_prev);
     }
 
     /// The projection of a closed convex cone is characterised by: `p ∈ K`, `v − p ⊥ p`, and

@@ -157,6 +157,26 @@ fn admm_over_grains_matches_clarabel_with_noise_in_2d_and_3d() {
 }
 
 #[test]
+fn admm_over_grains_acceleration_changes_the_speed_not_the_answer() {
+    // Anderson acceleration only extrapolates the ADMM's state between rounds: the plain ADMM
+    // (memory 0) and the accelerated one reach the same minimiser, the second in far fewer steps.
+    for (dim, n, mu, fabric, sys) in noisy_cases().into_iter().filter(|c| c.2 == Some(0.5) || c.0 == Dim::Two) {
+        let w = row_weights(&sys, Weighting::Measurement);
+        let run = |memory: usize| {
+            let params = AdmmParams { eps_rel: 1e-9, max_iterations: 200_000, anderson_memory: memory, ..AdmmParams::default() };
+            let out = consensus::solve(&sys, &fabric, &w, mu, 0.0, &params).unwrap().expect("every cone closed-form");
+            assert!(out.converged, "memory {memory}: {} iterations", out.iterations);
+            out
+        };
+        let (plain, fast) = (run(0), run(10));
+        let d = rel_diff(&sys.forces(&fast.x), &sys.forces(&plain.x));
+        eprintln!("{dim:?} {n} grains μ={mu:?}: plain {} iterations, accelerated {}, difference {d:.1e}", plain.iterations, fast.iterations);
+        assert!(d < 1e-6, "{dim:?}: the accelerated answer differs by {d:.2e}");
+        assert!(2 * fast.iterations <= plain.iterations, "{dim:?}: {} accelerated against {} plain iterations", fast.iterations, plain.iterations);
+    }
+}
+
+#[test]
 fn admm_over_grains_recovers_exact_admissible_networks() {
     let (syn, sys) = exact_network();
     let (forces, out) = consensus_tight(&sys, &syn.fabric, Some(0.5));
