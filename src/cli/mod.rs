@@ -76,6 +76,8 @@ pub enum Command {
 }
 
 /// `grainforce run`.
+// The doc strings are also the `--help` text, where `[…]` is literal, not a link.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
     /// The campaign manifest (campaign.toml).
@@ -628,6 +630,8 @@ impl SolverArgs {
 }
 
 /// `grainforce solve`.
+// The doc strings are also the `--help` text, where `[…]` is literal, not a link.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(Debug, clap::Args)]
 pub struct SolveArgs {
     /// Grains table: grain,x,y,z,volume (2D: grain,x,y,volume).
