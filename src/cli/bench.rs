@@ -221,6 +221,8 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
         return Err(CliError::usage(anyhow::anyhow!("--friction {}: must be ≥ 0", a.friction)));
     }
     let mu = Some(a.friction);
+    let d = consensus::default_params();
+    let params = AdmmParams { max_iterations: a.max_iterations.unwrap_or(d.max_iterations), anderson_memory: a.anderson_memory.unwrap_or(d.anderson_memory), ..d };
     println!(
         "grainforce bench --conic: 3D random packings (seed {}, equilibrium-only, noise {}), hard equilibrium + Coulomb cones μ = {}; {} rayon threads",
         a.seed,
@@ -228,7 +230,7 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
         a.friction,
         rayon::current_num_threads()
     );
-    println!("times in seconds; ADMM over grains to ε_rel = 1e-8 (as `solve`; Anderson memory {}, rounds of {} steps); diff = relative difference of the forces to clarabel's; imbalance = max |K_e x − b_e| (scaled)", a.anderson_memory.unwrap_or(consensus::default_params().anderson_memory), consensus::default_params().anderson_round);
+    println!("times in seconds; ADMM over grains to ε_rel = 1e-8 (as `solve`; Anderson memory {}, rounds of {} steps); diff = relative difference of the forces to clarabel's; imbalance = max |K_e x − b_e| (scaled)", params.anderson_memory, params.anderson_round);
     println!("{:>8} {:>8} {:>8} | {:>7} {:>6} | {:>6} {:>8} {:>8} {:>9} {:>9} {:>9} {:>9} | {:>8} {:>8} | {:>9}", "grains", "contacts", "unknowns", "gen", "asm", "set-up", "its", "admm", "ms/it", "prim", "dual", "imbalance", "clarabel", "diff", "peak RSS");
     let mut pts = Vec::new();
     for &n in sizes {
@@ -242,8 +244,6 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
         let t_asm = t.elapsed().as_secs_f64();
         let w = row_weights(&sys, Weighting::Measurement);
-        let d = consensus::default_params();
-        let params = AdmmParams { max_iterations: a.max_iterations.unwrap_or(d.max_iterations), anderson_memory: a.anderson_memory.unwrap_or(d.anderson_memory), ..d };
         let t = Instant::now();
         let prepared = consensus::prepare(&sys, &syn.fabric, &w, mu).map_err(CliError::failed)?.ok_or_else(|| CliError::failed(anyhow::anyhow!("a cone is not closed-form in its unknowns")))?;
         let t_set = t.elapsed().as_secs_f64();

@@ -528,10 +528,12 @@ impl Consensus {
         let (mut r_prim, mut r_dual) = (f64::INFINITY, f64::INFINITY);
         let mut since_adapt = 0;
         let mut aa = Anderson::new(ns, memory);
-        let mut w_start = vec![0.0; ns];
+        let mut w_start = vec![0.0; if memory > 0 { ns } else { 0 }];
         let mut k = 0;
         while k < params.max_iterations {
-            w_start.copy_from_slice(&w);
+            if memory > 0 {
+                w_start.copy_from_slice(&w);
+            }
             let mut rho_changed = false;
             for _ in 0..round {
                 k += 1;
@@ -605,7 +607,9 @@ struct Anderson {
 
 impl Anderson {
     fn new(ns: usize, m: usize) -> Anderson {
-        Anderson { m, dw: Vec::new(), df: Vec::new(), len: 0, head: 0, gram: DMatrix::zeros(m, m), w_prev: vec![0.0; if m > 0 { ns } else { 0 }], f_prev: vec![0.0; if m > 0 { ns } else { 0 }], have_prev: false, pending: None, f: vec![0.0; if m > 0 { ns } else { 0 }] }
+        // No acceleration, no vectors.
+        let len = if m > 0 { ns } else { 0 };
+        Anderson { m, dw: Vec::new(), df: Vec::new(), len: 0, head: 0, gram: DMatrix::zeros(m, m), w_prev: vec![0.0; len], f_prev: vec![0.0; len], have_prev: false, pending: None, f: vec![0.0; len] }
     }
 
     fn clear(&mut self) {
@@ -617,7 +621,7 @@ impl Anderson {
 
     /// Given `w0` and `g = G(w0)` (in `g`), replaces `g` with the next iterate.
     fn next(&mut self, w0: &[f64], g: &mut Vec<f64>) {
-        use super::iterative::dot;
+        use super::iterative::{dot, CHUNK};
         let f = &mut self.f;
         f.par_iter_mut().zip(g.par_iter()).zip(w0.par_iter()).for_each(|((fi, gi), wi)| *fi = gi - wi);
         let fnorm = dot(f, f).sqrt();
@@ -669,8 +673,8 @@ impl Anderson {
         self.pending = Some((g.clone(), fnorm));
         // w_new = g − Σ_t γ_t (Δw_t + Δf_t).
         let (dw, df) = (&self.dw, &self.df);
-        g.par_chunks_mut(4096).enumerate().for_each(|(c, gc)| {
-            let o = c * 4096;
+        g.par_chunks_mut(CHUNK).enumerate().for_each(|(c, gc)| {
+            let o = c * CHUNK;
             for t in 0..l {
                 let (a, b) = (&dw[t][o..o + gc.len()], &df[t][o..o + gc.len()]);
                 let gt = gamma[t];

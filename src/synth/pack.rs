@@ -46,19 +46,7 @@ impl Cells {
             (idx[2] * n[1] + idx[1]) * n[0] + idx[0]
         };
         let cell: Vec<usize> = x.iter().map(cell_of).collect();
-        let mut start = vec![0usize; total + 1];
-        for &c in &cell {
-            start[c + 1] += 1;
-        }
-        for i in 0..total {
-            start[i + 1] += start[i];
-        }
-        let mut fill = start.clone();
-        let mut order = vec![0usize; x.len()];
-        for (i, &c) in cell.iter().enumerate() {
-            order[fill[c]] = i;
-            fill[c] += 1;
-        }
+        let (start, order) = crate::solve::sparse::occurrences(&cell, total);
         Cells { n, start, order }
     }
 
