@@ -212,17 +212,18 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
 
 /// `bench --conic`: per size, an equilibrium-only network with noisy stresses (so that many cone
 /// constraints are active), then the ADMM over grains as `solve --method conic --conic-solver
-/// admm` runs it (set-up and iterations; the local rank check is not timed), and clarabel up to
-/// `--clarabel-up-to` grains, with the two answers' relative difference.
+/// admm` runs it (set-up, iterations to the noise stop, the exact balance; the local rank check is
+/// not timed); up to `--tight-up-to` grains the same ADMM to its residual tolerance alone, and up
+/// to `--clarabel-up-to` grains clarabel, with the answers' differences.
 fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
-    use crate::solve::admm::AdmmParams;
+    use crate::solve::admm::{AdmmOutput, AdmmParams, NoiseStop};
     use crate::solve::{conic, consensus};
     if !(a.friction >= 0.0) {
         return Err(CliError::usage(anyhow::anyhow!("--friction {}: must be ≥ 0", a.friction)));
     }
     let mu = Some(a.friction);
     let d = consensus::default_params();
-    let params = AdmmParams { max_iterations: a.max_iterations.unwrap_or(d.max_iterations), anderson_memory: a.anderson_memory.unwrap_or(d.anderson_memory), ..d };
+    let tight = AdmmParams { max_iterations: a.max_iterations.unwrap_or(d.max_iterations), anderson_memory: a.anderson_memory.unwrap_or(d.anderson_memory), ..d };
     println!(
         "grainforce bench --conic: 3D random packings (seed {}, equilibrium-only, noise {}), hard equilibrium + Coulomb cones μ = {}; {} rayon threads",
         a.seed,
@@ -230,8 +231,14 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
         a.friction,
         rayon::current_num_threads()
     );
-    println!("times in seconds; ADMM over grains to ε_rel = 1e-8 (as `solve`; Anderson memory {}, rounds of {} steps); diff = relative difference of the forces to clarabel's; imbalance = max |K_e x − b_e| (scaled)", params.anderson_memory, params.anderson_round);
-    println!("{:>8} {:>8} {:>8} | {:>7} {:>6} | {:>6} {:>8} {:>8} {:>9} {:>9} {:>9} {:>9} | {:>8} {:>8} | {:>9}", "grains", "contacts", "unknowns", "gen", "asm", "set-up", "its", "admm", "ms/it", "prim", "dual", "imbalance", "clarabel", "diff", "peak RSS");
+    println!(
+        "times in seconds; ADMM over grains (Anderson memory {}, rounds of {} steps) stopped at 1e-3 of the noise as `solve` (est = its estimate of the error, fraction of the noise-induced uncertainty σ√(n − m_e)), then balanced exactly (balance: CG steps, time, max |K_e x − b_e| after, scaled); tight = to ε_rel = {:.0e} alone; err = ‖W_s K_s (x − x_ref)‖ / σ√(n − m_e) and diff = relative 2-norm difference, against the tight answer and against clarabel's",
+        tight.anderson_memory, tight.anderson_round, tight.eps_rel
+    );
+    println!(
+        "{:>8} {:>8} {:>8} | {:>6} {:>5} | {:>5} {:>6} {:>7} {:>7} {:>7} | {:>5} {:>5} {:>7} | {:>6} {:>7} {:>7} {:>7} | {:>7} {:>7} {:>7} | {:>9}",
+        "grains", "contacts", "unknowns", "gen", "asm", "setup", "its", "admm", "ms/it", "est", "CG", "bal", "imbal", "tight", "t tight", "err", "diff", "clarab", "err", "diff", "peak RSS"
+    );
     let mut pts = Vec::new();
     for &n in sizes {
         reset_peak();
@@ -244,24 +251,44 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
         let t_asm = t.elapsed().as_secs_f64();
         let w = row_weights(&sys, Weighting::Measurement);
+        let sigma = noise_level(&sys, &w);
+        let params = AdmmParams { noise_stop: sigma.map(|sigma| NoiseStop { sigma, factor: 1e-3 }), ..tight };
         let t = Instant::now();
         let prepared = consensus::prepare(&sys, &syn.fabric, &w, mu).map_err(CliError::failed)?.ok_or_else(|| CliError::failed(anyhow::anyhow!("a cone is not closed-form in its unknowns")))?;
+        let cones = prepared.cones().to_vec();
         let t_set = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let out = prepared.solve(0.0, &params);
+        let mut out = prepared.solve(0.0, &params);
         let t_admm = t.elapsed().as_secs_f64();
-        let kx = sys.apply(&out.x);
-        let imbalance = (0..kx.len()).filter(|&i| sys.rows[i].kind.is_equilibrium()).map(|i| (kx[i] - sys.b[i]).abs()).fold(0.0, f64::max);
-        let (mut t_cl, mut diff) = (None, None);
+        let t = Instant::now();
+        let bal = out.converged.then(|| crate::solve::polish::balance(&sys, &cones, &mut out.x));
+        let t_bal = t.elapsed().as_secs_f64();
+        // The misfit norm of a difference, per the noise-induced uncertainty.
+        let neq = sys.rows.iter().filter(|r| r.kind.is_equilibrium()).count();
+        let unc = sigma.unwrap_or(1.0) * (sys.unknowns.len().saturating_sub(neq).max(1) as f64).sqrt();
+        let fit_err = |x: &[f64], r: &[f64]| {
+            let dx: Vec<f64> = x.iter().zip(r).map(|(a, b)| a - b).collect();
+            let kd = sys.apply(&dx);
+            (0..kd.len()).filter(|&i| !sys.rows[i].kind.is_equilibrium()).map(|i| (w[i] * kd[i]).powi(2)).sum::<f64>().sqrt() / unc
+        };
+        let reference = |x_ref: &[f64]| (fit_err(&out.x, x_ref), rel_diff(&out.x, x_ref));
+        let (mut t_tight, mut tight_out): (Option<f64>, Option<AdmmOutput>) = (None, None);
+        if n <= a.tight_up_to {
+            let t = Instant::now();
+            tight_out = consensus::solve(&sys, &syn.fabric, &w, mu, 0.0, &tight).map_err(CliError::failed)?;
+            t_tight = Some(t.elapsed().as_secs_f64());
+        }
+        let vs_tight = tight_out.as_ref().filter(|o| o.converged).map(|o| reference(&o.x));
+        let (mut t_cl, mut vs_cl) = (None, None);
         if n <= a.clarabel_up_to {
             let t = Instant::now();
             if let Ok(c) = conic::solve(&sys, &syn.fabric, &w, mu, 0.0) {
                 t_cl = Some(t.elapsed().as_secs_f64());
-                diff = Some(rel_diff(&out.x, &c.x));
+                vs_cl = Some(reference(&c.x));
             }
         }
         println!(
-            "{:>8} {:>8} {:>8} | {:>7.2} {:>6.2} | {:>6.2} {:>8} {:>8.2} {:>9.3} {:>9} {:>9} {:>9} | {:>8} {:>8} | {:>9}",
+            "{:>8} {:>8} {:>8} | {:>6.2} {:>5.2} | {:>5.2} {:>6} {:>7.2} {:>7.3} {:>7} | {:>5} {:>5.2} {:>7} | {:>6} {:>7} {:>7} {:>7} | {:>7} {:>7} {:>7} | {:>9}",
             n,
             syn.fabric.contacts.len(),
             sys.unknowns.len(),
@@ -271,19 +298,25 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
             format!("{}{}", out.iterations, if out.converged { "" } else { "*" }),
             t_admm,
             1e3 * t_admm / out.iterations.max(1) as f64,
-            sci(Some(out.primal_residual)),
-            sci(Some(out.dual_residual)),
-            sci(Some(imbalance)),
+            sci(out.noise_fraction),
+            bal.map_or("-".into(), |b| b.cg_iterations.to_string()),
+            t_bal,
+            sci(bal.map(|b| b.after)),
+            tight_out.as_ref().map_or("-".into(), |o| format!("{}{}", o.iterations, if o.converged { "" } else { "*" })),
+            opt(t_tight, 2),
+            sci(vs_tight.map(|v| v.0)),
+            sci(vs_tight.map(|v| v.1)),
             opt(t_cl, 2),
-            sci(diff),
+            sci(vs_cl.map(|v| v.0)),
+            sci(vs_cl.map(|v| v.1)),
             gib(peak_rss())
         );
         if out.converged {
-            pts.push((n as f64, t_set + t_admm));
+            pts.push((n as f64, t_set + t_admm + t_bal));
         }
     }
     println!("(* = stopped at the iteration limit, not converged)");
-    println!("growth exponent p of the ADMM set-up + iterations (t ∝ N^p, converged sizes): {}", opt(growth_exponent(&pts), 2));
+    println!("growth exponent p of the ADMM set-up + iterations + balance (t ∝ N^p, converged sizes): {}", opt(growth_exponent(&pts), 2));
     Ok(EXIT_OK)
 }
 

@@ -264,7 +264,15 @@ pub struct Consensus {
     hbar: f64,
     /// `‖K_sᵀW_s²b_s‖∞`: a fixed scale of the dual residual.
     q_inf: f64,
+    /// Node chunks `(first node, first measurement row)`, as `chunks` for the nodes' misfits.
+    mchunks: Vec<(usize, usize)>,
+    /// Degrees of freedom the measurements fit: unknowns less balance rows (≥ 1).
+    dof: usize,
 }
+
+/// The noise stop's window, in rounds, and the factor on the progress over it.
+pub const NOISE_LAG: usize = 10;
+const NOISE_SAFETY: f64 = 2.0;
 
 const NODE_CHUNK: usize = 256;
 const CONTACT_CHUNK: usize = 1024;
@@ -402,6 +410,16 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
         slot += node.cols.len();
     }
     chunks.push((nodes.len(), slot));
+    let mut mchunks = Vec::with_capacity(chunks.len());
+    let mut mrow = 0;
+    for (i, node) in nodes.iter().enumerate() {
+        if i % NODE_CHUNK == 0 {
+            mchunks.push((i, mrow));
+        }
+        mrow += node.m;
+    }
+    mchunks.push((nodes.len(), mrow));
+    let dof = n.saturating_sub(sys.rows.iter().filter(|r| r.kind.is_equilibrium()).count()).max(1);
     let slot_col: Vec<usize> = nodes.iter().flat_map(|nd| nd.cols.iter().copied()).collect();
     let (col_ptr, col_slots) = occurrences(&slot_col, n);
     let mut cchunks = Vec::new();
@@ -411,7 +429,7 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
         }
     }
     cchunks.push((sys.contact_unknowns.len(), n));
-    Ok(Some(Consensus { nodes, chunks, slot_col, col_ptr, col_slots, cones, contact_unknowns: sys.contact_unknowns.clone(), cchunks, n, hbar, q_inf }))
+    Ok(Some(Consensus { nodes, chunks, slot_col, col_ptr, col_slots, cones, contact_unknowns: sys.contact_unknowns.clone(), cchunks, n, hbar, q_inf, mchunks, dof }))
 }
 
 /// Splits `v` at the offsets of `chunks` (`(first item, first offset)` pairs, closed by the end):
@@ -437,6 +455,11 @@ struct StepStats {
 }
 
 impl Consensus {
+    /// Every contact's cone, by contact.
+    pub fn cones(&self) -> &[ContactCone] {
+        &self.cones
+    }
+
     fn rebuild(&mut self, rho: f64) {
         self.nodes.par_iter_mut().for_each(|nd| nd.rebuild(rho));
     }
@@ -459,6 +482,39 @@ impl Consensus {
                     *zi = rho * sum / (rho * (s1 - s0) as f64 + tikhonov).max(f64::MIN_POSITIVE);
                 }
                 cones[c].project(seg);
+            }
+        });
+    }
+
+    /// The weighted misfit `A_p y_p − c_p` of every node's balanced copy `y_p` at the state `w`
+    /// (nodes in order, their measurement rows each; for a balanced `y`,
+    /// `A_p y − c_p = Wᵀ(y − y₀) − d`), and the consensus `z = Π(avg w)` the copies are taken at.
+    fn misfit_at_copies(&self, w: &[f64], rho: f64, tikhonov: f64, z: &mut [f64], out: &mut [f64]) {
+        self.project_consensus(w, z, rho, tikhonov);
+        let parts = split_chunks(out, &self.mchunks);
+        let (nodes, chunks, z) = (&self.nodes, &self.chunks, &*z);
+        parts.into_par_iter().enumerate().for_each(|(ci, rc)| {
+            let (n0, n1) = (chunks[ci].0, chunks[ci + 1].0);
+            let (mut v, mut y) = (Vec::new(), Vec::new());
+            let mut o = 0;
+            for nd in &nodes[n0..n1] {
+                let nl = nd.cols.len();
+                let win = &w[nd.slot..nd.slot + nl];
+                v.clear();
+                v.extend(nd.cols.iter().zip(win).map(|(&j, wi)| 2.0 * z[j] - wi));
+                y.resize(nl, 0.0);
+                nd.update(&v, &mut y);
+                let mut r = [0.0f64; WIDTH];
+                for (i, row) in nd.qw.chunks_exact(WIDTH).enumerate() {
+                    let dy = y[i] - nd.y0[i];
+                    for k in 0..nd.m {
+                        r[k] += row[nd.r + k] * dy;
+                    }
+                }
+                for k in 0..nd.m {
+                    rc[o + k] = r[k] - nd.d[k];
+                }
+                o += nd.m;
             }
         });
     }
@@ -513,6 +569,13 @@ impl Consensus {
     /// of the vector work. A jump whose next residual is larger than the residual it started from
     /// is undone, and the memory cleared; so is the memory whenever `ρ` changes (the map changes
     /// with it). Memory: `2·anderson_memory + 4` vectors of the slots.
+    ///
+    /// With [`AdmmParams::noise_stop`], it also stops once the nodes' misfits (at their balanced
+    /// copies, [`Consensus::misfit_at_copies`]) moved by less than `factor·σ_w√(n − m_e)/2` over
+    /// the last [`NOISE_LAG`] rounds: the progress over a long window, doubled, as an estimate of
+    /// the distance still to go (on 10³–10⁵ grains it was 1–10× the true distance, and never
+    /// below half of it; docs/benchmarks.md, "Session 8"). Its answer is then balanced exactly by
+    /// [`super::polish::balance`] (in [`solve`]).
     pub fn solve(mut self, tikhonov: f64, params: &AdmmParams) -> AdmmOutput {
         let (n, ns) = (self.n, self.slot_col.len());
         let hbar = self.hbar;
@@ -529,6 +592,10 @@ impl Consensus {
         let mut since_adapt = 0;
         let mut aa = Anderson::new(ns, memory);
         let mut w_start = vec![0.0; if memory > 0 { ns } else { 0 }];
+        // The noise stop's ring of the last NOISE_LAG + 1 rounds' misfits.
+        let noise = params.noise_stop.map(|ns| (ns.factor, NOISE_SAFETY / (ns.sigma * (self.dof as f64).sqrt())));
+        let mut ring: Vec<Vec<f64>> = Vec::new();
+        let mut rounds = 0usize;
         let mut k = 0;
         while k < params.max_iterations {
             if memory > 0 {
@@ -543,12 +610,12 @@ impl Consensus {
                 r_prim = st.r_prim;
                 r_dual = st.r_dual;
                 if !r_prim.is_finite() || !r_dual.is_finite() {
-                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false };
+                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, noise_fraction: None, balance: None };
                 }
                 let prim_tol = params.eps_abs + params.eps_rel * st.p_scale;
                 let dual_tol = params.eps_abs + params.eps_rel * st.d_scale;
                 if r_prim <= prim_tol && r_dual <= dual_tol {
-                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true };
+                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, noise_fraction: None, balance: None };
                 }
                 // Rebalance ρ from the ratio of the relative residuals (as OSQP). The scaled duals
                 // u = w − z scale by ρ/ρ': w ← z' + (w − z')ρ/ρ', with z' the state's own consensus.
@@ -572,6 +639,23 @@ impl Consensus {
                     break;
                 }
             }
+            // At the round's plain image (before any extrapolation).
+            if let Some((factor, per_unc)) = noise {
+                let slot = rounds % (NOISE_LAG + 1);
+                if ring.len() <= slot {
+                    ring.push(vec![0.0; self.mchunks.last().map_or(0, |c| c.1)]);
+                }
+                self.misfit_at_copies(&w, rho, tikhonov, &mut z_prev, &mut ring[slot]);
+                rounds += 1;
+                if rounds > NOISE_LAG {
+                    let old = &ring[rounds % (NOISE_LAG + 1)];
+                    let moved = ring[slot].par_iter().zip(old.par_iter()).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+                    let est = moved * per_unc;
+                    if est <= factor {
+                        return AdmmOutput { x: z_prev, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, noise_fraction: Some(est), balance: None };
+                    }
+                }
+            }
             if memory == 0 {
                 continue;
             }
@@ -582,7 +666,7 @@ impl Consensus {
             // w = G(w_start): extrapolate, or undo the last jump.
             aa.next(&w_start, &mut w);
         }
-        AdmmOutput { x: z, iterations: params.max_iterations, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false }
+        AdmmOutput { x: z, iterations: params.max_iterations, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, noise_fraction: None, balance: None }
     }
 }
 
@@ -696,7 +780,13 @@ pub fn default_params() -> AdmmParams {
 /// Solves the conic problem by ADMM over grains; `None` when some contact's cone is not
 /// closed-form in its unknowns (use [`super::admm::solve`]).
 pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, tikhonov: f64, params: &AdmmParams) -> Result<Option<AdmmOutput>, SolveError> {
-    Ok(prepare(sys, fabric, w, friction)?.map(|c| c.solve(tikhonov, params)))
+    let Some(c) = prepare(sys, fabric, w, friction)? else { return Ok(None) };
+    let cones = c.cones.clone();
+    let mut out = c.solve(tikhonov, params);
+    if out.converged {
+        out.balance = Some(super::polish::balance(sys, &cones, &mut out.x));
+    }
+    Ok(Some(out))
 }
 
 #[cfg(test)]

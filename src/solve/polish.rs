@@ -1,0 +1,301 @@
+//! Exact balance after an approximate conic solve: the smallest correction of the forces that
+//! balances every grain, moved only along the directions in which each contact's cone allows it.
+//!
+//! The ADMM over grains ([`super::consensus`]) balances each grain's own copy of its forces
+//! exactly; the consensus `x` agrees with the copies only to the primal residual, so
+//! `K_e x − b_e` (Eqs. 1–2 of Andrade & Avila 2011) is of that size. This step solves
+//!
+//! `min ‖δ‖²`  subject to  `K_e (x + δ) = b_e`,  `δ_c ∈ T_c(x_c)` for every contact `c`,
+//!
+//! with `T_c` the subspace of moves that keep `x_c` in its cone to first order: everything for a
+//! contact strictly inside, the cone's tangent plane at `x_c` for one on the cone's surface (sliding),
+//! nothing at the apex (open). With `P` the orthogonal projector onto those subspaces,
+//! `δ = P K_eᵀ μ` and `(K_e P K_eᵀ) μ = b_e − K_e x`, solved by Jacobi-preconditioned CG; then every
+//! contact is projected back onto its cone (a second-order change for a sliding one), and the
+//! step is repeated while the imbalance keeps falling. The correction is of the size of the primal
+//! residual, so the stress misfit moves by as little.
+
+use rayon::prelude::*;
+
+use super::consensus::ContactCone;
+use super::iterative::{dot, CHUNK};
+use crate::assemble::System;
+
+/// What [`balance`] did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BalanceReport {
+    /// `max |K_e x − b_e|` before and after (scaled units).
+    pub before: f64,
+    /// After.
+    pub after: f64,
+    /// Rounds (CG solve, then projection onto the cones) taken.
+    pub rounds: usize,
+    /// CG iterations over all rounds.
+    pub cg_iterations: usize,
+    /// `max |δ|`, the largest change of an unknown.
+    pub moved: f64,
+}
+
+/// The equilibrium rows of `K`, by rows and by columns.
+struct EqRows {
+    rows: Vec<usize>,
+    row_ptr: Vec<usize>,
+    col: Vec<usize>,
+    val: Vec<f64>,
+    /// The transpose: for each unknown, its (row position, value) entries.
+    col_ptr: Vec<usize>,
+    t_row: Vec<usize>,
+    t_val: Vec<f64>,
+}
+
+impl EqRows {
+    fn new(sys: &System) -> EqRows {
+        let k = sys.k.as_ref();
+        let n = k.ncols();
+        let rows: Vec<usize> = (0..sys.rows.len()).filter(|&i| sys.rows[i].kind.is_equilibrium()).collect();
+        let mut pos = vec![usize::MAX; sys.rows.len()];
+        rows.iter().enumerate().for_each(|(p, &r)| pos[r] = p);
+        let (cp, ri, v) = (k.symbolic().col_ptr(), k.symbolic().row_idx(), k.val());
+        // By columns first (CSC order, filtered), then transposed by a counting sort.
+        let mut col_ptr = vec![0usize; n + 1];
+        let (mut t_row, mut t_val) = (Vec::new(), Vec::new());
+        for j in 0..n {
+            for p in cp[j]..cp[j + 1] {
+                if pos[ri[p]] != usize::MAX {
+                    t_row.push(pos[ri[p]]);
+                    t_val.push(v[p]);
+                }
+            }
+            col_ptr[j + 1] = t_row.len();
+        }
+        let m = rows.len();
+        let mut row_ptr = vec![0usize; m + 1];
+        t_row.iter().for_each(|&r| row_ptr[r + 1] += 1);
+        for i in 0..m {
+            row_ptr[i + 1] += row_ptr[i];
+        }
+        let mut next = row_ptr.clone();
+        let (mut col, mut val) = (vec![0usize; t_row.len()], vec![0.0; t_row.len()]);
+        for j in 0..n {
+            for p in col_ptr[j]..col_ptr[j + 1] {
+                let r = t_row[p];
+                col[next[r]] = j;
+                val[next[r]] = t_val[p];
+                next[r] += 1;
+            }
+        }
+        EqRows { rows, row_ptr, col, val, col_ptr, t_row, t_val }
+    }
+
+    /// `y = K_e x`.
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        let (rp, c, v) = (&self.row_ptr, &self.col, &self.val);
+        y.par_chunks_mut(CHUNK).enumerate().for_each(|(ch, yc)| {
+            let o = ch * CHUNK;
+            for (i, yi) in yc.iter_mut().enumerate() {
+                let r = o + i;
+                *yi = (rp[r]..rp[r + 1]).map(|p| v[p] * x[c[p]]).sum();
+            }
+        });
+    }
+
+    /// `x = K_eᵀ y`.
+    fn apply_t(&self, y: &[f64], x: &mut [f64]) {
+        let (cp, r, v) = (&self.col_ptr, &self.t_row, &self.t_val);
+        x.par_chunks_mut(CHUNK).enumerate().for_each(|(ch, xc)| {
+            let o = ch * CHUNK;
+            for (i, xi) in xc.iter_mut().enumerate() {
+                let j = o + i;
+                *xi = (cp[j]..cp[j + 1]).map(|p| v[p] * y[r[p]]).sum();
+            }
+        });
+    }
+}
+
+/// A contact's projector onto its first-order admissible moves at `v`, as a dense `nu × nu`
+/// matrix (row-major, `nu ≤ 3`). `tol` is the size below which a force counts as zero.
+fn move_projector(cone: &ContactCone, v: &[f64], tol: f64) -> [f64; 9] {
+    let nu = v.len();
+    let mut p = [0.0; 9];
+    let identity = |p: &mut [f64; 9]| (0..nu).for_each(|i| p[i * nu + i] = 1.0);
+    // I − ννᵀ for a unit ν.
+    let plane = |p: &mut [f64; 9], nu_: &[f64; 3]| {
+        for i in 0..nu {
+            for j in 0..nu {
+                p[i * nu + j] = if i == j { 1.0 } else { 0.0 } - nu_[i] * nu_[j];
+            }
+        }
+    };
+    let dotv = |a: &[f64; 3]| v.iter().zip(a).map(|(x, a)| x * a).sum::<f64>();
+    match *cone {
+        ContactCone::Empty => {}
+        ContactCone::NonPositive => {
+            if v[0] < -tol {
+                p[0] = 1.0;
+            }
+        }
+        ContactCone::HalfSpace { a } => {
+            if dotv(&a) > tol {
+                identity(&mut p);
+            } else {
+                plane(&mut p, &a);
+            }
+        }
+        ContactCone::Ray { a } => {
+            if dotv(&a) > tol {
+                for i in 0..nu {
+                    for j in 0..nu {
+                        p[i * nu + j] = a[i] * a[j];
+                    }
+                }
+            }
+        }
+        ContactCone::Circular { a, mu } => {
+            let s = dotv(&a);
+            let mut t = [0.0; 3];
+            for (k, x) in v.iter().enumerate() {
+                t[k] = x - s * a[k];
+            }
+            let tn = t.iter().map(|x| x * x).sum::<f64>().sqrt();
+            if s <= tol {
+                // at the apex: open
+            } else if tn < mu * s - tol {
+                identity(&mut p);
+            } else {
+                // The cone's outward normal at v: ∇(|t| − μ s) = t/|t| − μ a.
+                let mut g = [0.0; 3];
+                for k in 0..nu {
+                    g[k] = t[k] / tn.max(f64::MIN_POSITIVE) - mu * a[k];
+                }
+                let gn = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+                g.iter_mut().for_each(|x| *x /= gn);
+                plane(&mut p, &g);
+            }
+        }
+    }
+    p
+}
+
+/// Balances `x` exactly (to `1e-12` of its largest entry) by the smallest admissible correction;
+/// `cones[c]` is contact `c`'s cone over its unknowns `sys.contact_unknowns[c]`. Leaves `x` as it
+/// was where a round would not lower the imbalance (a grain with no admissible moves).
+pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceReport {
+    let e = EqRows::new(sys);
+    let (m, n) = (e.rows.len(), x.len());
+    let be: Vec<f64> = e.rows.iter().map(|&r| sys.b[r]).collect();
+    let scale = x.iter().fold(0.0f64, |a, v| a.max(v.abs())).max(f64::MIN_POSITIVE);
+    let target = 1e-12 * scale;
+    let mut r = vec![0.0; m];
+    let residual = |x: &[f64], r: &mut Vec<f64>| {
+        e.apply(x, r);
+        r.par_iter_mut().zip(&be).for_each(|(ri, b)| *ri = b - *ri);
+        r.iter().fold(0.0f64, |a, v| a.max(v.abs()))
+    };
+    let before = residual(x, &mut r);
+    let mut report = BalanceReport { before, after: before, rounds: 0, cg_iterations: 0, moved: 0.0 };
+    let cu = &sys.contact_unknowns;
+    let mut proj = vec![[0.0; 9]; cones.len()];
+    let (mut t, mut q, mut p, mut z, mut dirn) = (vec![0.0; n], vec![0.0; m], vec![0.0; m], vec![0.0; m], vec![0.0; m]);
+    let mut mu = vec![0.0; m];
+    let mut x_try = x.to_vec();
+    let mut diag = vec![0.0; m];
+    // P applied in place, contact by contact.
+    let apply_p = |proj: &[[f64; 9]], t: &mut [f64]| {
+        for (c, &(f, nu)) in cu.iter().enumerate() {
+            let nu = nu as usize;
+            if nu == 0 {
+                continue;
+            }
+            let mut out = [0.0; 3];
+            for i in 0..nu {
+                out[i] = (0..nu).map(|j| proj[c][i * nu + j] * t[f + j]).sum();
+            }
+            t[f..f + nu].copy_from_slice(&out[..nu]);
+        }
+    };
+    let mut unknown_contact = vec![usize::MAX; n];
+    for (c, &(f, nu)) in cu.iter().enumerate() {
+        (f..f + nu as usize).for_each(|j| unknown_contact[j] = c);
+    }
+    for _ in 0..4 {
+        if report.after <= target {
+            break;
+        }
+        proj.par_iter_mut().zip(cones.par_iter()).zip(cu.par_iter()).for_each(|((pc, cone), &(f, nu))| *pc = move_projector(cone, &x[f..f + nu as usize], 1e-9 * scale));
+        // diag(K_e P K_eᵀ), for Jacobi and to leave out rows with no admissible move.
+        diag.par_iter_mut().enumerate().for_each(|(i, d)| {
+            let (p0, p1) = (e.row_ptr[i], e.row_ptr[i + 1]);
+            let mut s = 0.0;
+            for a in p0..p1 {
+                let (ja, ca) = (e.col[a], unknown_contact[e.col[a]]);
+                if ca == usize::MAX {
+                    // not a contact's: free
+                    s += e.val[a] * e.val[a];
+                    continue;
+                }
+                let (f, nu) = (cu[ca].0, cu[ca].1 as usize);
+                for b in p0..p1 {
+                    let jb = e.col[b];
+                    if unknown_contact[jb] == ca {
+                        s += e.val[a] * proj[ca][(ja - f) * nu + (jb - f)] * e.val[b];
+                    }
+                }
+            }
+            *d = s;
+        });
+        let dmax = diag.iter().fold(0.0f64, |a, &v| a.max(v));
+        let dead = |d: f64| d <= 1e-12 * dmax;
+        // CG on (K_e P K_eᵀ) μ = r over the rows with an admissible move.
+        mu.iter_mut().for_each(|v| *v = 0.0);
+        let mut res: Vec<f64> = r.iter().zip(&diag).map(|(&ri, &d)| if dead(d) { 0.0 } else { ri }).collect();
+        let r0 = res.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        z.par_iter_mut().zip(&res).zip(&diag).for_each(|((zi, ri), &d)| *zi = if dead(d) { 0.0 } else { ri / d });
+        dirn.copy_from_slice(&z);
+        let mut rz = dot(&res, &z);
+        let mut its = 0;
+        while its < 10 * m.max(10) && rz > 0.0 {
+            its += 1;
+            p.copy_from_slice(&dirn);
+            e.apply_t(&p, &mut t);
+            apply_p(&proj, &mut t);
+            e.apply(&t, &mut q);
+            let pq = dot(&p, &q);
+            if !(pq > 0.0) {
+                break;
+            }
+            let alpha = rz / pq;
+            mu.par_iter_mut().zip(&p).for_each(|(a, b)| *a += alpha * b);
+            res.par_iter_mut().zip(&q).for_each(|(a, b)| *a -= alpha * b);
+            // Well below the target, since the projection back onto the cones adds some.
+            if res.iter().fold(0.0f64, |a, v| a.max(v.abs())) <= 0.1 * target.max(1e-14 * r0) {
+                break;
+            }
+            z.par_iter_mut().zip(&res).zip(&diag).for_each(|((zi, ri), &d)| *zi = if dead(d) { 0.0 } else { ri / d });
+            let rz_new = dot(&res, &z);
+            let beta = rz_new / rz;
+            rz = rz_new;
+            dirn.par_iter_mut().zip(&z).for_each(|(d, zi)| *d = zi + beta * *d);
+        }
+        report.cg_iterations += its;
+        // δ = P K_eᵀ μ, then back onto the cones.
+        e.apply_t(&mu, &mut t);
+        apply_p(&proj, &mut t);
+        x_try.copy_from_slice(x);
+        x_try.iter_mut().zip(&t).for_each(|(a, d)| *a += d);
+        for (c, &(f, nu)) in cu.iter().enumerate() {
+            cones[c].project(&mut x_try[f..f + nu as usize]);
+        }
+        let mut r_try = vec![0.0; m];
+        let after = residual(&x_try, &mut r_try);
+        report.rounds += 1;
+        if !(after < report.after) {
+            break;
+        }
+        let moved = x_try.iter().zip(x.iter()).fold(0.0f64, |a, (u, v)| a.max((u - v).abs()));
+        report.moved = report.moved.max(moved);
+        x.copy_from_slice(&x_try);
+        r = r_try;
+        report.after = after;
+    }
+    report
+}
