@@ -570,12 +570,14 @@ impl Consensus {
     /// is undone, and the memory cleared; so is the memory whenever `ρ` changes (the map changes
     /// with it). Memory: `2·anderson_memory + 4` vectors of the slots.
     ///
-    /// With [`AdmmParams::noise_stop`], it also stops once the nodes' misfits (at their balanced
-    /// copies, [`Consensus::misfit_at_copies`]) moved by less than `factor·σ_w√(n − m_e)/2` over
-    /// the last [`NOISE_LAG`] rounds: the progress over a long window, doubled, as an estimate of
-    /// the distance still to go (on 10³–10⁵ grains it was 1–10× the true distance, and never
-    /// below half of it; docs/benchmarks.md, "Session 8"). Its answer is then balanced exactly by
-    /// [`super::polish::balance`] (in [`solve`]).
+    /// With [`AdmmParams::noise_stop`], it also stops once its estimate of the distance still to
+    /// go, in the misfit norm, is below `factor·σ_w√(n − m_e)`. The estimate is taken from the
+    /// nodes' misfits at their balanced copies ([`Consensus::misfit_at_copies`]), recorded every
+    /// round: with `d_k` their change over the last [`NOISE_LAG`] rounds and `q = d_k / d_{k−L}`,
+    /// it is `max(2 d_k, d_k q/(1 − q))`, the window's progress doubled or, when convergence is
+    /// slow and steady, the geometric tail (docs/benchmarks.md, "Session 8", for how it compared
+    /// with the true distance). Its answer is then balanced exactly by [`super::polish::balance`]
+    /// (in [`solve`]).
     pub fn solve(mut self, tikhonov: f64, params: &AdmmParams) -> AdmmOutput {
         let (n, ns) = (self.n, self.slot_col.len());
         let hbar = self.hbar;
@@ -596,6 +598,7 @@ impl Consensus {
         let noise = params.noise_stop.map(|ns| (ns.factor, NOISE_SAFETY / (ns.sigma * (self.dof as f64).sqrt())));
         let mut ring: Vec<Vec<f64>> = Vec::new();
         let mut rounds = 0usize;
+        let mut moved_hist: Vec<f64> = Vec::new();
         let mut k = 0;
         while k < params.max_iterations {
             if memory > 0 {
@@ -650,7 +653,15 @@ impl Consensus {
                 if rounds > NOISE_LAG {
                     let old = &ring[rounds % (NOISE_LAG + 1)];
                     let moved = ring[slot].par_iter().zip(old.par_iter()).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
-                    let est = moved * per_unc;
+                    // Twice the last window's progress, or, if the window before made barely
+                    // more (slow linear convergence, ratio q), the geometric tail q/(1 − q) of it.
+                    let tail = match moved_hist.len().checked_sub(NOISE_LAG).map(|i| moved_hist[i]) {
+                        Some(before) if moved < before => moved * (moved / before) / (1.0 - moved / before),
+                        Some(_) => f64::INFINITY,
+                        None => 0.0,
+                    };
+                    moved_hist.push(moved);
+                    let est = per_unc * (NOISE_SAFETY * moved).max(tail);
                     if est <= factor {
                         return AdmmOutput { x: z_prev, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, noise_fraction: Some(est), balance: None };
                     }

@@ -213,14 +213,16 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
             t[f..f + nu].copy_from_slice(&out[..nu]);
         }
     };
+    let mut last = f64::INFINITY;
     let mut unknown_contact = vec![usize::MAX; n];
     for (c, &(f, nu)) in cu.iter().enumerate() {
         (f..f + nu as usize).for_each(|j| unknown_contact[j] = c);
     }
     for _ in 0..4 {
-        if report.after <= target {
+        if report.after <= target || (report.rounds > 0 && report.after >= 0.5 * last) {
             break;
         }
+        last = report.after;
         proj.par_iter_mut().zip(cones.par_iter()).zip(cu.par_iter()).for_each(|((pc, cone), &(f, nu))| *pc = move_projector(cone, &x[f..f + nu as usize], 1e-9 * scale));
         // diag(K_e P K_eᵀ), for Jacobi and to leave out rows with no admissible move.
         diag.par_iter_mut().enumerate().for_each(|(i, d)| {
@@ -288,7 +290,10 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
         let mut r_try = vec![0.0; m];
         let after = residual(&x_try, &mut r_try);
         report.rounds += 1;
-        if !(after < report.after) {
+        // Judged by the 2-norm: a grain with no admissible move keeps its imbalance (and may hold
+        // the largest one) while every other one is balanced.
+        let (n2, n2_try) = (dot(&r, &r), dot(&r_try, &r_try));
+        if !(n2_try < n2) {
             break;
         }
         let moved = x_try.iter().zip(x.iter()).fold(0.0f64, |a, (u, v)| a.max((u - v).abs()));
