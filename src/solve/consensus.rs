@@ -274,6 +274,22 @@ pub struct Consensus {
 pub const NOISE_LAG: usize = 10;
 const NOISE_SAFETY: f64 = 2.0;
 
+/// The noise stop's estimate of the distance still to go, from the progress `moved` over the
+/// last window and `before` over the window before it: twice the last window's progress, or, if
+/// the window before made barely more (slow linear convergence at ratio `q = moved/before` per
+/// window), the geometric tail `moved·q/(1 − q)`; no progress at all gives infinity.
+fn distance_to_go(moved: f64, before: Option<f64>) -> f64 {
+    let tail = match before {
+        Some(b) if moved < b => {
+            let q = moved / b;
+            moved * q / (1.0 - q)
+        }
+        Some(_) => f64::INFINITY,
+        None => 0.0,
+    };
+    (NOISE_SAFETY * moved).max(tail)
+}
+
 const NODE_CHUNK: usize = 256;
 const CONTACT_CHUNK: usize = 1024;
 
@@ -653,15 +669,9 @@ impl Consensus {
                 if rounds > NOISE_LAG {
                     let old = &ring[rounds % (NOISE_LAG + 1)];
                     let moved = ring[slot].par_iter().zip(old.par_iter()).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
-                    // Twice the last window's progress, or, if the window before made barely
-                    // more (slow linear convergence, ratio q), the geometric tail q/(1 − q) of it.
-                    let tail = match moved_hist.len().checked_sub(NOISE_LAG).map(|i| moved_hist[i]) {
-                        Some(before) if moved < before => moved * (moved / before) / (1.0 - moved / before),
-                        Some(_) => f64::INFINITY,
-                        None => 0.0,
-                    };
+                    let before = moved_hist.len().checked_sub(NOISE_LAG).map(|i| moved_hist[i]);
                     moved_hist.push(moved);
-                    let est = per_unc * (NOISE_SAFETY * moved).max(tail);
+                    let est = per_unc * distance_to_go(moved, before);
                     if est <= factor {
                         return AdmmOutput { x: z_prev, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, noise_fraction: Some(est), balance: None };
                     }
@@ -824,6 +834,25 @@ mod tests {
     /// Anderson acceleration of an affine contraction `G(w) = Mw + c` with eigenvalues up to
     /// 0.999: the plain iteration needs ~10⁴ steps for 1e-7, the accelerated one (memory ≥ the
     /// dimension, so it acts as GMRES) reaches the exact fixed point `(I − M)⁻¹c` in a few.
+    #[test]
+    fn the_distance_to_go_covers_slow_and_fast_geometric_convergence() {
+        // Errors e_k = q^k per window: the distance still to go from window k is e_k, the progress
+        // over it d_k = e_{k−1} − e_k. The estimate must not fall below the true distance, for slow
+        // (q → 1) and fast convergence alike, and must not exceed it by much when slow.
+        for q in [0.1, 0.5, 0.9, 0.99, 0.999] {
+            for k in 2..50 {
+                let e = |k: i32| f64::powi(q, k);
+                let (moved, before) = (e(k - 1) - e(k), e(k - 2) - e(k - 1));
+                let est = distance_to_go(moved, Some(before));
+                assert!(est >= e(k) * (1.0 - 1e-9), "q {q}, window {k}: {est:e} < {:e}", e(k));
+                assert!(est <= e(k).max(2.0 * moved) * (1.0 + 1e-9), "q {q}: {est:e} against {:e}", e(k));
+            }
+        }
+        // No progress: no stop; the first window alone: twice its progress.
+        assert_eq!(distance_to_go(1.0, Some(1.0)), f64::INFINITY);
+        assert_eq!(distance_to_go(0.25, None), 0.5);
+    }
+
     #[test]
     fn anderson_finds_the_fixed_point_of_an_affine_map() {
         let lam = [0.999, 0.99, 0.95, 0.9, 0.5, 0.3, -0.4, 0.0];

@@ -10,7 +10,8 @@
 //! with `T_c` the subspace of moves that keep `x_c` in its cone to first order: everything for a
 //! contact strictly inside, the cone's tangent plane at `x_c` for one on the cone's surface (sliding),
 //! nothing at the apex (open). With `P` the orthogonal projector onto those subspaces,
-//! `δ = P K_eᵀ μ` and `(K_e P K_eᵀ) μ = b_e − K_e x`, solved by Jacobi-preconditioned CG; then every
+//! `δ = P g` with `g` the minimum-norm solution of `K_e P g = b_e − K_e x`, by CGLS with the rows
+//! scaled by `diag(K_e P K_eᵀ)^(−1/2)` (least squares where a grain cannot be balanced); then every
 //! contact is projected back onto its cone (a second-order change for a sliding one), and the
 //! step is repeated while the imbalance keeps falling. The correction is of the size of the primal
 //! residual, so the stress misfit moves by as little.
@@ -20,6 +21,9 @@ use rayon::prelude::*;
 use super::consensus::ContactCone;
 use super::iterative::{dot, CHUNK};
 use crate::assemble::System;
+
+/// CGLS steps per round, at most (a packing of 10⁵ grains needs ~10³).
+const CGLS_LIMIT: usize = 20_000;
 
 /// What [`balance`] did.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -178,7 +182,8 @@ fn move_projector(cone: &ContactCone, v: &[f64], tol: f64) -> [f64; 9] {
 
 /// Balances `x` exactly (to `1e-12` of its largest entry) by the smallest admissible correction;
 /// `cones[c]` is contact `c`'s cone over its unknowns `sys.contact_unknowns[c]`. Leaves `x` as it
-/// was where a round would not lower the imbalance (a grain with no admissible moves).
+/// was where a round would not lower the imbalance's 2-norm; a grain with no admissible move keeps
+/// its own imbalance.
 pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceReport {
     let e = EqRows::new(sys);
     let (m, n) = (e.rows.len(), x.len());
@@ -195,8 +200,8 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
     let mut report = BalanceReport { before, after: before, rounds: 0, cg_iterations: 0, moved: 0.0 };
     let cu = &sys.contact_unknowns;
     let mut proj = vec![[0.0; 9]; cones.len()];
-    let (mut t, mut q, mut p, mut z, mut dirn) = (vec![0.0; n], vec![0.0; m], vec![0.0; m], vec![0.0; m], vec![0.0; m]);
-    let mut mu = vec![0.0; m];
+    let (mut t, mut q, mut res, mut sc) = (vec![0.0; n], vec![0.0; m], vec![0.0; m], vec![0.0; m]);
+    let (mut g, mut dirn) = (vec![0.0; n], vec![0.0; n]);
     let mut x_try = x.to_vec();
     let mut diag = vec![0.0; m];
     // P applied in place, contact by contact.
@@ -246,44 +251,47 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
             *d = s;
         });
         let dmax = diag.iter().fold(0.0f64, |a, &v| a.max(v));
-        let dead = |d: f64| d <= 1e-12 * dmax;
-        // CG on (K_e P K_eᵀ) μ = r over the rows with an admissible move.
-        mu.iter_mut().for_each(|v| *v = 0.0);
-        let mut res: Vec<f64> = r.iter().zip(&diag).map(|(&ri, &d)| if dead(d) { 0.0 } else { ri }).collect();
-        let r0 = res.iter().fold(0.0f64, |a, v| a.max(v.abs()));
-        z.par_iter_mut().zip(&res).zip(&diag).for_each(|((zi, ri), &d)| *zi = if dead(d) { 0.0 } else { ri / d });
-        dirn.copy_from_slice(&z);
-        let mut rz = dot(&res, &z);
+        // Row scaling S = diag(K_e P K_eᵀ)^(−1/2) (Jacobi), zero on rows with no admissible move.
+        sc.par_iter_mut().zip(&diag).for_each(|(si, &d)| *si = if d > 1e-12 * dmax { 1.0 / d.sqrt() } else { 0.0 });
+        // CGLS on min ‖S(K_e P g − r)‖ from g = 0: the minimum-norm g (so δ = P g = g is the
+        // smallest correction), and the least-squares one where some grain cannot be balanced.
+        g.iter_mut().for_each(|v| *v = 0.0);
+        res.par_iter_mut().zip(&r).zip(&sc).for_each(|((si, ri), c)| *si = c * ri);
+        let grad = |res: &[f64], q: &mut Vec<f64>, t: &mut Vec<f64>| {
+            q.par_iter_mut().zip(res).zip(&sc).for_each(|((qi, si), c)| *qi = c * si);
+            e.apply_t(q, t);
+            apply_p(&proj, t);
+            dot(t, t)
+        };
+        let mut gamma = grad(&res, &mut q, &mut t);
+        let gamma0 = gamma;
+        dirn.copy_from_slice(&t);
         let mut its = 0;
-        while its < 10 * m.max(10) && rz > 0.0 {
+        while its < CGLS_LIMIT && gamma > 1e-28 * gamma0 {
             its += 1;
-            p.copy_from_slice(&dirn);
-            e.apply_t(&p, &mut t);
-            apply_p(&proj, &mut t);
-            e.apply(&t, &mut q);
-            let pq = dot(&p, &q);
-            if !(pq > 0.0) {
+            e.apply(&dirn, &mut q);
+            q.par_iter_mut().zip(&sc).for_each(|(qi, c)| *qi *= c);
+            let qq = dot(&q, &q);
+            if !(qq > 0.0) {
                 break;
             }
-            let alpha = rz / pq;
-            mu.par_iter_mut().zip(&p).for_each(|(a, b)| *a += alpha * b);
+            let alpha = gamma / qq;
+            g.par_iter_mut().zip(&dirn).for_each(|(a, b)| *a += alpha * b);
             res.par_iter_mut().zip(&q).for_each(|(a, b)| *a -= alpha * b);
             // Well below the target, since the projection back onto the cones adds some.
-            if res.iter().fold(0.0f64, |a, v| a.max(v.abs())) <= 0.1 * target.max(1e-14 * r0) {
+            let worst = res.par_iter().zip(&sc).map(|(si, &c)| if c > 0.0 { (si / c).abs() } else { 0.0 }).reduce(|| 0.0, f64::max);
+            if worst <= 0.1 * target {
                 break;
             }
-            z.par_iter_mut().zip(&res).zip(&diag).for_each(|((zi, ri), &d)| *zi = if dead(d) { 0.0 } else { ri / d });
-            let rz_new = dot(&res, &z);
-            let beta = rz_new / rz;
-            rz = rz_new;
-            dirn.par_iter_mut().zip(&z).for_each(|(d, zi)| *d = zi + beta * *d);
+            let gamma_new = grad(&res, &mut q, &mut t);
+            let beta = gamma_new / gamma;
+            gamma = gamma_new;
+            dirn.par_iter_mut().zip(&t).for_each(|(d, ti)| *d = ti + beta * *d);
         }
         report.cg_iterations += its;
-        // δ = P K_eᵀ μ, then back onto the cones.
-        e.apply_t(&mu, &mut t);
-        apply_p(&proj, &mut t);
+        // δ = g (in the range of P), then back onto the cones.
         x_try.copy_from_slice(x);
-        x_try.iter_mut().zip(&t).for_each(|(a, d)| *a += d);
+        x_try.iter_mut().zip(&g).for_each(|(a, d)| *a += d);
         for (c, &(f, nu)) in cu.iter().enumerate() {
             cones[c].project(&mut x_try[f..f + nu as usize]);
         }

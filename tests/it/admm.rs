@@ -331,7 +331,7 @@ fn admm_over_grains_stops_at_the_noise_within_its_bound() {
     use grainforce::solve::admm::NoiseStop;
     use grainforce::solve::iterative::noise_level;
     use grainforce::synth::Admissibility;
-    for (seed, n) in [(1u64, 600usize), (2, 1200)] {
+    for (seed, n) in [(1u64, 1000usize), (2, 2000)] {
         let p = SynthParams { dim: Dim::Three, n_grains: n, seed, admissibility: Admissibility::EquilibriumOnly, noise: Some(Noise { std: NoiseStd::Relative(0.05) }), friction: 0.5, ..SynthParams::default() };
         let syn = generate(&p).unwrap();
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
