@@ -212,18 +212,18 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
 
 /// `bench --conic`: per size, an equilibrium-only network with noisy stresses (so that many cone
 /// constraints are active), then the ADMM over grains as `solve --method conic --conic-solver
-/// admm` runs it (set-up, iterations to the noise stop, the exact balance; the local rank check is
-/// not timed); up to `--tight-up-to` grains the same ADMM to its residual tolerance alone, and up
-/// to `--clarabel-up-to` grains clarabel, with the answers' differences.
+/// admm` runs it (set-up, iterations, the exact balance; the local rank check is not timed), and
+/// clarabel up to `--clarabel-up-to` grains, with the answers' difference. A run stopped at
+/// `--max-iterations` is balanced as well, to time the balance on an unfinished iterate.
 fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
-    use crate::solve::admm::{AdmmOutput, AdmmParams, NoiseStop};
-    use crate::solve::{conic, consensus};
+    use crate::solve::admm::AdmmParams;
+    use crate::solve::{conic, consensus, polish};
     if !(a.friction >= 0.0) {
         return Err(CliError::usage(anyhow::anyhow!("--friction {}: must be ≥ 0", a.friction)));
     }
     let mu = Some(a.friction);
     let d = consensus::default_params();
-    let tight = AdmmParams { max_iterations: a.max_iterations.unwrap_or(d.max_iterations), anderson_memory: a.anderson_memory.unwrap_or(d.anderson_memory), ..d };
+    let params = AdmmParams { max_iterations: a.max_iterations.unwrap_or(d.max_iterations), anderson_memory: a.anderson_memory.unwrap_or(d.anderson_memory), ..d };
     println!(
         "grainforce bench --conic: 3D random packings (seed {}, equilibrium-only, noise {}), hard equilibrium + Coulomb cones μ = {}; {} rayon threads",
         a.seed,
@@ -232,12 +232,12 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
         rayon::current_num_threads()
     );
     println!(
-        "times in seconds; ADMM over grains (Anderson memory {}, rounds of {} steps) stopped at 1e-3 of the noise as `solve` (est = its estimate of the error, fraction of the noise-induced uncertainty σ√(n − m_e)), then balanced exactly (balance: CG steps, time, max |K_e x − b_e| after, scaled); tight = to ε_rel = {:.0e} alone; err = ‖W_s K_s (x − x_ref)‖ / σ√(n − m_e) and diff = relative 2-norm difference, against the tight answer and against clarabel's",
-        tight.anderson_memory, tight.anderson_round, tight.eps_rel
+        "times in seconds; ADMM over grains to ε_rel = {:.0e} as `solve` (Anderson memory {}, rounds of {} steps), then balanced exactly (balance: CGLS steps, time; imbalance = max |K_e x − b_e|, scaled, before → after); against clarabel: err = ‖W_s K_s (x − x_cl)‖ / σ_w√(n − m_e) (fraction of the noise-induced uncertainty), diff = relative 2-norm difference",
+        params.eps_rel, params.anderson_memory, params.anderson_round
     );
     println!(
-        "{:>8} {:>8} {:>8} | {:>6} {:>5} | {:>5} {:>6} {:>7} {:>7} {:>7} | {:>5} {:>5} {:>7} | {:>6} {:>7} {:>7} {:>7} | {:>7} {:>7} {:>7} | {:>9}",
-        "grains", "contacts", "unknowns", "gen", "asm", "setup", "its", "admm", "ms/it", "est", "CG", "bal", "imbal", "tight", "t tight", "err", "diff", "clarab", "err", "diff", "peak RSS"
+        "{:>8} {:>8} {:>8} | {:>6} {:>5} | {:>5} {:>7} {:>7} {:>7} {:>7} {:>7} | {:>5} {:>5} {:>17} | {:>7} {:>7} {:>7} | {:>9}",
+        "grains", "contacts", "unknowns", "gen", "asm", "setup", "its", "admm", "ms/it", "prim", "dual", "CGLS", "bal", "imbalance", "clarab", "err", "diff", "peak RSS"
     );
     let mut pts = Vec::new();
     for &n in sizes {
@@ -251,8 +251,6 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
         let t_asm = t.elapsed().as_secs_f64();
         let w = row_weights(&sys, Weighting::Measurement);
-        let sigma = noise_level(&sys, &w);
-        let params = AdmmParams { noise_stop: sigma.map(|sigma| NoiseStop { sigma, factor: 1e-3 }), ..tight };
         let t = Instant::now();
         let prepared = consensus::prepare(&sys, &syn.fabric, &w, mu).map_err(CliError::failed)?.ok_or_else(|| CliError::failed(anyhow::anyhow!("a cone is not closed-form in its unknowns")))?;
         let cones = prepared.cones().to_vec();
@@ -261,34 +259,23 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
         let mut out = prepared.solve(0.0, &params);
         let t_admm = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let bal = out.converged.then(|| crate::solve::polish::balance(&sys, &cones, &mut out.x));
+        let bal = polish::balance(&sys, &cones, &mut out.x);
         let t_bal = t.elapsed().as_secs_f64();
-        // The misfit norm of a difference, per the noise-induced uncertainty.
-        let neq = sys.rows.iter().filter(|r| r.kind.is_equilibrium()).count();
-        let unc = sigma.unwrap_or(1.0) * (sys.unknowns.len().saturating_sub(neq).max(1) as f64).sqrt();
-        let fit_err = |x: &[f64], r: &[f64]| {
-            let dx: Vec<f64> = x.iter().zip(r).map(|(a, b)| a - b).collect();
-            let kd = sys.apply(&dx);
-            (0..kd.len()).filter(|&i| !sys.rows[i].kind.is_equilibrium()).map(|i| (w[i] * kd[i]).powi(2)).sum::<f64>().sqrt() / unc
-        };
-        let reference = |x_ref: &[f64]| (fit_err(&out.x, x_ref), rel_diff(&out.x, x_ref));
-        let (mut t_tight, mut tight_out): (Option<f64>, Option<AdmmOutput>) = (None, None);
-        if n <= a.tight_up_to {
-            let t = Instant::now();
-            tight_out = consensus::solve(&sys, &syn.fabric, &w, mu, 0.0, &tight).map_err(CliError::failed)?;
-            t_tight = Some(t.elapsed().as_secs_f64());
-        }
-        let vs_tight = tight_out.as_ref().filter(|o| o.converged).map(|o| reference(&o.x));
         let (mut t_cl, mut vs_cl) = (None, None);
         if n <= a.clarabel_up_to {
             let t = Instant::now();
             if let Ok(c) = conic::solve(&sys, &syn.fabric, &w, mu, 0.0) {
                 t_cl = Some(t.elapsed().as_secs_f64());
-                vs_cl = Some(reference(&c.x));
+                let neq = sys.rows.iter().filter(|r| r.kind.is_equilibrium()).count();
+                let unc = noise_level(&sys, &w).unwrap_or(1.0) * (sys.unknowns.len().saturating_sub(neq).max(1) as f64).sqrt();
+                let dx: Vec<f64> = out.x.iter().zip(&c.x).map(|(a, b)| a - b).collect();
+                let kd = sys.apply(&dx);
+                let fit = (0..kd.len()).filter(|&i| !sys.rows[i].kind.is_equilibrium()).map(|i| (w[i] * kd[i]).powi(2)).sum::<f64>().sqrt();
+                vs_cl = Some((fit / unc, rel_diff(&out.x, &c.x)));
             }
         }
         println!(
-            "{:>8} {:>8} {:>8} | {:>6.2} {:>5.2} | {:>5.2} {:>6} {:>7.2} {:>7.3} {:>7} | {:>5} {:>5.2} {:>7} | {:>6} {:>7} {:>7} {:>7} | {:>7} {:>7} {:>7} | {:>9}",
+            "{:>8} {:>8} {:>8} | {:>6.2} {:>5.2} | {:>5.2} {:>7} {:>7.2} {:>7.3} {:>7} {:>7} | {:>5} {:>5.2} {:>17} | {:>7} {:>7} {:>7} | {:>9}",
             n,
             syn.fabric.contacts.len(),
             sys.unknowns.len(),
@@ -298,14 +285,11 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
             format!("{}{}", out.iterations, if out.converged { "" } else { "*" }),
             t_admm,
             1e3 * t_admm / out.iterations.max(1) as f64,
-            sci(out.noise_fraction),
-            bal.map_or("-".into(), |b| b.cg_iterations.to_string()),
+            sci(Some(out.primal_residual)),
+            sci(Some(out.dual_residual)),
+            bal.cg_iterations,
             t_bal,
-            sci(bal.map(|b| b.after)),
-            tight_out.as_ref().map_or("-".into(), |o| format!("{}{}", o.iterations, if o.converged { "" } else { "*" })),
-            opt(t_tight, 2),
-            sci(vs_tight.map(|v| v.0)),
-            sci(vs_tight.map(|v| v.1)),
+            format!("{:.1e} → {:.1e}{}", bal.before, bal.after, if bal.unbalanced_rows > 0 { format!(" ({} rows left)", bal.unbalanced_rows) } else { String::new() }),
             opt(t_cl, 2),
             sci(vs_cl.map(|v| v.0)),
             sci(vs_cl.map(|v| v.1)),

@@ -346,8 +346,7 @@ pub struct BenchArgs {
     /// Run the direct (Cholesky) solve only up to this many grains.
     #[arg(long, value_name = "GRAINS", default_value_t = 20_000)]
     pub direct_up_to: usize,
-    /// Run the tight (1e-12) iterative solve only up to this many grains. With --conic: the ADMM
-    /// to its residual tolerance alone (no noise stop), the reference of the noise stop.
+    /// Run the tight (1e-12) iterative solve only up to this many grains.
     #[arg(long, value_name = "GRAINS", default_value_t = 20_000)]
     pub tight_up_to: usize,
     /// Preconditioner of the iterative solve.

@@ -55,28 +55,11 @@ pub struct AdmmParams {
     pub anderson_memory: usize,
     /// ADMM steps per round of that acceleration.
     pub anderson_round: usize,
-    /// The ADMM over grains may stop once its estimated error is this small a fraction of the
-    /// noise-induced uncertainty ([`NoiseStop`]); `None`: only the residual tolerances. The
-    /// projector ADMM does not use it.
-    pub noise_stop: Option<NoiseStop>,
-}
-
-/// A stop tied to the measurement noise, as the iterative least squares' `Tolerance::Noise`: when
-/// the rows are weighted by their measured std (`σ_w` the weighted noise level, ≈ 1), the
-/// estimate's noise-induced uncertainty in the misfit norm `‖W_s K_s δx‖` is `σ_w √(n − m_e)`
-/// (`n − m_e` the degrees of freedom left by the balance rows), and iterating far below a
-/// fraction `factor` of it changes nothing a measurement can tell.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct NoiseStop {
-    /// `σ_w`.
-    pub sigma: f64,
-    /// The fraction (1e-3 in `solve`).
-    pub factor: f64,
 }
 
 impl Default for AdmmParams {
     fn default() -> Self {
-        AdmmParams { eps_rel: 1e-7, eps_abs: 1e-12, max_iterations: 20_000, max_inner: 200, adapt_every: 100, relaxation: 1.6, inner_fraction: 0.05, anderson_memory: 10, anderson_round: 20, noise_stop: None }
+        AdmmParams { eps_rel: 1e-7, eps_abs: 1e-12, max_iterations: 20_000, max_inner: 200, adapt_every: 100, relaxation: 1.6, inner_fraction: 0.05, anderson_memory: 10, anderson_round: 20 }
     }
 }
 
@@ -95,11 +78,8 @@ pub struct AdmmOutput {
     pub dual_residual: f64,
     /// Final `ρ`.
     pub rho: f64,
-    /// Whether both residuals met the tolerance (or the noise stop was reached).
+    /// Whether both residuals met the tolerance.
     pub converged: bool,
-    /// When the ADMM over grains stopped at the noise ([`NoiseStop`]): its estimate of the
-    /// error in the misfit norm, as a fraction of the noise-induced uncertainty.
-    pub noise_fraction: Option<f64>,
     /// The exact balance applied to the ADMM over grains' answer ([`super::polish::balance`]).
     pub balance: Option<super::polish::BalanceReport>,
 }
@@ -349,7 +329,7 @@ pub fn solve_rows(sys: &System, w: &[f64], cr: &ConeRows, tikhonov: f64, params:
         let prim_tol = params.eps_abs + params.eps_rel * p_scale;
         dual_tol = params.eps_abs + params.eps_rel * d_scale;
         if r_prim <= prim_tol && r_dual <= dual_tol {
-            return Ok(AdmmOutput { x, iterations: k, inner_iterations: inner, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, noise_fraction: None, balance: None });
+            return Ok(AdmmOutput { x, iterations: k, inner_iterations: inner, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, balance: None });
         }
         // 4. Rebalance ρ from the ratio of the relative residuals.
         since_adapt += 1;
@@ -364,7 +344,7 @@ pub fn solve_rows(sys: &System, w: &[f64], cr: &ConeRows, tikhonov: f64, params:
             }
         }
     }
-    Ok(AdmmOutput { x, iterations: params.max_iterations, inner_iterations: inner, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, noise_fraction: None, balance: None })
+    Ok(AdmmOutput { x, iterations: params.max_iterations, inner_iterations: inner, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, balance: None })
 }
 
 /// Projects `v` onto the cones of `cr`, in place (closed form per cone).

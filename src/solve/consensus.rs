@@ -264,30 +264,6 @@ pub struct Consensus {
     hbar: f64,
     /// `‖K_sᵀW_s²b_s‖∞`: a fixed scale of the dual residual.
     q_inf: f64,
-    /// Node chunks `(first node, first measurement row)`, as `chunks` for the nodes' misfits.
-    mchunks: Vec<(usize, usize)>,
-    /// Degrees of freedom the measurements fit: unknowns less balance rows (≥ 1).
-    dof: usize,
-}
-
-/// The noise stop's window, in rounds, and the factor on the progress over it.
-pub const NOISE_LAG: usize = 10;
-const NOISE_SAFETY: f64 = 2.0;
-
-/// The noise stop's estimate of the distance still to go, from the progress `moved` over the
-/// last window and `before` over the window before it: twice the last window's progress, or, if
-/// the window before made barely more (slow linear convergence at ratio `q = moved/before` per
-/// window), the geometric tail `moved·q/(1 − q)`; no progress at all gives infinity.
-fn distance_to_go(moved: f64, before: Option<f64>) -> f64 {
-    let tail = match before {
-        Some(b) if moved < b => {
-            let q = moved / b;
-            moved * q / (1.0 - q)
-        }
-        Some(_) => f64::INFINITY,
-        None => 0.0,
-    };
-    (NOISE_SAFETY * moved).max(tail)
 }
 
 const NODE_CHUNK: usize = 256;
@@ -426,16 +402,6 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
         slot += node.cols.len();
     }
     chunks.push((nodes.len(), slot));
-    let mut mchunks = Vec::with_capacity(chunks.len());
-    let mut mrow = 0;
-    for (i, node) in nodes.iter().enumerate() {
-        if i % NODE_CHUNK == 0 {
-            mchunks.push((i, mrow));
-        }
-        mrow += node.m;
-    }
-    mchunks.push((nodes.len(), mrow));
-    let dof = n.saturating_sub(sys.rows.iter().filter(|r| r.kind.is_equilibrium()).count()).max(1);
     let slot_col: Vec<usize> = nodes.iter().flat_map(|nd| nd.cols.iter().copied()).collect();
     let (col_ptr, col_slots) = occurrences(&slot_col, n);
     let mut cchunks = Vec::new();
@@ -445,7 +411,7 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
         }
     }
     cchunks.push((sys.contact_unknowns.len(), n));
-    Ok(Some(Consensus { nodes, chunks, slot_col, col_ptr, col_slots, cones, contact_unknowns: sys.contact_unknowns.clone(), cchunks, n, hbar, q_inf, mchunks, dof }))
+    Ok(Some(Consensus { nodes, chunks, slot_col, col_ptr, col_slots, cones, contact_unknowns: sys.contact_unknowns.clone(), cchunks, n, hbar, q_inf }))
 }
 
 /// Splits `v` at the offsets of `chunks` (`(first item, first offset)` pairs, closed by the end):
@@ -502,39 +468,6 @@ impl Consensus {
         });
     }
 
-    /// The weighted misfit `A_p y_p − c_p` of every node's balanced copy `y_p` at the state `w`
-    /// (nodes in order, their measurement rows each; for a balanced `y`,
-    /// `A_p y − c_p = Wᵀ(y − y₀) − d`), and the consensus `z = Π(avg w)` the copies are taken at.
-    fn misfit_at_copies(&self, w: &[f64], rho: f64, tikhonov: f64, z: &mut [f64], out: &mut [f64]) {
-        self.project_consensus(w, z, rho, tikhonov);
-        let parts = split_chunks(out, &self.mchunks);
-        let (nodes, chunks, z) = (&self.nodes, &self.chunks, &*z);
-        parts.into_par_iter().enumerate().for_each(|(ci, rc)| {
-            let (n0, n1) = (chunks[ci].0, chunks[ci + 1].0);
-            let (mut v, mut y) = (Vec::new(), Vec::new());
-            let mut o = 0;
-            for nd in &nodes[n0..n1] {
-                let nl = nd.cols.len();
-                let win = &w[nd.slot..nd.slot + nl];
-                v.clear();
-                v.extend(nd.cols.iter().zip(win).map(|(&j, wi)| 2.0 * z[j] - wi));
-                y.resize(nl, 0.0);
-                nd.update(&v, &mut y);
-                let mut r = [0.0f64; WIDTH];
-                for (i, row) in nd.qw.chunks_exact(WIDTH).enumerate() {
-                    let dy = y[i] - nd.y0[i];
-                    for k in 0..nd.m {
-                        r[k] += row[nd.r + k] * dy;
-                    }
-                }
-                for k in 0..nd.m {
-                    rc[o + k] = r[k] - nd.d[k];
-                }
-                o += nd.m;
-            }
-        });
-    }
-
     /// One ADMM step in the Douglas–Rachford form. The state is `w = ŷ + u` per slot (what the
     /// consensus step averages): `z = Π(avg w)` and `u = w − z` follow from it, then the local
     /// updates `y = argmin(… z − u)` and `w' = w + α(y − z)`.
@@ -586,14 +519,7 @@ impl Consensus {
     /// is undone, and the memory cleared; so is the memory whenever `ρ` changes (the map changes
     /// with it). Memory: `2·anderson_memory + 4` vectors of the slots.
     ///
-    /// With [`AdmmParams::noise_stop`], it also stops once its estimate of the distance still to
-    /// go, in the misfit norm, is below `factor·σ_w√(n − m_e)`. The estimate is taken from the
-    /// nodes' misfits at their balanced copies ([`Consensus::misfit_at_copies`]), recorded every
-    /// round: with `d_k` their change over the last [`NOISE_LAG`] rounds and `q = d_k / d_{k−L}`,
-    /// it is `max(2 d_k, d_k q/(1 − q))`, the window's progress doubled or, when convergence is
-    /// slow and steady, the geometric tail (docs/benchmarks.md, "Session 8", for how it compared
-    /// with the true distance). Its answer is then balanced exactly by [`super::polish::balance`]
-    /// (in [`solve`]).
+    /// [`solve`] then balances the answer exactly ([`super::polish::balance`]).
     pub fn solve(mut self, tikhonov: f64, params: &AdmmParams) -> AdmmOutput {
         let (n, ns) = (self.n, self.slot_col.len());
         let hbar = self.hbar;
@@ -610,11 +536,6 @@ impl Consensus {
         let mut since_adapt = 0;
         let mut aa = Anderson::new(ns, memory);
         let mut w_start = vec![0.0; if memory > 0 { ns } else { 0 }];
-        // The noise stop's ring of the last NOISE_LAG + 1 rounds' misfits.
-        let noise = params.noise_stop.map(|ns| (ns.factor, NOISE_SAFETY / (ns.sigma * (self.dof as f64).sqrt())));
-        let mut ring: Vec<Vec<f64>> = Vec::new();
-        let mut rounds = 0usize;
-        let mut moved_hist: Vec<f64> = Vec::new();
         let mut k = 0;
         while k < params.max_iterations {
             if memory > 0 {
@@ -629,12 +550,12 @@ impl Consensus {
                 r_prim = st.r_prim;
                 r_dual = st.r_dual;
                 if !r_prim.is_finite() || !r_dual.is_finite() {
-                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, noise_fraction: None, balance: None };
+                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, balance: None };
                 }
                 let prim_tol = params.eps_abs + params.eps_rel * st.p_scale;
                 let dual_tol = params.eps_abs + params.eps_rel * st.d_scale;
                 if r_prim <= prim_tol && r_dual <= dual_tol {
-                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, noise_fraction: None, balance: None };
+                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, balance: None };
                 }
                 // Rebalance ρ from the ratio of the relative residuals (as OSQP). The scaled duals
                 // u = w − z scale by ρ/ρ': w ← z' + (w − z')ρ/ρ', with z' the state's own consensus.
@@ -658,25 +579,6 @@ impl Consensus {
                     break;
                 }
             }
-            // At the round's plain image (before any extrapolation).
-            if let Some((factor, per_unc)) = noise {
-                let slot = rounds % (NOISE_LAG + 1);
-                if ring.len() <= slot {
-                    ring.push(vec![0.0; self.mchunks.last().map_or(0, |c| c.1)]);
-                }
-                self.misfit_at_copies(&w, rho, tikhonov, &mut z_prev, &mut ring[slot]);
-                rounds += 1;
-                if rounds > NOISE_LAG {
-                    let old = &ring[rounds % (NOISE_LAG + 1)];
-                    let moved = ring[slot].par_iter().zip(old.par_iter()).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
-                    let before = moved_hist.len().checked_sub(NOISE_LAG).map(|i| moved_hist[i]);
-                    moved_hist.push(moved);
-                    let est = per_unc * distance_to_go(moved, before);
-                    if est <= factor {
-                        return AdmmOutput { x: z_prev, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, noise_fraction: Some(est), balance: None };
-                    }
-                }
-            }
             if memory == 0 {
                 continue;
             }
@@ -687,7 +589,7 @@ impl Consensus {
             // w = G(w_start): extrapolate, or undo the last jump.
             aa.next(&w_start, &mut w);
         }
-        AdmmOutput { x: z, iterations: params.max_iterations, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, noise_fraction: None, balance: None }
+        AdmmOutput { x: z, iterations: params.max_iterations, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, balance: None }
     }
 }
 
@@ -834,25 +736,6 @@ mod tests {
     /// Anderson acceleration of an affine contraction `G(w) = Mw + c` with eigenvalues up to
     /// 0.999: the plain iteration needs ~10⁴ steps for 1e-7, the accelerated one (memory ≥ the
     /// dimension, so it acts as GMRES) reaches the exact fixed point `(I − M)⁻¹c` in a few.
-    #[test]
-    fn the_distance_to_go_covers_slow_and_fast_geometric_convergence() {
-        // Errors e_k = q^k per window: the distance still to go from window k is e_k, the progress
-        // over it d_k = e_{k−1} − e_k. The estimate must not fall below the true distance, for slow
-        // (q → 1) and fast convergence alike, and must not exceed it by much when slow.
-        for q in [0.1, 0.5, 0.9, 0.99, 0.999] {
-            for k in 2..50 {
-                let e = |k: i32| f64::powi(q, k);
-                let (moved, before) = (e(k - 1) - e(k), e(k - 2) - e(k - 1));
-                let est = distance_to_go(moved, Some(before));
-                assert!(est >= e(k) * (1.0 - 1e-9), "q {q}, window {k}: {est:e} < {:e}", e(k));
-                assert!(est <= e(k).max(2.0 * moved) * (1.0 + 1e-9), "q {q}: {est:e} against {:e}", e(k));
-            }
-        }
-        // No progress: no stop; the first window alone: twice its progress.
-        assert_eq!(distance_to_go(1.0, Some(1.0)), f64::INFINITY);
-        assert_eq!(distance_to_go(0.25, None), 0.5);
-    }
-
     #[test]
     fn anderson_finds_the_fixed_point_of_an_affine_map() {
         let lam = [0.999, 0.99, 0.95, 0.9, 0.5, 0.3, -0.4, 0.0];

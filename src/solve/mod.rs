@@ -678,11 +678,7 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         Method::Conic { friction } if admm => {
             // ADMM over grains where every cone is closed-form in its unknowns; otherwise the
             // projector ADMM (prescribed components).
-            // As the iterative least squares: stopped at 1e-3 of the noise-induced uncertainty
-            // when the rows carry a measured std.
-            let mut cp = consensus::default_params();
-            cp.noise_stop = iterative::noise_level(sys, &w).map(|sigma| admm::NoiseStop { sigma, factor: 1e-3 });
-            let (out, by_grains) = match consensus::solve(sys, fabric, &w, friction, params.tikhonov, &cp)? {
+            let (out, by_grains) = match consensus::solve(sys, fabric, &w, friction, params.tikhonov, &consensus::default_params())? {
                 Some(out) => (out, true),
                 None => (admm::solve(sys, fabric, &w, friction, params.tikhonov, &admm::AdmmParams::default())?, false),
             };
@@ -693,12 +689,11 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
                 });
             }
             let status = if by_grains {
-                let stop = match out.noise_fraction {
-                    Some(e) => format!("stopped at the noise (estimated error {e:.1e} of the noise-induced uncertainty)"),
-                    None => format!("residuals {:.1e} / {:.1e}", out.primal_residual, out.dual_residual),
-                };
-                let balance = out.balance.map_or(String::new(), |b| format!(", balanced exactly (imbalance {:.1e} → {:.1e})", b.before, b.after));
-                format!("Solved (ADMM over grains: {} iterations, {stop}{balance})", out.iterations)
+                let balance = out.balance.map_or(String::new(), |b| match b.unbalanced_rows {
+                    0 => format!(", then balanced exactly: imbalance {:.1e} → {:.1e}", b.before, b.after),
+                    k => format!(", then balanced: imbalance {:.1e} → {:.1e}, {k} balance rows left above 1e-12 of the largest force", b.before, b.after),
+                });
+                format!("Solved (ADMM over grains: {} iterations, residuals {:.1e} / {:.1e}{balance})", out.iterations, out.primal_residual, out.dual_residual)
             } else {
                 format!("Solved (ADMM: {} iterations, {} CG steps, residuals {:.1e} / {:.1e})", out.iterations, out.inner_iterations, out.primal_residual, out.dual_residual)
             };

@@ -38,6 +38,9 @@ pub struct BalanceReport {
     pub cg_iterations: usize,
     /// `max |δ|`, the largest change of an unknown.
     pub moved: f64,
+    /// Balance rows still above `1e-12` of the largest force afterwards: grains the first-order
+    /// moves cannot balance (an unfinished iterate whose active set has not settled).
+    pub unbalanced_rows: usize,
 }
 
 /// The equilibrium rows of `K`, by rows and by columns.
@@ -197,7 +200,7 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
         r.iter().fold(0.0f64, |a, v| a.max(v.abs()))
     };
     let before = residual(x, &mut r);
-    let mut report = BalanceReport { before, after: before, rounds: 0, cg_iterations: 0, moved: 0.0 };
+    let mut report = BalanceReport { before, after: before, rounds: 0, cg_iterations: 0, moved: 0.0, unbalanced_rows: 0 };
     let cu = &sys.contact_unknowns;
     let mut proj = vec![[0.0; 9]; cones.len()];
     let (mut t, mut q, mut res, mut sc) = (vec![0.0; n], vec![0.0; m], vec![0.0; m], vec![0.0; m]);
@@ -310,5 +313,6 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
         r = r_try;
         report.after = after;
     }
+    report.unbalanced_rows = r.iter().filter(|v| v.abs() > target).count();
     report
 }

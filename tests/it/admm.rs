@@ -283,12 +283,6 @@ fn conic_solvers_name_every_contact_without_a_normal() {
     }
 }
 
-/// `‖W_s K_s d‖` (the misfit norm) of a difference of scaled unknowns.
-fn misfit_norm(sys: &System, w: &[f64], d: &[f64]) -> f64 {
-    let kd = sys.apply(d);
-    (0..kd.len()).filter(|&i| !sys.rows[i].kind.is_equilibrium()).map(|i| (w[i] * kd[i]).powi(2)).sum::<f64>().sqrt()
-}
-
 #[test]
 fn exact_balance_of_an_unfinished_admm_iterate_keeps_the_cones() {
     // Stopped early, the ADMM over grains' consensus is out of balance by ~1e-4; the balance step
@@ -318,42 +312,5 @@ fn exact_balance_of_an_unfinished_admm_iterate_keeps_the_cones() {
         let rep2 = polish::balance(&sys, &cones, &mut again);
         assert_eq!(rep2.rounds, 0, "{rep2:?}");
         assert_eq!(again, x);
-    }
-}
-
-#[test]
-fn admm_over_grains_stops_at_the_noise_within_its_bound() {
-    // With measured stds, the ADMM over grains stops once its estimated error is 1e-3 of the
-    // noise-induced uncertainty σ_w√(n − m_e) in the misfit norm. Against the answer iterated to
-    // the residual tolerance alone, the true error at the stop must be below twice that bound
-    // (the estimate is the progress over a long window, not a bound), in fewer iterations; the
-    // answer is balanced exactly and keeps every cone.
-    use grainforce::solve::admm::NoiseStop;
-    use grainforce::solve::iterative::noise_level;
-    use grainforce::synth::Admissibility;
-    for (seed, n) in [(1u64, 1000usize), (2, 2000)] {
-        let p = SynthParams { dim: Dim::Three, n_grains: n, seed, admissibility: Admissibility::EquilibriumOnly, noise: Some(Noise { std: NoiseStd::Relative(0.05) }), friction: 0.5, ..SynthParams::default() };
-        let syn = generate(&p).unwrap();
-        let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
-        let w = row_weights(&sys, Weighting::Measurement);
-        let sigma = noise_level(&sys, &w).expect("measured stds");
-        let tight = consensus::default_params();
-        let at_noise = AdmmParams { noise_stop: Some(NoiseStop { sigma, factor: 1e-3 }), ..tight };
-        let reference = consensus::solve(&sys, &syn.fabric, &w, Some(0.5), 0.0, &tight).unwrap().unwrap();
-        let out = consensus::solve(&sys, &syn.fabric, &w, Some(0.5), 0.0, &at_noise).unwrap().unwrap();
-        assert!(reference.converged && reference.noise_fraction.is_none());
-        let est = out.noise_fraction.expect("stopped at the noise");
-        let dof = sys.unknowns.len() - sys.rows.iter().filter(|r| r.kind.is_equilibrium()).count();
-        let unc = sigma * (dof as f64).sqrt();
-        let d: Vec<f64> = out.x.iter().zip(&reference.x).map(|(a, b)| a - b).collect();
-        let err = misfit_norm(&sys, &w, &d) / unc;
-        let imbalance = equilibrium_residual(&sys, &out.x);
-        let v = cone_violation(&syn.fabric, &sys.forces(&out.x), Some(0.5));
-        eprintln!("{n} grains: noise stop after {} iterations (tight {}), estimate {est:.1e}, true error {err:.1e} of the uncertainty, imbalance {imbalance:.1e}, cone violation {v:.1e}", out.iterations, reference.iterations);
-        assert!(est <= 1e-3);
-        assert!(err <= 2e-3, "{n} grains: true error {err:.2e} of the uncertainty at the stop");
-        assert!(out.iterations < reference.iterations, "{} against {}", out.iterations, reference.iterations);
-        assert!(imbalance <= 1e-11 * out.x.iter().fold(0.0f64, |a, v| a.max(v.abs())), "imbalance {imbalance:.2e}");
-        assert!(v < 1e-12, "cone violated by {v:.2e}");
     }
 }
