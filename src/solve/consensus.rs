@@ -26,7 +26,9 @@
 //! At convergence the copies agree, so `z` keeps every cone exactly and balances every grain to
 //! the primal residual: `K_e z − b_e = E_p (z − y_p)` grain by grain. It stops when the primal
 //! residual `‖y − z‖∞` and the dual residual `ρ‖z_k − z_{k−1}‖∞` are below `ε_abs + ε_rel·scale`;
-//! `ρ` is rebalanced from their ratio (the per-node matrices are rebuilt, in parallel).
+//! `ρ` is rebalanced from their ratio (the per-node matrices are rebuilt, in parallel). [`solve`]
+//! then balances the answer exactly ([`super::polish`]): the smallest correction along each
+//! contact's admissible moves, so that every grain is in balance to round-off and every cone holds.
 //!
 //! Applies when every contact's unknowns are its Cartesian components (or a smooth boundary's
 //! normal magnitude) with no prescribed part, or it has none (every component prescribed to
@@ -700,8 +702,9 @@ pub fn default_params() -> AdmmParams {
     AdmmParams { eps_rel: 0.1 * ap.eps_rel, max_iterations: 10 * ap.max_iterations, ..ap }
 }
 
-/// Solves the conic problem by ADMM over grains; `None` when some contact's cone is not
-/// closed-form in its unknowns (use [`super::admm::solve`]).
+/// Solves the conic problem by ADMM over grains, then balances a converged answer exactly
+/// ([`super::polish::balance`], reported in [`AdmmOutput::balance`]); `None` when some contact's
+/// cone is not closed-form in its unknowns (use [`super::admm::solve`]).
 pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, tikhonov: f64, params: &AdmmParams) -> Result<Option<AdmmOutput>, SolveError> {
     let Some(c) = prepare(sys, fabric, w, friction)? else { return Ok(None) };
     let cones = c.cones.clone();

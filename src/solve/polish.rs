@@ -207,25 +207,25 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
     let (mut g, mut dirn) = (vec![0.0; n], vec![0.0; n]);
     let mut x_try = x.to_vec();
     let mut diag = vec![0.0; m];
-    // P applied in place, contact by contact.
-    let apply_p = |proj: &[[f64; 9]], t: &mut [f64]| {
-        for (c, &(f, nu)) in cu.iter().enumerate() {
-            let nu = nu as usize;
-            if nu == 0 {
-                continue;
-            }
-            let mut out = [0.0; 3];
-            for i in 0..nu {
-                out[i] = (0..nu).map(|j| proj[c][i * nu + j] * t[f + j]).sum();
-            }
-            t[f..f + nu].copy_from_slice(&out[..nu]);
-        }
-    };
     let mut last = f64::INFINITY;
     let mut unknown_contact = vec![usize::MAX; n];
     for (c, &(f, nu)) in cu.iter().enumerate() {
         (f..f + nu as usize).for_each(|j| unknown_contact[j] = c);
     }
+    let mut u = vec![0.0; n];
+    // t = P u, unknown by unknown (an unknown of no contact moves freely).
+    let apply_p = |proj: &[[f64; 9]], u: &[f64], t: &mut [f64]| {
+        t.par_iter_mut().enumerate().for_each(|(j, tj)| {
+            let c = unknown_contact[j];
+            if c == usize::MAX {
+                *tj = u[j];
+                return;
+            }
+            let (f, nu) = (cu[c].0, cu[c].1 as usize);
+            let i = j - f;
+            *tj = (0..nu).map(|k| proj[c][i * nu + k] * u[f + k]).sum();
+        });
+    };
     for _ in 0..4 {
         if report.after <= target || (report.rounds > 0 && report.after >= 0.5 * last) {
             break;
@@ -260,13 +260,13 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
         // smallest correction), and the least-squares one where some grain cannot be balanced.
         g.iter_mut().for_each(|v| *v = 0.0);
         res.par_iter_mut().zip(&r).zip(&sc).for_each(|((si, ri), c)| *si = c * ri);
-        let grad = |res: &[f64], q: &mut Vec<f64>, t: &mut Vec<f64>| {
+        let grad = |res: &[f64], q: &mut Vec<f64>, u: &mut Vec<f64>, t: &mut Vec<f64>| {
             q.par_iter_mut().zip(res).zip(&sc).for_each(|((qi, si), c)| *qi = c * si);
-            e.apply_t(q, t);
-            apply_p(&proj, t);
+            e.apply_t(q, u);
+            apply_p(&proj, u, t);
             dot(t, t)
         };
-        let mut gamma = grad(&res, &mut q, &mut t);
+        let mut gamma = grad(&res, &mut q, &mut u, &mut t);
         let gamma0 = gamma;
         dirn.copy_from_slice(&t);
         let mut its = 0;
@@ -286,7 +286,7 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
             if worst <= 0.1 * target {
                 break;
             }
-            let gamma_new = grad(&res, &mut q, &mut t);
+            let gamma_new = grad(&res, &mut q, &mut u, &mut t);
             let beta = gamma_new / gamma;
             gamma = gamma_new;
             dirn.par_iter_mut().zip(&t).for_each(|(d, ti)| *d = ti + beta * *d);
