@@ -18,7 +18,10 @@
 
 use rayon::prelude::*;
 
+use faer::sparse::SparseColMat;
+
 use super::consensus::ContactCone;
+use super::sparse::{select_rows, Csr};
 use super::iterative::{dot, CHUNK};
 use crate::assemble::System;
 
@@ -43,60 +46,24 @@ pub struct BalanceReport {
     pub unbalanced_rows: usize,
 }
 
-/// The equilibrium rows of `K`, by rows and by columns.
+/// The equilibrium rows of `K`, by columns (for `K_eᵀ y`) and by rows (for `K_e x`).
 struct EqRows {
     rows: Vec<usize>,
-    row_ptr: Vec<usize>,
-    col: Vec<usize>,
-    val: Vec<f64>,
-    /// The transpose: for each unknown, its (row position, value) entries.
-    col_ptr: Vec<usize>,
-    t_row: Vec<usize>,
-    t_val: Vec<f64>,
+    csc: SparseColMat<usize, f64>,
+    csr: Csr,
 }
 
 impl EqRows {
     fn new(sys: &System) -> EqRows {
-        let k = sys.k.as_ref();
-        let n = k.ncols();
         let rows: Vec<usize> = (0..sys.rows.len()).filter(|&i| sys.rows[i].kind.is_equilibrium()).collect();
-        let mut pos = vec![usize::MAX; sys.rows.len()];
-        rows.iter().enumerate().for_each(|(p, &r)| pos[r] = p);
-        let (cp, ri, v) = (k.symbolic().col_ptr(), k.symbolic().row_idx(), k.val());
-        // By columns first (CSC order, filtered), then transposed by a counting sort.
-        let mut col_ptr = vec![0usize; n + 1];
-        let (mut t_row, mut t_val) = (Vec::new(), Vec::new());
-        for j in 0..n {
-            for p in cp[j]..cp[j + 1] {
-                if pos[ri[p]] != usize::MAX {
-                    t_row.push(pos[ri[p]]);
-                    t_val.push(v[p]);
-                }
-            }
-            col_ptr[j + 1] = t_row.len();
-        }
-        let m = rows.len();
-        let mut row_ptr = vec![0usize; m + 1];
-        t_row.iter().for_each(|&r| row_ptr[r + 1] += 1);
-        for i in 0..m {
-            row_ptr[i + 1] += row_ptr[i];
-        }
-        let mut next = row_ptr.clone();
-        let (mut col, mut val) = (vec![0usize; t_row.len()], vec![0.0; t_row.len()]);
-        for j in 0..n {
-            for p in col_ptr[j]..col_ptr[j + 1] {
-                let r = t_row[p];
-                col[next[r]] = j;
-                val[next[r]] = t_val[p];
-                next[r] += 1;
-            }
-        }
-        EqRows { rows, row_ptr, col, val, col_ptr, t_row, t_val }
+        let csc = select_rows(sys.k.as_ref(), &rows, None);
+        let csr = Csr::from_csc(csc.as_ref());
+        EqRows { rows, csc, csr }
     }
 
     /// `y = K_e x`.
     fn apply(&self, x: &[f64], y: &mut [f64]) {
-        let (rp, c, v) = (&self.row_ptr, &self.col, &self.val);
+        let (rp, c, v) = (&self.csr.row_ptr, &self.csr.col, &self.csr.val);
         y.par_chunks_mut(CHUNK).enumerate().for_each(|(ch, yc)| {
             let o = ch * CHUNK;
             for (i, yi) in yc.iter_mut().enumerate() {
@@ -108,7 +75,7 @@ impl EqRows {
 
     /// `x = K_eᵀ y`.
     fn apply_t(&self, y: &[f64], x: &mut [f64]) {
-        let (cp, r, v) = (&self.col_ptr, &self.t_row, &self.t_val);
+        let (cp, r, v) = (self.csc.symbolic().col_ptr(), self.csc.symbolic().row_idx(), self.csc.val());
         x.par_chunks_mut(CHUNK).enumerate().for_each(|(ch, xc)| {
             let o = ch * CHUNK;
             for (i, xi) in xc.iter_mut().enumerate() {
@@ -234,20 +201,20 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
         proj.par_iter_mut().zip(cones.par_iter()).zip(cu.par_iter()).for_each(|((pc, cone), &(f, nu))| *pc = move_projector(cone, &x[f..f + nu as usize], 1e-9 * scale));
         // diag(K_e P K_eᵀ), for Jacobi and to leave out rows with no admissible move.
         diag.par_iter_mut().enumerate().for_each(|(i, d)| {
-            let (p0, p1) = (e.row_ptr[i], e.row_ptr[i + 1]);
+            let (p0, p1) = (e.csr.row_ptr[i], e.csr.row_ptr[i + 1]);
             let mut s = 0.0;
             for a in p0..p1 {
-                let (ja, ca) = (e.col[a], unknown_contact[e.col[a]]);
+                let (ja, ca) = (e.csr.col[a], unknown_contact[e.csr.col[a]]);
                 if ca == usize::MAX {
                     // not a contact's: free
-                    s += e.val[a] * e.val[a];
+                    s += e.csr.val[a] * e.csr.val[a];
                     continue;
                 }
                 let (f, nu) = (cu[ca].0, cu[ca].1 as usize);
                 for b in p0..p1 {
-                    let jb = e.col[b];
+                    let jb = e.csr.col[b];
                     if unknown_contact[jb] == ca {
-                        s += e.val[a] * proj[ca][(ja - f) * nu + (jb - f)] * e.val[b];
+                        s += e.csr.val[a] * proj[ca][(ja - f) * nu + (jb - f)] * e.csr.val[b];
                     }
                 }
             }
