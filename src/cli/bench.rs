@@ -287,7 +287,7 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
             1e3 * t_admm / out.iterations.max(1) as f64,
             sci(Some(out.primal_residual)),
             sci(Some(out.dual_residual)),
-            bal.cg_iterations,
+            bal.cgls_iterations,
             t_bal,
             format!("{:.1e} → {:.1e}{}", bal.before, bal.after, if bal.unbalanced_rows > 0 { format!(" ({} rows left)", bal.unbalanced_rows) } else { String::new() }),
             opt(t_cl, 2),

@@ -256,6 +256,12 @@ impl WeightedOperator {
         (&self.row_idx[r.clone()], &self.col_val[r])
     }
 
+    /// Row `i`: its columns (increasing) and values.
+    pub fn row(&self, i: usize) -> (&[u32], &[f64]) {
+        let r = self.row_ptr[i]..self.row_ptr[i + 1];
+        (&self.col_idx[r.clone()], &self.row_val[r])
+    }
+
     /// `WK` as a faer matrix (a fresh copy, for code that needs one, e.g. export).
     pub fn to_csc(&self) -> faer::sparse::SparseColMat<usize, f64> {
         let row_idx: Vec<usize> = self.row_idx.iter().map(|&r| r as usize).collect();

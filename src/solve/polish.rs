@@ -18,11 +18,9 @@
 
 use rayon::prelude::*;
 
-use faer::sparse::SparseColMat;
-
 use super::consensus::ContactCone;
-use super::sparse::{select_rows, Csr};
-use super::iterative::{dot, CHUNK};
+use super::iterative::{dot, WeightedOperator};
+use super::sparse::select_rows;
 use crate::assemble::System;
 
 /// CGLS steps per round, at most (a packing of 10⁵ grains needs ~10³).
@@ -35,55 +33,15 @@ pub struct BalanceReport {
     pub before: f64,
     /// After.
     pub after: f64,
-    /// Rounds (CG solve, then projection onto the cones) taken.
+    /// Rounds (CGLS solve, then projection onto the cones) taken.
     pub rounds: usize,
-    /// CG iterations over all rounds.
-    pub cg_iterations: usize,
-    /// `max |δ|`, the largest change of an unknown.
+    /// CGLS iterations over all rounds.
+    pub cgls_iterations: usize,
+    /// The largest change of an unknown in one accepted round.
     pub moved: f64,
     /// Balance rows still above `1e-12` of the largest force afterwards: grains the first-order
     /// moves cannot balance (an unfinished iterate whose active set has not settled).
     pub unbalanced_rows: usize,
-}
-
-/// The equilibrium rows of `K`, by columns (for `K_eᵀ y`) and by rows (for `K_e x`).
-struct EqRows {
-    rows: Vec<usize>,
-    csc: SparseColMat<usize, f64>,
-    csr: Csr,
-}
-
-impl EqRows {
-    fn new(sys: &System) -> EqRows {
-        let rows: Vec<usize> = (0..sys.rows.len()).filter(|&i| sys.rows[i].kind.is_equilibrium()).collect();
-        let csc = select_rows(sys.k.as_ref(), &rows, None);
-        let csr = Csr::from_csc(csc.as_ref());
-        EqRows { rows, csc, csr }
-    }
-
-    /// `y = K_e x`.
-    fn apply(&self, x: &[f64], y: &mut [f64]) {
-        let (rp, c, v) = (&self.csr.row_ptr, &self.csr.col, &self.csr.val);
-        y.par_chunks_mut(CHUNK).enumerate().for_each(|(ch, yc)| {
-            let o = ch * CHUNK;
-            for (i, yi) in yc.iter_mut().enumerate() {
-                let r = o + i;
-                *yi = (rp[r]..rp[r + 1]).map(|p| v[p] * x[c[p]]).sum();
-            }
-        });
-    }
-
-    /// `x = K_eᵀ y`.
-    fn apply_t(&self, y: &[f64], x: &mut [f64]) {
-        let (cp, r, v) = (self.csc.symbolic().col_ptr(), self.csc.symbolic().row_idx(), self.csc.val());
-        x.par_chunks_mut(CHUNK).enumerate().for_each(|(ch, xc)| {
-            let o = ch * CHUNK;
-            for (i, xi) in xc.iter_mut().enumerate() {
-                let j = o + i;
-                *xi = (cp[j]..cp[j + 1]).map(|p| v[p] * y[r[p]]).sum();
-            }
-        });
-    }
 }
 
 /// A contact's projector onto its first-order admissible moves at `v`, as a dense `nu × nu`
@@ -155,9 +113,11 @@ fn move_projector(cone: &ContactCone, v: &[f64], tol: f64) -> [f64; 9] {
 /// was where a round would not lower the imbalance's 2-norm; a grain with no admissible move keeps
 /// its own imbalance.
 pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceReport {
-    let e = EqRows::new(sys);
-    let (m, n) = (e.rows.len(), x.len());
-    let be: Vec<f64> = e.rows.iter().map(|&r| sys.b[r]).collect();
+    // K_e by rows and by columns.
+    let rows: Vec<usize> = (0..sys.rows.len()).filter(|&i| sys.rows[i].kind.is_equilibrium()).collect();
+    let e = WeightedOperator::from_csc(select_rows(sys.k.as_ref(), &rows, None).as_ref(), None);
+    let (m, n) = (rows.len(), x.len());
+    let be: Vec<f64> = rows.iter().map(|&r| sys.b[r]).collect();
     let scale = x.iter().fold(0.0f64, |a, v| a.max(v.abs())).max(f64::MIN_POSITIVE);
     let target = 1e-12 * scale;
     let mut r = vec![0.0; m];
@@ -167,7 +127,7 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
         r.iter().fold(0.0f64, |a, v| a.max(v.abs()))
     };
     let before = residual(x, &mut r);
-    let mut report = BalanceReport { before, after: before, rounds: 0, cg_iterations: 0, moved: 0.0, unbalanced_rows: 0 };
+    let mut report = BalanceReport { before, after: before, rounds: 0, cgls_iterations: 0, moved: 0.0, unbalanced_rows: 0 };
     let cu = &sys.contact_unknowns;
     let mut proj = vec![[0.0; 9]; cones.len()];
     let (mut t, mut q, mut res, mut sc) = (vec![0.0; n], vec![0.0; m], vec![0.0; m], vec![0.0; m]);
@@ -201,20 +161,19 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
         proj.par_iter_mut().zip(cones.par_iter()).zip(cu.par_iter()).for_each(|((pc, cone), &(f, nu))| *pc = move_projector(cone, &x[f..f + nu as usize], 1e-9 * scale));
         // diag(K_e P K_eᵀ), for Jacobi and to leave out rows with no admissible move.
         diag.par_iter_mut().enumerate().for_each(|(i, d)| {
-            let (p0, p1) = (e.csr.row_ptr[i], e.csr.row_ptr[i + 1]);
+            let (cols, vals) = e.row(i);
             let mut s = 0.0;
-            for a in p0..p1 {
-                let (ja, ca) = (e.csr.col[a], unknown_contact[e.csr.col[a]]);
+            for (&ja, &va) in cols.iter().zip(vals) {
+                let ca = unknown_contact[ja as usize];
                 if ca == usize::MAX {
                     // not a contact's: free
-                    s += e.csr.val[a] * e.csr.val[a];
+                    s += va * va;
                     continue;
                 }
                 let (f, nu) = (cu[ca].0, cu[ca].1 as usize);
-                for b in p0..p1 {
-                    let jb = e.csr.col[b];
-                    if unknown_contact[jb] == ca {
-                        s += e.csr.val[a] * proj[ca][(ja - f) * nu + (jb - f)] * e.csr.val[b];
+                for (&jb, &vb) in cols.iter().zip(vals) {
+                    if unknown_contact[jb as usize] == ca {
+                        s += va * proj[ca][(ja as usize - f) * nu + (jb as usize - f)] * vb;
                     }
                 }
             }
@@ -258,7 +217,7 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
             gamma = gamma_new;
             dirn.par_iter_mut().zip(&t).for_each(|(d, ti)| *d = ti + beta * *d);
         }
-        report.cg_iterations += its;
+        report.cgls_iterations += its;
         // δ = g (in the range of P), then back onto the cones.
         x_try.copy_from_slice(x);
         x_try.iter_mut().zip(&g).for_each(|(a, d)| *a += d);
@@ -282,4 +241,50 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
     }
     report.unbalanced_rows = r.iter().filter(|v| v.abs() > target).count();
     report
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mat(p: &[f64; 9], nu: usize, v: &[f64]) -> Vec<f64> {
+        (0..nu).map(|i| (0..nu).map(|k| p[i * nu + k] * v[k]).sum()).collect()
+    }
+
+    #[test]
+    fn move_projectors_span_the_first_order_admissible_moves() {
+        let a = [0.0, 0.0, 1.0];
+        let mu = 0.5;
+        let cone = ContactCone::Circular { a, mu };
+        // Sliding, |t| = μ s: P is the orthogonal projector onto the tangent plane, which holds the
+        // generator v itself and the azimuthal direction, and not the outward normal.
+        let v = [0.3, 0.4, 1.0];
+        let p = move_projector(&cone, &v, 1e-12);
+        // ∇(|t| − μ s) = t/|t| − μ a = (0.6, 0.8, −0.5).
+        let normal = [0.6, 0.8, -mu];
+        for (x, y) in mat(&p, 3, &v).iter().zip(&v) {
+            assert!((x - y).abs() < 1e-15);
+        }
+        let azimuth = [-0.8, 0.6, 0.0];
+        for (x, y) in mat(&p, 3, &azimuth).iter().zip(&azimuth) {
+            assert!((x - y).abs() < 1e-15);
+        }
+        assert!(mat(&p, 3, &normal).iter().all(|x| x.abs() < 1e-15));
+        for i in 0..3 {
+            for j in 0..3 {
+                assert!((p[i * 3 + j] - p[j * 3 + i]).abs() < 1e-15, "symmetric");
+            }
+        }
+        // Strictly inside: every move; at the apex: none.
+        assert_eq!(move_projector(&cone, &[0.1, 0.0, 1.0], 1e-12), [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        assert_eq!(move_projector(&cone, &[0.0, 0.0, 0.0], 1e-12), [0.0; 9]);
+        // Frictionless with a force: along the normal only; no tension on its plane: in the plane.
+        let ray = move_projector(&ContactCone::Ray { a }, &[0.0, 0.0, 2.0], 1e-12);
+        assert_eq!(ray, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        let half = move_projector(&ContactCone::HalfSpace { a }, &[1.0, 0.0, 0.0], 1e-12);
+        assert_eq!(half, [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+        // A smooth wall in compression moves freely; at zero it does not.
+        assert_eq!(move_projector(&ContactCone::NonPositive, &[-1.0], 1e-12)[0], 1.0);
+        assert_eq!(move_projector(&ContactCone::NonPositive, &[0.0], 1e-12)[0], 0.0);
+    }
 }

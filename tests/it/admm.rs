@@ -301,7 +301,7 @@ fn exact_balance_of_an_unfinished_admm_iterate_keeps_the_cones() {
         let xmax = x.iter().fold(0.0f64, |a, v| a.max(v.abs()));
         let moved = x.iter().zip(&out.x).fold(0.0f64, |a, (p, q)| a.max((p - q).abs()));
         let v = cone_violation(&fabric, &sys.forces(&x), mu);
-        eprintln!("{dim:?} {n} grains μ={mu:?}: imbalance {before:.1e} → {after:.1e} ({} rounds, {} CG steps), moved {moved:.1e}, cone violation {v:.1e}", rep.rounds, rep.cg_iterations);
+        eprintln!("{dim:?} {n} grains μ={mu:?}: imbalance {before:.1e} → {after:.1e} ({} rounds, {} CGLS steps), moved {moved:.1e}, cone violation {v:.1e}", rep.rounds, rep.cgls_iterations);
         assert!(before > 1e-7, "{dim:?}: already balanced ({before:.1e}): the test needs an unfinished iterate");
         assert!(after <= 1e-11 * xmax, "{dim:?}: still out of balance by {after:.2e}");
         assert!((rep.before - before).abs() <= 1e-12 && (rep.after - after).abs() <= 1e-12, "{rep:?}");
