@@ -12,59 +12,23 @@
 //! `swap` exchanges the stresses of pairs of grains (no magnitude).
 
 use grainforce::diagnostics::{fit_and_flag, FlagOptions};
-use grainforce::fabric::{Dim, GrainStresses};
+use grainforce::fabric::Dim;
 use grainforce::solve::{Method, SolveParams};
 use grainforce::synth::{generate, perturb_stresses, Noise, NoiseStd, SynthParams};
-use grainforce::tensor::{Mat3, Stress, Vec3, VOIGT, VOIGT_2D};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use grainforce::tensor::{Mat3, Stress, Vec3};
 
-fn corrupt(st: &mut GrainStresses, truth: &[Stress], dim: Dim, mode: &str, k: f64, s: f64, count: usize, seed: u64) -> Vec<usize> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let comps: &[(usize, usize)] = if dim == Dim::Two { &VOIGT_2D } else { &VOIGT };
-    let d = comps.len() as f64;
-    let mut pool: Vec<usize> = (0..st.stress.len()).filter(|&g| st.stress[g].is_some() && truth[g].norm() > 0.0).collect();
-    for i in 0..count {
-        let j = rng.random_range(i..pool.len());
-        pool.swap(i, j);
+#[path = "../tests/common/corrupt.rs"]
+mod corrupt;
+use corrupt::{corrupt, Mode};
+
+fn mode(name: &str) -> Mode {
+    match name {
+        "additive" => Mode::Additive,
+        "scale" => Mode::Scale,
+        "rotate" => Mode::Rotate,
+        "swap" => Mode::Swap,
+        other => panic!("unknown mode {other} (additive, scale, rotate or swap)"),
     }
-    let mut chosen = pool[..count].to_vec();
-    for &g in &chosen {
-        if mode == "swap" {
-            break;
-        }
-        let m = &mut st.stress[g].as_mut().unwrap().0;
-        match mode {
-            "additive" => {
-                for &(i, j) in comps {
-                    let e = if rng.random::<bool>() { k * s } else { -k * s };
-                    m[(i, j)] += e;
-                    if i != j {
-                        m[(j, i)] += e;
-                    }
-                }
-            }
-            "scale" => *m *= 1.0 + k * s * d.sqrt() / m.norm(),
-            "rotate" => {
-                let axis = if dim == Dim::Two { Vec3::z() } else { Vec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)) };
-                let dev = (*m - Mat3::identity() * (m.trace() / 3.0)).norm().max(1e-30);
-                let angle = (k * s * d.sqrt() / dev).min(std::f64::consts::FRAC_PI_2);
-                let r: Mat3 = *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle).matrix();
-                *m = r * *m * r.transpose();
-            }
-            other => panic!("unknown mode {other}"),
-        }
-    }
-    if mode == "swap" {
-        if chosen.len() % 2 == 1 {
-            chosen.pop();
-        }
-        for pair in chosen.chunks(2) {
-            st.stress.swap(pair[0], pair[1]);
-        }
-    }
-    chosen.sort_unstable();
-    chosen
 }
 
 fn main() {
@@ -87,8 +51,9 @@ fn main() {
                 (syn, p, s)
             })
             .collect();
-        for mode in &modes {
-            let mags: &[f64] = if mode == "swap" { &[0.0] } else { &[2.0, 5.0, 10.0, 20.0, 50.0] };
+        for name in &modes {
+            let mode_name = name.as_str();
+            let mags: &[f64] = if mode_name == "swap" { &[0.0] } else { &[2.0, 5.0, 10.0, 20.0, 50.0] };
             for &k in mags {
                 let t = std::time::Instant::now();
                 let (mut hit, mut bad_total, mut ff, mut good_total, mut solves) = (0usize, 0usize, 0usize, 0usize, 0usize);
@@ -96,7 +61,7 @@ fn main() {
                     let q = SynthParams { noise: Some(Noise { std: NoiseStd::Absolute(*s) }), ..p.clone() };
                     let mut st = perturb_stresses(syn, &q, 100 + i as u64).expect("noise");
                     let measured = st.stress.iter().flatten().count();
-                    let bad = corrupt(&mut st, &syn.true_stress, dim, mode, k, *s, n / 20, 200 + i as u64);
+                    let bad = corrupt(&mut st, &syn.true_stress, dim, mode(mode_name), k, *s, n / 20, 200 + i as u64);
                     let out = fit_and_flag(&syn.fabric, &st, &params, &FlagOptions { force_std: false, ..Default::default() }).expect("fit");
                     let flagged = out.flagged();
                     hit += bad.iter().filter(|g| flagged.contains(g)).count();
@@ -106,9 +71,9 @@ fn main() {
                     solves += out.iterations;
                 }
                 println!(
-                    "| {} | {n} | {mode} | {} | {:.3} | {:.4} | {:.1} | {:.1} |",
+                    "| {} | {n} | {mode_name} | {} | {:.3} | {:.4} | {:.1} | {:.1} |",
                     dim.n(),
-                    if mode == "swap" { "-".to_string() } else { format!("{k}") },
+                    if mode_name == "swap" { "-".to_string() } else { format!("{k}") },
                     hit as f64 / bad_total as f64,
                     ff as f64 / good_total as f64,
                     solves as f64 / packs.len() as f64,
