@@ -223,7 +223,7 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
     }
     let mu = Some(a.friction);
     let d = consensus::default_params();
-    let params = AdmmParams { max_iterations: a.max_iterations.unwrap_or(d.max_iterations), anderson_memory: a.anderson_memory.unwrap_or(d.anderson_memory), ..d };
+    let params = AdmmParams { max_iterations: a.max_iterations.unwrap_or(d.max_iterations), anderson_memory: a.anderson_memory.unwrap_or(d.anderson_memory), anderson_round: a.anderson_round.unwrap_or(d.anderson_round), ..d };
     println!(
         "grainforce bench --conic: 3D random packings (seed {}, equilibrium-only, noise {}), hard equilibrium + Coulomb cones μ = {}; {} rayon threads",
         a.seed,

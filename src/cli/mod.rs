@@ -379,6 +379,10 @@ pub struct BenchArgs {
     /// to measure what the acceleration gains).
     #[arg(long, value_name = "M")]
     pub anderson_memory: Option<usize>,
+    /// With --conic: ADMM steps per round of that acceleration (the default was picked at 10k
+    /// grains).
+    #[arg(long, value_name = "STEPS")]
+    pub anderson_round: Option<usize>,
 }
 
 /// Preconditioner of the iterative least-squares solve.
