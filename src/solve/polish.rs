@@ -11,7 +11,8 @@
 //! contact strictly inside, the cone's tangent plane at `x_c` for one on the cone's surface (sliding),
 //! nothing at the apex (open). With `P` the orthogonal projector onto those subspaces,
 //! `δ = P g` with `g` the minimum-norm solution of `K_e P g = b_e − K_e x`, by CGLS with the rows
-//! scaled by `diag(K_e P K_eᵀ)^(−1/2)` (least squares where a grain cannot be balanced); then every
+//! scaled grain by grain by `B_p^(−1/2)`, `B_p` the grain's block of `K_e P K_eᵀ` (its ≤ 6 balance
+//! rows against each other: block Jacobi; least squares where a grain cannot be balanced); then every
 //! contact is projected back onto its cone (a second-order change for a sliding one), and the
 //! step is repeated while the imbalance keeps falling. The correction is of the size of the primal
 //! residual, so the stress misfit moves by as little.
@@ -113,8 +114,16 @@ fn move_projector(cone: &ContactCone, v: &[f64], tol: f64) -> [f64; 9] {
 /// was where a round would not lower the imbalance's 2-norm; a grain with no admissible move keeps
 /// its own imbalance.
 pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceReport {
-    // K_e by rows and by columns.
-    let rows: Vec<usize> = (0..sys.rows.len()).filter(|&i| sys.rows[i].kind.is_equilibrium()).collect();
+    // K_e by rows and by columns, each grain's balance rows together (for the block scaling).
+    let mut rows: Vec<usize> = (0..sys.rows.len()).filter(|&i| sys.rows[i].kind.is_equilibrium()).collect();
+    rows.sort_by_key(|&i| (sys.rows[i].owner, i));
+    let mut groups: Vec<std::ops::Range<usize>> = Vec::new();
+    for (k, &i) in rows.iter().enumerate() {
+        match groups.last_mut() {
+            Some(g) if sys.rows[rows[g.start]].owner == sys.rows[i].owner => g.end = k + 1,
+            _ => groups.push(k..k + 1),
+        }
+    }
     let e = WeightedOperator::from_csc(select_rows(sys.k.as_ref(), &rows, None).as_ref(), None);
     let (m, n) = (rows.len(), x.len());
     let be: Vec<f64> = rows.iter().map(|&r| sys.b[r]).collect();
@@ -130,10 +139,11 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
     let mut report = BalanceReport { before, after: before, rounds: 0, cgls_iterations: 0, moved: 0.0, unbalanced_rows: 0 };
     let cu = &sys.contact_unknowns;
     let mut proj = vec![[0.0; 9]; cones.len()];
-    let (mut t, mut q, mut res, mut sc) = (vec![0.0; n], vec![0.0; m], vec![0.0; m], vec![0.0; m]);
+    let (mut t, mut q, mut res) = (vec![0.0; n], vec![0.0; m], vec![0.0; m]);
     let (mut g, mut dirn) = (vec![0.0; n], vec![0.0; n]);
     let mut x_try = x.to_vec();
-    let mut diag = vec![0.0; m];
+    let mut blocks: Vec<[f64; 36]> = vec![[0.0; 36]; groups.len()];
+    let mut raw = vec![0.0; m];
     let mut last = f64::INFINITY;
     let mut unknown_contact = vec![usize::MAX; n];
     for (c, &(f, nu)) in cu.iter().enumerate() {
@@ -159,35 +169,47 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
         }
         last = report.after;
         proj.par_iter_mut().zip(cones.par_iter()).zip(cu.par_iter()).for_each(|((pc, cone), &(f, nu))| *pc = move_projector(cone, &x[f..f + nu as usize], 1e-9 * scale));
-        // diag(K_e P K_eᵀ), for Jacobi and to leave out rows with no admissible move.
-        diag.par_iter_mut().enumerate().for_each(|(i, d)| {
-            let (cols, vals) = e.row(i);
+        // Each grain's block of K_e P K_eᵀ (its ≤ 6 balance rows against each other), then the
+        // row scaling S = B^(−1/2) block by block (block Jacobi), zero in the directions of a
+        // grain with no admissible move.
+        let entry = |a: usize, b: usize| {
+            let ((ca_, va_), (cb_, vb_)) = (e.row(a), e.row(b));
             let mut s = 0.0;
-            for (&ja, &va) in cols.iter().zip(vals) {
+            for (&ja, &va) in ca_.iter().zip(va_) {
                 let ca = unknown_contact[ja as usize];
-                if ca == usize::MAX {
-                    // not a contact's: free
-                    s += va * va;
-                    continue;
-                }
-                let (f, nu) = (cu[ca].0, cu[ca].1 as usize);
-                for (&jb, &vb) in cols.iter().zip(vals) {
-                    if unknown_contact[jb as usize] == ca {
+                for (&jb, &vb) in cb_.iter().zip(vb_) {
+                    if ca == usize::MAX {
+                        if jb == ja {
+                            s += va * vb;
+                        }
+                    } else if unknown_contact[jb as usize] == ca {
+                        let (f, nu) = (cu[ca].0, cu[ca].1 as usize);
                         s += va * proj[ca][(ja as usize - f) * nu + (jb as usize - f)] * vb;
                     }
                 }
             }
-            *d = s;
+            s
+        };
+        blocks.par_iter_mut().zip(groups.par_iter()).for_each(|(bl, g)| {
+            let k = g.len();
+            for a in 0..k {
+                for b in 0..=a {
+                    let v = entry(g.start + a, g.start + b);
+                    bl[a * k + b] = v;
+                    bl[b * k + a] = v;
+                }
+            }
         });
-        let dmax = diag.iter().fold(0.0f64, |a, &v| a.max(v));
-        // Row scaling S = diag(K_e P K_eᵀ)^(−1/2) (Jacobi), zero on rows with no admissible move.
-        sc.par_iter_mut().zip(&diag).for_each(|(si, &d)| *si = if d > 1e-12 * dmax { 1.0 / d.sqrt() } else { 0.0 });
+        let dmax = blocks.iter().zip(&groups).map(|(bl, g)| (0..g.len()).map(|a| bl[a * g.len() + a]).fold(0.0f64, f64::max)).fold(0.0f64, f64::max);
+        blocks.par_iter_mut().zip(groups.par_iter()).for_each(|(bl, g)| *bl = inverse_sqrt(bl, g.len(), 1e-12 * dmax));
         // CGLS on min ‖S(K_e P g − r)‖ from g = 0: the minimum-norm g (so δ = P g = g is the
         // smallest correction), and the least-squares one where some grain cannot be balanced.
         g.iter_mut().for_each(|v| *v = 0.0);
-        res.par_iter_mut().zip(&r).zip(&sc).for_each(|((si, ri), c)| *si = c * ri);
+        apply_blocks(&blocks, &groups, &r, &mut res);
+        // The unscaled residual r − K_e P g, for the stop.
+        let mut res_raw = r.clone();
         let grad = |res: &[f64], q: &mut Vec<f64>, u: &mut Vec<f64>, t: &mut Vec<f64>| {
-            q.par_iter_mut().zip(res).zip(&sc).for_each(|((qi, si), c)| *qi = c * si);
+            apply_blocks(&blocks, &groups, res, q);
             e.apply_t(q, u);
             apply_p(&proj, u, t);
             dot(t, t)
@@ -198,8 +220,8 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
         let mut its = 0;
         while its < CGLS_LIMIT && gamma > 1e-28 * gamma0 {
             its += 1;
-            e.apply(&dirn, &mut q);
-            q.par_iter_mut().zip(&sc).for_each(|(qi, c)| *qi *= c);
+            e.apply(&dirn, &mut raw);
+            apply_blocks(&blocks, &groups, &raw, &mut q);
             let qq = dot(&q, &q);
             if !(qq > 0.0) {
                 break;
@@ -207,8 +229,15 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
             let alpha = gamma / qq;
             g.par_iter_mut().zip(&dirn).for_each(|(a, b)| *a += alpha * b);
             res.par_iter_mut().zip(&q).for_each(|(a, b)| *a -= alpha * b);
-            // Well below the target, since the projection back onto the cones adds some.
-            let worst = res.par_iter().zip(&sc).map(|(si, &c)| if c > 0.0 { (si / c).abs() } else { 0.0 }).reduce(|| 0.0, f64::max);
+            res_raw.par_iter_mut().zip(&raw).for_each(|(a, b)| *a -= alpha * b);
+            // Well below the target, since the projection back onto the cones adds some. Rows
+            // that cannot move (all of a grain's directions without an admissible move) are
+            // not counted: the least-squares answer leaves them.
+            let worst = groups
+                .par_iter()
+                .zip(blocks.par_iter())
+                .map(|(gr, bl)| if bl.iter().any(|&v| v != 0.0) { res_raw[gr.clone()].iter().fold(0.0f64, |a, v| a.max(v.abs())) } else { 0.0 })
+                .reduce(|| 0.0, f64::max);
             if worst <= 0.1 * target {
                 break;
             }
@@ -243,12 +272,104 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
     report
 }
 
+/// `B^(−1/2)` of a symmetric positive semi-definite `k × k` block (row-major, `k ≤ 6`), with the
+/// eigen-directions whose eigenvalue is at most `floor` left out (a pseudo-inverse root).
+fn inverse_sqrt(b: &[f64; 36], k: usize, floor: f64) -> [f64; 36] {
+    let m = nalgebra::DMatrix::from_fn(k, k, |i, j| b[i * k + j]);
+    let eig = nalgebra::SymmetricEigen::new(m);
+    let mut out = [0.0; 36];
+    for (l, &lam) in eig.eigenvalues.iter().enumerate() {
+        if !(lam > floor) {
+            continue;
+        }
+        let f = 1.0 / lam.sqrt();
+        let v = eig.eigenvectors.column(l);
+        for i in 0..k {
+            for j in 0..k {
+                out[i * k + j] += f * v[i] * v[j];
+            }
+        }
+    }
+    out
+}
+
+/// `out = S v` for the block-diagonal `S` (`blocks[g]` over the rows `groups[g]`, which are
+/// consecutive and cover all rows), in parallel over runs of groups.
+fn apply_blocks(blocks: &[[f64; 36]], groups: &[std::ops::Range<usize>], v: &[f64], out: &mut [f64]) {
+    const RUN: usize = 1024;
+    let mut parts: Vec<(usize, &mut [f64])> = Vec::with_capacity(groups.len() / RUN + 1);
+    let mut rest = out;
+    for g0 in (0..groups.len()).step_by(RUN) {
+        let g1 = (g0 + RUN).min(groups.len());
+        let len = groups[g1 - 1].end - groups[g0].start;
+        let (head, tail) = rest.split_at_mut(len);
+        parts.push((g0, head));
+        rest = tail;
+    }
+    parts.into_par_iter().for_each(|(g0, o)| {
+        let base = groups[g0].start;
+        for (bl, g) in blocks[g0..].iter().zip(&groups[g0..]).take(RUN) {
+            let k = g.len();
+            for i in 0..k {
+                o[g.start - base + i] = (0..k).map(|j| bl[i * k + j] * v[g.start + j]).sum();
+            }
+        }
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn mat(p: &[f64; 9], nu: usize, v: &[f64]) -> Vec<f64> {
         (0..nu).map(|i| (0..nu).map(|k| p[i * nu + k] * v[k]).sum()).collect()
+    }
+
+    #[test]
+    fn block_scaling_whitens_each_grain_block() {
+        // A full-rank SPD 3×3 block: S B S = I. A rank-2 one (a direction with no admissible
+        // move): S B S is the projector onto its range, and S is zero on its null space.
+        let full = [4.0, 1.0, 0.0, 1.0, 3.0, 0.5, 0.0, 0.5, 2.0];
+        let singular = [1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 2.0]; // null space (1, −1, 0)/√2
+        let pad = |b: &[f64; 9]| {
+            let mut o = [0.0; 36];
+            o[..9].copy_from_slice(b);
+            o
+        };
+        let mul = |a: &[f64], b: &[f64]| -> Vec<f64> { (0..9).map(|ij| (0..3).map(|l| a[(ij / 3) * 3 + l] * b[l * 3 + ij % 3]).sum()).collect() };
+        let s = inverse_sqrt(&pad(&full), 3, 1e-12);
+        let sbs = mul(&mul(&s[..9], &full), &s[..9]);
+        for (ij, v) in sbs.iter().enumerate() {
+            assert!((v - if ij / 3 == ij % 3 { 1.0 } else { 0.0 }).abs() < 1e-14, "{sbs:?}");
+        }
+        let s = inverse_sqrt(&pad(&singular), 3, 1e-12);
+        let sbs = mul(&mul(&s[..9], &singular), &s[..9]);
+        let range = [0.5, 0.5, 0.0, 0.5, 0.5, 0.0, 0.0, 0.0, 1.0];
+        for (v, p) in sbs.iter().zip(&range) {
+            assert!((v - p).abs() < 1e-14, "{sbs:?}");
+        }
+        let null = [1.0, -1.0, 0.0];
+        assert!((0..3).all(|i| (0..3).map(|j| s[i * 3 + j] * null[j]).sum::<f64>().abs() < 1e-14));
+        // apply_blocks over more groups than one parallel run, with mixed sizes, against the
+        // block products written out.
+        let sizes: Vec<usize> = (0..2_500).map(|g| [6, 3, 6, 1][g % 4]).collect();
+        let mut groups = Vec::new();
+        let mut at = 0;
+        for &k in &sizes {
+            groups.push(at..at + k);
+            at += k;
+        }
+        let blocks: Vec<[f64; 36]> = (0..sizes.len()).map(|g| std::array::from_fn(|i| ((g * 36 + i) % 17) as f64 - 8.0)).collect();
+        let v: Vec<f64> = (0..at).map(|i| (i % 13) as f64 * 0.25 - 1.0).collect();
+        let mut out = vec![f64::NAN; at];
+        apply_blocks(&blocks, &groups, &v, &mut out);
+        for (bl, g) in blocks.iter().zip(&groups) {
+            let k = g.len();
+            for i in 0..k {
+                let want: f64 = (0..k).map(|j| bl[i * k + j] * v[g.start + j]).sum();
+                assert_eq!(out[g.start + i], want);
+            }
+        }
     }
 
     #[test]
