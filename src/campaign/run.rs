@@ -207,13 +207,10 @@ pub fn flag_rule(settings: &Settings) -> String {
 
 /// The per-increment network statistics, declared as extra variables of the results file.
 pub fn network_variables() -> Vec<ExtraVariable> {
-    let empty = crate::fabric::Fabric::new(crate::fabric::Dim::Three, Vec::new(), Vec::new(), Vec::new(), &crate::fabric::FabricSources::generated());
-    let stats = match empty {
-        Ok(f) => diagnostics::network_stats(&f, &[], &diagnostics::NetworkOptions::default()).scalars(),
-        Err(_) => Vec::new(),
-    };
-    let mut v: Vec<ExtraVariable> =
-        stats.into_iter().map(|s| ExtraVariable { name: s.name.to_string(), kind: ExtraKind::Increment, units: s.units.to_string(), long_name: s.long_name.to_string() }).collect();
+    let mut v: Vec<ExtraVariable> = diagnostics::network::NETWORK_SCALARS
+        .iter()
+        .map(|&(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() })
+        .collect();
     v.extend(GRAIN_FIT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Grain, units: u.to_string(), long_name: l.to_string() }));
     v
 }

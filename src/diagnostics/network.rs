@@ -79,29 +79,52 @@ pub struct NetworkScalar {
     pub long_name: &'static str,
 }
 
+/// Name, units (UDUNITS; "1" for dimensionless) and `long_name` of every scalar of
+/// [`NetworkStats::scalars`], in its order: what a results file declares before any increment is
+/// solved.
+pub const NETWORK_SCALARS: [(&str, &str, &str); 16] = [
+    ("coordination_number", "1", "mean number of contacts per grain"),
+    ("coordination_number_no_rattlers", "1", "mean number of force-carrying contacts per grain, rattlers removed"),
+    ("rattlers", "1", "number of grains with fewer than N_sd + 1 force-carrying contacts"),
+    ("fabric_xx", "1", "fabric tensor of contact normals, xx"),
+    ("fabric_yy", "1", "fabric tensor of contact normals, yy"),
+    ("fabric_zz", "1", "fabric tensor of contact normals, zz"),
+    ("fabric_yz", "1", "fabric tensor of contact normals, yz"),
+    ("fabric_xz", "1", "fabric tensor of contact normals, xz"),
+    ("fabric_xy", "1", "fabric tensor of contact normals, xy"),
+    ("mean_normal_force", "N", "mean normal force of compressive grain-grain contacts"),
+    ("normal_force_tail_decay", "1", "decay rate of the exponential tail of normal force over its mean"),
+    ("strong_contacts", "1", "contacts with normal force above the mean"),
+    ("weak_contacts", "1", "compressive contacts with normal force at most the mean"),
+    ("strong_stress_fraction", "1", "fraction of the mean stress carried by the strong network"),
+    ("mobilised_friction", "1", "mean of tangential over normal force"),
+    ("sliding_fraction", "1", "fraction of contacts with tangential over normal force near the friction coefficient"),
+];
+
 impl NetworkStats {
-    /// Every statistic as a scalar, for per-increment variables.
+    /// Every statistic as a scalar, for per-increment variables (names, units and long names
+    /// from [`NETWORK_SCALARS`]).
     pub fn scalars(&self) -> Vec<NetworkScalar> {
-        let s = |name, value, units, long_name| NetworkScalar { name, value, units, long_name };
         let f = &self.fabric;
-        vec![
-            s("coordination_number", self.coordination, "1", "mean number of contacts per grain"),
-            s("coordination_number_no_rattlers", self.coordination_no_rattlers, "1", "mean number of force-carrying contacts per grain, rattlers removed"),
-            s("rattlers", self.rattlers as f64, "1", "number of grains with fewer than N_sd + 1 force-carrying contacts"),
-            s("fabric_xx", f[(0, 0)], "1", "fabric tensor of contact normals, xx"),
-            s("fabric_yy", f[(1, 1)], "1", "fabric tensor of contact normals, yy"),
-            s("fabric_zz", f[(2, 2)], "1", "fabric tensor of contact normals, zz"),
-            s("fabric_yz", f[(1, 2)], "1", "fabric tensor of contact normals, yz"),
-            s("fabric_xz", f[(0, 2)], "1", "fabric tensor of contact normals, xz"),
-            s("fabric_xy", f[(0, 1)], "1", "fabric tensor of contact normals, xy"),
-            s("mean_normal_force", self.mean_normal_force, "N", "mean normal force of compressive grain-grain contacts"),
-            s("normal_force_tail_decay", self.tail_decay, "1", "decay rate of the exponential tail of normal force over its mean"),
-            s("strong_contacts", self.strong as f64, "1", "contacts with normal force above the mean"),
-            s("weak_contacts", self.weak as f64, "1", "compressive contacts with normal force at most the mean"),
-            s("strong_stress_fraction", self.strong_stress_fraction, "1", "fraction of the mean stress carried by the strong network"),
-            s("mobilised_friction", self.mobilised_friction, "1", "mean of tangential over normal force"),
-            s("sliding_fraction", self.sliding_fraction, "1", "fraction of contacts with tangential over normal force near the friction coefficient"),
-        ]
+        let values = [
+            self.coordination,
+            self.coordination_no_rattlers,
+            self.rattlers as f64,
+            f[(0, 0)],
+            f[(1, 1)],
+            f[(2, 2)],
+            f[(1, 2)],
+            f[(0, 2)],
+            f[(0, 1)],
+            self.mean_normal_force,
+            self.tail_decay,
+            self.strong as f64,
+            self.weak as f64,
+            self.strong_stress_fraction,
+            self.mobilised_friction,
+            self.sliding_fraction,
+        ];
+        NETWORK_SCALARS.iter().zip(values).map(|(&(name, units, long_name), value)| NetworkScalar { name, value, units, long_name }).collect()
     }
 }
 
