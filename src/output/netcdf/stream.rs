@@ -105,6 +105,14 @@ impl Open {
     }
 }
 
+/// The `grain` and `contact` coordinates of a union: sorted, each once.
+fn sort_union(grain_ids: &mut Vec<i64>, contacts: &mut Vec<ContactKey>) {
+    grain_ids.sort_unstable();
+    grain_ids.dedup();
+    contacts.sort();
+    contacts.dedup();
+}
+
 /// Reads the increments of `sources`, one at a time, into a new results file at `path` with the
 /// metadata `meta` and spatial dimension `dim`, atomically (a temporary file renamed into place;
 /// on any error `path` is untouched). The increments are written by increasing id whatever the
@@ -181,11 +189,8 @@ pub fn write_results_from(
                 );
             }
         }
-        grain_ids.sort_unstable();
-        grain_ids.dedup();
-        contacts.sort();
-        contacts.dedup();
     }
+    sort_union(&mut grain_ids, &mut contacts);
     let layout = Layout {
         meta,
         dim,
@@ -258,10 +263,7 @@ impl LiveResults {
         mut grain_ids: Vec<i64>,
         mut contacts: Vec<ContactKey>,
     ) -> Result<LiveResults, NetcdfError> {
-        grain_ids.sort_unstable();
-        grain_ids.dedup();
-        contacts.sort();
-        contacts.dedup();
+        sort_union(&mut grain_ids, &mut contacts);
         let layout = Layout {
             meta,
             dim,
