@@ -142,7 +142,11 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
     let (mut t, mut q, mut res) = (vec![0.0; n], vec![0.0; m], vec![0.0; m]);
     let (mut g, mut dirn) = (vec![0.0; n], vec![0.0; n]);
     let mut x_try = x.to_vec();
+    // Per grain: S = B^(−1/2) and R = B^(1/2) (pseudo-roots: R S is the projector onto the
+    // directions the admissible moves reach).
     let mut blocks: Vec<[f64; 36]> = vec![[0.0; 36]; groups.len()];
+    let mut roots: Vec<[f64; 36]> = vec![[0.0; 36]; groups.len()];
+    let mut visible = vec![0.0; m];
     let mut raw = vec![0.0; m];
     let mut last = f64::INFINITY;
     let mut unknown_contact = vec![usize::MAX; n];
@@ -201,13 +205,11 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
             }
         });
         let dmax = blocks.iter().zip(&groups).map(|(bl, g)| (0..g.len()).map(|a| bl[a * g.len() + a]).fold(0.0f64, f64::max)).fold(0.0f64, f64::max);
-        blocks.par_iter_mut().zip(groups.par_iter()).for_each(|(bl, g)| *bl = inverse_sqrt(bl, g.len(), 1e-12 * dmax));
+        blocks.par_iter_mut().zip(roots.par_iter_mut()).zip(groups.par_iter()).for_each(|((bl, rt), g)| (*bl, *rt) = roots_of(bl, g.len(), 1e-12 * dmax));
         // CGLS on min ‖S(K_e P g − r)‖ from g = 0: the minimum-norm g (so δ = P g = g is the
         // smallest correction), and the least-squares one where some grain cannot be balanced.
         g.iter_mut().for_each(|v| *v = 0.0);
         apply_blocks(&blocks, &groups, &r, &mut res);
-        // The unscaled residual r − K_e P g, for the stop.
-        let mut res_raw = r.clone();
         let grad = |res: &[f64], q: &mut Vec<f64>, u: &mut Vec<f64>, t: &mut Vec<f64>| {
             apply_blocks(&blocks, &groups, res, q);
             e.apply_t(q, u);
@@ -229,15 +231,11 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
             let alpha = gamma / qq;
             g.par_iter_mut().zip(&dirn).for_each(|(a, b)| *a += alpha * b);
             res.par_iter_mut().zip(&q).for_each(|(a, b)| *a -= alpha * b);
-            res_raw.par_iter_mut().zip(&raw).for_each(|(a, b)| *a -= alpha * b);
-            // Well below the target, since the projection back onto the cones adds some. Rows
-            // that cannot move (all of a grain's directions without an admissible move) are
-            // not counted: the least-squares answer leaves them.
-            let worst = groups
-                .par_iter()
-                .zip(blocks.par_iter())
-                .map(|(gr, bl)| if bl.iter().any(|&v| v != 0.0) { res_raw[gr.clone()].iter().fold(0.0f64, |a, v| a.max(v.abs())) } else { 0.0 })
-                .reduce(|| 0.0, f64::max);
+            // Well below the target, since the projection back onto the cones adds some. The
+            // imbalance is measured in the directions the moves reach (R S (r − K_e P g) = R res):
+            // the least-squares answer leaves the others.
+            apply_blocks(&roots, &groups, &res, &mut visible);
+            let worst = visible.par_iter().map(|v| v.abs()).reduce(|| 0.0, f64::max);
             if worst <= 0.1 * target {
                 break;
             }
@@ -272,25 +270,27 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
     report
 }
 
-/// `B^(−1/2)` of a symmetric positive semi-definite `k × k` block (row-major, `k ≤ 6`), with the
-/// eigen-directions whose eigenvalue is at most `floor` left out (a pseudo-inverse root).
-fn inverse_sqrt(b: &[f64; 36], k: usize, floor: f64) -> [f64; 36] {
+/// `(B^(−1/2), B^(1/2))` of a symmetric positive semi-definite `k × k` block (row-major,
+/// `k ≤ 6`), both over the eigen-directions whose eigenvalue is above `floor` only (pseudo-roots:
+/// their product is the projector onto those directions).
+fn roots_of(b: &[f64; 36], k: usize, floor: f64) -> ([f64; 36], [f64; 36]) {
     let m = nalgebra::DMatrix::from_fn(k, k, |i, j| b[i * k + j]);
     let eig = nalgebra::SymmetricEigen::new(m);
-    let mut out = [0.0; 36];
+    let (mut inv, mut root) = ([0.0; 36], [0.0; 36]);
     for (l, &lam) in eig.eigenvalues.iter().enumerate() {
         if !(lam > floor) {
             continue;
         }
-        let f = 1.0 / lam.sqrt();
+        let (fi, fr) = (1.0 / lam.sqrt(), lam.sqrt());
         let v = eig.eigenvectors.column(l);
         for i in 0..k {
             for j in 0..k {
-                out[i * k + j] += f * v[i] * v[j];
+                inv[i * k + j] += fi * v[i] * v[j];
+                root[i * k + j] += fr * v[i] * v[j];
             }
         }
     }
-    out
+    (inv, root)
 }
 
 /// `out = S v` for the block-diagonal `S` (`blocks[g]` over the rows `groups[g]`, which are
@@ -337,12 +337,14 @@ mod tests {
             o
         };
         let mul = |a: &[f64], b: &[f64]| -> Vec<f64> { (0..9).map(|ij| (0..3).map(|l| a[(ij / 3) * 3 + l] * b[l * 3 + ij % 3]).sum()).collect() };
-        let s = inverse_sqrt(&pad(&full), 3, 1e-12);
+        let (s, r) = roots_of(&pad(&full), 3, 1e-12);
+        let rr = mul(&r[..9], &r[..9]);
+        assert!(rr.iter().zip(&full).all(|(a, b)| (a - b).abs() < 1e-13), "R² = B: {rr:?}");
         let sbs = mul(&mul(&s[..9], &full), &s[..9]);
         for (ij, v) in sbs.iter().enumerate() {
             assert!((v - if ij / 3 == ij % 3 { 1.0 } else { 0.0 }).abs() < 1e-14, "{sbs:?}");
         }
-        let s = inverse_sqrt(&pad(&singular), 3, 1e-12);
+        let (s, r) = roots_of(&pad(&singular), 3, 1e-12);
         let sbs = mul(&mul(&s[..9], &singular), &s[..9]);
         let range = [0.5, 0.5, 0.0, 0.5, 0.5, 0.0, 0.0, 0.0, 1.0];
         for (v, p) in sbs.iter().zip(&range) {
@@ -350,6 +352,9 @@ mod tests {
         }
         let null = [1.0, -1.0, 0.0];
         assert!((0..3).all(|i| (0..3).map(|j| s[i * 3 + j] * null[j]).sum::<f64>().abs() < 1e-14));
+        // R S is that projector too: the imbalance the moves can reach.
+        let rs = mul(&r[..9], &s[..9]);
+        assert!(rs.iter().zip(&range).all(|(a, b)| (a - b).abs() < 1e-14), "{rs:?}");
         // apply_blocks over more groups than one parallel run, with mixed sizes, against the
         // block products written out.
         let sizes: Vec<usize> = (0..2_500).map(|g| [6, 3, 6, 1][g % 4]).collect();
