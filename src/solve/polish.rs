@@ -124,6 +124,8 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
             _ => groups.push(k..k + 1),
         }
     }
+    // A grain has at most 3 force and 3 moment rows: the blocks below are 6 × 6 at most.
+    debug_assert!(groups.iter().all(|g| g.len() <= 6));
     let e = WeightedOperator::from_csc(select_rows(sys.k.as_ref(), &rows, None).as_ref(), None);
     let (m, n) = (rows.len(), x.len());
     let be: Vec<f64> = rows.iter().map(|&r| sys.b[r]).collect();

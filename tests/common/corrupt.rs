@@ -9,8 +9,7 @@ use rand_chacha::ChaCha8Rng;
 
 /// How a grain's measurement is corrupted (the list), with a magnitude in units of the
 /// noise std `s`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[allow(dead_code)] // each user builds only the modes it runs
+#[derive(Debug, Clone, Copy)]
 pub enum Mode {
     /// `±k s` on every independent component.
     Additive,
