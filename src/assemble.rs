@@ -124,6 +124,10 @@ impl Counts {
 pub struct AssembleParams {
     /// Force scale `F` in N; `None` = from the data (median of `‖σ_p‖ V_p / L_p`).
     pub force_scale: Option<f64>,
+    /// [`System::weight_std`] (scaled units of a system with the same force scale); `None` = the
+    /// median measured row std. A re-solve of the same fabric that drops some grains' stresses
+    /// keeps the first solve's, so that every row it keeps has the same weight.
+    pub weight_std: Option<f64>,
 }
 
 /// The assembled, scaled system.
@@ -146,6 +150,10 @@ pub struct System {
     pub row_std: Vec<Option<f64>>,
     /// `F`, N.
     pub force_scale: f64,
+    /// The row std that weighs 1 under [`crate::solve::Weighting::Measurement`] (scaled units):
+    /// the median of [`System::row_std`] unless [`AssembleParams::weight_std`] set it; `None` if
+    /// no row has a std.
+    pub weight_std: Option<f64>,
     /// First unknown of each contact and how many it has (0 if fully prescribed).
     pub contact_unknowns: Vec<(usize, u8)>,
     /// The direction each unknown acts along, in N per scaled unit (unit vector × `F`).
@@ -466,6 +474,7 @@ pub fn assemble(fabric: &Fabric, stresses: &GrainStresses, params: &AssemblePara
     let ncols = unknowns.len();
     let symbolic = SymbolicSparseColMat::new_checked(nrows, ncols, col_ptr, None, row_idx);
     let k = SparseColMat::new(symbolic, vals);
+    let weight_std = params.weight_std.or_else(|| crate::fabric::median(&mut row_std.iter().flatten().copied().collect::<Vec<f64>>()));
     System {
         dim,
         k,
@@ -475,6 +484,7 @@ pub fn assemble(fabric: &Fabric, stresses: &GrainStresses, params: &AssemblePara
         row_scale,
         row_std,
         force_scale,
+        weight_std,
         contact_unknowns,
         directions,
         prescribed_force,

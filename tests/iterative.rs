@@ -131,7 +131,7 @@ fn preconditioner_reuse_gives_the_fresh_answer() {
     let reused = IterativeSystem::new(&sys1, &w, &params);
     // A new measurement on the same fabric: same K (same force scale), new b.
     let st2 = grainforce::synth::perturb_stresses(&syn, &p, 99).unwrap();
-    let sys2 = assemble(&syn.fabric, &st2, &AssembleParams { force_scale: Some(sys1.force_scale) });
+    let sys2 = assemble(&syn.fabric, &st2, &AssembleParams { force_scale: Some(sys1.force_scale), ..Default::default() });
     assert_ne!(sys1.b, sys2.b);
     let a = reused.solve(&sys2.b);
     let fresh = lsq_iterative(&sys2, &w, &params);

@@ -185,12 +185,11 @@ fn influence_and_prediction_match_explicit_re_solves() {
     // For a flagged grain g: (1) reinstating its stress rows by an explicit re-solve changes ⟨σ⟩
     // by the reported influence (Woodbury); (2) with equal stds the equilibrium estimator is a
     // projection, so g's prediction statistic equals its deletion statistic when present.
-    // Exact when the weights do not move: `row_weights` normalises by the median measured std,
-    // which shifts when a grain is reinstated, and that changes the weight of the boundary-total
-    // rows (which have none) relative to the stress rows. Without known boundary totals the
-    // equilibrium estimator is invariant to that common factor.
-    let (mut syn, p, s) = packing(Dim::Two, 200, 61);
-    syn.fabric.boundaries.iter_mut().for_each(|b| b.total_force = None);
+    // Exact because the re-solve keeps the weights of `out`'s system (`weight_std`): normalised
+    // by the median of its own measured stds, the boundary-total rows (which have none) would
+    // change weight relative to the stress rows.
+    let (syn, p, s) = packing(Dim::Two, 200, 61);
+    assert!(syn.fabric.boundaries.iter().any(|b| b.total_force.is_some()), "known boundary totals");
     let mut st = noisy(&syn, &p, s, 62);
     corrupt(&mut st, &syn.true_stress, Dim::Two, Mode::Additive, 20.0, s, 6, 63);
     let vol = syn.volume;
@@ -198,7 +197,7 @@ fn influence_and_prediction_match_explicit_re_solves() {
     let out = fit_and_flag(&syn.fabric, &st, &pm, &FlagOptions { force_std: false, volume: Some(vol), ..Default::default() }).unwrap();
     let flagged = out.flagged();
     assert!(!flagged.is_empty());
-    let ap = grainforce::assemble::AssembleParams { force_scale: Some(out.system.force_scale) };
+    let ap = grainforce::assemble::AssembleParams { force_scale: Some(out.system.force_scale), weight_std: out.system.weight_std };
     let base = grainforce::diagnostics::macro_stress_reconstructed(&syn.fabric, &out.solution.forces, vol);
     for &g in flagged.iter().take(3) {
         let mut st_g = st.clone();

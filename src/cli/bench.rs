@@ -114,7 +114,7 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
         let b2 = match noise {
             Some(_) => {
                 let st2 = perturb_stresses(&syn, &p, a.seed + 1000).map_err(CliError::failed)?;
-                assemble(&syn.fabric, &st2, &AssembleParams { force_scale: Some(sys.force_scale) }).b
+                assemble(&syn.fabric, &st2, &AssembleParams { force_scale: Some(sys.force_scale), ..Default::default() }).b
             }
             None => sys.b.iter().map(|v| v * 1.01).collect(),
         };

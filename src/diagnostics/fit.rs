@@ -44,6 +44,14 @@
 //! the hat matrix is not local (leverages ≈ 0.85, so `I − P_GG` is small and sensitive), and even
 //! two-contact patches underestimated `χ²` by 32 % on average (67 % for the grain alone).
 //!
+//! # Re-solves without the flagged grains
+//! Every solve after the first keeps the first's force scale and row weights
+//! ([`AssembleParams::weight_std`]), so its `A` is the first one's `A₀` minus the removed stress
+//! rows, `A = A₀ − U Uᵀ` (`U` their weighted rows as columns; `γ` is kept too). While they are at
+//! most [`MAX_DOWNDATE_ROWS`], `A⁻¹ = A₀⁻¹ + Z S⁻¹ Zᵀ` (Woodbury, `Z = A₀⁻¹ U`, `S = I − UᵀZ`)
+//! replaces the factorisation: one factor per increment, whatever the number of flagging rounds.
+//! (The refinement steps of `T` run on the reduced operator itself.)
+//!
 //! # Leave-one-grain-out influence
 //! Reinstating the stress rows G of a flagged grain changes the solution by (Woodbury, valid for
 //! both `T`s) `Δx = T U (I + Uᵀ T U)⁻¹ ρ_G` with `U = K_Gᵀ W_G`; the influence is the change
@@ -57,6 +65,7 @@
 use faer::sparse::SparseColMat;
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use rayon::prelude::*;
+use std::sync::Arc;
 
 use super::stats::{chi2_quantile, chi2_sf};
 use crate::assemble::{assemble, AssembleParams, RowKind, System};
@@ -265,10 +274,58 @@ struct Linear {
     med_std: Option<f64>,
     /// Rows of `K`.
     csr: Csr,
-    /// Cholesky factor of `A` (below).
-    chol: Chol,
+    /// `A⁻¹` (below).
+    inverse: Inverse,
     op: Op,
 }
+
+/// How `A⁻¹` is applied.
+enum Inverse {
+    /// With the factor of `A`.
+    Factor(Arc<Chol>),
+    /// With the factor of an `A₀ = A + U Uᵀ` ([`Linear::downdated`]): `A₀⁻¹ X + Z S⁻¹ (Uᵀ A₀⁻¹ X)`.
+    Downdated {
+        base: Arc<Chol>,
+        /// The columns of `U` (sparse).
+        u: Vec<Vec<(usize, f64)>>,
+        /// `Z = A₀⁻¹ U`.
+        z: Mat<f64>,
+        /// `S⁻¹`.
+        s_inv: Mat<f64>,
+    },
+}
+
+impl Inverse {
+    fn solve(&self, mut x: MatMut<'_, f64>) {
+        match self {
+            Inverse::Factor(chol) => chol.solve(x),
+            Inverse::Downdated { base, u, z, s_inv } => {
+                base.solve(x.as_mut());
+                let k = x.ncols();
+                let c = Mat::<f64>::from_fn(u.len(), k, |a, j| u[a].iter().map(|&(i, v)| v * x[(i, j)]).sum());
+                let d = s_inv * &c;
+                faer::linalg::matmul::matmul(x, faer::Accum::Add, z.as_ref(), d.as_ref(), 1.0, Par::Seq);
+            }
+        }
+    }
+}
+
+/// What [`Linear::downdated`] reuses of the first solve: its factor of `A₀`, and `γ` (0 for
+/// least squares).
+struct Base {
+    chol: Arc<Chol>,
+    gamma: f64,
+}
+
+/// The flagged grains' stress rows are removed by a downdate of the first factor
+/// ([`Linear::downdated`]) while they are at most this many (≈ 64 grains in 3D; `Z` is then
+/// `n × 384`, the cost of 384 triangular solve pairs against a new factorisation); beyond, the
+/// system is factorised anew.
+const MAX_DOWNDATE_ROWS: usize = 384;
+
+/// An eigenvalue of `S` at or below this (a removed row of leverage ≥ 1 − 1e-10) means the
+/// downdated system has lost the rank.
+const DOWNDATE_RANK_TOL: f64 = 1e-10;
 
 /// How `T` is applied with the factor of `A`.
 enum Op {
@@ -290,12 +347,15 @@ struct Chol {
 }
 
 impl Chol {
+    /// The numeric factorisation runs on the rayon pool (faer's parallel supernodal `LLᵀ` gives
+    /// the sequential one's bits: checked on a 10k-grain normal matrix, 1.2× faster on 2 cores).
     fn new(h: SparseColMatRef<'_, usize, f64>) -> Option<Chol> {
+        let par = Par::rayon(0);
         let symbolic = factorize_symbolic_cholesky(h.symbolic(), Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default()).ok()?;
         let mut values = vec![0.0; symbolic.len_val()];
-        let mut mem = MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()));
+        let mut mem = MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()));
         symbolic
-            .factorize_numeric_llt(&mut values, h, Side::Upper, LltRegularization { dynamic_regularization_delta: 0.0, dynamic_regularization_epsilon: 0.0 }, Par::Seq, MemStack::new(&mut mem), Default::default())
+            .factorize_numeric_llt(&mut values, h, Side::Upper, LltRegularization { dynamic_regularization_delta: 0.0, dynamic_regularization_epsilon: 0.0 }, par, MemStack::new(&mut mem), Default::default())
             .ok()?;
         Some(Chol { symbolic, values })
     }
@@ -325,7 +385,65 @@ fn col(m: &Mat<f64>, j: usize) -> &[f64] {
 }
 
 impl Linear {
+    /// `T` of `sys` with its own factorisation.
     fn new(sys: &System, params: &SolveParams) -> Result<Linear, SolveError> {
+        Self::build(sys, params, None)
+    }
+
+    /// `T` of `sys`, which is `base`'s system without the stress rows `removed` (weighted rows of
+    /// `K`, `w_i k_i`, with the weights both systems give them), by a low-rank downdate of
+    /// `base`'s factor instead of a new factorisation: `A = A₀ − U Uᵀ` with `U` the removed rows
+    /// as columns, so (Woodbury) `A⁻¹ = A₀⁻¹ + Z S⁻¹ Zᵀ`, `Z = A₀⁻¹ U`, `S = I − Uᵀ Z`
+    /// (`S`'s eigenvalues are one minus the leverages of the removed rows in `base`'s fit: one
+    /// that reaches 1 means `sys` lost the rank). Exact only if every row `sys` keeps has the
+    /// weight it had in `base` (the same [`System::weight_std`]) and the same penalty `γ`.
+    fn downdated(sys: &System, params: &SolveParams, base: &Base, removed: &[Vec<(usize, f64)>]) -> Result<Linear, SolveError> {
+        let n = sys.unknowns.len();
+        let r = removed.len();
+        if r == 0 {
+            // Only grains without rows (rattlers) were removed: `A = A₀`.
+            return Self::build(sys, params, Some((Inverse::Factor(base.chol.clone()), base.gamma)));
+        }
+        // Z = A₀⁻¹ U, in blocks of columns.
+        let mut z = Mat::<f64>::zeros(n, r);
+        z.par_col_chunks_mut(BLOCK).enumerate().for_each(|(blk, mut zc)| {
+            for c in 0..zc.ncols() {
+                for &(j, v) in &removed[blk * BLOCK + c] {
+                    zc[(j, c)] = v;
+                }
+            }
+            base.chol.solve(zc);
+        });
+        let mut s = DMatrix::<f64>::identity(r, r);
+        for a in 0..r {
+            for b in 0..r {
+                s[(a, b)] -= removed[a].iter().map(|&(j, v)| v * z[(j, b)]).sum::<f64>();
+            }
+        }
+        let s = (&s + s.transpose()) * 0.5;
+        let eig = SymmetricEigen::new(s);
+        if eig.eigenvalues.iter().any(|&l| l <= DOWNDATE_RANK_TOL) {
+            return Err(rank_error(sys, "downdated normal-matrix"));
+        }
+        let inv_l = DMatrix::from_diagonal(&eig.eigenvalues.map(|l| 1.0 / l));
+        let s_inv = &eig.eigenvectors * inv_l * eig.eigenvectors.transpose();
+        let s_inv = Mat::<f64>::from_fn(r, r, |a, b| s_inv[(a, b)]);
+        let inverse = Inverse::Downdated { base: base.chol.clone(), u: removed.to_vec(), z, s_inv };
+        Self::build(sys, params, Some((inverse, base.gamma)))
+    }
+
+    /// What a later system with fewer stress rows reuses of this one ([`Linear::downdated`]).
+    fn base(&self) -> Option<Base> {
+        let Inverse::Factor(chol) = &self.inverse else { return None };
+        let gamma = match &self.op {
+            Op::Normal { .. } => 0.0,
+            Op::Penalty { gamma, .. } => *gamma,
+        };
+        Some(Base { chol: chol.clone(), gamma })
+    }
+
+    /// The weighted rows, and the factor (or the given inverse with the given `γ`).
+    fn build(sys: &System, params: &SolveParams, given: Option<(Inverse, f64)>) -> Result<Linear, SolveError> {
         let n = sys.unknowns.len();
         let w = row_weights(sys, params.weighting);
         let (eq_rows, st_rows) = sys.split_rows();
@@ -334,30 +452,42 @@ impl Linear {
             s_pos[r] = k;
         }
         let ws_ks = select_rows(sys.k.as_ref(), &st_rows, Some(&w));
-        let mut stds: Vec<f64> = sys.row_std.iter().flatten().copied().collect();
-        let med_std = crate::fabric::median(&mut stds);
+        let med_std = sys.weight_std;
         let c = med_std.unwrap_or(1.0);
         let d = st_rows.iter().map(|&r| (w[r] * sys.row_std[r].unwrap_or(c)).powi(2)).collect();
         let csr = Csr::from_csc(sys.k.as_ref());
         let all: Vec<usize> = (0..sys.rows.len()).collect();
-        let (chol, op) = match params.method {
+        let (inverse, op) = match params.method {
             Method::LeastSquares => {
                 let kw = select_rows(sys.k.as_ref(), &all, Some(&w));
-                let chol = Chol::new(normal_upper(kw.as_ref(), None, 0.0).as_ref()).ok_or_else(|| rank_error(sys, "normal-matrix"))?;
-                (chol, Op::Normal { kw })
+                let inverse = match given {
+                    Some((inv, _)) => inv,
+                    None => Inverse::Factor(Arc::new(Chol::new(normal_upper(kw.as_ref(), None, 0.0).as_ref()).ok_or_else(|| rank_error(sys, "normal-matrix"))?)),
+                };
+                (inverse, Op::Normal { kw })
             }
             Method::Equilibrium | Method::Conic { .. } => {
                 let ke = select_rows(sys.k.as_ref(), &eq_rows, None);
-                let hs = normal_upper(ws_ks.as_ref(), None, 0.0);
-                let scale = (0..n).map(|j| diag_of(&hs, j)).fold(0.0f64, f64::max).max(f64::MIN_POSITIVE);
-                let gamma = 1e8 * scale;
-                let wp: Vec<f64> = (0..sys.rows.len()).map(|i| if s_pos[i] == usize::MAX { gamma.sqrt() } else { w[i] }).collect();
-                let kp = select_rows(sys.k.as_ref(), &all, Some(&wp));
-                let chol = Chol::new(normal_upper(kp.as_ref(), None, 0.0).as_ref()).ok_or_else(|| rank_error(sys, "penalty-matrix"))?;
-                (chol, Op::Penalty { ke, gamma })
+                match given {
+                    Some((inv, gamma)) => (inv, Op::Penalty { ke, gamma }),
+                    None => {
+                        let hs = normal_upper(ws_ks.as_ref(), None, 0.0);
+                        let scale = (0..n).map(|j| diag_of(&hs, j)).fold(0.0f64, f64::max).max(f64::MIN_POSITIVE);
+                        let gamma = 1e8 * scale;
+                        let wp: Vec<f64> = (0..sys.rows.len()).map(|i| if s_pos[i] == usize::MAX { gamma.sqrt() } else { w[i] }).collect();
+                        let kp = select_rows(sys.k.as_ref(), &all, Some(&wp));
+                        let chol = Chol::new(normal_upper(kp.as_ref(), None, 0.0).as_ref()).ok_or_else(|| rank_error(sys, "penalty-matrix"))?;
+                        (Inverse::Factor(Arc::new(chol)), Op::Penalty { ke, gamma })
+                    }
+                }
             }
         };
-        Ok(Linear { n, w, s_pos, ws_ks, d, med_std, csr, chol, op })
+        Ok(Linear { n, w, s_pos, ws_ks, d, med_std, csr, inverse, op })
+    }
+
+    /// `A⁻¹ X` for the columns of `x`, in place.
+    fn solve_a(&self, x: MatMut<'_, f64>) {
+        self.inverse.solve(x);
     }
 
     /// `T V` for the columns of `v` (n × k), in place, to working accuracy.
@@ -366,7 +496,7 @@ impl Linear {
         match &self.op {
             Op::Normal { kw } => {
                 let rhs = v.clone();
-                self.chol.solve(v.as_mut());
+                self.solve_a(v.as_mut());
                 // One refinement step on H = (WK)ᵀ(WK) itself.
                 let mut r = Mat::<f64>::zeros(self.n, k);
                 for j in 0..k {
@@ -375,7 +505,7 @@ impl Linear {
                         r[(i, j)] = rhs[(i, j)] - hx[i];
                     }
                 }
-                self.chol.solve(r.as_mut());
+                self.solve_a(r.as_mut());
                 *v += &r;
             }
             Op::Penalty { ke, gamma } => {
@@ -407,11 +537,13 @@ impl Linear {
         }
     }
 
-    /// `T V` to ~1e-8 relative (simulated noise for [`Leverage::Sampled`] needs no more): no
-    /// refinement step, and the augmented Lagrangian stopped at 1e-9.
+    /// `T V` without refinement (simulated noise for [`Leverage::Sampled`] needs no more): to
+    /// ~1e-13 relative for least squares; for the equilibrium estimator, whose penalty matrix is
+    /// stiff, the augmented Lagrangian stopped at 1e-9 leaves ~1e-5 (measured on 200 grains), far
+    /// below the `1/√s` sampling error of the covariances it feeds.
     fn t_rough(&self, v: &mut Mat<f64>) {
         match &self.op {
-            Op::Normal { .. } => self.chol.solve(v.as_mut()),
+            Op::Normal { .. } => self.solve_a(v.as_mut()),
             Op::Penalty { ke, gamma } => {
                 let zero = Mat::<f64>::zeros(ke.nrows(), v.ncols());
                 *v = self.al_to(ke, *gamma, v, &zero, 1e-9).0;
@@ -439,7 +571,7 @@ impl Linear {
                     b[(i, j)] -= kl[i];
                 }
             }
-            self.chol.solve(b.as_mut());
+            self.solve_a(b.as_mut());
             x = b;
             let mut worst = 0.0f64;
             for j in 0..k {
@@ -829,9 +961,19 @@ fn force_change(sys: &System, dx: &[f64]) -> Vec<Vec3> {
 /// Solves, measures the fit of every grain, and (with `opts.flag`) flags mis-measured grains and
 /// re-solves without their stress rows until the flagged set no longer changes (module docs).
 pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolveParams, opts: &FlagOptions) -> Result<FitOutcome, SolveError> {
+    fit_and_flag_with(fabric, stresses, params, opts, MAX_DOWNDATE_ROWS)
+}
+
+/// [`fit_and_flag`], downdating the first factor for at most `max_downdate_rows` removed rows.
+fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolveParams, opts: &FlagOptions, max_downdate_rows: usize) -> Result<FitOutcome, SolveError> {
     let ng = fabric.grains.len();
     let full = assemble(fabric, stresses, &opts.assemble);
-    let ap = AssembleParams { force_scale: Some(full.force_scale) };
+    // Later solves keep the first's force scale and row weights, so that a system without some
+    // grains' stress rows is the first one minus those rows (and its factor a downdate).
+    let ap = AssembleParams { force_scale: Some(full.force_scale), weight_std: full.weight_std };
+    let full_rows = stress_rows(&full, ng);
+    let full_w = row_weights(&full, params.weighting);
+    let mut base: Option<Base> = None;
     let full_csr = Csr::from_csc(full.k.as_ref());
     let measured: Vec<bool> = stresses.stress.iter().map(Option::is_some).collect();
     let all_std = (0..ng).filter(|&g| measured[g]).all(|g| stresses.std[g].is_some());
@@ -869,12 +1011,21 @@ pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePar
             if it > 0 {
                 sol.rank = first_rank.clone();
             }
-            Linear::new(&sys, params).map(|lin| (sol, lin))
+            let removed: Vec<Vec<(usize, f64)>> = (0..ng)
+                .filter(|&g| flagged[g])
+                .flat_map(|g| full_rows[g].iter().map(|&i| (full_csr.row_ptr[i]..full_csr.row_ptr[i + 1]).map(|q| (full_csr.col[q], full_w[i] * full_csr.val[q])).collect()))
+                .collect();
+            match &base {
+                Some(b) if removed.len() <= max_downdate_rows => Linear::downdated(&sys, params, b, &removed),
+                _ => Linear::new(&sys, params),
+            }
+            .map(|lin| (sol, lin))
         });
         let (sol, lin) = match attempt {
             Ok(v) => {
                 if it == 0 {
                     first_rank = v.0.rank.clone();
+                    base = v.1.base();
                 }
                 v
             }
@@ -1015,6 +1166,119 @@ mod tests {
         assert!(s.contains("1e-3") && s.contains("iterated"), "{s}");
         let s = FlagRule::MedianMad { k_mad: 3.5 }.describe("x", false);
         assert!(s.contains("3.5") && s.contains("single pass"), "{s}");
+    }
+
+    /// A 3D packing with exact forces, 1 % noise, and `bad` grains corrupted by 30 stds.
+    fn corrupted_packing(n: usize, bad: usize) -> (crate::synth::Synthetic, GrainStresses) {
+        use crate::synth::{generate, perturb_stresses, Admissibility, Noise, NoiseStd, SynthParams};
+        let p = SynthParams { dim: Dim::Three, n_grains: n, seed: 5, boundary_stress: Mat3::from_diagonal(&Vec3::new(-1e5, -1.6e5, -1e5)), admissibility: Admissibility::Exact, ..Default::default() };
+        let syn = generate(&p).expect("packing");
+        let norms: Vec<f64> = syn.true_stress.iter().map(Stress::norm).filter(|v| *v > 0.0).collect();
+        let sd = 0.01 * norms.iter().sum::<f64>() / norms.len() as f64;
+        let q = SynthParams { noise: Some(Noise { std: NoiseStd::Absolute(sd) }), ..p };
+        let mut st = perturb_stresses(&syn, &q, 6).expect("noise");
+        let with_contacts: Vec<usize> = (0..n).filter(|&g| st.stress[g].is_some() && syn.true_stress[g].norm() > 0.0).collect();
+        for k in 0..bad {
+            let g = with_contacts[(k * 37 + 11) % with_contacts.len()];
+            let s = st.stress[g].expect("measured");
+            st.stress[g] = Some(Stress(s.0 + Mat3::from_diagonal(&Vec3::new(30.0 * sd, -30.0 * sd, 30.0 * sd))));
+        }
+        (syn, st)
+    }
+
+    /// The re-solves without the flagged grains' stress rows downdate the first factor
+    /// (Woodbury) instead of factorising anew: the same operator, so the same flags and the same
+    /// statistics, for both estimators and both ways of computing the leverages.
+    #[test]
+    fn downdated_re_solves_give_the_refactorised_answer() {
+        let (syn, st) = corrupted_packing(150, 3);
+        for method in [Method::LeastSquares, Method::Equilibrium] {
+            let params = SolveParams { method, ..Default::default() };
+            for leverage in [Leverage::Exact, Leverage::Sampled { samples: 64, seed: 3 }] {
+                // The force std (one solve per unknown) in one case only: the test's cost.
+                let force_std = method == Method::Equilibrium && matches!(leverage, Leverage::Sampled { .. });
+                let opts = FlagOptions { leverage, force_std, ..Default::default() };
+                let down = fit_and_flag_with(&syn.fabric, &st, &params, &opts, MAX_DOWNDATE_ROWS).expect("downdated");
+                let fresh = fit_and_flag_with(&syn.fabric, &st, &params, &opts, 0).expect("refactorised");
+                assert!(down.iterations >= 2 && !down.flagged().is_empty(), "{method}: {:?}", down.flagged_per_iteration);
+                assert_eq!(down.flagged_per_iteration, fresh.flagged_per_iteration, "{method} {leverage:?}");
+                assert_eq!(down.flagged(), fresh.flagged());
+                assert_eq!(down.solution.x, fresh.solution.x, "the solve itself does not use the factor");
+                let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1e-300);
+                // The sampled blocks of the equilibrium estimator use the rough `T`, good to ~1e-5
+                // either way (far below the 1/√s sampling error); everything else to working accuracy.
+                let tol = if matches!((method, leverage), (Method::Equilibrium, Leverage::Sampled { .. })) { 1e-4 } else { 1e-7 };
+                for (g, (a, b)) in down.grains.iter().zip(&fresh.grains).enumerate() {
+                    assert_eq!(a.dof, b.dof, "grain {g}");
+                    if let (Some(x), Some(y)) = (a.chi2, b.chi2) {
+                        assert!(rel(x, y) < tol, "{method} {leverage:?} grain {g}: χ² {x} against {y}");
+                    }
+                    assert_eq!(a.influence.is_some(), b.influence.is_some());
+                    if let (Some(x), Some(y)) = (a.influence, b.influence) {
+                        assert!((x - y).norm() <= 1e-7 * y.norm(), "grain {g}: influence {x} against {y}");
+                    }
+                }
+                let (Some(fa), Some(fb)) = (down.force_std, fresh.force_std) else {
+                    assert!(!force_std);
+                    continue;
+                };
+                let largest = fb.iter().map(|v| v.norm()).fold(0.0, f64::max);
+                for (a, b) in fa.iter().zip(&fb) {
+                    assert!((a - b).norm() <= 1e-7 * largest, "force std {a} against {b} (largest {largest:e})");
+                }
+            }
+        }
+    }
+
+    /// `T` by the downdate equals `T` of a new factorisation of the reduced system, column by
+    /// column; a downdate that leaves forces undetermined is refused, as a new factorisation is.
+    #[test]
+    fn downdate_applies_the_reduced_operator() {
+        let (syn, st) = corrupted_packing(200, 0);
+        let ng = syn.fabric.grains.len();
+        for method in [Method::LeastSquares, Method::Equilibrium] {
+            let params = SolveParams { method, ..Default::default() };
+            let full = assemble(&syn.fabric, &st, &AssembleParams::default());
+            let first = Linear::new(&full, &params).expect("factor");
+            let drop: Vec<usize> = (0..ng).filter(|&g| st.stress[g].is_some() && g % 17 == 3).take(5).collect();
+            let mut st2 = st.clone();
+            for &g in &drop {
+                st2.stress[g] = None;
+            }
+            let sys = assemble(&syn.fabric, &st2, &AssembleParams { force_scale: Some(full.force_scale), weight_std: full.weight_std });
+            let (csr, w) = (Csr::from_csc(full.k.as_ref()), row_weights(&full, params.weighting));
+            let rows = stress_rows(&full, ng);
+            let removed: Vec<Vec<(usize, f64)>> = drop.iter().flat_map(|&g| rows[g].iter().map(|&i| (csr.row_ptr[i]..csr.row_ptr[i + 1]).map(|q| (csr.col[q], w[i] * csr.val[q])).collect())).collect();
+            assert_eq!(removed.len(), 6 * drop.len());
+            let down = Linear::downdated(&sys, &params, &first.base().expect("own factor"), &removed).expect("downdate");
+            let fresh = Linear::new(&sys, &params).expect("factor");
+            let n = sys.unknowns.len();
+            let v = Mat::<f64>::from_fn(n, 3, |i, j| ((i * 7 + j * 13) % 11) as f64 - 5.0);
+            let (mut a, mut b) = (v.clone(), v.clone());
+            down.t(&mut a);
+            fresh.t(&mut b);
+            let diff = (&a - &b).norm_l2() / b.norm_l2();
+            assert!(diff < 1e-9, "{method}: downdated T differs by {diff:e}");
+            // The rough `T` (no refinement) of the downdate is as close to the refined one as a new
+            // factor's rough `T` is.
+            let (mut a, mut c) = (v.clone(), v);
+            down.t_rough(&mut a);
+            fresh.t_rough(&mut c);
+            let (ea, ec) = ((&a - &b).norm_l2() / b.norm_l2(), (&c - &b).norm_l2() / b.norm_l2());
+            eprintln!("{method}: rough T off by {ea:e} (downdate), {ec:e} (new factor)");
+            assert!(ea < 1e-7_f64.max(10.0 * ec), "{method}: downdated rough T off by {ea:e}, a new factor's by {ec:e}");
+        }
+        // Without any stress row the balance rows alone leave most forces undetermined: the
+        // downdate finds leverages of 1 and refuses, as a new factorisation does.
+        let params = SolveParams { method: Method::LeastSquares, ..Default::default() };
+        let full = assemble(&syn.fabric, &st, &AssembleParams::default());
+        let first = Linear::new(&full, &params).expect("factor");
+        let none = GrainStresses { stress: vec![None; ng], std: st.std.clone() };
+        let sys = assemble(&syn.fabric, &none, &AssembleParams { force_scale: Some(full.force_scale), weight_std: full.weight_std });
+        let (csr, w) = (Csr::from_csc(full.k.as_ref()), row_weights(&full, params.weighting));
+        let removed: Vec<Vec<(usize, f64)>> = stress_rows(&full, ng).iter().flatten().map(|&i| (csr.row_ptr[i]..csr.row_ptr[i + 1]).map(|q| (csr.col[q], w[i] * csr.val[q])).collect()).collect();
+        assert!(matches!(Linear::downdated(&sys, &params, &first.base().expect("own factor"), &removed), Err(SolveError::RankDeficient { .. })));
+        assert!(matches!(Linear::new(&sys, &params), Err(SolveError::RankDeficient { .. })));
     }
 
     #[test]

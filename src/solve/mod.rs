@@ -263,11 +263,11 @@ pub fn row_weights(sys: &System, weighting: Weighting) -> Vec<f64> {
     match weighting {
         Weighting::Unit => vec![1.0; sys.rows.len()],
         Weighting::Measurement => {
-            let mut stds: Vec<f64> = sys.row_std.iter().flatten().copied().collect();
-            let Some(med) = crate::fabric::median(&mut stds) else {
+            let Some(med) = sys.weight_std else {
                 return vec![1.0; sys.rows.len()];
             };
-            // Normalised so that a median measured row weighs 1.
+            // Normalised so that a row of std `weight_std` (the median measured row unless the
+            // assembly fixed it) weighs 1.
             sys.row_std.iter().map(|s| med / s.unwrap_or(med)).collect()
         }
     }
@@ -909,7 +909,7 @@ mod tests {
     pub(crate) fn equilibrium_network(fabric: &Fabric, seed: u64) -> (Vec<Vec3>, GrainStresses) {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let none = GrainStresses::none(fabric.grains.len());
-        let sys = assemble(fabric, &none, &AssembleParams { force_scale: Some(1.0) });
+        let sys = assemble(fabric, &none, &AssembleParams { force_scale: Some(1.0), ..Default::default() });
         let n = sys.unknowns.len();
         let x0: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         // min ‖x − x0‖² s.t. K_e x = 0: KKT with H = I.
