@@ -3,6 +3,30 @@
 use super::{command_line, CliError, SolveArgs, EXIT_OK};
 use crate::campaign::increment::{process, read_inputs, IncrementInputs, VolumeSpec};
 use crate::output::csv::write_forces;
+use crate::solve::progress::{with_progress, SolveProgress};
+use std::io::IsTerminal;
+
+/// Runs `f` with a spinner on stderr (when `show`) that follows the long solvers (the ADMM over
+/// grains and its exact balance: minutes at 10⁵ grains); it is cleared when `f` returns.
+fn with_solver_progress<R>(show: bool, f: impl FnOnce() -> R) -> R {
+    if !show {
+        return f();
+    }
+    let bar = indicatif::ProgressBar::new_spinner();
+    bar.set_style(indicatif::ProgressStyle::with_template("{spinner} {msg} [{elapsed}]").expect("valid template"));
+    let b = bar.clone();
+    let out = with_progress(move |p| b.set_message(describe(p)), f);
+    bar.finish_and_clear();
+    out
+}
+
+/// A progress report as the spinner's message.
+fn describe(p: &SolveProgress) -> String {
+    match *p {
+        SolveProgress::Admm { iterations, primal, dual, .. } => format!("ADMM over grains: iteration {iterations}, residuals {primal:.1e}× / {dual:.1e}× tolerance"),
+        SolveProgress::Balance { round, steps, imbalance } => format!("exact balance, round {round}: {steps} CGLS steps, imbalance {imbalance:.1e}× its stop"),
+    }
+}
 
 pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
     let units = a.units.resolve().map_err(CliError::usage)?;
@@ -24,7 +48,7 @@ pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
     }
     let (fabric, stresses) = read_inputs(&inputs).map_err(CliError::usage)?;
     let vol = VolumeSpec { volume: a.volume.map(|v| v * units.volume()), thickness: a.thickness.map(|t| t * units.length()) };
-    let result = process(fabric, stresses, &params, &vol).map_err(CliError::failed)?;
+    let result = with_solver_progress(!a.quiet && std::io::stderr().is_terminal(), || process(fabric, stresses, &params, &vol)).map_err(CliError::failed)?;
     let header = format!("grainforce {} forces\n{}", env!("CARGO_PKG_VERSION"), command_line());
     write_forces(&a.output, &result.fabric, &result.solution.forces, &header).map_err(CliError::failed)?;
     let warnings = crate::campaign::check::physics_warnings(&result.fabric, &result.stresses, &result.counts, None, result.volume.is_some(), 1e-3, vol.thickness);

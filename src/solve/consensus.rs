@@ -535,6 +535,7 @@ impl Consensus {
         let mut z = vec![0.0; n];
         let mut z_prev = vec![0.0; n];
         let (mut r_prim, mut r_dual) = (f64::INFINITY, f64::INFINITY);
+        let (mut prim_tol, mut dual_tol) = (f64::INFINITY, f64::INFINITY);
         let mut since_adapt = 0;
         let mut aa = Anderson::new(ns, memory);
         let mut w_start = vec![0.0; if memory > 0 { ns } else { 0 }];
@@ -554,8 +555,8 @@ impl Consensus {
                 if !r_prim.is_finite() || !r_dual.is_finite() {
                     return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, balance: None };
                 }
-                let prim_tol = params.eps_abs + params.eps_rel * st.p_scale;
-                let dual_tol = params.eps_abs + params.eps_rel * st.d_scale;
+                prim_tol = params.eps_abs + params.eps_rel * st.p_scale;
+                dual_tol = params.eps_abs + params.eps_rel * st.d_scale;
                 if r_prim <= prim_tol && r_dual <= dual_tol {
                     return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, balance: None };
                 }
@@ -581,6 +582,7 @@ impl Consensus {
                     break;
                 }
             }
+            super::progress::report(super::progress::SolveProgress::Admm { iterations: k, max_iterations: params.max_iterations, primal: r_prim / prim_tol, dual: r_dual / dual_tol });
             if memory == 0 {
                 continue;
             }

@@ -23,6 +23,7 @@ pub mod iterative;
 pub mod matfree;
 pub mod ordering;
 pub mod polish;
+pub mod progress;
 pub mod sparse;
 
 use std::fmt;

@@ -241,6 +241,9 @@ pub fn balance(sys: &System, cones: &[ContactCone], x: &mut [f64]) -> BalanceRep
             if worst <= 0.1 * target {
                 break;
             }
+            if its % 20 == 0 {
+                super::progress::report(super::progress::SolveProgress::Balance { round: report.rounds + 1, steps: its, imbalance: worst / (0.1 * target) });
+            }
             let gamma_new = grad(&res, &mut q, &mut u, &mut t);
             let beta = gamma_new / gamma;
             gamma = gamma_new;

@@ -314,3 +314,26 @@ fn exact_balance_of_an_unfinished_admm_iterate_keeps_the_cones() {
         assert_eq!(again, x);
     }
 }
+
+#[test]
+fn a_solve_reports_its_progress_to_the_hook_of_its_thread() {
+    // `grainforce solve` draws a spinner from these reports: the ADMM over grains after every
+    // round (iterations rising, residuals over their tolerance falling to ≤ 1 at the stop), and
+    // nothing changes in the answer.
+    use grainforce::solve::progress::{with_progress, SolveProgress};
+    use std::cell::RefCell;
+    use std::rc::Rc;
+    let (_, _, mu, fabric, sys) = noisy_cases().into_iter().find(|c| c.0 == Dim::Three).expect("a 3D case");
+    let p = SolveParams { method: Method::Conic { friction: mu }, conic_solver: ConicSolver::Admm, ..Default::default() };
+    let seen: Rc<RefCell<Vec<SolveProgress>>> = Rc::default();
+    let s = seen.clone();
+    let with = with_progress(move |r| s.borrow_mut().push(*r), || solve(&sys, &fabric, &p)).expect("solve");
+    let without = solve(&sys, &fabric, &p).expect("solve");
+    assert_eq!(with.x, without.x);
+    let admm: Vec<(usize, f64, f64)> = seen.borrow().iter().filter_map(|r| match *r { SolveProgress::Admm { iterations, primal, dual, .. } => Some((iterations, primal, dual)), _ => None }).collect();
+    assert!(admm.len() >= 3, "{admm:?}");
+    assert!(admm.windows(2).all(|w| w[1].0 > w[0].0), "iterations rise: {admm:?}");
+    let (first, last) = (admm[0], admm[admm.len() - 1]);
+    assert!(first.1.max(first.2) > 1.0, "not converged after the first round: {first:?}");
+    eprintln!("{} reports, first {first:?}, last {last:?}", admm.len());
+}
