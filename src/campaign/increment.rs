@@ -66,6 +66,9 @@ pub struct IncrementResult {
     pub flagged: Option<Vec<bool>>,
     /// The fit of every grain, where it ran ([`diagnostics::fit_and_flag`]).
     pub fit: Option<Vec<diagnostics::GrainFit>>,
+    /// What the increment's `status_message` says besides the physics warnings (e.g. why a fit
+    /// that was asked for is missing).
+    pub notes: Vec<String>,
 }
 
 /// An increment could not be processed.
@@ -116,7 +119,7 @@ pub fn process_solved(fabric: Fabric, stresses: GrainStresses, counts: Counts, s
     let macro_measured = volume.map(|(v, _)| diagnostics::macro_stress_measured(&fabric, &stresses, v));
     let macro_reconstructed = volume.map(|(v, _)| diagnostics::macro_stress_reconstructed(&fabric, &solution.forces, v));
     let macro_applied = diagnostics::applied_stress_from_boundaries(&fabric);
-    IncrementResult { counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied, flagged: None, fit: None }
+    IncrementResult { counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied, flagged: None, fit: None, notes: Vec::new() }
 }
 
 /// The summary of an increment, as printed and as written to `--summary` JSON.

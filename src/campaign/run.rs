@@ -477,7 +477,16 @@ fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) ->
         volume,
         ..diagnostics::FlagOptions::default()
     };
-    let fit = diagnostics::fit_and_flag(&l.fabric, &l.stresses, &settings.params, &opts)?;
+    let fit = match diagnostics::fit_and_flag(&l.fabric, &l.stresses, &settings.params, &opts) {
+        Ok(fit) => fit,
+        Err(e @ SolveError::FactorTooLarge { .. }) => {
+            // The fit needs a factor the solve does not: the forces are still worth having.
+            let mut res = process(l.fabric.clone(), l.stresses.clone(), &settings.params, vol)?;
+            res.notes.push(format!("no misfit statistics, flags or force std: {e}"));
+            return Ok((res, None));
+        }
+        Err(e) => return Err(e),
+    };
     let mut res = process_solved(l.fabric.clone(), l.stresses.clone(), fit.system.counts, fit.solution.clone(), vol);
     res.misfit = fit.grains.iter().map(|g| g.misfit).collect();
     if settings.flag_outliers {
@@ -589,6 +598,7 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
     if r.status == status::RANK_DEFICIENT {
         warnings.push("rank deficient: some forces are not determined by the data".into());
     }
+    warnings.extend(res.notes.iter().cloned());
     r.message = warnings.join("; ");
     r
 }

@@ -347,22 +347,60 @@ struct Chol {
 }
 
 impl Chol {
-    /// The numeric factorisation runs on the rayon pool (faer's parallel supernodal `LLᵀ` gives
-    /// the sequential one's bits: checked on a 10k-grain normal matrix, 1.2× faster on 2 cores).
-    fn new(h: SparseColMatRef<'_, usize, f64>) -> Option<Chol> {
+    /// The factor of `h`, refused before its numeric factorisation if factor and workspace would
+    /// exceed [`crate::solve::sparse::memory_budget`]. The numeric factorisation runs on the rayon
+    /// pool (faer's parallel supernodal `LLᵀ` gives the sequential one's bits: checked on a
+    /// 10k-grain normal matrix, 1.2× faster on 2 cores).
+    fn new(h: SparseColMatRef<'_, usize, f64>) -> Result<Chol, CholError> {
+        Self::within(h, crate::solve::sparse::memory_budget())
+    }
+
+    fn within(h: SparseColMatRef<'_, usize, f64>, budget: Option<(u64, String)>) -> Result<Chol, CholError> {
         let par = Par::rayon(0);
-        let symbolic = factorize_symbolic_cholesky(h.symbolic(), Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default()).ok()?;
+        let symbolic = factorize_symbolic_cholesky(h.symbolic(), Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default()).map_err(|_| CholError::Failed)?;
+        let scratch = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
+        let need = (symbolic.len_val() * std::mem::size_of::<f64>() + scratch.size_bytes()) as u64;
+        if let Some((bytes, source)) = budget {
+            if need > bytes {
+                return Err(CholError::TooLarge { need, budget: bytes, source });
+            }
+        }
         let mut values = vec![0.0; symbolic.len_val()];
-        let mut mem = MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()));
+        let mut mem = MemBuffer::new(scratch);
         symbolic
             .factorize_numeric_llt(&mut values, h, Side::Upper, LltRegularization { dynamic_regularization_delta: 0.0, dynamic_regularization_epsilon: 0.0 }, par, MemStack::new(&mut mem), Default::default())
-            .ok()?;
-        Some(Chol { symbolic, values })
+            .map_err(|_| CholError::Failed)?;
+        Ok(Chol { symbolic, values })
     }
 
     fn solve(&self, x: MatMut<'_, f64>) {
         let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(x.ncols(), Par::Seq));
         LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, x, Par::Seq, MemStack::new(&mut mem));
+    }
+}
+
+/// Why [`Chol::new`] gave no factor.
+#[derive(Debug)]
+enum CholError {
+    /// Not positive definite (dependent columns).
+    Failed,
+    /// Factor and workspace (`need` bytes) beyond the budget.
+    TooLarge { need: u64, budget: u64, source: String },
+}
+
+impl CholError {
+    fn into_solve_error(self, sys: &System, what: &'static str) -> SolveError {
+        match self {
+            CholError::Failed => rank_error(sys, what),
+            CholError::TooLarge { need, budget, source } => SolveError::FactorTooLarge {
+                what: "fit (misfit statistics, outlier flagging, force std)",
+                unknowns: sys.unknowns.len(),
+                need_bytes: need,
+                budget_bytes: budget,
+                source_of_budget: source,
+                hint: "the solve itself needs no factor: run without --flag-outliers and --force-std (or [diagnostics] flag_outliers = false), on fewer grains, or on a machine with more memory",
+            },
+        }
     }
 }
 
@@ -462,7 +500,7 @@ impl Linear {
                 let kw = select_rows(sys.k.as_ref(), &all, Some(&w));
                 let inverse = match given {
                     Some((inv, _)) => inv,
-                    None => Inverse::Factor(Arc::new(Chol::new(normal_upper(kw.as_ref(), None, 0.0).as_ref()).ok_or_else(|| rank_error(sys, "normal-matrix"))?)),
+                    None => Inverse::Factor(Arc::new(Chol::new(normal_upper(kw.as_ref(), None, 0.0).as_ref()).map_err(|e| e.into_solve_error(sys, "normal-matrix"))?)),
                 };
                 (inverse, Op::Normal { kw })
             }
@@ -476,7 +514,7 @@ impl Linear {
                         let gamma = 1e8 * scale;
                         let wp: Vec<f64> = (0..sys.rows.len()).map(|i| if s_pos[i] == usize::MAX { gamma.sqrt() } else { w[i] }).collect();
                         let kp = select_rows(sys.k.as_ref(), &all, Some(&wp));
-                        let chol = Chol::new(normal_upper(kp.as_ref(), None, 0.0).as_ref()).ok_or_else(|| rank_error(sys, "penalty-matrix"))?;
+                        let chol = Chol::new(normal_upper(kp.as_ref(), None, 0.0).as_ref()).map_err(|e| e.into_solve_error(sys, "penalty-matrix"))?;
                         (Inverse::Factor(Arc::new(chol)), Op::Penalty { ke, gamma })
                     }
                 }

@@ -249,6 +249,22 @@ pub enum SolveError {
         /// The first non-finite row.
         row: usize,
     },
+    /// A sparse Cholesky factor would not fit in the memory there is ([`sparse::memory_budget`]).
+    #[error("the {what} needs a sparse Cholesky factor of {} for {unknowns} unknowns, more than the {} it may use ({source_of_budget}); {hint}", sparse::human_bytes(*need_bytes), sparse::human_bytes(*budget_bytes))]
+    FactorTooLarge {
+        /// What needed it.
+        what: &'static str,
+        /// Unknowns.
+        unknowns: usize,
+        /// Factor and workspace, bytes.
+        need_bytes: u64,
+        /// The budget, bytes.
+        budget_bytes: u64,
+        /// Where the budget came from.
+        source_of_budget: String,
+        /// What to do.
+        hint: &'static str,
+    },
     /// The dense path was asked for a system too large for it.
     #[error("the dense SVD path is for small systems ({unknowns} unknowns > {limit}); use the sparse backends")]
     TooLargeForDense {

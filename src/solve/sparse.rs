@@ -298,6 +298,22 @@ pub fn norm(v: &[f64]) -> f64 {
 
 #[cfg(test)]
 mod tests {
+    use super::parse_bytes;
+
+    #[test]
+    fn byte_sizes_parse_with_binary_suffixes() {
+        assert_eq!(parse_bytes("512M"), Some(512 << 20));
+        assert_eq!(parse_bytes("1.5g"), Some(3 << 29));
+        assert_eq!(parse_bytes(" 2048 "), Some(2048));
+        assert_eq!(parse_bytes("8 G"), Some(8 << 30));
+        for bad in ["", "G", "-1G", "lots", "NaNM"] {
+            assert_eq!(parse_bytes(bad), None, "{bad:?}");
+        }
+        assert_eq!(super::human_bytes(65536), "64 KiB");
+        assert_eq!(super::human_bytes(3 << 29), "1.5 GiB");
+        assert_eq!(super::human_bytes(700 << 20), "700 MiB");
+    }
+
     use super::*;
 
     fn small() -> SparseColMat<usize, f64> {
@@ -354,5 +370,53 @@ mod tests {
         assert!((rhs[0] - 2.0).abs() < 1e-15 && (rhs[1] - 1.0).abs() < 1e-12, "{rhs:?}");
         // … and is an error (not a panic) without regularisation.
         assert!(Factor::ldlt(h.as_ref(), &[1, 1], 0.0, 0.0).is_err());
+    }
+}
+
+/// The bytes a sparse factorisation may take, and where that number came from: the environment
+/// variable `GRAINFORCE_MEMORY_BUDGET` (bytes, with an optional `K`, `M`, `G` or `T` suffix,
+/// powers of 1024: to stay below a share of a node), else three quarters of the memory Linux
+/// reports available (`MemAvailable` in `/proc/meminfo`); `None` if neither is known (no check).
+pub fn memory_budget() -> Option<(u64, String)> {
+    if let Ok(v) = std::env::var("GRAINFORCE_MEMORY_BUDGET") {
+        return match parse_bytes(&v) {
+            Some(b) => Some((b, format!("GRAINFORCE_MEMORY_BUDGET={v}"))),
+            None => {
+                eprintln!("warning: GRAINFORCE_MEMORY_BUDGET={v:?} is not a size such as 8G or 512M; ignored");
+                available_budget()
+            }
+        };
+    }
+    available_budget()
+}
+
+fn available_budget() -> Option<(u64, String)> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib: u64 = info.lines().find_map(|l| l.strip_prefix("MemAvailable:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some((kib * 1024 / 4 * 3, format!("3/4 of the {:.1} GiB available", kib as f64 / (1024.0 * 1024.0))))
+}
+
+/// `"512M"` → 512 MiB in bytes; plain numbers are bytes.
+pub fn parse_bytes(v: &str) -> Option<u64> {
+    let v = v.trim();
+    let (num, mult) = match v.char_indices().last()? {
+        (i, 'k' | 'K') => (&v[..i], 1u64 << 10),
+        (i, 'm' | 'M') => (&v[..i], 1 << 20),
+        (i, 'g' | 'G') => (&v[..i], 1 << 30),
+        (i, 't' | 'T') => (&v[..i], 1 << 40),
+        _ => (v, 1),
+    };
+    let x: f64 = num.trim().parse().ok()?;
+    (x.is_finite() && x >= 0.0).then(|| (x * mult as f64) as u64)
+}
+
+/// `bytes` for a message: `"3.4 GiB"`, `"512 MiB"`, `"64 KiB"`.
+pub fn human_bytes(bytes: u64) -> String {
+    let b = bytes as f64;
+    match bytes {
+        0..1024 => format!("{bytes} B"),
+        1024..1_048_576 => format!("{:.0} KiB", b / 1024.0),
+        1_048_576..1_073_741_824 => format!("{:.0} MiB", b / 1_048_576.0),
+        _ => format!("{:.1} GiB", b / 1_073_741_824.0),
     }
 }

@@ -363,6 +363,40 @@ fn flag_outliers_and_force_std_reach_the_results_file() {
 }
 
 #[test]
+fn a_fit_too_large_for_the_memory_budget_leaves_the_forces_and_says_why() {
+    // The fit (misfits, flags, force std) needs a sparse Cholesky factor that the solve does
+    // not; where it would not fit (here a budget of 64 KiB), the increment keeps its forces,
+    // status ok, and its message names the sizes and what to do.
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let seq = write_campaign(d, Dim::Two, 200, &loads(Dim::Two, 2), "");
+    let o = bin().current_dir(d).env("GRAINFORCE_MEMORY_BUDGET", "64K").args(["run", "campaign.toml", "-o", "r.nc", "--flag-outliers", "--force-std"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("GRAINFORCE_MEMORY_BUDGET=64K"), "the run's summary repeats the message: {}", text(&o));
+    let r = read_results(&d.join("r.nc")).unwrap();
+    let truth = truth_by_key(&seq[0]);
+    for inc in &r.increments {
+        assert_eq!(inc.status, status::OK, "{}", inc.message);
+        assert!(inc.message.contains("no misfit statistics, flags or force std") && inc.message.contains("KiB") && inc.message.contains("without --flag-outliers"), "{}", inc.message);
+        assert!(inc.grains.iter().all(|g| g.flagged.is_none() && !g.extra.contains_key("grain_chi2")), "no fit written");
+        assert!(inc.contacts.iter().all(|c| c.force.is_some() && c.force_std.is_none()));
+    }
+    // Exact stresses: least squares recovers the true forces of the first increment.
+    let (mut num, mut den) = (0.0, 0.0);
+    for c in &r.increments[0].contacts {
+        num += (c.force.unwrap() - truth[&c.key]).norm_squared();
+        den += truth[&c.key].norm_squared();
+    }
+    assert!((num / den).sqrt() < 1e-6, "force error {}", (num / den).sqrt());
+    // With the budget lifted the same run has its fit.
+    let o = bin().current_dir(d).env("GRAINFORCE_MEMORY_BUDGET", "8G").args(["run", "campaign.toml", "-o", "r2.nc", "--flag-outliers", "-q"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let r = read_results(&d.join("r2.nc")).unwrap();
+    assert!(r.increments.iter().all(|i| i.message.is_empty() || !i.message.contains("no misfit")), "{:?}", r.increments[0].message);
+    assert!(r.increments.iter().all(|i| i.grains.iter().all(|g| g.flagged.is_some())));
+}
+
+#[test]
 fn demo_runs_end_to_end_on_a_small_campaign() {
     let dir = tempfile::tempdir().unwrap();
     let o = run(dir.path(), &["demo", "small", "--grains", "150", "--increments", "2"]);
