@@ -656,60 +656,65 @@ struct RowData {
 struct GrainStat {
     chi2_raw: f64,
     dof: usize,
-    /// `Δx` on reinstating (removed grains only).
-    delta_x: Option<Vec<f64>>,
+    /// The change of ⟨σ⟩ on reinstating (removed grains only; Pa).
+    influence: Option<Mat3>,
 }
 
 fn dot_sparse(k: &[(usize, f64)], x: &[f64]) -> f64 {
     k.iter().map(|&(j, v)| v * x[j]).sum()
 }
 
-/// The grain statistic of the module docs for the rows `rows` (all present, or all removed).
-/// `p[a]` is row `a`'s `P_G:` (or `Q_G:`) over some set of measured rows, `d` their `D`, and
-/// `own[a]` the position of the grain's own row `a` in that set (present grains).
+/// The grain statistic of the module docs for the rows `rows` (all present, or all removed),
+/// from `V = T U` for the grain's rows `U = [w_a k_a]` (`v[a]`) and `P = W_s K_s V` (`p[a]`,
+/// over the measured rows, whose `D` is `d`); `own[a]` is the position of the grain's own row
+/// `a` among them (present grains). For a removed grain, `influence` turns the change of the
+/// solution on reinstating it into the change of ⟨σ⟩.
 #[allow(clippy::too_many_arguments)]
-fn grain_stat(n: usize, rows: &[RowData], u: &[Vec<f64>], p: &[Vec<f64>], d: &[f64], own: Option<&[usize]>, x: &[f64], want_delta: bool) -> GrainStat {
+fn grain_stat(rows: &[RowData], v: &[&[f64]], p: &[Vec<f64>], d: &[f64], own: Option<&[usize]>, x: &[f64], influence: Option<&Influence<'_>>) -> GrainStat {
     let g = rows.len();
     let rho = DVector::from_iterator(g, rows.iter().map(|r| r.w * (r.b - dot_sparse(&r.k, x))));
     let mut c = DMatrix::<f64>::zeros(g, g);
     for a in 0..g {
         for b in 0..g {
             let pdp: f64 = p[a].iter().zip(&p[b]).zip(d).map(|((x, y), d)| x * y * d).sum();
-            let mut v = pdp;
+            let mut val = pdp;
             if a == b {
-                v += rows[a].d;
+                val += rows[a].d;
             }
             if let Some(own) = own {
                 let pab = p[a][own[b]];
                 let pba = p[b][own[a]];
-                v -= pab * rows[b].d + rows[a].d * pba;
+                val -= pab * rows[b].d + rows[a].d * pba;
             }
-            c[(a, b)] = v;
+            c[(a, b)] = val;
         }
     }
     let c = (&c + c.transpose()) * 0.5;
     let dmax = rows.iter().map(|r| r.d).fold(0.0f64, f64::max);
     let (chi2, dof) = chi2_of(c, &rho, dmax);
-    let delta_x = (want_delta && own.is_none()).then(|| {
+    let influence = influence.filter(|_| own.is_none()).and_then(|inf| {
         // S = I + Uᵀ T U with U = K_Gᵀ W_G; Δx = T U S⁻¹ ρ_G.
         let mut s = DMatrix::<f64>::identity(g, g);
         for a in 0..g {
             for b in 0..g {
-                s[(a, b)] += rows[a].w * dot_sparse(&rows[a].k, &u[b]);
+                s[(a, b)] += rows[a].w * dot_sparse(&rows[a].k, v[b]);
             }
         }
         let s = (&s + s.transpose()) * 0.5;
         let coef = s.cholesky().map(|ch| ch.solve(&rho)).unwrap_or_else(|| DVector::zeros(g));
-        let mut dx = vec![0.0; n];
+        let mut dx = vec![0.0; x.len()];
         for a in 0..g {
-            for (d, ua) in dx.iter_mut().zip(&u[a]) {
-                *d += coef[a] * ua;
+            for (d, va) in dx.iter_mut().zip(v[a]) {
+                *d += coef[a] * va;
             }
         }
-        dx
+        inf(&dx)
     });
-    GrainStat { chi2_raw: chi2, dof, delta_x }
+    GrainStat { chi2_raw: chi2, dof, influence }
 }
+
+/// The change of ⟨σ⟩ (Pa) for a change of the scaled solution, if the volume is known.
+type Influence<'a> = dyn Fn(&[f64]) -> Option<Mat3> + Sync + 'a;
 
 /// The stress rows of each grain in `sys`.
 fn stress_rows(sys: &System, ng: usize) -> Vec<Vec<usize>> {
@@ -814,7 +819,7 @@ fn chi2_of(c: DMatrix<f64>, rho: &DVector<f64>, dmax: f64) -> (f64, usize) {
 /// (measured in `full` but not in `sys`) from `full`'s rows. Present grains use `leverage`;
 /// removed ones are always exact (their Δx needs `T` exactly, and they are few).
 #[allow(clippy::too_many_arguments)]
-fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured: &GrainStresses, x: &[f64], weighting: Weighting, want_delta: bool, leverage: Leverage) -> Vec<Option<GrainStat>> {
+fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured: &GrainStresses, x: &[f64], weighting: Weighting, influence: Option<&Influence<'_>>, leverage: Leverage) -> Vec<Option<GrainStat>> {
     let ng = sys.grain_row.len();
     let in_sys = stress_rows(sys, ng);
     let in_full = stress_rows(full, ng);
@@ -845,38 +850,52 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
         })
         .collect();
     let exact = |g: usize| rows[g].as_ref().is_some_and(|r| sampled.is_none() || r[0].pos.is_none());
-    // Every exact row's `u = T(w k)` and `p = W_s K_s u`, by blocks of columns (multi-column
-    // solves are several times faster per column than single ones).
-    let cols: Vec<(usize, usize)> = (0..ng).filter(|&g| exact(g)).flat_map(|g| (0..rows[g].as_ref().map_or(0, Vec::len)).map(move |a| (g, a))).collect();
-    let keep_u = |g: usize| want_delta && rows[g].as_ref().is_some_and(|r| r[0].pos.is_none());
-    let blocks: Vec<Vec<(Vec<f64>, Option<Vec<f64>>)>> = cols
-        .par_chunks(BLOCK)
+    // The exact grains' statistics, from `V = T U` of each grain's rows and `P = W_s K_s V`, by
+    // blocks of whole grains of about BLOCK columns (multi-column solves are several times faster
+    // per column than single ones); each block keeps only its grains' statistics, so the memory
+    // is that of one block per thread, however many grains are exact.
+    let mut chunks: Vec<Vec<usize>> = Vec::new();
+    let mut width = 0;
+    for g in (0..ng).filter(|&g| exact(g)) {
+        if chunks.is_empty() || width >= BLOCK {
+            chunks.push(Vec::new());
+            width = 0;
+        }
+        chunks.last_mut().expect("a chunk").push(g);
+        width += rows[g].as_ref().map_or(0, Vec::len);
+    }
+    let mut exact_stats: Vec<Option<GrainStat>> = vec![None; ng];
+    let computed: Vec<Vec<(usize, GrainStat)>> = chunks
+        .par_iter()
         .map(|chunk| {
-            let mut v = Mat::<f64>::zeros(lin.n, chunk.len());
-            for (c, &(g, a)) in chunk.iter().enumerate() {
-                let r = &rows[g].as_ref().expect("has rows")[a];
-                for &(j, val) in &r.k {
-                    v[(j, c)] = r.w * val;
+            let k: usize = chunk.iter().map(|&g| rows[g].as_ref().map_or(0, Vec::len)).sum();
+            let mut v = Mat::<f64>::zeros(lin.n, k);
+            let mut c = 0;
+            for &g in chunk {
+                for r in rows[g].as_ref().expect("has rows") {
+                    for &(j, val) in &r.k {
+                        v[(j, c)] = r.w * val;
+                    }
+                    c += 1;
                 }
             }
             lin.t(&mut v);
-            chunk.iter().enumerate().map(|(c, &(g, _))| (matvec(lin.ws_ks.as_ref(), col(&v, c)), keep_u(g).then(|| col(&v, c).to_vec()))).collect()
+            let mut first = 0;
+            chunk
+                .iter()
+                .map(|&g| {
+                    let r = rows[g].as_ref().expect("has rows");
+                    let cols: Vec<&[f64]> = (first..first + r.len()).map(|c| col(&v, c)).collect();
+                    first += r.len();
+                    let p: Vec<Vec<f64>> = cols.iter().map(|c| matvec(lin.ws_ks.as_ref(), c)).collect();
+                    let own: Option<Vec<usize>> = r.iter().map(|row| row.pos).collect();
+                    (g, grain_stat(r, &cols, &p, &lin.d, own.as_deref(), x, influence))
+                })
+                .collect()
         })
         .collect();
-    let mut per_col = blocks.into_iter().flatten();
-    let mut grouped: Vec<Option<(Vec<Vec<f64>>, Vec<Vec<f64>>)>> = Vec::with_capacity(ng);
-    for (g, r) in rows.iter().enumerate() {
-        grouped.push(r.as_ref().filter(|_| exact(g)).map(|r| {
-            let (mut p, mut u) = (Vec::new(), Vec::new());
-            for _ in 0..r.len() {
-                let (pa, ua) = per_col.next().expect("one per row");
-                p.push(pa);
-                if let Some(ua) = ua {
-                    u.push(ua);
-                }
-            }
-            (p, u)
-        }));
+    for (g, st) in computed.into_iter().flatten() {
+        exact_stats[g] = Some(st);
     }
     let comps: &[usize] = if sys.dim == Dim::Two { &[0, 1, 5] } else { &[0, 1, 2, 3, 4, 5] };
     let mut cov: Vec<Option<DMatrix<f64>>> = vec![None; ng];
@@ -889,10 +908,10 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
         }
     }
     rows.par_iter()
-        .zip(grouped.par_iter())
+        .zip(exact_stats.into_par_iter())
         .zip(cov.into_par_iter())
         .enumerate()
-        .map(|(g, ((r, pu), cov))| {
+        .map(|(g, ((r, exact_stat), cov))| {
             let Some(r) = r.as_ref() else {
                 // A rattler (no contact, so no rows) with a measured stress and std: its stress is
                 // zero, so the whole measurement is the residual, with no leverage:
@@ -900,11 +919,10 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
                 // units of the std there too).
                 let (st, sd) = (measured.stress[g]?, measured.std[g]?);
                 let v = st.voigt();
-                return (sd > 0.0).then(|| GrainStat { chi2_raw: comps.iter().map(|&c| (v[c] / sd).powi(2)).sum(), dof: comps.len(), delta_x: None });
+                return (sd > 0.0).then(|| GrainStat { chi2_raw: comps.iter().map(|&c| (v[c] / sd).powi(2)).sum(), dof: comps.len(), influence: None });
             };
-            if let Some((p, u)) = pu.as_ref() {
-                let own: Option<Vec<usize>> = r.iter().map(|row| row.pos).collect();
-                return Some(grain_stat(lin.n, r, u, p, &lin.d, own.as_deref(), x, want_delta));
+            if exact_stat.is_some() {
+                return exact_stat;
             }
             let (c, (samples, _)) = (cov?, sampled?);
             let rho = DVector::from_iterator(r.len(), r.iter().map(|row| row.w * (row.b - dot_sparse(&row.k, x))));
@@ -912,7 +930,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
             let (t2, dof) = chi2_of(c, &rho, dmax);
             // Hotelling's T² with s samples: E[Ĉ⁻¹] = C⁻¹ s/(s − p − 1).
             let unbias = (samples as f64 - dof as f64 - 1.0).max(1.0) / samples as f64;
-            Some(GrainStat { chi2_raw: t2 * unbias, dof, delta_x: None })
+            Some(GrainStat { chi2_raw: t2 * unbias, dof, influence: None })
         })
         .collect()
 }
@@ -1073,7 +1091,8 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
             }
             Err(e) => return Err(e),
         };
-        let stats = all_stats(&lin, &sys, &full, &full_csr, stresses, &sol.x, params.weighting, true, opts.leverage);
+        let influence = |dx: &[f64]| volume.map(|v| super::macro_stress_reconstructed(fabric, &force_change(&sys, dx), v));
+        let stats = all_stats(&lin, &sys, &full, &full_csr, stresses, &sol.x, params.weighting, Some(&influence), opts.leverage);
         let present: Vec<bool> = (0..ng).map(|g| !flagged[g]).collect();
         let kappa2_est = robust_kappa2(&stats, &present);
         let kappa2 = if known { 1.0 } else { kappa2_est };
@@ -1122,7 +1141,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
                 p_value: chi2.map(|c| chi2_sf(dof as f64, c)),
                 flagged: final_flags[g],
                 predicted: used[g].then_some(rec[g]),
-                influence: (used[g]).then(|| st.and_then(|s| s.delta_x.as_ref())).flatten().zip(volume).map(|(dx, v)| super::macro_stress_reconstructed(fabric, &force_change(&sys, dx), v)),
+                influence: used[g].then(|| st.and_then(|s| s.influence)).flatten(),
             }
         })
         .collect();
