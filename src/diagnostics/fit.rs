@@ -1073,7 +1073,12 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
                 .collect();
             match &base {
                 Some(b) if removed.len() <= max_downdate_rows => Linear::downdated(&sys, params, b, &removed),
-                _ => Linear::new(&sys, params),
+                _ => {
+                    // Too many rows for a downdate: a new factor, and the first one is let go
+                    // (else three factors could be alive at once: the first, the last solve's, the new).
+                    base = None;
+                    Linear::new(&sys, params)
+                }
             }
             .map(|lin| (sol, lin))
         });
