@@ -325,3 +325,27 @@ fn fit_timing() {
         println!("{:?} sampled fit {:.2}s ({} flagged)", params.method, t.elapsed().as_secs_f64(), out.flagged().len());
     }
 }
+
+#[test]
+fn flags_that_alternate_between_two_sets_stop_the_iteration_and_say_so() {
+    // A 3D packing where the iteration does not settle: after the first re-solves the flags
+    // alternate between a set of 12 and one of 14 grains (found by a search over seeds; 3 of 24
+    // such cases at 5–20× the noise did). It used to run to the cap of 10 solves; it now stops
+    // at the first repeat, with the flags of its last solve, and says why.
+    let (syn, p, s) = packing(Dim::Three, 300, 6);
+    let mut st = noisy(&syn, &p, s, 106);
+    let bad = corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 10.0, s, 15, 206);
+    let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
+    let why = out.stopped.clone().expect("not settled");
+    eprintln!("{:?}: {why}", out.flagged_per_iteration);
+    assert!(why.contains("alternate between two sets"), "{why}");
+    assert!(out.iterations < 10, "stopped at the repeat, not at the cap: {:?}", out.flagged_per_iteration);
+    let h = &out.flagged_per_iteration;
+    assert_eq!(h[h.len() - 1], h[h.len() - 3], "the last proposal repeats the one two solves before: {h:?}");
+    // The reported flags are those the final solution was made without.
+    let flagged = out.flagged();
+    assert_eq!(flagged.len(), h[h.len() - 2]);
+    assert!(flagged.iter().all(|&g| out.grains[g].predicted.is_some() && out.grains[g].flagged));
+    let hit = bad.iter().filter(|g| flagged.contains(g)).count();
+    assert!(hit * 10 >= bad.len() * 8, "most corrupted grains flagged: {hit} of {}", bad.len());
+}

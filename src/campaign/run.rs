@@ -488,6 +488,9 @@ fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) ->
         Err(e) => return Err(e),
     };
     let mut res = process_solved(l.fabric.clone(), l.stresses.clone(), fit.system.counts, fit.solution.clone(), vol);
+    if let Some(why) = &fit.stopped {
+        res.notes.push(format!("outlier flagging: {why}"));
+    }
     res.misfit = fit.grains.iter().map(|g| g.misfit).collect();
     if settings.flag_outliers {
         res.flagged = Some(fit.grains.iter().map(|g| g.flagged).collect());

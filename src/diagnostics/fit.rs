@@ -244,7 +244,8 @@ pub struct FitOutcome {
     pub noise_scale_estimate: f64,
     /// Standard deviation of every force component (N, per contact), if asked.
     pub force_std: Option<Vec<Vec3>>,
-    /// Why the iteration stopped early (cap reached, or a re-solve failed), if it did.
+    /// Why the iteration stopped before the flags settled (the cap reached, the flags alternating
+    /// between two sets, or a re-solve failed), if it did.
     pub stopped: Option<String>,
 }
 
@@ -1049,6 +1050,8 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         }
     }
     let mut flagged = vec![false; ng];
+    // The flags the solve before the last was made with.
+    let mut previous: Option<Vec<bool>> = None;
     let mut history = Vec::new();
     let mut stopped = None;
     let mut last = None;
@@ -1105,15 +1108,28 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         let new_flags = if opts.flag { next_flags(&flagged, &exceed, &score, &neighbours) } else { exceed };
         history.push(new_flags.iter().filter(|&&f| f).count());
         let converged = new_flags == flagged;
+        // A → B → A: the flags alternate between two sets, and would until the cap.
+        let cycle = previous.as_ref() == Some(&new_flags) && !converged;
         let used = flagged.clone();
         last = Some((sys, sol, lin, stats, kappa2, kappa2_est, used, new_flags.clone()));
         if !opts.flag || converged {
             break;
         }
+        if cycle {
+            let count = |f: &[bool]| f.iter().filter(|&&x| x).count();
+            let differ = flagged.iter().zip(&new_flags).filter(|(a, b)| a != b).count();
+            stopped = Some(format!(
+                "the flags alternate between two sets ({} and {} grains, {differ} differing) from solve {} on; the flags are those of the last solve",
+                count(&flagged),
+                count(&new_flags),
+                it
+            ));
+            break;
+        }
         if it + 1 == max_it {
             stopped = Some(format!("no convergence in {max_it} solves; the flags are those of the last solve"));
         }
-        flagged = new_flags;
+        previous = Some(std::mem::replace(&mut flagged, new_flags));
     }
     let (sys, sol, lin, stats, kappa2, kappa2_est, used, rule_flags) = last.expect("at least one solve");
     // The reported flags: those acted upon when iterating (consistent with the solution), the
