@@ -353,15 +353,11 @@ impl Chol {
     /// pool (faer's parallel supernodal `LLᵀ` gives the sequential one's bits: checked on a
     /// 10k-grain normal matrix, 1.2× faster on 2 cores).
     fn new(h: SparseColMatRef<'_, usize, f64>) -> Result<Chol, CholError> {
-        Self::within(h, crate::solve::sparse::memory_budget())
-    }
-
-    fn within(h: SparseColMatRef<'_, usize, f64>, budget: Option<(u64, String)>) -> Result<Chol, CholError> {
         let par = Par::rayon(0);
         let symbolic = factorize_symbolic_cholesky(h.symbolic(), Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default()).map_err(|_| CholError::Failed)?;
         let scratch = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
         let need = (symbolic.len_val() * std::mem::size_of::<f64>() + scratch.size_bytes()) as u64;
-        if let Some((bytes, source)) = budget {
+        if let Some((bytes, source)) = crate::solve::sparse::memory_budget() {
             if need > bytes {
                 return Err(CholError::TooLarge { need, budget: bytes, source });
             }
@@ -633,8 +629,19 @@ impl Linear {
 
     /// Row `i` of `K` as (column, value).
     fn row(&self, i: usize) -> Vec<(usize, f64)> {
-        (self.csr.row_ptr[i]..self.csr.row_ptr[i + 1]).map(|q| (self.csr.col[q], self.csr.val[q])).collect()
+        scaled_row(&self.csr, i, 1.0)
     }
+}
+
+/// Row `i` of `csr` times `scale`, as (column, value).
+fn scaled_row(csr: &Csr, i: usize, scale: f64) -> Vec<(usize, f64)> {
+    (csr.row_ptr[i]..csr.row_ptr[i + 1]).map(|q| (csr.col[q], scale * csr.val[q])).collect()
+}
+
+/// The weighted stress rows `w_i k_i` of `grains` (`rows[g]`: grain g's rows of `csr`), the
+/// columns of `U` for [`Linear::downdated`].
+fn removed_rows(csr: &Csr, rows: &[Vec<usize>], w: &[f64], grains: impl Iterator<Item = usize>) -> Vec<Vec<(usize, f64)>> {
+    grains.flat_map(|g| rows[g].iter().map(|&i| scaled_row(csr, i, w[i]))).collect()
 }
 
 fn diag_of(h: &SparseColMat<usize, f64>, j: usize) -> f64 {
@@ -840,7 +847,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
                         .iter()
                         .map(|&i| {
                             let w = weight_for(full.row_std[i], lin.med_std, weighting);
-                            let k = (full_csr.row_ptr[i]..full_csr.row_ptr[i + 1]).map(|q| (full_csr.col[q], full_csr.val[q])).collect();
+                            let k = scaled_row(full_csr, i, 1.0);
                             RowData { k, w, b: full.b[i], d: (w * full.row_std[i].unwrap_or(c)).powi(2), pos: None }
                         })
                         .collect(),
@@ -1070,18 +1077,15 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
             if it > 0 {
                 sol.rank = first_rank.clone();
             }
-            let removed: Vec<Vec<(usize, f64)>> = (0..ng)
-                .filter(|&g| flagged[g])
-                .flat_map(|g| full_rows[g].iter().map(|&i| (full_csr.row_ptr[i]..full_csr.row_ptr[i + 1]).map(|q| (full_csr.col[q], full_w[i] * full_csr.val[q])).collect()))
-                .collect();
-            match &base {
-                Some(b) if removed.len() <= max_downdate_rows => Linear::downdated(&sys, params, b, &removed),
-                _ => {
-                    // Too many rows for a downdate: a new factor, and the first one is let go
-                    // (else three factors could be alive at once: the first, the last solve's, the new).
-                    base = None;
-                    Linear::new(&sys, params)
-                }
+            let removed = base.as_ref().map(|_| removed_rows(&full_csr, &full_rows, &full_w, (0..ng).filter(|&g| flagged[g]))).filter(|r| r.len() <= max_downdate_rows);
+            if removed.is_none() {
+                // Too many rows for a downdate: a new factor, and the first one is let go (else
+                // three factors could be alive at once: the first, the last solve's, the new).
+                base = None;
+            }
+            match (&base, &removed) {
+                (Some(b), Some(r)) => Linear::downdated(&sys, params, b, r),
+                _ => Linear::new(&sys, params),
             }
             .map(|lin| (sol, lin))
         });
@@ -1326,7 +1330,7 @@ mod tests {
             let sys = assemble(&syn.fabric, &st2, &AssembleParams { force_scale: Some(full.force_scale), weight_std: full.weight_std });
             let (csr, w) = (Csr::from_csc(full.k.as_ref()), row_weights(&full, params.weighting));
             let rows = stress_rows(&full, ng);
-            let removed: Vec<Vec<(usize, f64)>> = drop.iter().flat_map(|&g| rows[g].iter().map(|&i| (csr.row_ptr[i]..csr.row_ptr[i + 1]).map(|q| (csr.col[q], w[i] * csr.val[q])).collect())).collect();
+            let removed = removed_rows(&csr, &rows, &w, drop.iter().copied());
             assert_eq!(removed.len(), 6 * drop.len());
             let down = Linear::downdated(&sys, &params, &first.base().expect("own factor"), &removed).expect("downdate");
             let fresh = Linear::new(&sys, &params).expect("factor");
@@ -1354,7 +1358,7 @@ mod tests {
         let none = GrainStresses { stress: vec![None; ng], std: st.std.clone() };
         let sys = assemble(&syn.fabric, &none, &AssembleParams { force_scale: Some(full.force_scale), weight_std: full.weight_std });
         let (csr, w) = (Csr::from_csc(full.k.as_ref()), row_weights(&full, params.weighting));
-        let removed: Vec<Vec<(usize, f64)>> = stress_rows(&full, ng).iter().flatten().map(|&i| (csr.row_ptr[i]..csr.row_ptr[i + 1]).map(|q| (csr.col[q], w[i] * csr.val[q])).collect()).collect();
+        let removed = removed_rows(&csr, &stress_rows(&full, ng), &w, 0..ng);
         assert!(matches!(Linear::downdated(&sys, &params, &first.base().expect("own factor"), &removed), Err(SolveError::RankDeficient { .. })));
         assert!(matches!(Linear::new(&sys, &params), Err(SolveError::RankDeficient { .. })));
     }
