@@ -125,7 +125,7 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
             let ns = NormalSystem::new(&sys, &w);
             t_dset = Some(t.elapsed().as_secs_f64());
             let t = Instant::now();
-            xd = Some(ns.solve(&sys.b).0);
+            xd = Some(ns.solve(&sys.b).map_err(CliError::failed)?.0);
             t_dsol = Some(t.elapsed().as_secs_f64());
             let t = Instant::now();
             let _ = ns.solve(&b2);

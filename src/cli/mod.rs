@@ -539,7 +539,8 @@ pub enum MethodArg {
 /// The least-squares backend.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum BackendArg {
-    /// `normal` up to 60,000 unknowns (≈ 6,000 grains), `iterative` beyond.
+    /// `normal` up to 60,000 unknowns (≈ 6,000 grains), `iterative` beyond or where the normal
+    /// factor would not fit in the memory budget (`GRAINFORCE_MEMORY_BUDGET`).
     Auto,
     /// Cholesky of the normal equations with refinement (fast).
     Normal,

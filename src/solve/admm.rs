@@ -124,7 +124,17 @@ impl<'a> Operators<'a> {
             let scale = (0..e.ncols()).map(|j| diag_of(&e, j)).fold(0.0f64, f64::max).max(f64::MIN_POSITIVE);
             // Rows are dependent where a grain has fewer unknowns than balance equations (one
             // contact): those pivots are regularised; K_eᵀ annihilates their directions.
-            let f = Factor::ldlt(e.as_ref(), &vec![1i8; eq_rows.len()], 1e-12 * scale, 1e-8 * scale).map_err(|e| SolveError::Singular { what: "balance operator K_eK_eᵀ", pivot: e.pivot })?;
+            let f = Factor::ldlt(e.as_ref(), &vec![1i8; eq_rows.len()], 1e-12 * scale, 1e-8 * scale).map_err(|e| match e {
+                super::sparse::FactorError::NotPositive { pivot } => SolveError::Singular { what: "balance operator K_eK_eᵀ", pivot },
+                super::sparse::FactorError::TooLarge { need, budget, source } => SolveError::FactorTooLarge {
+                    what: "projector ADMM (balance operator K_eK_eᵀ)",
+                    unknowns: sys.unknowns.len(),
+                    need_bytes: need,
+                    budget_bytes: budget,
+                    source_of_budget: source,
+                    hint: "run on fewer grains or a machine with more memory, or raise GRAINFORCE_MEMORY_BUDGET if other programs will not need the memory",
+                },
+            })?;
             Some(f)
         };
         let blocks: Vec<(usize, usize)> = sys.contact_unknowns.iter().filter(|&&(_, nu)| nu > 0).map(|&(f, nu)| (f, nu as usize)).collect();

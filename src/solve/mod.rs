@@ -67,7 +67,8 @@ impl fmt::Display for Method {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Backend {
     /// [`Backend::Normal`] up to [`AUTO_ITERATIVE_UNKNOWNS`] unknowns, [`Backend::Iterative`]
-    /// beyond (where the factor's fill makes the direct path 10× slower at 10⁴ grains).
+    /// beyond (where the factor's fill makes the direct path 10× slower at 10⁴ grains), and also
+    /// where the normal factor would exceed [`sparse::memory_budget`].
     Auto,
     /// Sparse QR of `W K` (faer): the reference answer.
     Qr,
@@ -298,8 +299,9 @@ pub struct NormalSystem {
     pub kw: faer::sparse::SparseColMat<usize, f64>,
     /// The row weights `W`.
     pub w: Vec<f64>,
-    /// `LLᵀ = KᵀW²K`, or the pivot where it broke down (dependent columns).
-    pub factor: Result<Factor, sparse::NotPositive>,
+    /// `LLᵀ = KᵀW²K`, or why there is none: the pivot where it broke down (dependent columns),
+    /// or its size over the memory budget.
+    pub factor: Result<Factor, sparse::FactorError>,
 }
 
 impl NormalSystem {
@@ -318,17 +320,20 @@ impl NormalSystem {
     }
 
     /// Least squares for the right-hand side `b` (scaled), by the factor with iterative
-    /// refinement of the residual on `W K` itself (corrected semi-normal equations).
-    pub fn solve(&self, b: &[f64]) -> (Vec<f64>, usize) {
+    /// refinement of the residual on `W K` itself (corrected semi-normal equations). Fails only if
+    /// the factor was refused for its size ([`SolveError::FactorTooLarge`]).
+    pub fn solve(&self, b: &[f64]) -> Result<(Vec<f64>, usize), SolveError> {
         let kw = &self.kw;
         let shifted;
         let f = match &self.factor {
             Ok(f) => f,
-            Err(_) => {
+            Err(e @ sparse::FactorError::TooLarge { .. }) => return Err(factor_too_large(e, "least-squares solve by Cholesky (--backend normal)", kw.ncols(), NORMAL_HINT)),
+            Err(sparse::FactorError::NotPositive { .. }) => {
                 // Only reachable when the rank analysis was skipped on a deficient system: a tiny
-                // shift gives a minimum-norm-like answer rather than a crash.
+                // shift gives a minimum-norm-like answer rather than a crash. Same pattern, same
+                // size as the factor that broke down, so within the budget.
                 let scale = power_iteration(kw, 10).max(f64::MIN_POSITIVE);
-                shifted = Factor::llt(normal_upper(kw.as_ref(), None, 1e-12 * scale).as_ref()).expect("a relative shift makes a finite normal matrix definite");
+                shifted = Factor::llt(normal_upper(kw.as_ref(), None, 1e-12 * scale).as_ref()).map_err(|e| factor_too_large(&e, "least-squares solve by Cholesky (--backend normal)", kw.ncols(), NORMAL_HINT))?;
                 &shifted
             }
         };
@@ -350,7 +355,19 @@ impl NormalSystem {
             }
             last = step;
         }
-        (x, it)
+        Ok((x, it))
+    }
+}
+
+/// What to do when the normal backend's factor is over the budget.
+const NORMAL_HINT: &str = "use --backend iterative (CGLS, no factor), or run on a machine with more memory";
+
+/// [`SolveError::FactorTooLarge`] from a refused factor (`NotPositive` cannot reach here: the
+/// callers handle it).
+fn factor_too_large(e: &sparse::FactorError, what: &'static str, unknowns: usize, hint: &'static str) -> SolveError {
+    match e {
+        sparse::FactorError::TooLarge { need, budget, source } => SolveError::FactorTooLarge { what, unknowns, need_bytes: *need, budget_bytes: *budget, source_of_budget: source.clone(), hint },
+        sparse::FactorError::NotPositive { pivot } => SolveError::Singular { what, pivot: *pivot },
     }
 }
 
@@ -368,6 +385,10 @@ pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport
         return RankReport { rank: 0, full_rank: true, condition: 1.0, undetermined: vec![], local: false };
     }
     let kw = &ns.kw;
+    // No factor for its size: the local analysis of the iterative path needs none.
+    if matches!(ns.factor, Err(sparse::FactorError::TooLarge { .. })) {
+        return analyse_local(sys, &ns.w, limit);
+    }
     let lmax = power_iteration(kw, 30);
     let cond = match &ns.factor {
         Ok(f) => {
@@ -379,9 +400,12 @@ pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport
     if cond <= limit {
         return RankReport { rank: n, full_rank: true, condition: cond, undetermined: vec![], local: false };
     }
-    // Null space: subspace iteration with (H + ε λmax I)⁻¹.
+    // Null space: subspace iteration with (H + ε λmax I)⁻¹; a positive shift makes the normal
+    // matrix definite, so only the budget can refuse it.
     let shifted = normal_upper(kw.as_ref(), None, 1e-10 * lmax);
-    let f = Factor::llt(shifted.as_ref()).expect("a positive shift makes the normal matrix definite");
+    let Ok(f) = Factor::llt(shifted.as_ref()) else {
+        return analyse_local(sys, &ns.w, limit);
+    };
     let k = n.min(12);
     let mut v: Vec<Vec<f64>> = (0..k).map(|i| start_vector(n, i as u64 + 1)).collect();
     for _ in 0..25 {
@@ -645,7 +669,20 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         };
     // Neither the iterative least squares nor ADMM factorises: their rank check is local.
     let iterative = (params.method == Method::LeastSquares && backend == Backend::Iterative) || admm;
-    let normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
+    let mut normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
+    let refused = normal.as_ref().and_then(|ns| ns.factor.as_ref().err()).filter(|e| matches!(e, sparse::FactorError::TooLarge { .. })).cloned();
+    let (backend, iterative) = match refused {
+        // The automatic choice falls back to the solve that needs no factor.
+        Some(_) if params.method == Method::LeastSquares && params.backend == Backend::Auto => {
+            normal = None;
+            (Backend::Iterative, true)
+        }
+        Some(e) if params.method == Method::LeastSquares && backend == Backend::Normal => {
+            return Err(factor_too_large(&e, "least-squares solve by Cholesky (--backend normal)", n, NORMAL_HINT));
+        }
+        // Only the rank analysis wanted it: `analyse_normal` does the local analysis instead.
+        _ => (backend, iterative),
+    };
     // The iterative least squares' operator, built once for the rank check and the solve.
     let it_sys = (params.method == Method::LeastSquares && backend == Backend::Iterative).then(|| {
         let mut ip = iterative::IterativeParams::default();
@@ -675,7 +712,7 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
             Backend::Auto => unreachable!("resolved above"),
             Backend::Qr => (lsq_qr(sys, &w), 0, None),
             Backend::Normal => {
-                let (x, it) = normal.as_ref().expect("formed for the normal backend").solve(&sys.b);
+                let (x, it) = normal.as_ref().expect("formed for the normal backend").solve(&sys.b)?;
                 (x, it, None)
             }
             Backend::DenseSvd => (dense::lsq(sys, &w, dense::DENSE_LIMIT)?.0, 0, None),
@@ -766,7 +803,7 @@ pub fn lsq_qr(sys: &System, w: &[f64]) -> Vec<f64> {
 /// `K` itself (corrected semi-normal equations): accurate to the QR answer for the condition
 /// numbers the rank check admits.
 pub fn lsq_normal(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
-    NormalSystem::new(sys, w).solve(&sys.b)
+    NormalSystem::new(sys, w).solve(&sys.b).expect("lsq_normal is for systems whose factor fits in memory")
 }
 
 /// Least squares on the stress rows subject to the equilibrium rows exactly:
@@ -785,7 +822,10 @@ pub fn equilibrium(sys: &System, w: &[f64]) -> Result<(Vec<f64>, usize), SolveEr
     let (rho, delta) = (1e-9 * scale, 1e-9);
     let kkt = kkt_upper(&hs, &ke, rho, delta);
     let signs: Vec<i8> = (0..n + me).map(|i| if i < n { 1 } else { -1 }).collect();
-    let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14 * scale, 1e-7 * scale).map_err(|e| SolveError::Singular { what: "equilibrium KKT", pivot: e.pivot })?;
+    let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14 * scale, 1e-7 * scale).map_err(|e| match e {
+        sparse::FactorError::NotPositive { pivot } => SolveError::Singular { what: "equilibrium KKT", pivot },
+        e => factor_too_large(&e, "equilibrium estimator (KKT LDLᵀ)", n, "use --method lsq (with --backend iterative it needs no factor) or --method conic --conic-solver admm, or run on a machine with more memory"),
+    })?;
     // Right-hand side and refinement on the exact operator.
     let mut rhs = matvec_t(ks.as_ref(), &bs);
     rhs.extend_from_slice(&be);

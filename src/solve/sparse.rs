@@ -152,11 +152,42 @@ pub struct Factor {
     ldlt: bool,
 }
 
-/// A factorisation failed: the matrix is not (numerically) positive definite at this pivot.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct NotPositive {
-    /// Pivot index, in the permuted order.
-    pub pivot: usize,
+/// Why a [`Factor`] was not made.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FactorError {
+    /// The matrix is not (numerically) positive definite, or quasi-definite, at this pivot.
+    NotPositive {
+        /// Pivot index, in the permuted order.
+        pivot: usize,
+    },
+    /// The symbolic analysis says factor and workspace would take `need` bytes, more than the
+    /// [`memory_budget`]: refused before the numeric factorisation (which would exhaust memory).
+    TooLarge {
+        /// Factor and workspace, bytes.
+        need: u64,
+        /// The budget, bytes.
+        budget: u64,
+        /// Where the budget came from.
+        source: String,
+    },
+}
+
+impl FactorError {
+    /// The pivot of a breakdown; `None` if the factor was refused for its size.
+    pub fn pivot(&self) -> Option<usize> {
+        match self {
+            FactorError::NotPositive { pivot } => Some(*pivot),
+            FactorError::TooLarge { .. } => None,
+        }
+    }
+}
+
+/// `Err` if `need` bytes are over the [`memory_budget`] (no budget known: no check).
+pub fn within_budget(need: u64) -> Result<(), FactorError> {
+    match memory_budget() {
+        Some((budget, source)) if need > budget => Err(FactorError::TooLarge { need, budget, source }),
+        _ => Ok(()),
+    }
 }
 
 impl Factor {
@@ -180,16 +211,20 @@ impl Factor {
     }
 
     /// `LLᵀ` of the symmetric positive definite matrix whose upper triangle is `h` (AMD ordering).
-    pub fn llt(h: SparseColMatRef<'_, usize, f64>) -> Result<Factor, NotPositive> {
+    pub fn llt(h: SparseColMatRef<'_, usize, f64>) -> Result<Factor, FactorError> {
         Self::llt_ordered(h, None)
     }
 
-    /// `LLᵀ` with a given fill-reducing permutation (`perm[new] = old`), or AMD.
-    pub fn llt_ordered(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> Result<Factor, NotPositive> {
+    /// `LLᵀ` with a given fill-reducing permutation (`perm[new] = old`), or AMD. Refused
+    /// ([`FactorError::TooLarge`]) before the numeric factorisation if factor and workspace would
+    /// exceed the [`memory_budget`].
+    pub fn llt_ordered(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> Result<Factor, FactorError> {
         let symbolic = Self::analyse(h, perm);
-        let mut values = vec![0.0; symbolic.len_val()];
         let par = Par::Seq;
-        let mut mem = MemBuffer::new(symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()));
+        let scratch = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
+        within_budget((symbolic.len_val() * std::mem::size_of::<f64>() + scratch.size_bytes()) as u64)?;
+        let mut values = vec![0.0; symbolic.len_val()];
+        let mut mem = MemBuffer::new(scratch);
         let res = symbolic.factorize_numeric_llt(
             &mut values,
             h,
@@ -201,7 +236,7 @@ impl Factor {
         );
         let outcome = match res {
             Ok(_) => Ok(()),
-            Err(faer::linalg::solvers::LltError::NonPositivePivot { index }) => Err(NotPositive { pivot: index }),
+            Err(faer::linalg::solvers::LltError::NonPositivePivot { index }) => Err(FactorError::NotPositive { pivot: index }),
         };
         outcome.map(|()| Factor { symbolic, values, ldlt: false })
     }
@@ -209,12 +244,15 @@ impl Factor {
     /// `LDLᵀ` of the symmetric quasi-definite matrix whose upper triangle is `h`; `signs[i]` is the
     /// expected sign of pivot i (+1 for primal, −1 for dual variables). Pivots of the wrong sign or
     /// smaller than `eps` are replaced by `±delta`. A zero pivot can remain only if `delta` is zero
-    /// (or the matrix is not finite): then the error names the pivot.
-    pub fn ldlt(h: SparseColMatRef<'_, usize, f64>, signs: &[i8], eps: f64, delta: f64) -> Result<Factor, NotPositive> {
+    /// (or the matrix is not finite): then the error names the pivot. Refused, as
+    /// [`Factor::llt_ordered`], beyond the [`memory_budget`].
+    pub fn ldlt(h: SparseColMatRef<'_, usize, f64>, signs: &[i8], eps: f64, delta: f64) -> Result<Factor, FactorError> {
         let symbolic = Self::analyse(h, None);
-        let mut values = vec![0.0; symbolic.len_val()];
         let par = Par::Seq;
-        let mut mem = MemBuffer::new(symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default()));
+        let scratch = symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default());
+        within_budget((symbolic.len_val() * std::mem::size_of::<f64>() + scratch.size_bytes()) as u64)?;
+        let mut values = vec![0.0; symbolic.len_val()];
+        let mut mem = MemBuffer::new(scratch);
         let res = symbolic.factorize_numeric_ldlt(
             &mut values,
             h,
@@ -226,7 +264,7 @@ impl Factor {
         );
         match res {
             Ok(_) => Ok(Factor { symbolic, values, ldlt: true }),
-            Err(faer::linalg::solvers::LdltError::ZeroPivot { index }) => Err(NotPositive { pivot: index }),
+            Err(faer::linalg::solvers::LdltError::ZeroPivot { index }) => Err(FactorError::NotPositive { pivot: index }),
         }
     }
 

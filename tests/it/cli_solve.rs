@@ -137,3 +137,46 @@ fn conic_solvers_agree_on_dem_tables() {
     // Both are close to YADE's forces (noise-free stresses: the truth is admissible).
     assert!(max_rel_error(&forces[1], &s.truth) < 1e-3);
 }
+
+#[test]
+fn factors_over_the_memory_budget_are_refused_with_what_to_do() {
+    // YADE's triaxial state. With a budget of 64 KiB no sparse factor fits: the automatic least
+    // squares falls back to CGLS (no factor) and gives the same forces; the factorising paths
+    // asked for by name stop before factorising, with the sizes and the remedy, and write nothing.
+    let s = load_dem("triaxial3d-300-step01.json");
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    tables::write_grains(&d.join("grains.csv"), &s.fabric, "dem").unwrap();
+    tables::write_contacts(&d.join("contacts.csv"), &s.fabric, "dem").unwrap();
+    tables::write_stress(&d.join("stress.csv"), &s.fabric, &s.stresses, "dem").unwrap();
+    tables::write_boundaries(&d.join("boundaries.toml"), &s.fabric, "dem").unwrap();
+    let run = |budget: &str, extra: &[&str], out: &str| {
+        bin()
+            .current_dir(d)
+            .env("GRAINFORCE_MEMORY_BUDGET", budget)
+            .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "--boundaries", "boundaries.toml"])
+            .args(extra)
+            .args(["-o", out])
+            .output()
+            .unwrap()
+    };
+    let o = run("64K", &[], "auto.csv");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let auto = read_forces(&d.join("auto.csv"));
+    assert!(max_rel_error(&auto, &s.truth) < 1e-6, "{}", max_rel_error(&auto, &s.truth));
+    let o = run("8G", &[], "lifted.csv");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(max_rel_error(&read_forces(&d.join("lifted.csv")), &s.truth) < 1e-8);
+    for (extra, what, remedy) in [
+        (&["--backend", "normal"][..], "least-squares solve by Cholesky (--backend normal)", "--backend iterative"),
+        (&["--method", "equilibrium"][..], "equilibrium estimator (KKT LDLᵀ)", "--method lsq"),
+    ] {
+        let o = run("64K", extra, "refused.csv");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{extra:?}: refused");
+        assert!(err.contains(what) && err.contains("GRAINFORCE_MEMORY_BUDGET=64K") && err.contains("KiB") && err.contains(remedy), "{extra:?}: {err}");
+        assert!(!d.join("refused.csv").exists(), "{extra:?}: nothing written");
+        let o = run("8G", extra, "ok.csv");
+        assert!(o.status.success(), "{extra:?} within the budget: {}", String::from_utf8_lossy(&o.stderr));
+    }
+}
