@@ -329,12 +329,13 @@ fn fit_timing() {
 #[test]
 fn flags_that_alternate_between_two_sets_stop_the_iteration_and_say_so() {
     // A 3D packing where the iteration does not settle: after the first re-solves the flags
-    // alternate between a set of 12 and one of 14 grains (found by a search over seeds; 3 of 24
-    // such cases at 5–20× the noise did). It used to run to the cap of 10 solves; it now stops
-    // at the first repeat, with the flags of its last solve, and says why.
-    let (syn, p, s) = packing(Dim::Three, 300, 6);
-    let mut st = noisy(&syn, &p, s, 106);
-    let bad = corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 10.0, s, 15, 206);
+    // alternate between a set of 29 and one of 30 grains (found by a search over seeds: 9 of 36
+    // cases of 600 grains with 5 % corrupted at 5–20× the noise did). Such cases used to run to
+    // the cap of 10 solves; this one now stops at the first repeat, with the flags of its last
+    // solve, and says why.
+    let (syn, p, s) = packing(Dim::Three, 600, 1);
+    let mut st = noisy(&syn, &p, s, 101);
+    let bad = corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 10.0, s, 30, 201);
     let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
     let why = out.stopped.clone().expect("not settled");
     eprintln!("{:?}: {why}", out.flagged_per_iteration);
@@ -348,4 +349,26 @@ fn flags_that_alternate_between_two_sets_stop_the_iteration_and_say_so() {
     assert!(flagged.iter().all(|&g| out.grains[g].predicted.is_some() && out.grains[g].flagged));
     let hit = bad.iter().filter(|g| flagged.contains(g)).count();
     assert!(hit * 10 >= bad.len() * 8, "most corrupted grains flagged: {hit} of {}", bad.len());
+}
+
+
+#[test]
+fn many_strongly_corrupted_grains_do_not_swamp_the_flags() {
+    // 5 % of a 3D packing corrupted at 50× the noise: before the bad grains go they distort the
+    // whole fit, so that at the stated noise nearly every grain exceeds the threshold. Flags are
+    // decided at the larger of the stated and the robust noise scale: the first pass takes
+    // about the bad grains, and the iteration ends with all of them and few others.
+    let (syn, p, s) = packing(Dim::Three, 600, 2);
+    let mut st = noisy(&syn, &p, s, 102);
+    let bad = corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 50.0, s, 30, 202);
+    let measured = st.stress.iter().flatten().count();
+    let single = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { flag: false, force_std: false, ..Default::default() }).unwrap();
+    let at_stated = single.grains.iter().filter(|g| g.p_value.is_some_and(|p| p < 1e-3)).count();
+    let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
+    let (det, ff) = rates(&out, &bad, measured);
+    eprintln!("single pass: {} flagged, {at_stated} beyond the stated noise's threshold, scale {:.2}; iterated {:?}: detection {det}, false flags {ff}, {:?}", single.flagged().len(), single.noise_scale_estimate, out.flagged_per_iteration, out.stopped);
+    assert!(at_stated > measured / 2, "the premise: at the stated noise most grains exceed ({at_stated} of {measured})");
+    assert!(single.flagged().len() < 2 * bad.len(), "single pass: {} flags for {} bad grains", single.flagged().len(), bad.len());
+    assert!(out.flagged_per_iteration[0] < 2 * bad.len(), "first pass {:?}", out.flagged_per_iteration);
+    assert!(det >= 0.95 && ff * (measured - bad.len()) as f64 <= 3.0, "detection {det}, false flags {ff}");
 }

@@ -251,8 +251,9 @@ pub struct RunRow {
     pub macro_vs_applied: Option<f64>,
     /// `|⟨σ⟩_reconstructed − ⟨σ⟩_measured| / |⟨σ⟩_measured|`.
     pub macro_vs_measured: Option<f64>,
-    /// Grains flagged.
-    pub flagged: usize,
+    /// Grains flagged; `None` where no grain was assessed (no fit: not asked for, or refused for
+    /// its memory).
+    pub flagged: Option<usize>,
     /// Taken from a checkpoint or an earlier output (`--resume`).
     pub reused: bool,
 }
@@ -273,7 +274,7 @@ impl RunRow {
             relative_residual: r.relative_residual.is_finite().then_some(r.relative_residual),
             macro_vs_applied: r.macro_stress_applied.as_ref().and_then(|a| diagnostics::relative_difference(&rec, a)),
             macro_vs_measured: diagnostics::relative_difference(&rec, &r.macro_stress_measured),
-            flagged: r.n_flagged as usize,
+            flagged: r.grains.iter().any(|g| g.flagged.is_some()).then_some(r.n_flagged as usize),
             reused,
         }
     }
@@ -322,7 +323,7 @@ impl RunReport {
                 fmt_o(r.condition, 1),
                 fmt_o(r.relative_residual, 2),
                 fmt_o(r.macro_vs_applied, 2),
-                r.flagged
+                r.flagged.map_or("—".to_string(), |n| n.to_string())
             );
         }
         for r in self.rows.iter().filter(|r| !r.message.is_empty()) {

@@ -27,7 +27,10 @@
 //! a test checks it). The statistic is `χ²_G = ρ_Gᵀ C_G⁺ ρ_G / κ²`, χ²-distributed with
 //! `dof_G = rank C_G` degrees of freedom under Gaussian noise (rank < |G| where the grain's stress
 //! rows are partly determined by themselves, a leverage of 1: those directions cannot be tested).
-//! The reported misfit is `χ²_G / dof_G` (mean 1 for a well-measured grain).
+//! The reported misfit is `χ²_G / dof_G` (mean 1 for a well-measured grain). With stated stds
+//! ([`NoiseScale::Known`]) it is reported at κ = 1, but grains are flagged at
+//! `κ² = max(1, robust estimate)`: many bad grains distort the whole fit and raise every grain's
+//! χ² (docs/diagnostics.md), and at κ = 1 nearly every grain would be flagged.
 //!
 //! For a grain whose stress rows were removed (flagged), the statistic is that of its
 //! *prediction*: `ρ_G = W_G (b_G − K_G x)` with `x` from the others, `C_G = D_G + Q D Qᵀ`,
@@ -85,7 +88,9 @@ use crate::tensor::{Mat3, Stress, Vec3};
 pub enum NoiseScale {
     /// [`NoiseScale::Known`] if every measured grain has a `std`, else [`NoiseScale::Robust`].
     Auto,
-    /// κ = 1: the stds are right.
+    /// κ = 1: the stds are right. The χ² and p-values are reported at κ = 1; the flags are
+    /// decided at κ² = max(1, robust estimate), so that a fit distorted by many bad grains does
+    /// not flag every grain (module docs).
     Known,
     /// κ² = median over testable grains of `χ²_raw,G / median(χ²_dof)`: robust to a minority of
     /// outliers, and the only choice when no std is known.
@@ -1108,7 +1113,13 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         let present: Vec<bool> = (0..ng).map(|g| !flagged[g]).collect();
         let kappa2_est = robust_kappa2(&stats, &present);
         let kappa2 = if known { 1.0 } else { kappa2_est };
-        let (exceed, score) = apply_rule(&opts.rule, &stats, kappa2);
+        // A stated noise is a floor for the flags, not the scale: while many bad grains are
+        // present they distort the whole fit (the balance spreads each error through its
+        // neighbours and beyond: with 5 % of 2,000 grains at 50× the noise, the median good
+        // grain's χ² was 76× its dof), and every grain would be flagged. The robust scale of the
+        // present grains sees that distortion, and falls back to 1 as the bad grains go.
+        let kappa2_flag = if known { kappa2_est.max(1.0) } else { kappa2_est };
+        let (exceed, score) = apply_rule(&opts.rule, &stats, kappa2_flag);
         let new_flags = if opts.flag { next_flags(&flagged, &exceed, &score, &neighbours) } else { exceed };
         history.push(new_flags.iter().filter(|&&f| f).count());
         let converged = new_flags == flagged;
@@ -1171,7 +1182,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         })
         .collect();
     let force_std = opts.force_std.then(|| contact_std(&lin, &sys, kappa2));
-    let noise = if known { "the stated measurement std" } else { "robust scale estimate" };
+    let noise = if known { "the stated measurement std, or the robust scale estimate where larger" } else { "robust scale estimate" };
     Ok(FitOutcome {
         solution: sol,
         system: sys,

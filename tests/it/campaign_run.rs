@@ -373,6 +373,10 @@ fn a_fit_too_large_for_the_memory_budget_leaves_the_forces_and_says_why() {
     let o = bin().current_dir(d).env("GRAINFORCE_MEMORY_BUDGET", "64K").args(["run", "campaign.toml", "-o", "r.nc", "--flag-outliers", "--force-std"]).output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("GRAINFORCE_MEMORY_BUDGET=64K"), "the run's summary repeats the message: {}", text(&o));
+    // Its table has no flag count for increments that were not assessed (not a 0).
+    let summary = text(&o);
+    let rows: Vec<&str> = summary.lines().filter(|l| l.trim_start().starts_with(|c: char| c.is_ascii_digit()) && l.contains(" ok ")).collect();
+    assert!(!rows.is_empty() && rows.iter().all(|l| l.trim_end().ends_with('—')), "{rows:?}");
     let r = read_results(&d.join("r.nc")).unwrap();
     let truth = truth_by_key(&seq[0]);
     for inc in &r.increments {
