@@ -329,13 +329,13 @@ fn fit_timing() {
 #[test]
 fn flags_that_alternate_between_two_sets_stop_the_iteration_and_say_so() {
     // A 3D packing where the iteration does not settle: after the first re-solves the flags
-    // alternate between a set of 29 and one of 30 grains (found by a search over seeds: 9 of 36
-    // cases of 600 grains with 5 % corrupted at 5–20× the noise did). Such cases used to run to
-    // the cap of 10 solves; this one now stops at the first repeat, with the flags of its last
-    // solve, and says why.
-    let (syn, p, s) = packing(Dim::Three, 600, 1);
-    let mut st = noisy(&syn, &p, s, 101);
-    let bad = corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 10.0, s, 30, 201);
+    // alternate between a set of 29 and one of 31 grains (found by a search over seeds: 2 of 48
+    // cases of 600 grains with 5 % corrupted at 5–20× the noise did, since the margin for
+    // reinstating a grain). Such cases used to run to the cap of 10 solves; this one stops at the
+    // first repeat, with the flags of its last solve, and says why.
+    let (syn, p, s) = packing(Dim::Three, 600, 3);
+    let mut st = noisy(&syn, &p, s, 103);
+    let bad = corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 10.0, s, 30, 203);
     let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
     let why = out.stopped.clone().expect("not settled");
     eprintln!("{:?}: {why}", out.flagged_per_iteration);
@@ -372,3 +372,4 @@ fn many_strongly_corrupted_grains_do_not_swamp_the_flags() {
     assert!(out.flagged_per_iteration[0] < 2 * bad.len(), "first pass {:?}", out.flagged_per_iteration);
     assert!(det >= 0.95 && ff * (measured - bad.len()) as f64 <= 3.0, "detection {det}, false flags {ff}");
 }
+

@@ -975,47 +975,58 @@ fn wilson_hilferty(chi2: f64, k: usize) -> f64 {
     ((chi2 / k).cbrt() - (1.0 - v)) / v.sqrt()
 }
 
-/// The rule on every grain: whether its statistic is beyond the threshold, and its score (how far
-/// beyond: `χ²/threshold`, or `z − threshold`), for ranking neighbours.
-fn apply_rule(rule: &FlagRule, stats: &[Option<GrainStat>], kappa2: f64) -> (Vec<bool>, Vec<f64>) {
+/// A flagged grain is reinstated only once its prediction is well inside the threshold: at
+/// `REINSTATE_ALPHA_FACTOR · α` for the χ² rule, one robust std of `z` below the threshold for
+/// the median/MAD rule. Without this margin grains whose prediction sits near the threshold were
+/// flagged and reinstated in turn: 3 of 4 runs on 2,000 grains with 100 corrupted ran to the cap
+/// of 10 solves, and 5 of 24 on 600 grains did not settle; with 3α none and 1 (docs/diagnostics.md).
+/// 10α settled every one, with half as many false flags again.
+pub const REINSTATE_ALPHA_FACTOR: f64 = 3.0;
+
+/// The rule on every grain: whether its statistic is beyond the threshold, its score (how far
+/// beyond: `χ²/threshold`, or `z − threshold`), for ranking neighbours, and whether it is beyond
+/// the looser level at which a flagged grain stays flagged ([`REINSTATE_ALPHA_FACTOR`]).
+fn apply_rule(rule: &FlagRule, stats: &[Option<GrainStat>], kappa2: f64) -> (Vec<bool>, Vec<f64>, Vec<bool>) {
     match *rule {
         FlagRule::ChiSquare { alpha } => {
+            let keep_alpha = (alpha * REINSTATE_ALPHA_FACTOR).min(0.5).max(alpha);
             let mut cache = std::collections::HashMap::new();
-            let score: Vec<f64> = stats
+            let (score, keep): (Vec<f64>, Vec<bool>) = stats
                 .iter()
                 .map(|s| match s {
                     Some(s) if s.dof > 0 => {
-                        let q = *cache.entry(s.dof).or_insert_with(|| chi2_quantile(s.dof as f64, 1.0 - alpha));
-                        s.chi2_raw / kappa2 / q
+                        let (q, q_keep) = *cache.entry(s.dof).or_insert_with(|| (chi2_quantile(s.dof as f64, 1.0 - alpha), chi2_quantile(s.dof as f64, 1.0 - keep_alpha)));
+                        (s.chi2_raw / kappa2 / q, s.chi2_raw / kappa2 > q_keep)
                     }
-                    _ => f64::NEG_INFINITY,
+                    _ => (f64::NEG_INFINITY, false),
                 })
-                .collect();
-            (score.iter().map(|&v| v > 1.0).collect(), score)
+                .unzip();
+            (score.iter().map(|&v| v > 1.0).collect(), score, keep)
         }
         FlagRule::MedianMad { k_mad } => {
             let z: Vec<Option<f64>> = stats.iter().map(|s| s.as_ref().filter(|s| s.dof > 0).map(|s| wilson_hilferty(s.chi2_raw / kappa2, s.dof))).collect();
             let mut zs: Vec<f64> = z.iter().flatten().copied().collect();
-            let Some(med) = crate::fabric::median(&mut zs) else { return (vec![false; stats.len()], vec![f64::NEG_INFINITY; stats.len()]) };
+            let Some(med) = crate::fabric::median(&mut zs) else { return (vec![false; stats.len()], vec![f64::NEG_INFINITY; stats.len()], vec![false; stats.len()]) };
             let mut dev: Vec<f64> = zs.iter().map(|v| (v - med).abs()).collect();
             let mad = crate::fabric::median(&mut dev).unwrap_or(0.0);
             let thr = med + k_mad * 1.4826 * mad;
             let score: Vec<f64> = z.iter().map(|z| z.map_or(f64::NEG_INFINITY, |z| z - thr)).collect();
-            (score.iter().map(|&v| v > 0.0).collect(), score)
+            let margin = 1.4826 * mad;
+            (score.iter().map(|&v| v > 0.0).collect(), score.clone(), score.iter().map(|&v| v > -margin).collect())
         }
     }
 }
 
 /// The flags of the next solve. A flagged grain stays flagged while its prediction is still
-/// beyond the threshold (else it is reinstated: it was swamped by a bad neighbour). A present grain
+/// beyond the looser level `keep` (else it is reinstated: it was swamped by a bad neighbour). A present grain
 /// beyond the threshold is flagged only if no present neighbour beyond the threshold scores
 /// higher: one bad grain's error spreads into its neighbours' residuals, and the bad grain is the
 /// local maximum; neighbours that still exceed once it is gone are caught at the next solve.
-fn next_flags(flagged: &[bool], exceed: &[bool], score: &[f64], neighbours: &[Vec<usize>]) -> Vec<bool> {
+fn next_flags(flagged: &[bool], exceed: &[bool], keep: &[bool], score: &[f64], neighbours: &[Vec<usize>]) -> Vec<bool> {
     (0..flagged.len())
         .map(|g| {
             if flagged[g] {
-                return exceed[g];
+                return keep[g];
             }
             exceed[g] && neighbours[g].iter().all(|&h| flagged[h] || !exceed[h] || score[h] < score[g] || (score[h] == score[g] && g < h))
         })
@@ -1119,8 +1130,8 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         // grain's χ² was 76× its dof), and every grain would be flagged. The robust scale of the
         // present grains sees that distortion, and falls back to 1 as the bad grains go.
         let kappa2_flag = if known { kappa2_est.max(1.0) } else { kappa2_est };
-        let (exceed, score) = apply_rule(&opts.rule, &stats, kappa2_flag);
-        let new_flags = if opts.flag { next_flags(&flagged, &exceed, &score, &neighbours) } else { exceed };
+        let (exceed, score, keep) = apply_rule(&opts.rule, &stats, kappa2_flag);
+        let new_flags = if opts.flag { next_flags(&flagged, &exceed, &keep, &score, &neighbours) } else { exceed };
         history.push(new_flags.iter().filter(|&&f| f).count());
         let converged = new_flags == flagged;
         // A → B → A: the flags alternate between two sets, and would until the cap.
@@ -1372,6 +1383,31 @@ mod tests {
         let removed = removed_rows(&csr, &stress_rows(&full, ng), &w, 0..ng);
         assert!(matches!(Linear::downdated(&sys, &params, &first.base().expect("own factor"), &removed), Err(SolveError::RankDeficient { .. })));
         assert!(matches!(Linear::new(&sys, &params), Err(SolveError::RankDeficient { .. })));
+    }
+
+    #[test]
+    fn a_flagged_grain_is_reinstated_only_well_inside_the_threshold() {
+        // χ²_6 at three levels: beyond the threshold (p < α), between it and the reinstating
+        // level (α < p < 3α), and inside both; grains 0–2 present, 3–5 flagged, no neighbours.
+        let alpha = 1e-3;
+        let (q, q_keep) = (chi2_quantile(6.0, 1.0 - alpha), chi2_quantile(6.0, 1.0 - REINSTATE_ALPHA_FACTOR * alpha));
+        assert!(q_keep < q);
+        let levels = [q * 1.01, 0.5 * (q + q_keep), q_keep * 0.99];
+        let stats: Vec<Option<GrainStat>> = levels.iter().chain(&levels).map(|&c| Some(GrainStat { chi2_raw: c, dof: 6, influence: None })).collect();
+        let (exceed, score, keep) = apply_rule(&FlagRule::ChiSquare { alpha }, &stats, 1.0);
+        assert_eq!(exceed, [true, false, false, true, false, false]);
+        assert_eq!(keep, [true, true, false, true, true, false]);
+        let flagged = [false, false, false, true, true, true];
+        let next = next_flags(&flagged, &exceed, &keep, &score, &vec![Vec::new(); 6]);
+        // Present grains are flagged at α; flagged ones stay while beyond 3α.
+        assert_eq!(next, [true, false, false, true, true, false]);
+        // The scale divides χ²: at κ² = 2 only the first level's double is beyond.
+        let doubled: Vec<Option<GrainStat>> = levels.iter().map(|&c| Some(GrainStat { chi2_raw: 2.0 * c, dof: 6, influence: None })).collect();
+        assert_eq!(apply_rule(&FlagRule::ChiSquare { alpha }, &doubled, 2.0).0, [true, false, false]);
+        // The median/MAD rule keeps a flagged grain down to one robust std below its threshold.
+        let (ex, _, kp) = apply_rule(&FlagRule::MedianMad { k_mad: 0.5 }, &stats, 1.0);
+        assert_eq!(ex, [true, false, false, true, false, false]);
+        assert_eq!(kp, [true, true, false, true, true, false]);
     }
 
     #[test]
