@@ -373,3 +373,27 @@ fn many_strongly_corrupted_grains_do_not_swamp_the_flags() {
     assert!(det >= 0.95 && ff * (measured - bad.len()) as f64 <= 3.0, "detection {det}, false flags {ff}");
 }
 
+
+#[test]
+fn stated_stds_too_small_are_reported_and_do_not_flag_every_grain() {
+    // A 3D packing with noise s but stds stated as s/2 (no corrupted grain): every χ² is 4× its
+    // dof, so at the stated noise about every grain would be flagged. The robust scale, ≈ 2,
+    // keeps the flags to a few, and the outcome says the stds look too small. With the right
+    // stds it says nothing.
+    let (syn, p, s) = packing(Dim::Three, 300, 8);
+    let mut st = noisy(&syn, &p, s, 108);
+    let right = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
+    assert!(right.noise_warning().is_none(), "{:?} (scale {})", right.noise_warning(), right.noise_scale_estimate);
+    for sd in st.std.iter_mut().flatten() {
+        *sd *= 0.5;
+    }
+    let measured = st.stress.iter().flatten().count();
+    let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
+    let at_stated = out.grains.iter().filter(|g| g.p_value.is_some_and(|p| p < 1e-3)).count();
+    eprintln!("scale {:.3}, {at_stated} of {measured} beyond at the stated std, {} flagged: {:?}", out.noise_scale_estimate, out.flagged().len(), out.noise_warning());
+    assert!((out.noise_scale_estimate - 2.0).abs() < 0.2, "{}", out.noise_scale_estimate);
+    assert!(at_stated > measured / 3, "the premise: {at_stated} of {measured}");
+    assert!(out.flagged().len() <= 3, "{} flagged", out.flagged().len());
+    let w = out.noise_warning().expect("a warning");
+    assert!(w.contains("look too small") && w.contains(&format!("{:.2}×", out.noise_scale_estimate)), "{w}");
+}

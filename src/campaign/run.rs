@@ -492,6 +492,9 @@ fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) ->
     if let Some(why) = &fit.stopped {
         res.notes.push(format!("outlier flagging: {why}"));
     }
+    if let Some(w) = fit.noise_warning() {
+        res.notes.push(w);
+    }
     res.misfit = fit.grains.iter().map(|g| g.misfit).collect();
     if settings.flag_outliers {
         res.flagged = Some(fit.grains.iter().map(|g| g.flagged).collect());

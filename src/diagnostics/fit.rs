@@ -243,7 +243,8 @@ pub struct FitOutcome {
     pub iterations: usize,
     /// Number of grains flagged after each solve.
     pub flagged_per_iteration: Vec<usize>,
-    /// κ used by the rule and the force std.
+    /// κ of the reported χ², p-values and force std: 1 with stated stds (the flags then use
+    /// `max(1, noise_scale_estimate)`), else the robust estimate.
     pub noise_scale: f64,
     /// The robust estimate of κ from the final fit (≈ 1 when the stated stds are right).
     pub noise_scale_estimate: f64,
@@ -263,7 +264,24 @@ impl FitOutcome {
     pub fn misfit_values(&self) -> Vec<f64> {
         self.grains.iter().map(|g| g.misfit.unwrap_or(f64::NAN)).collect()
     }
+
+    /// A sentence for the user where the stds were stated (κ = 1) but the grains that are left
+    /// scatter clearly more than they say: `κ̂² > STATED_NOISE_WARNING_KAPPA2`. Their χ² and
+    /// p-values are then too large, and the flags follow the robust scale instead.
+    pub fn noise_warning(&self) -> Option<String> {
+        (self.noise_scale == 1.0 && self.noise_scale_estimate.powi(2) > STATED_NOISE_WARNING_KAPPA2).then(|| {
+            format!(
+                "the grains' stress residuals are {:.2}× the stated std (robust estimate over the unflagged grains): the stated stds look too small; the flags use the larger scale, the chi2 and p-values the stated one",
+                self.noise_scale_estimate
+            )
+        })
+    }
 }
+
+/// [`FitOutcome::noise_warning`] beyond this robust κ̂² (κ̂ ≈ 1.41). With right stds κ̂ was
+/// 0.94–1.19 at the end of the 600- and 2,000-grain runs with 5 % corrupted of
+/// docs/diagnostics.md (bad grains left unflagged raise it).
+pub const STATED_NOISE_WARNING_KAPPA2: f64 = 2.0;
 
 /// The operator `T` of the module docs and what is needed to apply `P`.
 struct Linear {

@@ -362,8 +362,8 @@ impl NormalSystem {
 /// What to do when the normal backend's factor is over the budget.
 const NORMAL_HINT: &str = "use --backend iterative (CGLS, no factor), or run on a machine with more memory";
 
-/// [`SolveError::FactorTooLarge`] from a refused factor (`NotPositive` cannot reach here: the
-/// callers handle it).
+/// [`SolveError::FactorTooLarge`] from a factor refused for its size (a breakdown becomes
+/// [`SolveError::Singular`]).
 fn factor_too_large(e: &sparse::FactorError, what: &'static str, unknowns: usize, hint: &'static str) -> SolveError {
     match e {
         sparse::FactorError::TooLarge { need, budget, source } => SolveError::FactorTooLarge { what, unknowns, need_bytes: *need, budget_bytes: *budget, source_of_budget: source.clone(), hint },
@@ -707,6 +707,10 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         }
         Some(r)
     };
+    // A factor made for the analysis alone is let go before the solve makes its own.
+    if !(params.method == Method::LeastSquares && backend == Backend::Normal) {
+        normal = None;
+    }
     let (x, iterations, conic_status) = match params.method {
         Method::LeastSquares => match backend {
             Backend::Auto => unreachable!("resolved above"),
@@ -801,9 +805,10 @@ pub fn lsq_qr(sys: &System, w: &[f64]) -> Vec<f64> {
 
 /// Least squares by the Cholesky factor of `KᵀW²K`, with iterative refinement of the residual on
 /// `K` itself (corrected semi-normal equations): accurate to the QR answer for the condition
-/// numbers the rank check admits.
-pub fn lsq_normal(sys: &System, w: &[f64]) -> (Vec<f64>, usize) {
-    NormalSystem::new(sys, w).solve(&sys.b).expect("lsq_normal is for systems whose factor fits in memory")
+/// numbers the rank check admits. [`SolveError::FactorTooLarge`] if the factor would exceed the
+/// memory budget.
+pub fn lsq_normal(sys: &System, w: &[f64]) -> Result<(Vec<f64>, usize), SolveError> {
+    NormalSystem::new(sys, w).solve(&sys.b)
 }
 
 /// Least squares on the stress rows subject to the equilibrium rows exactly:
@@ -1115,7 +1120,7 @@ mod tests {
         let sys = assemble(&fabric, &stresses, &AssembleParams::default());
         let w = row_weights(&sys, Weighting::Unit);
         let a = lsq_qr(&sys, &w);
-        let (b, _) = lsq_normal(&sys, &w);
+        let (b, _) = lsq_normal(&sys, &w).unwrap();
         let (c, _) = dense::lsq(&sys, &w, 10_000).unwrap();
         let nrm = norm(&a);
         let d1 = norm(&a.iter().zip(&b).map(|(x, y)| x - y).collect::<Vec<_>>()) / nrm;
