@@ -60,6 +60,15 @@ fn solve_dem_tables_in_millimetres() {
     assert!((rec - s.boundary_stress[(1, 1)]).abs() < 1e-6 * s.boundary_stress.norm(), "{rec}");
 }
 
+/// The four input tables of a DEM state in `d` (SI): grains.csv, contacts.csv, stress.csv,
+/// boundaries.toml.
+fn write_tables(d: &Path, s: &DemState) {
+    tables::write_grains(&d.join("grains.csv"), &s.fabric, "dem").unwrap();
+    tables::write_contacts(&d.join("contacts.csv"), &s.fabric, "dem").unwrap();
+    tables::write_stress(&d.join("stress.csv"), &s.fabric, &s.stresses, "dem").unwrap();
+    tables::write_boundaries(&d.join("boundaries.toml"), &s.fabric, "dem").unwrap();
+}
+
 /// Copies a CSV, multiplying the named columns.
 fn scale_csv(src: &Path, dst: &Path, factors: &[(&str, f64)]) {
     let text = std::fs::read_to_string(src).unwrap();
@@ -110,10 +119,7 @@ fn conic_solvers_agree_on_dem_tables() {
     let s = load_dem("triaxial3d-300-step01.json");
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    tables::write_grains(&d.join("grains.csv"), &s.fabric, "dem").unwrap();
-    tables::write_contacts(&d.join("contacts.csv"), &s.fabric, "dem").unwrap();
-    tables::write_stress(&d.join("stress.csv"), &s.fabric, &s.stresses, "dem").unwrap();
-    tables::write_boundaries(&d.join("boundaries.toml"), &s.fabric, "dem").unwrap();
+    write_tables(d, &s);
     let mut forces = Vec::new();
     for solver in ["clarabel", "admm"] {
         let out = bin()
@@ -146,10 +152,7 @@ fn factors_over_the_memory_budget_are_refused_with_what_to_do() {
     let s = load_dem("triaxial3d-300-step01.json");
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    tables::write_grains(&d.join("grains.csv"), &s.fabric, "dem").unwrap();
-    tables::write_contacts(&d.join("contacts.csv"), &s.fabric, "dem").unwrap();
-    tables::write_stress(&d.join("stress.csv"), &s.fabric, &s.stresses, "dem").unwrap();
-    tables::write_boundaries(&d.join("boundaries.toml"), &s.fabric, "dem").unwrap();
+    write_tables(d, &s);
     let run = |budget: &str, extra: &[&str], out: &str| {
         bin()
             .current_dir(d)
