@@ -997,8 +997,9 @@ fn wilson_hilferty(chi2: f64, k: usize) -> f64 {
 /// `REINSTATE_ALPHA_FACTOR · α` for the χ² rule, one robust std of `z` below the threshold for
 /// the median/MAD rule. Without this margin grains whose prediction sits near the threshold were
 /// flagged and reinstated in turn: 3 of 4 runs on 2,000 grains with 100 corrupted ran to the cap
-/// of 10 solves, and 5 of 24 on 600 grains did not settle; with 3α none and 1 (docs/diagnostics.md).
-/// 10α settled every one, with half as many false flags again.
+/// of 10 solves, and 5 of 24 runs on 600 grains did not settle. With 3α: 0 of 4 and 1 of 24, for
+/// 20 and 25 false flags in all against 10 and 20; 10α settled every run but raised them to 35
+/// and 31 (docs/diagnostics.md).
 pub const REINSTATE_ALPHA_FACTOR: f64 = 3.0;
 
 /// The rule on every grain: whether its statistic is beyond the threshold, its score (how far
@@ -1145,7 +1146,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         // A stated noise is a floor for the flags, not the scale: while many bad grains are
         // present they distort the whole fit (the balance spreads each error through its
         // neighbours and beyond: with 5 % of 2,000 grains at 50× the noise, the median good
-        // grain's χ² was 76× its dof), and every grain would be flagged. The robust scale of the
+        // grain's χ² was 401 for 6 dof), and every grain would be flagged. The robust scale of the
         // present grains sees that distortion, and falls back to 1 as the bad grains go.
         let kappa2_flag = if known { kappa2_est.max(1.0) } else { kappa2_est };
         let (exceed, score, keep) = apply_rule(&opts.rule, &stats, kappa2_flag);
