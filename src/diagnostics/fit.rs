@@ -379,11 +379,8 @@ impl Chol {
         let par = Par::rayon(0);
         let symbolic = factorize_symbolic_cholesky(h.symbolic(), Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default()).map_err(|_| CholError::Failed)?;
         let scratch = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
-        let need = (symbolic.len_val() * std::mem::size_of::<f64>() + scratch.size_bytes()) as u64;
-        if let Some((bytes, source)) = crate::solve::sparse::memory_budget() {
-            if need > bytes {
-                return Err(CholError::TooLarge { need, budget: bytes, source });
-            }
+        if let Err(crate::solve::sparse::FactorError::TooLarge { need, budget, source }) = crate::solve::sparse::within_budget(&symbolic, scratch) {
+            return Err(CholError::TooLarge { need, budget, source });
         }
         let mut values = vec![0.0; symbolic.len_val()];
         let mut mem = MemBuffer::new(scratch);

@@ -126,14 +126,12 @@ impl<'a> Operators<'a> {
             // contact): those pivots are regularised; K_eᵀ annihilates their directions.
             let f = Factor::ldlt(e.as_ref(), &vec![1i8; eq_rows.len()], 1e-12 * scale, 1e-8 * scale).map_err(|e| match e {
                 super::sparse::FactorError::NotPositive { pivot } => SolveError::Singular { what: "balance operator K_eK_eᵀ", pivot },
-                super::sparse::FactorError::TooLarge { need, budget, source } => SolveError::FactorTooLarge {
-                    what: "projector ADMM (balance operator K_eK_eᵀ)",
-                    unknowns: sys.unknowns.len(),
-                    need_bytes: need,
-                    budget_bytes: budget,
-                    source_of_budget: source,
-                    hint: "run on fewer grains or a machine with more memory, or raise GRAINFORCE_MEMORY_BUDGET if other programs will not need the memory",
-                },
+                e => super::factor_too_large(
+                    &e,
+                    "projector ADMM (balance operator K_eK_eᵀ)",
+                    sys.unknowns.len(),
+                    "run on fewer grains or a machine with more memory, or raise GRAINFORCE_MEMORY_BUDGET if other programs will not need the memory",
+                ),
             })?;
             Some(f)
         };

@@ -364,7 +364,7 @@ const NORMAL_HINT: &str = "use --backend iterative (CGLS, no factor), or run on 
 
 /// [`SolveError::FactorTooLarge`] from a factor refused for its size (a breakdown becomes
 /// [`SolveError::Singular`]).
-fn factor_too_large(e: &sparse::FactorError, what: &'static str, unknowns: usize, hint: &'static str) -> SolveError {
+pub(super) fn factor_too_large(e: &sparse::FactorError, what: &'static str, unknowns: usize, hint: &'static str) -> SolveError {
     match e {
         sparse::FactorError::TooLarge { need, budget, source } => SolveError::FactorTooLarge { what, unknowns, need_bytes: *need, budget_bytes: *budget, source_of_budget: source.clone(), hint },
         sparse::FactorError::NotPositive { pivot } => SolveError::Singular { what, pivot: *pivot },

@@ -2,7 +2,7 @@
 //! factorisations with explicit (sequential) parallelism, so that results do not depend on the
 //! number of threads.
 
-use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::ldlt::factor::LdltRegularization;
 use faer::linalg::cholesky::llt::factor::LltRegularization;
 use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, CholeskySymbolicParams, LdltRef, LltRef, SymbolicCholesky, SymmetricOrdering};
@@ -172,18 +172,10 @@ pub enum FactorError {
     },
 }
 
-impl FactorError {
-    /// The pivot of a breakdown; `None` if the factor was refused for its size.
-    pub fn pivot(&self) -> Option<usize> {
-        match self {
-            FactorError::NotPositive { pivot } => Some(*pivot),
-            FactorError::TooLarge { .. } => None,
-        }
-    }
-}
-
-/// `Err` if `need` bytes are over the [`memory_budget`] (no budget known: no check).
-pub fn within_budget(need: u64) -> Result<(), FactorError> {
+/// `Err` if the factor that `symbolic` describes and the numeric factorisation's workspace
+/// `scratch` would take more than the [`memory_budget`] (no budget known: no check).
+pub fn within_budget(symbolic: &SymbolicCholesky<usize>, scratch: StackReq) -> Result<(), FactorError> {
+    let need = (symbolic.len_val() * std::mem::size_of::<f64>() + scratch.size_bytes()) as u64;
     match memory_budget() {
         Some((budget, source)) if need > budget => Err(FactorError::TooLarge { need, budget, source }),
         _ => Ok(()),
@@ -222,7 +214,7 @@ impl Factor {
         let symbolic = Self::analyse(h, perm);
         let par = Par::Seq;
         let scratch = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
-        within_budget((symbolic.len_val() * std::mem::size_of::<f64>() + scratch.size_bytes()) as u64)?;
+        within_budget(&symbolic, scratch)?;
         let mut values = vec![0.0; symbolic.len_val()];
         let mut mem = MemBuffer::new(scratch);
         let res = symbolic.factorize_numeric_llt(
@@ -250,7 +242,7 @@ impl Factor {
         let symbolic = Self::analyse(h, None);
         let par = Par::Seq;
         let scratch = symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default());
-        within_budget((symbolic.len_val() * std::mem::size_of::<f64>() + scratch.size_bytes()) as u64)?;
+        within_budget(&symbolic, scratch)?;
         let mut values = vec![0.0; symbolic.len_val()];
         let mut mem = MemBuffer::new(scratch);
         let res = symbolic.factorize_numeric_ldlt(
