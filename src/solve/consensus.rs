@@ -48,7 +48,7 @@ use super::admm::{AdmmOutput, AdmmParams};
 use super::sparse::{occurrences, Csr};
 use super::SolveError;
 use crate::assemble::{RowKind, System, UnknownKind};
-use crate::fabric::{Dim, Fabric};
+use crate::fabric::{Dim, Fabric, Partner};
 
 /// A contact's admissible set in its own unknowns (closed-form projections).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -184,7 +184,7 @@ pub fn contact_cones(sys: &System, fabric: &Fabric, friction: Option<f64>) -> Re
 /// `ρ G v = v − Q(Qᵀv) − W S Wᵀv` and `g = y₀ + ρ⁻¹ W (d − S BBᵀ d)` with `d = c − A_p y₀`:
 /// O(n·(rank + rows)) per update, not O(n²).
 struct Node {
-    /// Global unknowns of the node's copy (increasing), its slots `slot..slot + cols.len()`.
+    /// Unknowns of the node's copy (internal order), its slots `slot..slot + cols.len()`.
     cols: Vec<usize>,
     slot: usize,
     /// `[Q | W]` row by row (`n × WIDTH`, zero-padded): `Q` is `n × r`, `W` is `n × m`.
@@ -257,8 +257,13 @@ pub struct Consensus {
     /// Per unknown, its slots (CSR).
     col_ptr: Vec<usize>,
     col_slots: Vec<usize>,
+    /// Every contact's cone, in the system's order...
     cones: Vec<ContactCone>,
+    /// ...and in the internal order, with each contact's first (internal) unknown and count.
+    int_cones: Vec<ContactCone>,
     contact_unknowns: Vec<(usize, u8)>,
+    /// Internal unknown `k` is the system's unknown `perm[k]`.
+    perm: Vec<usize>,
     /// Contact chunks `(first contact, first unknown)`.
     cchunks: Vec<(usize, usize)>,
     n: usize,
@@ -278,13 +283,16 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
     let n = sys.unknowns.len();
     let csr = Csr::from_csc(sys.k.as_ref());
     // Group rows by node: grains (force, moment, stress rows) and boundaries with known totals.
+    // Nodes in the Morton order of their grains' centroids (boundaries last), so that a node's
+    // neighbours, and the unknowns it shares with them, are close in memory.
     let ngr = sys.grain_row.len();
+    let rank = morton_ranks(fabric, ngr);
     let mut keyed: Vec<(usize, usize)> = (0..sys.rows.len())
         .map(|i| {
             let r = sys.rows[i];
             let key = match r.kind {
                 RowKind::BoundaryTotal(_) => ngr + r.owner,
-                _ => r.owner,
+                _ => rank[r.owner],
             };
             (key, i)
         })
@@ -404,16 +412,86 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
         slot += node.cols.len();
     }
     chunks.push((nodes.len(), slot));
+    // Contacts (and their unknowns, which the iteration indexes as `internal[j]`) by the earliest
+    // of their grains in the nodes' order.
+    let nc = sys.contact_unknowns.len();
+    let mut corder: Vec<usize> = (0..nc).collect();
+    if fabric.contacts.len() == nc {
+        let key = |ci: usize| {
+            let c = &fabric.contacts[ci];
+            let ra = rank.get(c.a).copied().unwrap_or(usize::MAX);
+            match c.b {
+                Partner::Grain(b) => ra.min(rank.get(b).copied().unwrap_or(usize::MAX)),
+                Partner::Boundary(_) => ra,
+            }
+        };
+        corder.sort_by_key(|&ci| (key(ci), ci));
+    }
+    let mut perm = Vec::with_capacity(n);
+    let mut contact_unknowns = Vec::with_capacity(nc);
+    let mut int_cones = Vec::with_capacity(nc);
+    for &ci in &corder {
+        let (f, nu) = sys.contact_unknowns[ci];
+        contact_unknowns.push((perm.len(), nu));
+        perm.extend(f..f + nu as usize);
+        int_cones.push(cones[ci]);
+    }
+    if perm.len() != n {
+        return Err(SolveError::Conic { status: format!("{} unknowns, of which {} belong to contacts", n, perm.len()), hint: ": use --conic-solver clarabel".into() });
+    }
+    let mut internal = vec![0usize; n];
+    for (k, &j) in perm.iter().enumerate() {
+        internal[j] = k;
+    }
+    for nd in &mut nodes {
+        nd.cols.iter_mut().for_each(|j| *j = internal[*j]);
+    }
     let slot_col: Vec<usize> = nodes.iter().flat_map(|nd| nd.cols.iter().copied()).collect();
     let (col_ptr, col_slots) = occurrences(&slot_col, n);
     let mut cchunks = Vec::new();
-    for (ci, &(f, _)) in sys.contact_unknowns.iter().enumerate() {
+    for (ci, &(f, _)) in contact_unknowns.iter().enumerate() {
         if ci % CONTACT_CHUNK == 0 {
             cchunks.push((ci, f));
         }
     }
-    cchunks.push((sys.contact_unknowns.len(), n));
-    Ok(Some(Consensus { nodes, chunks, slot_col, col_ptr, col_slots, cones, contact_unknowns: sys.contact_unknowns.clone(), cchunks, n, hbar, q_inf }))
+    cchunks.push((nc, n));
+    Ok(Some(Consensus { nodes, chunks, slot_col, col_ptr, col_slots, cones, int_cones, contact_unknowns, perm, cchunks, n, hbar, q_inf }))
+}
+
+/// The rank of each of the first `ngr` grains in the Morton (Z-order) curve of their centroids
+/// (21 bits per axis over the packing's bounding box; ties by index): neighbours in space are
+/// mostly near in the order. The identity if the fabric has not those grains.
+fn morton_ranks(fabric: &Fabric, ngr: usize) -> Vec<usize> {
+    if fabric.grains.len() != ngr {
+        return (0..ngr).collect();
+    }
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for g in &fabric.grains {
+        for k in 0..3 {
+            lo[k] = lo[k].min(g.centroid[k]);
+            hi[k] = hi[k].max(g.centroid[k]);
+        }
+    }
+    const CELLS: f64 = ((1u64 << 21) - 1) as f64;
+    let code = |p: &crate::tensor::Vec3| -> u64 {
+        let mut c = 0u64;
+        for k in 0..3 {
+            let t = ((p[k] - lo[k]) / (hi[k] - lo[k])).clamp(0.0, 1.0);
+            // NaN (a flat axis, as in 2D: 0/0) maps to cell 0.
+            let q = if t.is_finite() { (t * CELLS) as u64 } else { 0 };
+            for b in 0..21 {
+                c |= ((q >> b) & 1) << (3 * b + k);
+            }
+        }
+        c
+    };
+    let mut order: Vec<(u64, usize)> = fabric.grains.iter().enumerate().map(|(i, g)| (code(&g.centroid), i)).collect();
+    order.sort_unstable();
+    let mut rank = vec![0; ngr];
+    for (r, &(_, i)) in order.iter().enumerate() {
+        rank[i] = r;
+    }
+    rank
 }
 
 /// Splits `v` at the offsets of `chunks` (`(first item, first offset)` pairs, closed by the end):
@@ -444,6 +522,15 @@ impl Consensus {
         &self.cones
     }
 
+    /// An unknown vector from the internal order to the system's.
+    fn to_system(&self, z: &[f64]) -> Vec<f64> {
+        let mut x = vec![0.0; self.n];
+        for (k, &j) in self.perm.iter().enumerate() {
+            x[j] = z[k];
+        }
+        x
+    }
+
     fn rebuild(&mut self, rho: f64) {
         self.nodes.par_iter_mut().for_each(|nd| nd.rebuild(rho));
     }
@@ -451,7 +538,7 @@ impl Consensus {
     /// `z = Π_𝒦(ρ Σ w / (ρ n + τ))`, contact by contact (the consensus and cone step).
     fn project_consensus(&self, w: &[f64], z: &mut [f64], rho: f64, tikhonov: f64) {
         let parts = split_chunks(z, &self.cchunks);
-        let (cch, cu, cones, cp, cs) = (&self.cchunks, &self.contact_unknowns, &self.cones, &self.col_ptr, &self.col_slots);
+        let (cch, cu, cones, cp, cs) = (&self.cchunks, &self.contact_unknowns, &self.int_cones, &self.col_ptr, &self.col_slots);
         parts.into_par_iter().enumerate().for_each(|(k, zc)| {
             let (c0, f0) = cch[k];
             let c1 = cch[k + 1].0;
@@ -553,12 +640,12 @@ impl Consensus {
                 r_prim = st.r_prim;
                 r_dual = st.r_dual;
                 if !r_prim.is_finite() || !r_dual.is_finite() {
-                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, balance: None };
+                    return AdmmOutput { x: self.to_system(&z), iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, balance: None };
                 }
                 prim_tol = params.eps_abs + params.eps_rel * st.p_scale;
                 dual_tol = params.eps_abs + params.eps_rel * st.d_scale;
                 if r_prim <= prim_tol && r_dual <= dual_tol {
-                    return AdmmOutput { x: z, iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, balance: None };
+                    return AdmmOutput { x: self.to_system(&z), iterations: k, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: true, balance: None };
                 }
                 // Rebalance ρ from the ratio of the relative residuals (as OSQP). The scaled duals
                 // u = w − z scale by ρ/ρ': w ← z' + (w − z')ρ/ρ', with z' the state's own consensus.
@@ -593,7 +680,7 @@ impl Consensus {
             // w = G(w_start): extrapolate, or undo the last jump.
             aa.next(&w_start, &mut w);
         }
-        AdmmOutput { x: z, iterations: params.max_iterations, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, balance: None }
+        AdmmOutput { x: self.to_system(&z), iterations: params.max_iterations, inner_iterations: 0, primal_residual: r_prim, dual_residual: r_dual, rho, converged: false, balance: None }
     }
 }
 
