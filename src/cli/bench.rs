@@ -128,7 +128,7 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
             xd = Some(ns.solve(&sys.b).map_err(CliError::failed)?.0);
             t_dsol = Some(t.elapsed().as_secs_f64());
             let t = Instant::now();
-            let _ = ns.solve(&b2);
+            ns.solve(&b2).map_err(CliError::failed)?;
             t_dre = Some(t.elapsed().as_secs_f64());
             if !a.skip_rank {
                 cond = Some(analyse_normal(&sys, &ns, 1e8).condition);
