@@ -35,6 +35,12 @@
 //! zero, an open contact): then each cone is closed-form in the unknowns. Otherwise [`prepare`]
 //! returns `None` and [`super::admm`] (the projector ADMM) is used.
 //!
+//! Internal order: nodes follow the Morton (Z-order) curve of their grains' centroids and contacts
+//! their earliest grain, so that what a node gathers and what it shares with its neighbours are
+//! near in memory whatever the order of the input (CT labels, generated packings); the answer is
+//! returned in the system's order. At 10⁵ grains in a random order this made an iteration 1.4×
+//! faster (docs/benchmarks.md, "Session 12").
+//!
 //! Plain, its iteration count grows with the packing's diameter (information crosses one contact
 //! per iteration) and with how loosely the grains are held (contacts prescribed open). Anderson
 //! acceleration between rounds of steps ([`Consensus::solve`]) removes most of those slow
@@ -460,7 +466,7 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
 
 /// The rank of each of the first `ngr` grains in the Morton (Z-order) curve of their centroids
 /// (21 bits per axis over the packing's bounding box; ties by index): neighbours in space are
-/// mostly near in the order. The identity if the fabric has not those grains.
+/// mostly near in the order. The identity if the fabric's grains are not the system's.
 fn morton_ranks(fabric: &Fabric, ngr: usize) -> Vec<usize> {
     if fabric.grains.len() != ngr {
         return (0..ngr).collect();

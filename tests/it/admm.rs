@@ -337,3 +337,70 @@ fn a_solve_reports_its_progress_to_the_hook_of_its_thread() {
     assert!(first.1.max(first.2) > 1.0, "not converged after the first round: {first:?}");
     eprintln!("{} reports, first {first:?}, last {last:?}", admm.len());
 }
+
+/// The fabric with its grains in reverse order and its contacts in a scrambled one (ids, points
+/// and stresses unchanged), with the permutation of the contacts.
+fn reordered(fabric: &Fabric, stresses: &grainforce::fabric::GrainStresses) -> (Fabric, grainforce::fabric::GrainStresses, Vec<usize>) {
+    use grainforce::fabric::{ContactRecord, FabricSources, GrainStresses, Partner, PartnerRef};
+    let ng = fabric.grains.len();
+    let grains: Vec<_> = fabric.grains.iter().rev().cloned().collect();
+    let nc = fabric.contacts.len();
+    // A fixed scramble: c ↦ (7919 c) mod nc is a permutation when nc is not a multiple of 7919.
+    assert!(nc % 7919 != 0);
+    let order: Vec<usize> = (0..nc).map(|c| (7919 * c) % nc).collect();
+    let records = order
+        .iter()
+        .map(|&ci| {
+            let c = &fabric.contacts[ci];
+            ContactRecord {
+                id: c.id,
+                grain_a: fabric.grains[c.a].id,
+                grain_b: match c.b {
+                    Partner::Grain(b) => PartnerRef::Grain(fabric.grains[b].id),
+                    Partner::Boundary(b) => PartnerRef::Boundary(fabric.boundaries[b].name.clone()),
+                },
+                point: c.point,
+                normal: c.normal,
+                area: c.area,
+                prescribed: c.prescribed,
+                line: None,
+            }
+        })
+        .collect();
+    let f = Fabric::new(fabric.dim, grains, records, fabric.boundaries.clone(), &FabricSources::generated()).unwrap();
+    let s = GrainStresses { stress: (0..ng).rev().map(|g| stresses.stress[g]).collect(), std: (0..ng).rev().map(|g| stresses.std[g]).collect() };
+    (f, s, order)
+}
+
+#[test]
+fn admm_over_grains_does_not_depend_on_the_order_of_the_input() {
+    // The ADMM over grains numbers nodes and unknowns in its own (Morton) order, and maps the
+    // answer back: the same packing given in another order gives the same forces, contact by
+    // contact (8e-15 measured: only ties of the order, and so a few sums, run otherwise).
+    let p = SynthParams { dim: Dim::Three, n_grains: 300, seed: 11, ..SynthParams::default() };
+    let syn = generate(&p).unwrap();
+    let mut pn = p.clone();
+    pn.noise = Some(Noise { std: NoiseStd::Relative(0.05) });
+    let noisy = perturb_stresses(&syn, &pn, 23).unwrap();
+    let sys = assemble(&syn.fabric, &noisy, &AssembleParams::default());
+    let (f2, s2, order) = reordered(&syn.fabric, &noisy);
+    let sys2 = assemble(&f2, &s2, &AssembleParams::default());
+    let mu = Some(0.5);
+    let (a, _) = consensus_tight(&sys, &syn.fabric, mu);
+    let (b, _) = consensus_tight(&sys2, &f2, mu);
+    // Contact k of the reordered fabric is contact order[k] of the original.
+    let b_orig: Vec<Vec3> = {
+        let mut v = vec![Vec3::zeros(); b.len()];
+        for (k, &ci) in order.iter().enumerate() {
+            assert_eq!(f2.contacts[k].id, syn.fabric.contacts[ci].id);
+            v[ci] = b[k];
+        }
+        v
+    };
+    let d = rel_diff(&b_orig, &a);
+    let reference = conic(&sys, &syn.fabric, mu, ConicSolver::Clarabel);
+    let to_ref = rel_diff(&a, &reference.forces);
+    eprintln!("reordered input: {d:.2e} from the original order's forces ({to_ref:.2e} from clarabel's)");
+    assert!(d < 1e-10, "the reordered input's forces differ by {d:.2e}");
+    assert!(to_ref < 1e-5, "{to_ref:.2e} from clarabel");
+}
