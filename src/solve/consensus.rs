@@ -265,8 +265,9 @@ pub struct Consensus {
     col_slots: Vec<usize>,
     /// Every contact's cone, in the system's order...
     cones: Vec<ContactCone>,
-    /// ...and in the internal order, with each contact's first (internal) unknown and count.
+    /// ...and in the internal order.
     int_cones: Vec<ContactCone>,
+    /// Per contact in the internal order, its first (internal) unknown and their count.
     contact_unknowns: Vec<(usize, u8)>,
     /// Internal unknown `k` is the system's unknown `perm[k]`.
     perm: Vec<usize>,
