@@ -1028,7 +1028,8 @@ fn apply_rule(rule: &FlagRule, stats: &[Option<GrainStat>], kappa2: f64) -> (Vec
             let thr = med + k_mad * 1.4826 * mad;
             let score: Vec<f64> = z.iter().map(|z| z.map_or(f64::NEG_INFINITY, |z| z - thr)).collect();
             let margin = 1.4826 * mad;
-            (score.iter().map(|&v| v > 0.0).collect(), score.clone(), score.iter().map(|&v| v > -margin).collect())
+            let (exceed, keep) = score.iter().map(|&v| (v > 0.0, v > -margin)).unzip();
+            (exceed, score, keep)
         }
     }
 }
