@@ -122,7 +122,8 @@ impl Counts {
 /// Assembly options.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct AssembleParams {
-    /// Force scale `F` in N; `None` = from the data (median of `‖σ_p‖ V_p / L_p`).
+    /// Force scale `F` in N; `None` = from the data (median of `‖σ_p‖ V_p / L_p`, rounded to a
+    /// power of two).
     pub force_scale: Option<f64>,
     /// [`System::weight_std`] (scaled units of a system with the same force scale); `None` = the
     /// median measured row std. A re-solve of the same fabric that drops some grains' stresses
@@ -495,8 +496,25 @@ pub fn assemble(fabric: &Fabric, stresses: &GrainStresses, params: &AssemblePara
 }
 
 /// Median over measured grains of `‖σ_p‖ V_p / L_p` (the size of the forces that balance such a
-/// stress); else the largest known boundary total or prescribed force; else 1 N.
+/// stress); else the largest known boundary total or prescribed force; else 1 N. Rounded to the
+/// nearest power of two (as LAPACK's equilibration scales by powers of the radix), so that the
+/// scaling is exact: two increments with the same fabric and stds then assemble bit-identical
+/// `K` and weights whatever their stresses, and share one factorisation
+/// ([`crate::solve::reuse`]), and the scaled solve is exactly the unscaled one times `2⁻ᵏ`.
 fn default_force_scale(fabric: &Fabric, stresses: &GrainStresses, lever: &[f64]) -> f64 {
+    power_of_two(median_force(fabric, stresses, lever))
+}
+
+/// The power of two nearest to `x` (in the log), for a positive finite `x`; else 1.
+fn power_of_two(x: f64) -> f64 {
+    if !(x > 0.0 && x.is_finite()) {
+        return 1.0;
+    }
+    // Within the normal range, where 2^k is exact and its reciprocal too.
+    2f64.powi((x.log2().round() as i32).clamp(-1000, 1000))
+}
+
+fn median_force(fabric: &Fabric, stresses: &GrainStresses, lever: &[f64]) -> f64 {
     let mut v: Vec<f64> = (0..fabric.grains.len())
         .filter_map(|p| {
             let s = stresses.stress[p]?;
@@ -520,7 +538,7 @@ fn default_force_scale(fabric: &Fabric, stresses: &GrainStresses, lever: &[f64])
 mod tests {
     use super::*;
     use crate::fabric::{Boundary, ContactId, ContactRecord, FabricSources, Grain, GrainId, PartnerRef};
-    use crate::tensor::Stress;
+    use crate::tensor::{Mat3, Stress};
 
     /// Two grains in contact along x, one of them on a smooth wall at x = 0.
     fn two_grains() -> Fabric {
@@ -596,5 +614,32 @@ mod tests {
                 assert_eq!(structural(kind, a), expect[r][a] != 0.0, "row {r} col {a}");
             }
         }
+    }
+
+    #[test]
+    fn the_force_scale_is_a_power_of_two_and_the_scaled_system_does_not_depend_on_the_stresses() {
+        // Two increments on one fabric with the same std, stresses 3.7× apart (and not
+        // proportional): bit-identical K and weights, so one factorisation serves both.
+        let f = two_grains();
+        let s1 = Mat3::new(-2.0, 0.1, 0.0, 0.1, -0.5, 0.0, 0.0, 0.0, -0.3);
+        let s2 = Mat3::new(-7.4, -0.2, 0.05, -0.2, -1.1, 0.0, 0.05, 0.0, -2.3);
+        let mut a = GrainStresses::from_stresses(vec![Stress(s1), Stress(s1 * 0.9)]);
+        let mut b = GrainStresses::from_stresses(vec![Stress(s2), Stress(s2 * 1.3)]);
+        a.std = vec![Some(0.01), Some(0.02)];
+        b.std = a.std.clone();
+        let (sa, sb) = (assemble(&f, &a, &AssembleParams::default()), assemble(&f, &b, &AssembleParams::default()));
+        for s in [&sa, &sb] {
+            assert_eq!(s.force_scale, 2f64.powi(s.force_scale.log2().round() as i32), "{}", s.force_scale);
+        }
+        assert_ne!(sa.force_scale, sb.force_scale);
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(sa.k.val()), bits(sb.k.val()));
+        let (wa, wb) = (crate::solve::row_weights(&sa, crate::solve::Weighting::Measurement), crate::solve::row_weights(&sb, crate::solve::Weighting::Measurement));
+        assert_eq!(bits(&wa), bits(&wb));
+        assert!(wa.iter().any(|&w| w != 1.0), "the stds weigh the rows: {wa:?}");
+        assert_eq!(power_of_two(0.0), 1.0);
+        assert_eq!(power_of_two(f64::NAN), 1.0);
+        assert_eq!(power_of_two(3.0), 4.0);
+        assert_eq!(power_of_two(2.8), 2.0);
     }
 }

@@ -397,3 +397,34 @@ fn stated_stds_too_small_are_reported_and_do_not_flag_every_grain() {
     let w = out.noise_warning().expect("a warning");
     assert!(w.contains("look too small") && w.contains(&format!("{:.2}×", out.noise_scale_estimate)), "{w}");
 }
+
+#[test]
+fn increments_on_one_fabric_share_their_factorisations_and_get_the_same_answers() {
+    // Three "increments": one fabric, the same stated std, other stresses (and 4 corrupted grains,
+    // so that the flagging re-solves drop stress rows). With one cache for the three, the normal
+    // matrix is factorised once; the outcomes are those of three separate fits, bit for bit (the
+    // kept factor is the one a new factorisation gives).
+    use grainforce::diagnostics::fit_and_flag_cached;
+    use grainforce::solve::reuse::FactorCache;
+    let (syn, p, s) = packing(Dim::Three, 300, 71);
+    let cache = FactorCache::new();
+    for (k, params) in [SolveParams::default(), SolveParams::default(), SolveParams::default()].iter().enumerate() {
+        // The stated std is the same in every increment: only the draw changes.
+        let mut st = noisy(&syn, &p, s, 72 + k as u64);
+        corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 30.0, s, 4, 73 + k as u64);
+        let opts = FlagOptions { force_std: false, ..Default::default() };
+        let shared = fit_and_flag_cached(&syn.fabric, &st, params, &opts, &cache).unwrap();
+        let alone = fit_and_flag(&syn.fabric, &st, params, &opts).unwrap();
+        assert_eq!(shared.flagged(), alone.flagged(), "increment {k}");
+        assert!(!alone.flagged().is_empty(), "increment {k}: the corrupted grains are flagged");
+        assert!(shared.solution.forces == alone.solution.forces, "increment {k}: the forces differ");
+        let bits = |v: Vec<f64>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(shared.misfit_values()), bits(alone.misfit_values()), "increment {k}: the misfits differ");
+    }
+    let c = cache.counts();
+    // Increment 1: the solve factorises, the fit reuses it; increments 2 and 3 reuse it for both.
+    // The re-solves without the flagged grains' rows have the same pattern: at most their
+    // numeric factorisation is done.
+    assert_eq!(c.factorised, 1, "{c:?}");
+    assert!(c.reused >= 5, "{c:?}");
+}

@@ -9,7 +9,8 @@ use crate::diagnostics;
 use crate::error::InputError;
 use crate::fabric::tables;
 use crate::fabric::{Dim, Fabric, GrainStresses};
-use crate::solve::{solve, Solution, SolveError, SolveParams};
+use crate::solve::reuse::FactorCache;
+use crate::solve::{solve_cached, Solution, SolveError, SolveParams};
 use crate::tensor::{Mat3, Stress};
 use crate::units::InputUnits;
 
@@ -103,8 +104,13 @@ pub fn detect_dim(grains: &std::path::Path) -> Result<Dim, InputError> {
 
 /// Assembles, solves and diagnoses one increment.
 pub fn process(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vol: &VolumeSpec) -> Result<IncrementResult, SolveError> {
+    process_cached(fabric, stresses, params, vol, &FactorCache::disabled())
+}
+
+/// [`process`], the solve's factor taken from (and kept in) `factors` ([`crate::solve::reuse`]).
+pub fn process_cached(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vol: &VolumeSpec, factors: &FactorCache) -> Result<IncrementResult, SolveError> {
     let sys: System = assemble(&fabric, &stresses, &AssembleParams::default());
-    let solution = solve(&sys, &fabric, params)?;
+    let solution = solve_cached(&sys, &fabric, params, factors)?;
     Ok(process_solved(fabric, stresses, sys.counts, solution, vol))
 }
 

@@ -35,7 +35,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::increment::{process, process_solved, IncrementResult, VolumeSpec};
+use super::increment::{process_cached, process_solved, IncrementResult, VolumeSpec};
 use super::load::{expected_keys, load_increment_cached, LoadedIncrement};
 use super::manifest::{parse_ids, IncrementSpec, Manifest};
 use crate::diagnostics;
@@ -46,6 +46,7 @@ use crate::output::netcdf::{
 };
 use crate::fabric::tables::TableCache;
 use crate::output::netcdf::{ExtraKind, ExtraVariable};
+use crate::solve::reuse::{FactorCache, ReuseCounts};
 use crate::solve::{Method, SolveError, SolveParams};
 use crate::tensor::Vec3;
 
@@ -293,6 +294,9 @@ pub struct RunReport {
     pub rows: Vec<RunRow>,
     /// Wall time, s.
     pub seconds: f64,
+    /// How the Cholesky factorisations of the run's normal matrices were made: increments on
+    /// one fabric with the same stds share one ([`crate::solve::reuse`]).
+    pub factorisations: ReuseCounts,
 }
 
 impl RunReport {
@@ -328,6 +332,14 @@ impl RunReport {
         }
         for r in self.rows.iter().filter(|r| !r.message.is_empty()) {
             let _ = writeln!(s, "increment {}: {}", r.id, r.message);
+        }
+        let f = self.factorisations;
+        if f.reused + f.numeric_only > 0 {
+            let _ = writeln!(
+                s,
+                "sparse Cholesky factorisations: {} made, {} on the symbolic analysis of an earlier one (same contacts), {} reused whole (same fabric and stds)",
+                f.factorised, f.numeric_only, f.reused
+            );
         }
         s
     }
@@ -420,12 +432,13 @@ fn checkpoint_path(dir: &Path, id: i64) -> PathBuf {
 
 /// Processes one increment into its record; never fails: a failure is the record's status.
 pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings) -> IncrementRecord {
-    process_increment_cached(m, spec, settings, &TableCache::disabled())
+    process_increment_cached(m, spec, settings, &TableCache::disabled(), &FactorCache::new())
 }
 
-/// [`process_increment`], reading the fabric tables through `cache` (a run's increments often
-/// share one fabric).
-pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &Settings, cache: &TableCache) -> IncrementRecord {
+/// [`process_increment`], reading the fabric tables through `cache` and taking the normal
+/// matrix's factor from `factors` where an earlier increment made it (a run's increments often
+/// share one fabric, and with the same stds one normal matrix: [`crate::solve::reuse`]).
+pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &Settings, cache: &TableCache, factors: &FactorCache) -> IncrementRecord {
     let loaded = match load_increment_cached(m, spec, cache) {
         Ok(l) => l,
         Err(e) => return failed_record(spec, status::INPUT_ERROR, e.to_string()),
@@ -433,7 +446,7 @@ pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &S
     let vol = VolumeSpec { volume: spec.volume, thickness: m.thickness };
     let n_grains = loaded.fabric.grains.len();
     let n_contacts = loaded.fabric.contacts.len();
-    let result = process_loaded(&loaded, settings, &vol);
+    let result = process_loaded(&loaded, settings, &vol, factors);
     match result {
         Ok((res, std)) => {
             let mut r = record_of(spec, &loaded, &res, m.diagnostics.symmetry_tolerance, m.thickness);
@@ -465,9 +478,9 @@ pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &S
     }
 }
 
-fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) -> Result<(IncrementResult, Option<Vec<Vec3>>), SolveError> {
+fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec, factors: &FactorCache) -> Result<(IncrementResult, Option<Vec<Vec3>>), SolveError> {
     if !settings.flag_outliers && !settings.force_std {
-        return Ok((process(l.fabric.clone(), l.stresses.clone(), &settings.params, vol)?, None));
+        return Ok((process_cached(l.fabric.clone(), l.stresses.clone(), &settings.params, vol, factors)?, None));
     }
     // The fit: standardised misfits from the hat matrix, flagging with re-solves, force std.
     let volume = vol.volume.or_else(|| diagnostics::assembly_volume(&l.fabric, vol.thickness).ok());
@@ -478,11 +491,11 @@ fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec) ->
         volume,
         ..diagnostics::FlagOptions::default()
     };
-    let fit = match diagnostics::fit_and_flag(&l.fabric, &l.stresses, &settings.params, &opts) {
+    let fit = match diagnostics::fit_and_flag_cached(&l.fabric, &l.stresses, &settings.params, &opts, factors) {
         Ok(fit) => fit,
         Err(e @ SolveError::FactorTooLarge { .. }) => {
             // The fit needs a factor the solve does not: the forces are still worth having.
-            let mut res = process(l.fabric.clone(), l.stresses.clone(), &settings.params, vol)?;
+            let mut res = process_cached(l.fabric.clone(), l.stresses.clone(), &settings.params, vol, factors)?;
             res.notes.push(format!("no misfit statistics, flags or force std: {e}"));
             return Ok((res, None));
         }
@@ -661,6 +674,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
 
     let todo: Vec<&IncrementSpec> = specs.iter().copied().filter(|s| !done.contains_key(&s.id)).collect();
     let cache = TableCache::new();
+    let factors = FactorCache::new();
     // A fresh run writes its output while it computes, in id order, into a file laid out for
     // the union of the fabrics' grains and contacts (known before any solve; the file is put in
     // place only if that union is exactly the increments', see `LiveResults`). A run that
@@ -682,7 +696,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
         let i = next.fetch_add(1, Ordering::SeqCst);
         let Some(spec) = todo.get(i) else { return };
         let step = || -> Result<(RunRow, IncrementRecord), RunError> {
-            let rec = process_increment_cached(m, spec, &settings, &cache);
+            let rec = process_increment_cached(m, spec, &settings, &cache, &factors);
             let mut one = ResultsFile::from_increments(meta.clone(), dim, vec![rec])?;
             write_checkpoint(&checkpoint_path(&dir, spec.id), &one)?;
             let rec = one.increments.pop().expect("one increment");
@@ -738,7 +752,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     }
     // The output is in place: the checkpoints are no longer needed.
     let _ = std::fs::remove_dir_all(&dir);
-    Ok(RunReport { output: output.to_path_buf(), rows, seconds: t0.elapsed().as_secs_f64() })
+    Ok(RunReport { output: output.to_path_buf(), rows, seconds: t0.elapsed().as_secs_f64(), factorisations: factors.counts() })
 }
 
 /// The temporary name of the output written during a run: in the checkpoint directory (so that a

@@ -73,13 +73,11 @@ use std::sync::Arc;
 use super::stats::{chi2_quantile, chi2_sf};
 use crate::assemble::{assemble, AssembleParams, RowKind, System};
 use crate::fabric::{Dim, Fabric, GrainStresses};
-use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::linalg::cholesky::llt::factor::LltRegularization;
-use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky, SymmetricOrdering};
 use faer::sparse::SparseColMatRef;
-use faer::{Conj, Mat, MatMut, Par, Side};
+use faer::{Mat, MatMut, Par};
 
-use crate::solve::sparse::{matvec, matvec_t, norm, normal_upper, select_rows, Csr};
+use crate::solve::reuse::FactorCache;
+use crate::solve::sparse::{matvec, matvec_t, norm, normal_upper, select_rows, Csr, Factor, FactorError};
 use crate::solve::{self, row_weights, Method, Solution, SolveError, SolveParams, Weighting};
 use crate::tensor::{Mat3, Stress, Vec3};
 
@@ -306,10 +304,10 @@ struct Linear {
 /// How `A⁻¹` is applied.
 enum Inverse {
     /// With the factor of `A`.
-    Factor(Arc<Chol>),
+    Factor(Arc<Factor>),
     /// With the factor of an `A₀ = A + U Uᵀ` ([`Linear::downdated`]): `A₀⁻¹ X + Z S⁻¹ (Uᵀ A₀⁻¹ X)`.
     Downdated {
-        base: Arc<Chol>,
+        base: Arc<Factor>,
         /// The columns of `U` (sparse).
         u: Vec<Vec<(usize, f64)>>,
         /// `Z = A₀⁻¹ U`.
@@ -322,9 +320,9 @@ enum Inverse {
 impl Inverse {
     fn solve(&self, mut x: MatMut<'_, f64>) {
         match self {
-            Inverse::Factor(chol) => chol.solve(x),
+            Inverse::Factor(chol) => chol.solve_columns_in_place(x),
             Inverse::Downdated { base, u, z, s_inv } => {
-                base.solve(x.as_mut());
+                base.solve_columns_in_place(x.as_mut());
                 let k = x.ncols();
                 let c = Mat::<f64>::from_fn(u.len(), k, |a, j| u[a].iter().map(|&(i, v)| v * x[(i, j)]).sum());
                 let d = s_inv * &c;
@@ -337,7 +335,7 @@ impl Inverse {
 /// What [`Linear::downdated`] reuses of the first solve: its factor of `A₀`, and `γ` (0 for
 /// least squares).
 struct Base {
-    chol: Arc<Chol>,
+    chol: Arc<Factor>,
     gamma: f64,
 }
 
@@ -363,62 +361,22 @@ enum Op {
     Penalty { ke: SparseColMat<usize, f64>, gamma: f64 },
 }
 
-/// `LLᵀ` of a sparse SPD matrix (faer, AMD), with multi-column solves (the solver's factor
-/// solves one column at a time).
-struct Chol {
-    symbolic: SymbolicCholesky<usize>,
-    values: Vec<f64>,
-}
-
-impl Chol {
-    /// The factor of `h`, refused before its numeric factorisation if factor and workspace would
-    /// exceed [`crate::solve::sparse::memory_budget`]. The numeric factorisation runs on the rayon
-    /// pool (faer's parallel supernodal `LLᵀ` gives the sequential one's bits: checked on a
-    /// 10k-grain normal matrix, 1.2× faster on 2 cores).
-    fn new(h: SparseColMatRef<'_, usize, f64>) -> Result<Chol, CholError> {
-        let par = Par::rayon(0);
-        let symbolic = factorize_symbolic_cholesky(h.symbolic(), Side::Upper, SymmetricOrdering::Amd, CholeskySymbolicParams::default()).map_err(|_| CholError::Failed)?;
-        let scratch = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
-        if let Err(crate::solve::sparse::FactorError::TooLarge { need, budget, source }) = crate::solve::sparse::within_budget(&symbolic, scratch) {
-            return Err(CholError::TooLarge { need, budget, source });
-        }
-        let mut values = vec![0.0; symbolic.len_val()];
-        let mut mem = MemBuffer::new(scratch);
-        symbolic
-            .factorize_numeric_llt(&mut values, h, Side::Upper, LltRegularization { dynamic_regularization_delta: 0.0, dynamic_regularization_epsilon: 0.0 }, par, MemStack::new(&mut mem), Default::default())
-            .map_err(|_| CholError::Failed)?;
-        Ok(Chol { symbolic, values })
-    }
-
-    fn solve(&self, x: MatMut<'_, f64>) {
-        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(x.ncols(), Par::Seq));
-        LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, x, Par::Seq, MemStack::new(&mut mem));
-    }
-}
-
-/// Why [`Chol::new`] gave no factor.
-#[derive(Debug)]
-enum CholError {
-    /// Not positive definite (dependent columns).
-    Failed,
-    /// Factor and workspace (`need` bytes) beyond the budget.
-    TooLarge { need: u64, budget: u64, source: String },
-}
-
-impl CholError {
-    fn into_solve_error(self, sys: &System, what: &'static str) -> SolveError {
-        match self {
-            CholError::Failed => rank_error(sys, what),
-            CholError::TooLarge { need, budget, source } => SolveError::FactorTooLarge {
-                what: "fit (misfit statistics, outlier flagging, force std)",
-                unknowns: sys.unknowns.len(),
-                need_bytes: need,
-                budget_bytes: budget,
-                source_of_budget: source,
-                hint: "the solve itself needs no factor: run without --flag-outliers and --force-std (or [diagnostics] flag_outliers = false), on fewer grains, or on a machine with more memory",
-            },
-        }
-    }
+/// The fit's factorisations: `LLᵀ` (AMD) through the run's [`FactorCache`], shared with the
+/// solve's own factor of the same matrix (so sequential, as the solve's: a parallel one was 1.2×
+/// faster on 2 cores, but a kept factor must not depend on who made it). Refused before the numeric factorisation if factor and
+/// workspace would exceed [`crate::solve::sparse::memory_budget`].
+fn factorise(h: SparseColMatRef<'_, usize, f64>, cache: &FactorCache, sys: &System, what: &'static str) -> Result<Arc<Factor>, SolveError> {
+    cache.llt(h).map_err(|e| match e {
+        FactorError::NotPositive { .. } => rank_error(sys, what),
+        FactorError::TooLarge { need, budget, source } => SolveError::FactorTooLarge {
+            what: "fit (misfit statistics, outlier flagging, force std)",
+            unknowns: sys.unknowns.len(),
+            need_bytes: need,
+            budget_bytes: budget,
+            source_of_budget: source,
+            hint: "the solve itself needs no factor: run without --flag-outliers and --force-std (or [diagnostics] flag_outliers = false), on fewer grains, or on a machine with more memory",
+        },
+    })
 }
 
 fn rank_error(sys: &System, what: &str) -> SolveError {
@@ -442,7 +400,12 @@ fn col(m: &Mat<f64>, j: usize) -> &[f64] {
 impl Linear {
     /// `T` of `sys` with its own factorisation.
     fn new(sys: &System, params: &SolveParams) -> Result<Linear, SolveError> {
-        Self::build(sys, params, None)
+        Self::new_cached(sys, params, &FactorCache::disabled())
+    }
+
+    /// [`Linear::new`], the factor taken from `cache` where a solve of the same matrix made it.
+    fn new_cached(sys: &System, params: &SolveParams, cache: &FactorCache) -> Result<Linear, SolveError> {
+        Self::build(sys, params, None, cache)
     }
 
     /// `T` of `sys`, which is `base`'s system without the stress rows `removed` (weighted rows of
@@ -457,7 +420,7 @@ impl Linear {
         let r = removed.len();
         if r == 0 {
             // Only grains without rows (rattlers) were removed: `A = A₀`.
-            return Self::build(sys, params, Some((Inverse::Factor(base.chol.clone()), base.gamma)));
+            return Self::build(sys, params, Some((Inverse::Factor(base.chol.clone()), base.gamma)), &FactorCache::disabled());
         }
         // Z = A₀⁻¹ U, in blocks of columns.
         let mut z = Mat::<f64>::zeros(n, r);
@@ -467,7 +430,7 @@ impl Linear {
                     zc[(j, c)] = v;
                 }
             }
-            base.chol.solve(zc);
+            base.chol.solve_columns_in_place(zc);
         });
         let mut s = DMatrix::<f64>::identity(r, r);
         for a in 0..r {
@@ -484,7 +447,7 @@ impl Linear {
         let s_inv = &eig.eigenvectors * inv_l * eig.eigenvectors.transpose();
         let s_inv = Mat::<f64>::from_fn(r, r, |a, b| s_inv[(a, b)]);
         let inverse = Inverse::Downdated { base: base.chol.clone(), u: removed.to_vec(), z, s_inv };
-        Self::build(sys, params, Some((inverse, base.gamma)))
+        Self::build(sys, params, Some((inverse, base.gamma)), &FactorCache::disabled())
     }
 
     /// What a later system with fewer stress rows reuses of this one ([`Linear::downdated`]).
@@ -498,7 +461,7 @@ impl Linear {
     }
 
     /// The weighted rows, and the factor (or the given inverse with the given `γ`).
-    fn build(sys: &System, params: &SolveParams, given: Option<(Inverse, f64)>) -> Result<Linear, SolveError> {
+    fn build(sys: &System, params: &SolveParams, given: Option<(Inverse, f64)>, cache: &FactorCache) -> Result<Linear, SolveError> {
         let n = sys.unknowns.len();
         let w = row_weights(sys, params.weighting);
         let (eq_rows, st_rows) = sys.split_rows();
@@ -517,7 +480,7 @@ impl Linear {
                 let kw = select_rows(sys.k.as_ref(), &all, Some(&w));
                 let inverse = match given {
                     Some((inv, _)) => inv,
-                    None => Inverse::Factor(Arc::new(Chol::new(normal_upper(kw.as_ref(), None, 0.0).as_ref()).map_err(|e| e.into_solve_error(sys, "normal-matrix"))?)),
+                    None => Inverse::Factor(factorise(normal_upper(kw.as_ref(), None, 0.0).as_ref(), cache, sys, "normal-matrix")?),
                 };
                 (inverse, Op::Normal { kw })
             }
@@ -531,8 +494,8 @@ impl Linear {
                         let gamma = 1e8 * scale;
                         let wp: Vec<f64> = (0..sys.rows.len()).map(|i| if s_pos[i] == usize::MAX { gamma.sqrt() } else { w[i] }).collect();
                         let kp = select_rows(sys.k.as_ref(), &all, Some(&wp));
-                        let chol = Chol::new(normal_upper(kp.as_ref(), None, 0.0).as_ref()).map_err(|e| e.into_solve_error(sys, "penalty-matrix"))?;
-                        (Inverse::Factor(Arc::new(chol)), Op::Penalty { ke, gamma })
+                        let chol = factorise(normal_upper(kp.as_ref(), None, 0.0).as_ref(), cache, sys, "penalty-matrix")?;
+                        (Inverse::Factor(chol), Op::Penalty { ke, gamma })
                     }
                 }
             }
@@ -1058,11 +1021,19 @@ fn force_change(sys: &System, dx: &[f64]) -> Vec<Vec3> {
 /// Solves, measures the fit of every grain, and (with `opts.flag`) flags mis-measured grains and
 /// re-solves without their stress rows until the flagged set no longer changes (module docs).
 pub fn fit_and_flag(fabric: &Fabric, stresses: &GrainStresses, params: &SolveParams, opts: &FlagOptions) -> Result<FitOutcome, SolveError> {
-    fit_and_flag_with(fabric, stresses, params, opts, MAX_DOWNDATE_ROWS)
+    fit_and_flag_cached(fabric, stresses, params, opts, &FactorCache::new())
 }
 
-/// [`fit_and_flag`], downdating the first factor for at most `max_downdate_rows` removed rows.
-fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolveParams, opts: &FlagOptions, max_downdate_rows: usize) -> Result<FitOutcome, SolveError> {
+/// [`fit_and_flag`], the factorisations taken from (and kept in) `cache`: a campaign's
+/// increments on one fabric with the same weights factorise their normal matrix once
+/// ([`crate::solve::reuse`]). The outcome is the one [`fit_and_flag`] gives.
+pub fn fit_and_flag_cached(fabric: &Fabric, stresses: &GrainStresses, params: &SolveParams, opts: &FlagOptions, cache: &FactorCache) -> Result<FitOutcome, SolveError> {
+    fit_and_flag_with(fabric, stresses, params, opts, MAX_DOWNDATE_ROWS, cache)
+}
+
+/// [`fit_and_flag_cached`], downdating the first factor for at most `max_downdate_rows` removed
+/// rows.
+fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolveParams, opts: &FlagOptions, max_downdate_rows: usize, cache: &FactorCache) -> Result<FitOutcome, SolveError> {
     let ng = fabric.grains.len();
     let full = assemble(fabric, stresses, &opts.assemble);
     // Later solves keep the first's force scale and row weights, so that a system without some
@@ -1106,7 +1077,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         // first solve (all rows); one that lost the rank fails in `Linear::new`'s factorisation,
         // and the flags of the previous solve are kept.
         let p_it = SolveParams { skip_analysis: params.skip_analysis || it > 0, ..*params };
-        let attempt = solve::solve(&sys, fabric, &p_it).and_then(|mut sol| {
+        let attempt = solve::solve_cached(&sys, fabric, &p_it, cache).and_then(|mut sol| {
             if it > 0 {
                 sol.rank = first_rank.clone();
             }
@@ -1118,7 +1089,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
             }
             match (&base, &removed) {
                 (Some(b), Some(r)) => Linear::downdated(&sys, params, b, r),
-                _ => Linear::new(&sys, params),
+                _ => Linear::new_cached(&sys, params, cache),
             }
             .map(|lin| (sol, lin))
         });
@@ -1319,8 +1290,8 @@ mod tests {
                 // The force std (one solve per unknown) in one case only: the test's cost.
                 let force_std = method == Method::Equilibrium && matches!(leverage, Leverage::Sampled { .. });
                 let opts = FlagOptions { leverage, force_std, ..Default::default() };
-                let down = fit_and_flag_with(&syn.fabric, &st, &params, &opts, MAX_DOWNDATE_ROWS).expect("downdated");
-                let fresh = fit_and_flag_with(&syn.fabric, &st, &params, &opts, 0).expect("refactorised");
+                let down = fit_and_flag_with(&syn.fabric, &st, &params, &opts, MAX_DOWNDATE_ROWS, &FactorCache::new()).expect("downdated");
+                let fresh = fit_and_flag_with(&syn.fabric, &st, &params, &opts, 0, &FactorCache::new()).expect("refactorised");
                 assert!(down.iterations >= 2 && !down.flagged().is_empty(), "{method}: {:?}", down.flagged_per_iteration);
                 assert_eq!(down.flagged_per_iteration, fresh.flagged_per_iteration, "{method} {leverage:?}");
                 assert_eq!(down.flagged(), fresh.flagged());

@@ -22,7 +22,7 @@ pub mod fit;
 pub mod network;
 pub mod stats;
 
-pub use fit::{fit_and_flag, force_std, FitOutcome, FlagOptions, FlagRule, GrainFit, Leverage, NoiseScale, EXACT_LEVERAGE_UNKNOWNS};
+pub use fit::{fit_and_flag, fit_and_flag_cached, force_std, FitOutcome, FlagOptions, FlagRule, GrainFit, Leverage, NoiseScale, EXACT_LEVERAGE_UNKNOWNS};
 pub use network::{network_stats, NetworkOptions, NetworkScalar, NetworkStats};
 
 use crate::fabric::{Dim, Fabric, GrainStresses, Partner};

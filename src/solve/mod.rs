@@ -24,6 +24,7 @@ pub mod matfree;
 pub mod ordering;
 pub mod polish;
 pub mod progress;
+pub mod reuse;
 pub mod sparse;
 
 use std::fmt;
@@ -274,6 +275,14 @@ pub enum SolveError {
         /// Limit.
         limit: usize,
     },
+    /// The dense SVD's iteration did not converge.
+    #[error("the dense SVD of the {rows} × {unknowns} system did not converge; use --backend qr or --backend normal")]
+    DenseSvdFailed {
+        /// Rows.
+        rows: usize,
+        /// Unknowns.
+        unknowns: usize,
+    },
 }
 
 /// The row weights of `weighting` (scaled units).
@@ -301,7 +310,7 @@ pub struct NormalSystem {
     pub w: Vec<f64>,
     /// `LLᵀ = KᵀW²K`, or why there is none: the pivot where it broke down (dependent columns),
     /// or its size over the memory budget.
-    pub factor: Result<Factor, sparse::FactorError>,
+    pub factor: Result<std::sync::Arc<Factor>, sparse::FactorError>,
 }
 
 impl NormalSystem {
@@ -315,7 +324,17 @@ impl NormalSystem {
     pub fn with_ordering(sys: &System, w: &[f64], perm: Option<&[usize]>) -> NormalSystem {
         let kw = weighted(sys, w);
         let h = normal_upper(kw.as_ref(), None, 0.0);
-        let factor = Factor::llt_ordered(h.as_ref(), perm);
+        let factor = Factor::llt_ordered(h.as_ref(), perm).map(std::sync::Arc::new);
+        NormalSystem { kw, w: w.to_vec(), factor }
+    }
+
+    /// As [`NormalSystem::new`], the factor taken from (or put into) `cache`: shared with an
+    /// earlier solve of the same `KᵀW²K`, or made on its symbolic analysis if only the pattern is
+    /// the same ([`reuse::FactorCache::llt`]).
+    pub fn cached(sys: &System, w: &[f64], cache: &reuse::FactorCache) -> NormalSystem {
+        let kw = weighted(sys, w);
+        let h = normal_upper(kw.as_ref(), None, 0.0);
+        let factor = cache.llt(h.as_ref());
         NormalSystem { kw, w: w.to_vec(), factor }
     }
 
@@ -326,7 +345,7 @@ impl NormalSystem {
         let kw = &self.kw;
         let shifted;
         let f = match &self.factor {
-            Ok(f) => f,
+            Ok(f) => &**f,
             Err(e @ sparse::FactorError::TooLarge { .. }) => return Err(factor_too_large(e, "least-squares solve by Cholesky (--backend normal)", kw.ncols(), NORMAL_HINT)),
             Err(sparse::FactorError::NotPositive { .. }) => {
                 // Only reachable when the rank analysis was skipped on a deficient system: a tiny
@@ -643,6 +662,13 @@ fn inverse_iteration(f: &Factor, n: usize, iters: usize) -> f64 {
 
 /// Solves the assembled system with `params`.
 pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solution, SolveError> {
+    solve_cached(sys, fabric, params, &reuse::FactorCache::disabled())
+}
+
+/// [`solve`], with the Cholesky factor of `KᵀW²K` (least squares, and the rank analysis of the
+/// factorising backends) taken from `cache` where an earlier solve made it: increments on the
+/// same fabric with the same weights ([`reuse`]). The answer is the one [`solve`] gives.
+pub fn solve_cached(sys: &System, fabric: &Fabric, params: &SolveParams, cache: &reuse::FactorCache) -> Result<Solution, SolveError> {
     let n = sys.unknowns.len();
     if n == 0 {
         return Err(SolveError::Empty);
@@ -669,7 +695,7 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
         };
     // Neither the iterative least squares nor ADMM factorises: their rank check is local.
     let iterative = (params.method == Method::LeastSquares && backend == Backend::Iterative) || admm;
-    let mut normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && backend == Backend::Normal)).then(|| NormalSystem::new(sys, &w));
+    let mut normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && backend == Backend::Normal)).then(|| NormalSystem::cached(sys, &w, cache));
     let refused = normal.as_ref().and_then(|ns| ns.factor.as_ref().err()).filter(|e| matches!(e, sparse::FactorError::TooLarge { .. })).cloned();
     let (backend, iterative) = match refused {
         // The automatic choice falls back to the solve that needs no factor.
@@ -1041,7 +1067,7 @@ mod tests {
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
         let w = row_weights(&sys, Weighting::Measurement);
         // The exact condition number, from the dense SVD.
-        let (rank, exact) = dense::rank_and_condition(&sys, &w, 1e-10);
+        let (rank, exact) = dense::rank_and_condition(&sys, &w, 1e-10).expect("SVD");
         assert_eq!(rank, sys.unknowns.len());
         let full = analyse(&sys, &w, 1e8);
         let local = analyse_local(&sys, &w, 1e8);
@@ -1074,7 +1100,7 @@ mod tests {
         let fabric = Fabric::new(Dim::Two, base.grains.clone(), records, base.boundaries.clone(), &FabricSources::generated()).unwrap();
         let sys = assemble(&fabric, &stresses, &AssembleParams::default());
         let w = row_weights(&sys, Weighting::Unit);
-        let (rank, _) = dense::rank_and_condition(&sys, &w, 1e-10);
+        let (rank, _) = dense::rank_and_condition(&sys, &w, 1e-10).expect("SVD");
         assert_eq!(rank, sys.unknowns.len() - 2, "two free directions: the difference of the duplicated forces");
         // The factorised analysis and the local one of the iterative backend find the same.
         for backend in [Backend::Normal, Backend::Iterative] {

@@ -9,6 +9,7 @@ use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, CholeskySymbol
 use faer::sparse::{SparseColMat, SparseColMatRef, SymbolicSparseColMat};
 use faer::{Conj, MatMut, Par, Side};
 use rayon::prelude::*;
+use std::sync::Arc;
 
 /// Row-major (CSR) copy of a CSC matrix: for each row, its (column, value) entries.
 pub struct Csr {
@@ -147,7 +148,8 @@ pub fn from_columns(m: usize, n: usize, cols: Vec<Vec<(usize, f64)>>) -> SparseC
 /// A sparse symmetric factorisation: `LLᵀ` of a positive definite matrix, or `LDLᵀ` of a
 /// quasi-definite one (with dynamic regularisation of pivots of the wrong sign).
 pub struct Factor {
-    symbolic: SymbolicCholesky<usize>,
+    /// Shared with every factor of a matrix of the same pattern ([`Factor::llt_reusing`]).
+    symbolic: Arc<SymbolicCholesky<usize>>,
     values: Vec<f64>,
     ldlt: bool,
 }
@@ -211,8 +213,17 @@ impl Factor {
     /// ([`FactorError::TooLarge`]) before the numeric factorisation if factor and workspace would
     /// exceed the [`memory_budget`].
     pub fn llt_ordered(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> Result<Factor, FactorError> {
-        let symbolic = Self::analyse(h, perm);
-        let par = Par::Seq;
+        Self::llt_reusing(h, Arc::new(Self::analyse(h, perm)), Par::Seq)
+    }
+
+    /// `LLᵀ` of `h` on a symbolic analysis already made for a matrix of `h`'s pattern (only the
+    /// numeric factorisation is done; `par`: faer's parallel supernodal factorisation gives the
+    /// sequential one's bits). Refused beyond the [`memory_budget`] as [`Factor::llt_ordered`].
+    ///
+    /// # Panics
+    /// If `symbolic` was not made for `h`'s dimension (a pattern mismatch is the caller's bug).
+    pub fn llt_reusing(h: SparseColMatRef<'_, usize, f64>, symbolic: Arc<SymbolicCholesky<usize>>, par: Par) -> Result<Factor, FactorError> {
+        assert_eq!(symbolic.nrows(), h.nrows(), "symbolic analysis of another matrix");
         let scratch = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
         within_budget(&symbolic, scratch)?;
         let mut values = vec![0.0; symbolic.len_val()];
@@ -226,11 +237,15 @@ impl Factor {
             MemStack::new(&mut mem),
             Default::default(),
         );
-        let outcome = match res {
-            Ok(_) => Ok(()),
+        match res {
+            Ok(_) => Ok(Factor { symbolic, values, ldlt: false }),
             Err(faer::linalg::solvers::LltError::NonPositivePivot { index }) => Err(FactorError::NotPositive { pivot: index }),
-        };
-        outcome.map(|()| Factor { symbolic, values, ldlt: false })
+        }
+    }
+
+    /// The symbolic analysis, for a factorisation of another matrix of the same pattern.
+    pub fn symbolic(&self) -> &Arc<SymbolicCholesky<usize>> {
+        &self.symbolic
     }
 
     /// `LDLᵀ` of the symmetric quasi-definite matrix whose upper triangle is `h`; `signs[i]` is the
@@ -255,7 +270,7 @@ impl Factor {
             Default::default(),
         );
         match res {
-            Ok(_) => Ok(Factor { symbolic, values, ldlt: true }),
+            Ok(_) => Ok(Factor { symbolic: Arc::new(symbolic), values, ldlt: true }),
             Err(faer::linalg::solvers::LdltError::ZeroPivot { index }) => Err(FactorError::NotPositive { pivot: index }),
         }
     }
@@ -263,14 +278,19 @@ impl Factor {
     /// Solves `H x = rhs` in place.
     pub fn solve_in_place(&self, rhs: &mut [f64]) {
         let n = rhs.len();
+        self.solve_columns_in_place(MatMut::from_column_major_slice_mut(rhs, n, 1));
+    }
+
+    /// Solves `H X = R` in place for the columns of `x` (sequential: callers parallelise over
+    /// blocks of columns).
+    pub fn solve_columns_in_place(&self, x: MatMut<'_, f64>) {
         let par = Par::Seq;
-        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(1, par));
+        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(x.ncols(), par));
         let stack = MemStack::new(&mut mem);
-        let mat = MatMut::from_column_major_slice_mut(rhs, n, 1);
         if self.ldlt {
-            LdltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, mat, par, stack);
+            LdltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, x, par, stack);
         } else {
-            LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, mat, par, stack);
+            LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, x, par, stack);
         }
     }
 

@@ -1,0 +1,256 @@
+//! Factorisations kept across the solves of a run, for increments whose weighted normal matrix is
+//! unchanged (issue 8: "reuse of symbolic analysis … across increments whose contact graph is
+//! unchanged").
+//!
+//! A campaign often has one CT fabric and a 3DXRD strain map per increment: every increment then
+//! assembles the same `K`, and with the same stated stds the same weights, so the same
+//! `H = KᵀW²K`. Within one increment the least-squares solve and the fit of
+//! [`crate::diagnostics::fit_and_flag`] factorise that same `H` too. [`FactorCache::llt`] keys a
+//! factor by `H` itself, its pattern and its values:
+//! - the same `H`, bit for bit: the factor is shared (no work). The assembly makes that case
+//!   common: its force scale is a power of two, so increments with the same fabric and stds
+//!   assemble bit-identical `K` and weights whatever their stresses;
+//! - the same pattern, other values (other stds, or stress rows of other grains dropped): the
+//!   symbolic analysis (ordering, elimination tree, supernodes) is shared and only the numeric
+//!   factorisation is done;
+//! - otherwise a new factorisation.
+//!
+//! Every factor is made the same way (AMD, sequential numeric factorisation), so a kept factor is
+//! the one a new factorisation would give, bit for bit: results do not depend on which increment
+//! ran first, or on which thread.
+//!
+//! Memory: at most [`FactorCache::new`]'s `capacity` entries, each `H` (the key) and its factor;
+//! the least reused goes first, and of those the least recently used. Before a new factorisation the cache lets go of all but
+//! `capacity − 1` entries, so that a stale factor does not take the memory the new one needs, and
+//! a factor larger than a quarter of the [`super::sparse::memory_budget`] is not kept at all.
+
+use std::sync::{Arc, Mutex};
+
+use faer::sparse::{SparseColMat, SparseColMatRef};
+use faer::Par;
+
+use super::sparse::{memory_budget, Factor, FactorError};
+
+/// How the factorisations asked of a [`FactorCache`] were made.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReuseCounts {
+    /// Factorised from nothing (ordering, symbolic and numeric).
+    pub factorised: usize,
+    /// Numeric factorisation on a kept symbolic analysis (same pattern, other values).
+    pub numeric_only: usize,
+    /// A kept factor of the same matrix (no work).
+    pub reused: usize,
+}
+
+struct Entry {
+    /// The key: the upper triangle that was factorised.
+    h: SparseColMat<usize, f64>,
+    factor: Arc<Factor>,
+    /// Times it was reused.
+    hits: usize,
+}
+
+/// Lets go of entries until at most `keep` are left: the least reused first, and of those the
+/// least recently used. (A factor reused before is likely to be again, e.g. an increment's full
+/// normal matrix; the matrices of the flagging's successive re-solves, each used once, must not
+/// push it out.)
+fn evict(entries: &mut Vec<Entry>, keep: usize) {
+    while entries.len() > keep {
+        let k = (0..entries.len()).min_by_key(|&k| (entries[k].hits, k)).expect("not empty");
+        entries.remove(k);
+    }
+}
+
+/// Factors of `LLᵀ = H` kept for later solves with the same `H` (module docs). Shared between
+/// threads.
+pub struct FactorCache {
+    entries: Mutex<(Vec<Entry>, ReuseCounts)>,
+    capacity: usize,
+}
+
+impl Default for FactorCache {
+    fn default() -> Self {
+        FactorCache::new()
+    }
+}
+
+fn same_pattern(a: SparseColMatRef<'_, usize, f64>, b: SparseColMatRef<'_, usize, f64>) -> bool {
+    a.nrows() == b.nrows() && a.ncols() == b.ncols() && a.symbolic().col_ptr() == b.symbolic().col_ptr() && a.symbolic().row_idx() == b.symbolic().row_idx()
+}
+
+/// Bit-for-bit equality of the values (so that `-0.0` and `0.0` differ, and NaN never matches
+/// anything but its own bits).
+fn same_values(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+impl FactorCache {
+    /// A cache of the two most recently used factors: in a campaign, an increment's full normal
+    /// matrix and the one without its flagged grains' stress rows.
+    pub fn new() -> FactorCache {
+        FactorCache::with_capacity(2)
+    }
+
+    /// A cache of at most `capacity` factors (0: nothing is kept, every call factorises).
+    pub fn with_capacity(capacity: usize) -> FactorCache {
+        FactorCache { entries: Mutex::new((Vec::new(), ReuseCounts::default())), capacity }
+    }
+
+    /// A cache that keeps nothing.
+    pub fn disabled() -> FactorCache {
+        FactorCache::with_capacity(0)
+    }
+
+    /// How the factorisations asked of this cache were made, so far.
+    pub fn counts(&self) -> ReuseCounts {
+        self.entries.lock().unwrap_or_else(|p| p.into_inner()).1
+    }
+
+    /// `LLᵀ = H` for the upper triangle `h` (AMD ordering, sequential numeric factorisation): a
+    /// kept factor of the same `h`, or one made on a kept symbolic
+    /// analysis of `h`'s pattern, or a new one. Errors as [`Factor::llt`].
+    pub fn llt(&self, h: SparseColMatRef<'_, usize, f64>) -> Result<Arc<Factor>, FactorError> {
+        let symbolic = {
+            let mut guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
+            let (entries, counts) = &mut *guard;
+            if let Some(k) = entries.iter().position(|e| same_pattern(e.h.as_ref(), h) && same_values(e.h.val(), h.val())) {
+                // Most recently used last.
+                let mut e = entries.remove(k);
+                e.hits += 1;
+                let f = e.factor.clone();
+                entries.push(e);
+                counts.reused += 1;
+                return Ok(f);
+            }
+            let symbolic = entries.iter().rev().find(|e| same_pattern(e.h.as_ref(), h)).map(|e| e.factor.symbolic().clone());
+            // Room for the new factor before it is made.
+            evict(entries, self.capacity.saturating_sub(1));
+            match symbolic {
+                Some(_) => counts.numeric_only += 1,
+                None => counts.factorised += 1,
+            }
+            symbolic
+        };
+        // Factorised outside the lock: other threads' solves of other matrices go on meanwhile.
+        let factor = Arc::new(match symbolic {
+            Some(s) => Factor::llt_reusing(h, s, Par::Seq)?,
+            None => Factor::llt_reusing(h, Arc::new(Factor::analyse(h, None)), Par::Seq)?,
+        });
+        let small = memory_budget().is_none_or(|(budget, _)| (factor.factor_nnz() as u64) * 8 <= budget / 4);
+        if self.capacity > 0 && small {
+            let mut guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
+            let entries = &mut guard.0;
+            // Another thread may have made the same factor meanwhile: keep one.
+            entries.retain(|e| !(same_pattern(e.h.as_ref(), h) && same_values(e.h.val(), h.val())));
+            // (A copy that cannot be allocated is simply not kept.)
+            if let Ok(pattern) = h.symbolic().to_owned() {
+                let copy = SparseColMat::new(pattern, h.val().to_vec());
+                evict(entries, self.capacity - 1);
+                entries.push(Entry { h: copy, factor: factor.clone(), hits: 0 });
+            }
+        }
+        Ok(factor)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::solve::sparse::from_columns;
+
+    /// The upper triangle of the SPD tridiagonal matrix with `d` on the diagonal and −1 beside it.
+    fn tridiagonal(n: usize, d: f64) -> SparseColMat<usize, f64> {
+        from_columns(n, n, (0..n).map(|j| if j == 0 { vec![(0, d)] } else { vec![(j - 1, -1.0), (j, d)] }).collect())
+    }
+
+    fn solve(f: &Factor, b: &[f64]) -> Vec<f64> {
+        let mut x = b.to_vec();
+        f.solve_in_place(&mut x);
+        x
+    }
+
+    /// `H x` for the upper triangle `h` of a symmetric `H`.
+    fn apply_sym(h: &SparseColMat<usize, f64>, x: &[f64]) -> Vec<f64> {
+        let mut y = vec![0.0; x.len()];
+        let (cp, ri, v) = (h.symbolic().col_ptr(), h.symbolic().row_idx(), h.val());
+        for j in 0..h.ncols() {
+            for p in cp[j]..cp[j + 1] {
+                let i = ri[p];
+                y[i] += v[p] * x[j];
+                if i != j {
+                    y[j] += v[p] * x[i];
+                }
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn the_same_matrix_shares_its_factor_and_another_of_the_same_pattern_its_analysis() {
+        let cache = FactorCache::new();
+        let (h1, h2, h3) = (tridiagonal(50, 3.0), tridiagonal(50, 2.5), tridiagonal(60, 3.0));
+        let f1 = cache.llt(h1.as_ref()).unwrap();
+        let again = cache.llt(h1.as_ref()).unwrap();
+        assert!(Arc::ptr_eq(&f1, &again), "the same H: the kept factor");
+        let f2 = cache.llt(h2.as_ref()).unwrap();
+        assert!(Arc::ptr_eq(f1.symbolic(), f2.symbolic()), "same pattern: the kept analysis");
+        assert!(!Arc::ptr_eq(&f1, &f2));
+        let f3 = cache.llt(h3.as_ref()).unwrap();
+        assert_eq!(cache.counts(), ReuseCounts { factorised: 2, numeric_only: 1, reused: 1 });
+        // Each factor solves its own matrix: H x = b for x = (1, 2, …).
+        for (h, f) in [(&h1, &f1), (&h2, &f2), (&h3, &f3)] {
+            let x: Vec<f64> = (0..h.ncols()).map(|i| (i + 1) as f64).collect();
+            let got = solve(f, &apply_sym(h, &x));
+            assert!(got.iter().zip(&x).all(|(a, b)| (a - b).abs() <= 1e-10 * b.abs()), "{got:?}");
+        }
+        // The numeric-only factor is the fresh one, bit for bit.
+        let fresh = Factor::llt(h2.as_ref()).unwrap();
+        let b: Vec<f64> = (0..50).map(|i| (i as f64).sin()).collect();
+        assert_eq!(solve(&fresh, &b), solve(&f2, &b));
+    }
+
+    #[test]
+    fn one_ulp_is_another_matrix() {
+        let cache = FactorCache::new();
+        let h = tridiagonal(40, 3.0);
+        let f = cache.llt(h.as_ref()).unwrap();
+        let mut near = h.clone();
+        near.val_mut()[5] = f64::from_bits(near.val()[5].to_bits() + 1);
+        let g = cache.llt(near.as_ref()).unwrap();
+        assert!(!Arc::ptr_eq(&f, &g) && Arc::ptr_eq(f.symbolic(), g.symbolic()));
+        assert_eq!(cache.counts(), ReuseCounts { factorised: 1, numeric_only: 1, reused: 0 });
+    }
+
+    #[test]
+    fn capacity_bounds_what_is_kept_and_a_disabled_cache_keeps_nothing() {
+        let cache = FactorCache::with_capacity(1);
+        let (a, b) = (tridiagonal(20, 3.0), tridiagonal(30, 3.0));
+        cache.llt(a.as_ref()).unwrap();
+        cache.llt(b.as_ref()).unwrap();
+        cache.llt(a.as_ref()).unwrap();
+        assert_eq!(cache.counts(), ReuseCounts { factorised: 3, numeric_only: 0, reused: 0 }, "one entry: b pushed a out");
+        // Two entries: a factor reused before outlives the ones used once after it.
+        let cache = FactorCache::new();
+        let (c, d) = (tridiagonal(40, 3.0), tridiagonal(50, 3.0));
+        let fa = cache.llt(a.as_ref()).unwrap();
+        cache.llt(a.as_ref()).unwrap();
+        for m in [&b, &c, &d] {
+            cache.llt(m.as_ref()).unwrap();
+        }
+        assert!(Arc::ptr_eq(&fa, &cache.llt(a.as_ref()).unwrap()), "a was reused, so b, c, d went first");
+        assert_eq!(cache.counts(), ReuseCounts { factorised: 4, numeric_only: 0, reused: 2 });
+        let off = FactorCache::disabled();
+        off.llt(a.as_ref()).unwrap();
+        off.llt(a.as_ref()).unwrap();
+        assert_eq!(off.counts().factorised, 2);
+    }
+
+    #[test]
+    fn a_failed_factorisation_is_an_error_and_not_kept() {
+        let cache = FactorCache::new();
+        let indefinite = from_columns(2, 2, vec![vec![(0, 1.0)], vec![(0, 2.0), (1, 1.0)]]);
+        assert!(matches!(cache.llt(indefinite.as_ref()), Err(FactorError::NotPositive { .. })));
+        assert!(matches!(cache.llt(indefinite.as_ref()), Err(FactorError::NotPositive { .. })));
+        assert_eq!(cache.counts(), ReuseCounts { factorised: 2, numeric_only: 0, reused: 0 });
+    }
+}
