@@ -725,7 +725,17 @@ pub fn solve_cached(sys: &System, fabric: &Fabric, params: &SolveParams, cache: 
         } else if iterative {
             analyse_local(sys, &w, params.rank_condition_limit)
         } else {
-            analyse_normal(sys, normal.as_ref().expect("formed for the analysis"), params.rank_condition_limit)
+            let ns = normal.as_ref().expect("formed for the analysis");
+            let limit = params.rank_condition_limit;
+            // The same factor and W K as an earlier increment's: its analysis holds.
+            let kept = ns.factor.as_ref().ok().and_then(|f| cache.rank(f, ns.kw.as_ref(), limit));
+            kept.unwrap_or_else(|| {
+                let r = analyse_normal(sys, ns, limit);
+                if let Ok(f) = &ns.factor {
+                    cache.keep_rank(f, ns.kw.as_ref(), limit, &r);
+                }
+                r
+            })
         };
         if !r.full_rank {
             let described = r.undetermined.iter().map(|&ci| fabric.describe_contact(ci)).collect();

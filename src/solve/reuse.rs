@@ -15,12 +15,15 @@
 //!   factorisation is done;
 //! - otherwise a new factorisation.
 //!
+//! With a kept factor, the rank analysis made with it is kept too ([`FactorCache::rank`]), for the
+//! same `W K` bit for bit and the same condition limit.
+//!
 //! Every factor is made the same way (AMD, sequential numeric factorisation), so a kept factor is
 //! the one a new factorisation would give, bit for bit: results do not depend on which increment
 //! ran first, or on which thread.
 //!
 //! Memory: at most [`FactorCache::new`]'s `capacity` entries, each `H` (the key) and its factor;
-//! the least reused goes first, and of those the least recently used. Before a new factorisation the cache lets go of all but
+//! the least recently used goes first, except the one reused last. Before a new factorisation the cache lets go of all but
 //! `capacity − 1` entries, so that a stale factor does not take the memory the new one needs, and
 //! a factor larger than a quarter of the [`super::sparse::memory_budget`] is not kept at all.
 
@@ -30,6 +33,7 @@ use faer::sparse::{SparseColMat, SparseColMatRef};
 use faer::Par;
 
 use super::sparse::{memory_budget, Factor, FactorError};
+use super::RankReport;
 
 /// How the factorisations asked of a [`FactorCache`] were made.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -46,17 +50,21 @@ struct Entry {
     /// The key: the upper triangle that was factorised.
     h: SparseColMat<usize, f64>,
     factor: Arc<Factor>,
-    /// Times it was reused.
-    hits: usize,
+    /// When it was last reused (a tick of the cache's clock; 0: never).
+    last_hit: u64,
+    /// The rank analysis made with this factor: for `W K` (bit for bit) and the condition limit.
+    rank: Option<(SparseColMat<usize, f64>, u64, RankReport)>,
 }
 
-/// Lets go of entries until at most `keep` are left: the least reused first, and of those the
-/// least recently used. (A factor reused before is likely to be again, e.g. an increment's full
-/// normal matrix; the matrices of the flagging's successive re-solves, each used once, must not
-/// push it out.)
+/// Lets go of entries until at most `keep` are left, the least recently used first (`entries`
+/// is in order of use, most recent last), but the one reused last goes only if it is alone: it is
+/// the one likely to be asked for again (an increment's full normal matrix, which the fit reuses
+/// right after the solve made it), and the flagging's re-solves, each of a matrix used once, must
+/// not push it out.
 fn evict(entries: &mut Vec<Entry>, keep: usize) {
     while entries.len() > keep {
-        let k = (0..entries.len()).min_by_key(|&k| (entries[k].hits, k)).expect("not empty");
+        let protected = entries.iter().enumerate().filter(|(_, e)| e.last_hit > 0).max_by_key(|(_, e)| e.last_hit).map(|(k, _)| k);
+        let k = (0..entries.len()).find(|&k| Some(k) != protected).unwrap_or(0);
         entries.remove(k);
     }
 }
@@ -64,7 +72,8 @@ fn evict(entries: &mut Vec<Entry>, keep: usize) {
 /// Factors of `LLᵀ = H` kept for later solves with the same `H` (module docs). Shared between
 /// threads.
 pub struct FactorCache {
-    entries: Mutex<(Vec<Entry>, ReuseCounts)>,
+    /// The entries in order of use (most recent last), the counts, and the clock of `last_hit`.
+    entries: Mutex<(Vec<Entry>, ReuseCounts, u64)>,
     capacity: usize,
 }
 
@@ -85,15 +94,15 @@ fn same_values(a: &[f64], b: &[f64]) -> bool {
 }
 
 impl FactorCache {
-    /// A cache of the two most recently used factors: in a campaign, an increment's full normal
-    /// matrix and the one without its flagged grains' stress rows.
+    /// A cache of two factors: in a campaign, an increment's full normal matrix and the one
+    /// without its flagged grains' stress rows.
     pub fn new() -> FactorCache {
         FactorCache::with_capacity(2)
     }
 
     /// A cache of at most `capacity` factors (0: nothing is kept, every call factorises).
     pub fn with_capacity(capacity: usize) -> FactorCache {
-        FactorCache { entries: Mutex::new((Vec::new(), ReuseCounts::default())), capacity }
+        FactorCache { entries: Mutex::new((Vec::new(), ReuseCounts::default(), 0)), capacity }
     }
 
     /// A cache that keeps nothing.
@@ -112,11 +121,12 @@ impl FactorCache {
     pub fn llt(&self, h: SparseColMatRef<'_, usize, f64>) -> Result<Arc<Factor>, FactorError> {
         let symbolic = {
             let mut guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
-            let (entries, counts) = &mut *guard;
+            let (entries, counts, clock) = &mut *guard;
             if let Some(k) = entries.iter().position(|e| same_pattern(e.h.as_ref(), h) && same_values(e.h.val(), h.val())) {
                 // Most recently used last.
                 let mut e = entries.remove(k);
-                e.hits += 1;
+                *clock += 1;
+                e.last_hit = *clock;
                 let f = e.factor.clone();
                 entries.push(e);
                 counts.reused += 1;
@@ -140,16 +150,36 @@ impl FactorCache {
         if self.capacity > 0 && small {
             let mut guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
             let entries = &mut guard.0;
-            // Another thread may have made the same factor meanwhile: keep one.
-            entries.retain(|e| !(same_pattern(e.h.as_ref(), h) && same_values(e.h.val(), h.val())));
-            // (A copy that cannot be allocated is simply not kept.)
-            if let Ok(pattern) = h.symbolic().to_owned() {
+            // Another thread may have made the same factor meanwhile: keep that one. (A copy
+            // that cannot be allocated is simply not kept.)
+            let known = entries.iter().any(|e| same_pattern(e.h.as_ref(), h) && same_values(e.h.val(), h.val()));
+            if let (false, Ok(pattern)) = (known, h.symbolic().to_owned()) {
                 let copy = SparseColMat::new(pattern, h.val().to_vec());
                 evict(entries, self.capacity - 1);
-                entries.push(Entry { h: copy, factor: factor.clone(), hits: 0 });
+                entries.push(Entry { h: copy, factor: factor.clone(), last_hit: 0, rank: None });
             }
         }
         Ok(factor)
+    }
+
+    /// The rank analysis kept with `factor` (one this cache gave) for the weighted matrix `kw`
+    /// (bit for bit) and the condition limit `limit`, if one was kept ([`FactorCache::keep_rank`]).
+    pub fn rank(&self, factor: &Arc<Factor>, kw: SparseColMatRef<'_, usize, f64>, limit: f64) -> Option<RankReport> {
+        let guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
+        let e = guard.0.iter().find(|e| Arc::ptr_eq(&e.factor, factor))?;
+        let (k, l, r) = e.rank.as_ref()?;
+        (*l == limit.to_bits() && same_pattern(k.as_ref(), kw) && same_values(k.val(), kw.val())).then(|| r.clone())
+    }
+
+    /// Keeps `report`, the rank analysis of `kw` with `factor` at the condition limit `limit`,
+    /// for later increments with the same matrices (nothing is kept if the factor is not).
+    pub fn keep_rank(&self, factor: &Arc<Factor>, kw: SparseColMatRef<'_, usize, f64>, limit: f64, report: &RankReport) {
+        let mut guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(e) = guard.0.iter_mut().find(|e| Arc::ptr_eq(&e.factor, factor)) {
+            if let Ok(pattern) = kw.symbolic().to_owned() {
+                e.rank = Some((SparseColMat::new(pattern, kw.val().to_vec()), limit.to_bits(), report.clone()));
+            }
+        }
     }
 }
 
@@ -229,7 +259,7 @@ mod tests {
         cache.llt(b.as_ref()).unwrap();
         cache.llt(a.as_ref()).unwrap();
         assert_eq!(cache.counts(), ReuseCounts { factorised: 3, numeric_only: 0, reused: 0 }, "one entry: b pushed a out");
-        // Two entries: a factor reused before outlives the ones used once after it.
+        // Two entries: the factor reused last outlives the ones used once after it…
         let cache = FactorCache::new();
         let (c, d) = (tridiagonal(40, 3.0), tridiagonal(50, 3.0));
         let fa = cache.llt(a.as_ref()).unwrap();
@@ -239,10 +269,36 @@ mod tests {
         }
         assert!(Arc::ptr_eq(&fa, &cache.llt(a.as_ref()).unwrap()), "a was reused, so b, c, d went first");
         assert_eq!(cache.counts(), ReuseCounts { factorised: 4, numeric_only: 0, reused: 2 });
+        // … until another is reused (the campaign moved to a new fabric): then a goes.
+        let fb = cache.llt(b.as_ref()).unwrap();
+        assert!(Arc::ptr_eq(&fb, &cache.llt(b.as_ref()).unwrap()));
+        cache.llt(c.as_ref()).unwrap();
+        assert!(Arc::ptr_eq(&fb, &cache.llt(b.as_ref()).unwrap()), "b, reused last, stayed");
+        let before = cache.counts().factorised;
+        cache.llt(a.as_ref()).unwrap();
+        assert_eq!(cache.counts().factorised, before + 1, "a was let go");
         let off = FactorCache::disabled();
         off.llt(a.as_ref()).unwrap();
         off.llt(a.as_ref()).unwrap();
         assert_eq!(off.counts().factorised, 2);
+    }
+
+    #[test]
+    fn a_rank_analysis_is_kept_with_its_factor_for_the_same_weighted_matrix_and_limit() {
+        let cache = FactorCache::new();
+        let h = tridiagonal(20, 3.0);
+        let f = cache.llt(h.as_ref()).unwrap();
+        let (kw, other) = (tridiagonal(20, 1.5), tridiagonal(20, 1.25));
+        let report = RankReport { rank: 20, full_rank: true, condition: 4.5, undetermined: vec![], local: false };
+        assert_eq!(cache.rank(&f, kw.as_ref(), 1e8), None, "nothing kept yet");
+        cache.keep_rank(&f, kw.as_ref(), 1e8, &report);
+        assert_eq!(cache.rank(&f, kw.as_ref(), 1e8), Some(report.clone()));
+        assert_eq!(cache.rank(&f, other.as_ref(), 1e8), None, "another W K");
+        assert_eq!(cache.rank(&f, kw.as_ref(), 1e6), None, "another limit");
+        // Not for a factor the cache does not hold.
+        let loose = Arc::new(Factor::llt(h.as_ref()).unwrap());
+        cache.keep_rank(&loose, kw.as_ref(), 1e8, &report);
+        assert_eq!(cache.rank(&loose, kw.as_ref(), 1e8), None);
     }
 
     #[test]
