@@ -363,8 +363,9 @@ enum Op {
 
 /// The fit's factorisations: `LLᵀ` (AMD) through the run's [`FactorCache`], shared with the
 /// solve's own factor of the same matrix (so sequential, as the solve's: a parallel one was 1.2×
-/// faster on 2 cores, but a kept factor must not depend on who made it). Refused before the numeric factorisation if factor and
-/// workspace would exceed [`crate::solve::sparse::memory_budget`].
+/// faster on 2 cores, but a kept factor must not depend on who made it). Refused before the
+/// numeric factorisation if factor and workspace would exceed
+/// [`crate::solve::sparse::memory_budget`].
 fn factorise(h: SparseColMatRef<'_, usize, f64>, cache: &FactorCache, sys: &System, what: &'static str) -> Result<Arc<Factor>, SolveError> {
     cache.llt(h).map_err(|e| match e {
         FactorError::NotPositive { .. } => rank_error(sys, what),

@@ -665,9 +665,9 @@ pub fn solve(sys: &System, fabric: &Fabric, params: &SolveParams) -> Result<Solu
     solve_cached(sys, fabric, params, &reuse::FactorCache::disabled())
 }
 
-/// [`solve`], with the Cholesky factor of `KᵀW²K` (least squares, and the rank analysis of the
-/// factorising backends) taken from `cache` where an earlier solve made it: increments on the
-/// same fabric with the same weights ([`reuse`]). The answer is the one [`solve`] gives.
+/// [`solve`], with the Cholesky factor of `KᵀW²K` and its rank analysis (least squares by
+/// Cholesky) taken from `cache` where an earlier solve made them: increments on the same fabric
+/// with the same weights ([`reuse`]). The answer is the one [`solve`] gives.
 pub fn solve_cached(sys: &System, fabric: &Fabric, params: &SolveParams, cache: &reuse::FactorCache) -> Result<Solution, SolveError> {
     let n = sys.unknowns.len();
     if n == 0 {
@@ -695,7 +695,11 @@ pub fn solve_cached(sys: &System, fabric: &Fabric, params: &SolveParams, cache: 
         };
     // Neither the iterative least squares nor ADMM factorises: their rank check is local.
     let iterative = (params.method == Method::LeastSquares && backend == Backend::Iterative) || admm;
-    let mut normal = ((!params.skip_analysis && !iterative) || (params.method == Method::LeastSquares && backend == Backend::Normal)).then(|| NormalSystem::cached(sys, &w, cache));
+    // Through the cache only where the solve uses the factor itself (least squares by Cholesky):
+    // the other methods let the analysis' factor go before they make their own (the KKT `LDLᵀ`,
+    // clarabel's), and a kept one would stay alive beside it.
+    let lsq_normal = params.method == Method::LeastSquares && backend == Backend::Normal;
+    let mut normal = ((!params.skip_analysis && !iterative) || lsq_normal).then(|| if lsq_normal { NormalSystem::cached(sys, &w, cache) } else { NormalSystem::new(sys, &w) });
     let refused = normal.as_ref().and_then(|ns| ns.factor.as_ref().err()).filter(|e| matches!(e, sparse::FactorError::TooLarge { .. })).cloned();
     let (backend, iterative) = match refused {
         // The automatic choice falls back to the solve that needs no factor.
