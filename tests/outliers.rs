@@ -408,7 +408,8 @@ fn increments_on_one_fabric_share_their_factorisations_and_get_the_same_answers(
     use grainforce::solve::reuse::FactorCache;
     let (syn, p, s) = packing(Dim::Three, 300, 71);
     let cache = FactorCache::new();
-    for (k, params) in [SolveParams::default(), SolveParams::default(), SolveParams::default()].iter().enumerate() {
+    let params = &SolveParams::default();
+    for k in 0..3 {
         // The stated std is the same in every increment: only the draw changes.
         let mut st = noisy(&syn, &p, s, 72 + k as u64);
         corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 30.0, s, 4, 73 + k as u64);

@@ -23,14 +23,14 @@
 //! ran first, or on which thread.
 //!
 //! Memory: at most [`FactorCache::new`]'s `capacity` entries, each `H` (the key) and its factor;
-//! the least recently used goes first, except the one reused last. Before a new factorisation the cache lets go of all but
-//! `capacity − 1` entries, so that a stale factor does not take the memory the new one needs, and
-//! a factor larger than a quarter of the [`super::sparse::memory_budget`] is not kept at all.
+//! the least recently used goes first, except the one reused last. Before a new factorisation
+//! the cache lets go of all but `capacity − 1` entries, so that a stale factor does not take the
+//! memory the new one needs, and a factor larger than a quarter of the
+//! [`super::sparse::memory_budget`] is not kept at all.
 
 use std::sync::{Arc, Mutex};
 
 use faer::sparse::{SparseColMat, SparseColMatRef};
-use faer::Par;
 
 use super::sparse::{memory_budget, Factor, FactorError};
 use super::RankReport;
@@ -116,8 +116,8 @@ impl FactorCache {
     }
 
     /// `LLᵀ = H` for the upper triangle `h` (AMD ordering, sequential numeric factorisation): a
-    /// kept factor of the same `h`, or one made on a kept symbolic
-    /// analysis of `h`'s pattern, or a new one. Errors as [`Factor::llt`].
+    /// kept factor of the same `h`, or one made on a kept symbolic analysis of `h`'s pattern, or
+    /// a new one. Errors as [`Factor::llt`].
     pub fn llt(&self, h: SparseColMatRef<'_, usize, f64>) -> Result<Arc<Factor>, FactorError> {
         let symbolic = {
             let mut guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
@@ -143,8 +143,8 @@ impl FactorCache {
         };
         // Factorised outside the lock: other threads' solves of other matrices go on meanwhile.
         let factor = Arc::new(match symbolic {
-            Some(s) => Factor::llt_reusing(h, s, Par::Seq)?,
-            None => Factor::llt_reusing(h, Arc::new(Factor::analyse(h, None)), Par::Seq)?,
+            Some(s) => Factor::llt_reusing(h, s)?,
+            None => Factor::llt(h)?,
         });
         let small = memory_budget().is_none_or(|(budget, _)| (factor.factor_nnz() as u64) * 8 <= budget / 4);
         if self.capacity > 0 && small {

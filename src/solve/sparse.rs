@@ -213,17 +213,18 @@ impl Factor {
     /// ([`FactorError::TooLarge`]) before the numeric factorisation if factor and workspace would
     /// exceed the [`memory_budget`].
     pub fn llt_ordered(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> Result<Factor, FactorError> {
-        Self::llt_reusing(h, Arc::new(Self::analyse(h, perm)), Par::Seq)
+        Self::llt_reusing(h, Arc::new(Self::analyse(h, perm)))
     }
 
     /// `LLᵀ` of `h` on a symbolic analysis already made for a matrix of `h`'s pattern (only the
-    /// numeric factorisation is done; `par`: faer's parallel supernodal factorisation gives the
-    /// sequential one's bits). Refused beyond the [`memory_budget`] as [`Factor::llt_ordered`].
+    /// numeric factorisation is done, sequentially as every factorisation here). Refused beyond
+    /// the [`memory_budget`] as [`Factor::llt_ordered`].
     ///
     /// # Panics
     /// If `symbolic` was not made for `h`'s dimension (a pattern mismatch is the caller's bug).
-    pub fn llt_reusing(h: SparseColMatRef<'_, usize, f64>, symbolic: Arc<SymbolicCholesky<usize>>, par: Par) -> Result<Factor, FactorError> {
+    pub fn llt_reusing(h: SparseColMatRef<'_, usize, f64>, symbolic: Arc<SymbolicCholesky<usize>>) -> Result<Factor, FactorError> {
         assert_eq!(symbolic.nrows(), h.nrows(), "symbolic analysis of another matrix");
+        let par = Par::Seq;
         let scratch = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
         within_budget(&symbolic, scratch)?;
         let mut values = vec![0.0; symbolic.len_val()];
