@@ -354,36 +354,22 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
                 }
                 c[r] = sys.b[i] * w[i];
             }
-            // The SVD of E_p (padded with zero rows to at least n rows, so that V is complete):
-            // V's columns with σ > tol span the range of E_pᵀ.
             let (q, r, y0) = if eq.is_empty() {
                 (DMatrix::zeros(nl, 0), 0, DVector::zeros(nl))
             } else {
-                let rows_e = eq.len().max(nl);
-                let mut e = DMatrix::zeros(rows_e, nl);
-                let mut be = DVector::zeros(rows_e);
+                let mut e = DMatrix::zeros(eq.len(), nl);
+                let mut be = DVector::zeros(eq.len());
                 for (r, &i) in eq.iter().enumerate() {
                     for p in csr.row_ptr[i]..csr.row_ptr[i + 1] {
                         e[(r, local_of(csr.col[p]))] = csr.val[p];
                     }
                     be[r] = sys.b[i];
                 }
-                let svd = e.svd(true, true);
-                let (u, vt) = (svd.u.expect("requested"), svd.v_t.expect("requested"));
-                let smax = svd.singular_values.iter().fold(0.0f64, |m, s| m.max(*s));
-                let tol = 1e-10 * smax.max(f64::MIN_POSITIVE);
-                let mut y0 = DVector::zeros(nl);
-                let mut range = Vec::new();
-                for (k, &s) in svd.singular_values.iter().enumerate() {
-                    if s > tol {
-                        let v = vt.row(k).transpose();
-                        y0 += &v * (u.column(k).dot(&be) / s);
-                        range.push(v);
-                    }
-                }
-                let r = range.len();
-                let q = if range.is_empty() { DMatrix::zeros(nl, 0) } else { DMatrix::from_columns(&range) };
-                (q, r, y0)
+                let (q, y0) = balance_basis(&e, &be).ok_or_else(|| SolveError::Conic {
+                    status: format!("the SVD of a node's {} × {nl} balance rows did not converge", eq.len()),
+                    hint: ": use --conic-solver clarabel".into(),
+                })?;
+                (q.clone(), q.ncols(), y0)
             };
             // W = (I − QQᵀ)A_pᵀ, BBᵀ = A_p W, d = c − A_p y₀.
             let at = a.transpose();
@@ -463,6 +449,33 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
     }
     cchunks.push((nc, n));
     Ok(Some(Consensus { nodes, chunks, slot_col, col_ptr, col_slots, cones, int_cones, contact_unknowns, perm, cchunks, n, hbar, q_inf }))
+}
+
+/// An orthonormal basis `Q` of the range of `Eᵀ` (the right singular vectors of `E` with
+/// `σ > 1e-10 σ_max`, so that a grain with one or two contacts, whose balance rows are dependent,
+/// is handled exactly) and the minimum-norm solution `y₀ = E⁺e = Σ_k v_k (u_k·e)/σ_k`; `None` if
+/// the SVD does not converge.
+///
+/// faer's SVD, not nalgebra's: on grain balance matrices nalgebra's (0.34, dynamic size) returned
+/// wrong singular values with right vectors in about 1 of 160, so that `E y₀` missed `e` by up
+/// to 7e-5 (dimforge/nalgebra#1172) and the copies balanced the wrong loads
+/// (`balance_basis_is_exact_on_grain_balance_rows` is that case).
+fn balance_basis(e: &DMatrix<f64>, be: &DVector<f64>) -> Option<(DMatrix<f64>, DVector<f64>)> {
+    let (me, nl) = e.shape();
+    let svd = faer::Mat::<f64>::from_fn(me, nl, |i, j| e[(i, j)]).thin_svd().ok()?;
+    let (u, s, v) = (svd.U(), svd.S().column_vector(), svd.V());
+    let smax = (0..s.nrows()).fold(0.0f64, |m, k| m.max(s[k]));
+    let tol = 1e-10 * smax.max(f64::MIN_POSITIVE);
+    let keep: Vec<usize> = (0..s.nrows()).filter(|&k| s[k] > tol).collect();
+    let mut y0 = DVector::zeros(nl);
+    for &k in &keep {
+        let c = (0..me).map(|i| u[(i, k)] * be[i]).sum::<f64>() / s[k];
+        for j in 0..nl {
+            y0[j] += c * v[(j, k)];
+        }
+    }
+    let q = DMatrix::from_fn(nl, keep.len(), |j, c| v[(j, keep[c])]);
+    Some((q, y0))
 }
 
 /// The rank of each of the first `ngr` grains in the Morton (Z-order) curve of their centroids
@@ -830,6 +843,39 @@ mod tests {
                 t <= mu * s + tol
             }
         }
+    }
+
+    /// A grain's balance rows `[I …; [r]ₓ …]` for 1–10 contacts (dependent rows for one or two):
+    /// the basis is orthonormal and spans `Eᵀ`, and `E y₀ = e` exactly for consistent loads.
+    /// nalgebra's SVD failed the last check on 1,218 of 200,000 such matrices (7e-5).
+    #[test]
+    fn balance_basis_is_exact_on_grain_balance_rows() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut worst: f64 = 0.0;
+        for t in 0..20_000 {
+            let k = 1 + t % 10;
+            let mut e = DMatrix::zeros(6, 3 * k);
+            for c in 0..k {
+                let r = nalgebra::Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)).normalize() * 0.5;
+                let x = r.cross_matrix();
+                for i in 0..3 {
+                    e[(i, 3 * c + i)] = 1.0;
+                    for j in 0..3 {
+                        e[(3 + i, 3 * c + j)] = x[(i, j)];
+                    }
+                }
+            }
+            let be = &e * DVector::from_fn(3 * k, |_, _| rng.random_range(-1.0..1.0));
+            let (q, y0) = balance_basis(&e, &be).expect("converges");
+            let rank = if k == 1 { 3 } else if k == 2 { 5 } else { 6 };
+            assert_eq!(q.ncols(), rank, "{k} contacts");
+            let orth = (q.transpose() * &q - DMatrix::identity(rank, rank)).amax();
+            let span = (&e - &e * &q * q.transpose()).amax();
+            let bal = (&e * &y0 - &be).amax() / be.amax();
+            worst = worst.max(orth).max(span).max(bal);
+        }
+        assert!(worst < 1e-12, "{worst:e}");
     }
 
     /// Anderson acceleration of an affine contraction `G(w) = Mw + c` with eigenvalues up to

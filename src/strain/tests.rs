@@ -558,3 +558,27 @@ fn strain_std_becomes_a_stress_std() {
     assert!(text.contains("grain,x,y,z,sxx,syy,szz,syz,sxz,sxy,std\n"), "{text}");
     assert!(text.contains("\n2,,,,0,0,0,0,0,0,\n"), "{text}");
 }
+
+/// The 3×3 SVDs behind every orientation and polar decomposition are nalgebra's fixed-size ones,
+/// which are exact; its dynamic-size SVD is not (dimforge/nalgebra#1172: wrong singular values for
+/// `[[1,2,2],[2,-1,-1],[2,1,-1]]` among others). This pins the fixed-size path: `R = nearest_rotation(m)`
+/// is a rotation and `Rᵀm` is symmetric positive definite (the polar decomposition `m = R P`).
+#[test]
+fn nearest_rotation_is_the_polar_factor_to_round_off() {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let mut cases = vec![Mat3::new(1.0, 2.0, 2.0, 2.0, -1.0, -1.0, 2.0, 1.0, -1.0)];
+    for t in 0..20_000 {
+        let axis = nalgebra::Vector3::new(rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0));
+        let eps = [1e-6, 1e-3, 0.3][t % 3];
+        let e = Mat3::from_fn(|_, _| rng.random_range(-eps..eps));
+        cases.push((Mat3::identity() + e) * nalgebra::Rotation3::new(axis).matrix());
+    }
+    for m in &cases {
+        let r = nearest_rotation(m);
+        let p = r.transpose() * m;
+        assert!((r.transpose() * r - Mat3::identity()).amax() < 1e-14 && (r.determinant() - 1.0).abs() < 1e-14, "{m}: {r} is not a rotation");
+        assert!((p - p.transpose()).amax() < 1e-13 * m.norm(), "{m}: Rᵀm = {p} is not symmetric");
+        assert!(p.symmetric_eigenvalues().min() > 0.0, "{m}: Rᵀm = {p} is not positive definite");
+    }
+}
