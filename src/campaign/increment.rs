@@ -40,6 +40,18 @@ pub struct VolumeSpec {
     pub thickness: Option<f64>,
 }
 
+/// The scale κ of the measurement noise in a fit (docs/diagnostics.md): the stress residuals
+/// scatter as κ × the stated std.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NoiseScale {
+    /// κ of the reported χ², p-values and force std: 1 where every measured grain states a std,
+    /// else the robust estimate ([`diagnostics::FitOutcome::noise_scale`]).
+    pub reported: f64,
+    /// The robust estimate κ̂ over the unflagged grains (≈ 1 when the stated stds are right;
+    /// [`diagnostics::FitOutcome::noise_scale_estimate`]).
+    pub estimate: f64,
+}
+
 /// Everything computed for one increment.
 #[derive(Debug, Clone)]
 pub struct IncrementResult {
@@ -67,6 +79,8 @@ pub struct IncrementResult {
     pub flagged: Option<Vec<bool>>,
     /// The fit of every grain, where it ran ([`diagnostics::fit_and_flag`]).
     pub fit: Option<Vec<diagnostics::GrainFit>>,
+    /// The fit's noise scales, where it ran.
+    pub noise_scale: Option<NoiseScale>,
     /// What the increment's `status_message` says besides the physics warnings (e.g. why a fit
     /// that was asked for is missing).
     pub notes: Vec<String>,
@@ -125,7 +139,7 @@ pub fn process_solved(fabric: Fabric, stresses: GrainStresses, counts: Counts, s
     let macro_measured = volume.map(|(v, _)| diagnostics::macro_stress_measured(&fabric, &stresses, v));
     let macro_reconstructed = volume.map(|(v, _)| diagnostics::macro_stress_reconstructed(&fabric, &solution.forces, v));
     let macro_applied = diagnostics::applied_stress_from_boundaries(&fabric);
-    IncrementResult { counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied, flagged: None, fit: None, notes: Vec::new() }
+    IncrementResult { counts, fabric, stresses, solution, reconstructed, misfit, volume, macro_measured, macro_reconstructed, macro_applied, flagged: None, fit: None, noise_scale: None, notes: Vec::new() }
 }
 
 /// The summary of an increment, as printed and as written to `--summary` JSON.

@@ -35,7 +35,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::increment::{process_cached, process_solved, IncrementResult, VolumeSpec};
+use super::increment::{process_cached, process_solved, IncrementResult, NoiseScale, VolumeSpec};
 use super::load::{expected_keys, load_increment_cached, LoadedIncrement};
 use super::manifest::{parse_ids, IncrementSpec, Manifest};
 use crate::diagnostics;
@@ -212,6 +212,7 @@ pub fn network_variables() -> Vec<ExtraVariable> {
         .iter()
         .map(|&(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() })
         .collect();
+    v.extend(FIT_INCREMENT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() }));
     v.extend(GRAIN_FIT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Grain, units: u.to_string(), long_name: l.to_string() }));
     v
 }
@@ -513,8 +514,15 @@ fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec, fa
         res.flagged = Some(fit.grains.iter().map(|g| g.flagged).collect());
     }
     res.fit = Some(fit.grains);
+    res.noise_scale = Some(NoiseScale { reported: fit.noise_scale, estimate: fit.noise_scale_estimate });
     Ok((res, fit.force_std))
 }
+
+/// Per-increment variables of the fit ([`NoiseScale`]), written where the fit ran.
+const FIT_INCREMENT_VARIABLES: [(&str, &str, &str); 2] = [
+    ("noise_scale", "1", "noise scale kappa of grain_chi2, grain_p_value and contact_force_std: 1 where every measured grain states a std, else noise_scale_estimate"),
+    ("noise_scale_estimate", "1", "robust estimate of the grains' stress residuals over their stated std (unflagged grains; about 1 when the stds are right)"),
+];
 
 /// Per-grain variables of the fit ([`diagnostics::GrainFit`]), written where the fit ran. (A
 /// flagged grain's `grain_stress_reconstructed` is what the other grains predict for it: Eq. 5
@@ -531,6 +539,10 @@ const GRAIN_FIT_VARIABLES: [(&str, &str, &str); 8] = [
 ];
 
 fn add_fit_variables(r: &mut IncrementRecord, res: &IncrementResult) {
+    if let Some(k) = res.noise_scale {
+        r.extra.insert(FIT_INCREMENT_VARIABLES[0].0.to_string(), k.reported);
+        r.extra.insert(FIT_INCREMENT_VARIABLES[1].0.to_string(), k.estimate);
+    }
     let Some(fit) = &res.fit else { return };
     for (gr, g) in r.grains.iter_mut().zip(fit) {
         let vals = [

@@ -351,6 +351,11 @@ fn flag_outliers_and_force_std_reach_the_results_file() {
     assert!(inc.contacts.iter().all(|c| c.force_std.is_some_and(|s| s.norm() > 0.0 && s.x >= 0.0 && s.y >= 0.0)));
     assert!(inc.grains.iter().filter(|g| g.stress_measured.is_some()).all(|g| g.extra.get("grain_chi2").is_some_and(|v| v.is_finite() && *v >= 0.0)));
     assert!(inc.extra.get("coordination_number").is_some_and(|z| *z > 2.0 && *z < 6.0), "{:?}", inc.extra.get("coordination_number"));
+    // Every grain states its std: κ = 1, and the robust estimate over the unflagged grains is
+    // near 1 (the stds are the generator's).
+    assert_eq!(inc.extra.get("noise_scale"), Some(&1.0));
+    let k = inc.extra.get("noise_scale_estimate").copied().unwrap_or(f64::NAN);
+    assert!(k > 0.7 && k < 1.4, "noise_scale_estimate {k}");
     // Without the corruption the flagged grains' forces would be near the truth: the re-solved
     // network is within a few per cent of it.
     let truth = truth_by_key(&seq[0]);
@@ -383,6 +388,7 @@ fn a_fit_too_large_for_the_memory_budget_leaves_the_forces_and_says_why() {
         assert_eq!(inc.status, status::OK, "{}", inc.message);
         assert!(inc.message.contains("no misfit statistics, flags or force std") && inc.message.contains("KiB") && inc.message.contains("without --flag-outliers"), "{}", inc.message);
         assert!(inc.grains.iter().all(|g| g.flagged.is_none() && !g.extra.contains_key("grain_chi2")), "no fit written");
+        assert!(!inc.extra.contains_key("noise_scale") && !inc.extra.contains_key("noise_scale_estimate"), "{:?}", inc.extra);
         assert!(inc.contacts.iter().all(|c| c.force.is_some() && c.force_std.is_none()));
     }
     // Exact stresses: least squares recovers the true forces of the first increment.
