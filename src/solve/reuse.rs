@@ -27,8 +27,13 @@
 //! the cache lets go of all but `capacity − 1` entries, so that a stale factor does not take the
 //! memory the new one needs, and a factor larger than a quarter of the
 //! [`super::sparse::memory_budget`] is not kept at all.
+//!
+//! A factorisation in progress is known to the cache: a thread that asks for the same `H`
+//! meanwhile waits for it instead of making a second copy (the two workers of a run start on two
+//! increments of one fabric at once, and used to factorise the same matrix side by side: twice
+//! the memory of a factor, for nothing).
 
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 
 use faer::sparse::{SparseColMat, SparseColMatRef};
 
@@ -72,9 +77,37 @@ fn evict(entries: &mut Vec<Entry>, keep: usize) {
 /// Factors of `LLᵀ = H` kept for later solves with the same `H` (module docs). Shared between
 /// threads.
 pub struct FactorCache {
-    /// The entries in order of use (most recent last), the counts, and the clock of `last_hit`.
-    entries: Mutex<(Vec<Entry>, ReuseCounts, u64)>,
+    state: Mutex<State>,
+    /// Signalled whenever a factorisation in progress ends.
+    done: Condvar,
     capacity: usize,
+}
+
+#[derive(Default)]
+struct State {
+    /// In order of use, most recent last.
+    entries: Vec<Entry>,
+    counts: ReuseCounts,
+    /// The clock of `last_hit`, and of the tickets of `pending`.
+    clock: u64,
+    /// Matrices being factorised by some thread (to be kept), with their tickets.
+    pending: Vec<(u64, SparseColMat<usize, f64>)>,
+}
+
+/// Ends a pending factorisation when dropped (also if the factorisation panicked), and wakes
+/// whoever waits for it.
+struct PendingGuard<'a> {
+    cache: &'a FactorCache,
+    ticket: Option<u64>,
+}
+
+impl Drop for PendingGuard<'_> {
+    fn drop(&mut self) {
+        if let Some(t) = self.ticket {
+            self.cache.lock().pending.retain(|(k, _)| *k != t);
+            self.cache.done.notify_all();
+        }
+    }
 }
 
 impl Default for FactorCache {
@@ -102,7 +135,7 @@ impl FactorCache {
 
     /// A cache of at most `capacity` factors (0: nothing is kept, every call factorises).
     pub fn with_capacity(capacity: usize) -> FactorCache {
-        FactorCache { entries: Mutex::new((Vec::new(), ReuseCounts::default(), 0)), capacity }
+        FactorCache { state: Mutex::new(State::default()), done: Condvar::new(), capacity }
     }
 
     /// A cache that keeps nothing.
@@ -110,19 +143,29 @@ impl FactorCache {
         FactorCache::with_capacity(0)
     }
 
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
     /// How the factorisations asked of this cache were made, so far.
     pub fn counts(&self) -> ReuseCounts {
-        self.entries.lock().unwrap_or_else(|p| p.into_inner()).1
+        self.lock().counts
     }
 
     /// `LLᵀ = H` for the upper triangle `h` (AMD ordering, sequential numeric factorisation): a
     /// kept factor of the same `h`, or one made on a kept symbolic analysis of `h`'s pattern, or
     /// a new one. Errors as [`Factor::llt`].
     pub fn llt(&self, h: SparseColMatRef<'_, usize, f64>) -> Result<Arc<Factor>, FactorError> {
+        let same = |a: &SparseColMat<usize, f64>| same_pattern(a.as_ref(), h) && same_values(a.val(), h.val());
+        let mut pending = PendingGuard { cache: self, ticket: None };
         let symbolic = {
-            let mut guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
-            let (entries, counts, clock) = &mut *guard;
-            if let Some(k) = entries.iter().position(|e| same_pattern(e.h.as_ref(), h) && same_values(e.h.val(), h.val())) {
+            let mut st = self.lock();
+            // Another thread factorising this same matrix: wait for its factor.
+            while st.pending.iter().any(|(_, p)| same(p)) {
+                st = self.done.wait(st).unwrap_or_else(|p| p.into_inner());
+            }
+            let State { entries, counts, clock, pending: in_progress } = &mut *st;
+            if let Some(k) = entries.iter().position(|e| same(&e.h)) {
                 // Most recently used last.
                 let mut e = entries.remove(k);
                 *clock += 1;
@@ -139,6 +182,15 @@ impl FactorCache {
                 Some(_) => counts.numeric_only += 1,
                 None => counts.factorised += 1,
             }
+            // Known to be in progress, if it is to be kept (a key that cannot be allocated is
+            // simply not shared).
+            if self.capacity > 0 {
+                if let Ok(pattern) = h.symbolic().to_owned() {
+                    *clock += 1;
+                    in_progress.push((*clock, SparseColMat::new(pattern, h.val().to_vec())));
+                    pending.ticket = Some(*clock);
+                }
+            }
             symbolic
         };
         // Factorised outside the lock: other threads' solves of other matrices go on meanwhile.
@@ -148,15 +200,17 @@ impl FactorCache {
         });
         let small = memory_budget().is_none_or(|(budget, _)| (factor.factor_nnz() as u64) * 8 <= budget / 4);
         if self.capacity > 0 && small {
-            let mut guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
-            let entries = &mut guard.0;
-            // Another thread may have made the same factor meanwhile: keep that one. (A copy
-            // that cannot be allocated is simply not kept.)
-            let known = entries.iter().any(|e| same_pattern(e.h.as_ref(), h) && same_values(e.h.val(), h.val()));
-            if let (false, Ok(pattern)) = (known, h.symbolic().to_owned()) {
-                let copy = SparseColMat::new(pattern, h.val().to_vec());
-                evict(entries, self.capacity - 1);
-                entries.push(Entry { h: copy, factor: factor.clone(), last_hit: 0, rank: None });
+            let mut st = self.lock();
+            // The key of the pending entry becomes the kept entry's.
+            let key = pending.ticket.and_then(|t| st.pending.iter().position(|(k, _)| *k == t)).map(|i| st.pending.swap_remove(i).1);
+            let key = key.or_else(|| h.symbolic().to_owned().ok().map(|pattern| SparseColMat::new(pattern, h.val().to_vec())));
+            // The guard, dropped on return, wakes the threads waiting for this matrix: they
+            // find it kept (or, if it was not, factorise it themselves).
+            if let Some(key) = key {
+                if !st.entries.iter().any(|e| same(&e.h)) {
+                    evict(&mut st.entries, self.capacity - 1);
+                    st.entries.push(Entry { h: key, factor: factor.clone(), last_hit: 0, rank: None });
+                }
             }
         }
         Ok(factor)
@@ -165,8 +219,8 @@ impl FactorCache {
     /// The rank analysis kept with `factor` (one this cache gave) for the weighted matrix `kw`
     /// (bit for bit) and the condition limit `limit`, if one was kept ([`FactorCache::keep_rank`]).
     pub fn rank(&self, factor: &Arc<Factor>, kw: SparseColMatRef<'_, usize, f64>, limit: f64) -> Option<RankReport> {
-        let guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
-        let e = guard.0.iter().find(|e| Arc::ptr_eq(&e.factor, factor))?;
+        let st = self.lock();
+        let e = st.entries.iter().find(|e| Arc::ptr_eq(&e.factor, factor))?;
         let (k, l, r) = e.rank.as_ref()?;
         (*l == limit.to_bits() && same_pattern(k.as_ref(), kw) && same_values(k.val(), kw.val())).then(|| r.clone())
     }
@@ -174,8 +228,8 @@ impl FactorCache {
     /// Keeps `report`, the rank analysis of `kw` with `factor` at the condition limit `limit`,
     /// for later increments with the same matrices (nothing is kept if the factor is not).
     pub fn keep_rank(&self, factor: &Arc<Factor>, kw: SparseColMatRef<'_, usize, f64>, limit: f64, report: &RankReport) {
-        let mut guard = self.entries.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(e) = guard.0.iter_mut().find(|e| Arc::ptr_eq(&e.factor, factor)) {
+        let mut st = self.lock();
+        if let Some(e) = st.entries.iter_mut().find(|e| Arc::ptr_eq(&e.factor, factor)) {
             if let Ok(pattern) = kw.symbolic().to_owned() {
                 e.rank = Some((SparseColMat::new(pattern, kw.val().to_vec()), limit.to_bits(), report.clone()));
             }
@@ -299,6 +353,57 @@ mod tests {
         let loose = Arc::new(Factor::llt(h.as_ref()).unwrap());
         cache.keep_rank(&loose, kw.as_ref(), 1e8, &report);
         assert_eq!(cache.rank(&loose, kw.as_ref(), 1e8), None);
+    }
+
+    /// Two threads asking for the same matrix at once: one factorises, the other waits for its
+    /// factor (before, both factorised it side by side, twice the memory).
+    #[test]
+    fn a_factorisation_in_progress_is_waited_for_not_repeated() {
+        // The 2D five-point Laplacian on a 150 × 150 grid: long enough to factorise that the two
+        // threads overlap.
+        let g = 150;
+        let cols: Vec<Vec<(usize, f64)>> = (0..g * g)
+            .map(|j| {
+                let (x, y) = (j % g, j / g);
+                let mut c = Vec::new();
+                if y > 0 {
+                    c.push((j - g, -1.0));
+                }
+                if x > 0 {
+                    c.push((j - 1, -1.0));
+                }
+                c.push((j, 4.0));
+                c
+            })
+            .collect();
+        let h = from_columns(g * g, g * g, cols);
+        for _ in 0..3 {
+            let cache = FactorCache::new();
+            let start = std::sync::Barrier::new(2);
+            let (a, b) = std::thread::scope(|s| {
+                let one = s.spawn(|| {
+                    start.wait();
+                    cache.llt(h.as_ref()).unwrap()
+                });
+                let two = s.spawn(|| {
+                    start.wait();
+                    cache.llt(h.as_ref()).unwrap()
+                });
+                (one.join().unwrap(), two.join().unwrap())
+            });
+            assert!(Arc::ptr_eq(&a, &b), "one factor for both");
+            assert_eq!(cache.counts(), ReuseCounts { factorised: 1, numeric_only: 0, reused: 1 });
+            assert!(cache.lock().pending.is_empty());
+        }
+        // A factorisation that fails ends its pending state too: the next caller tries again.
+        let cache = FactorCache::new();
+        let indefinite = from_columns(2, 2, vec![vec![(0, 1.0)], vec![(0, 2.0), (1, 1.0)]]);
+        std::thread::scope(|s| {
+            let t: Vec<_> = (0..2).map(|_| s.spawn(|| cache.llt(indefinite.as_ref()).is_err())).collect();
+            assert!(t.into_iter().all(|t| t.join().unwrap()));
+        });
+        assert_eq!(cache.counts().factorised, 2);
+        assert!(cache.lock().pending.is_empty());
     }
 
     #[test]
