@@ -15,7 +15,7 @@
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 
-use super::sparse::select_rows;
+use super::sparse::{from_columns, memory_budget, select_rows, Factor, FactorError};
 use super::SolveError;
 use crate::assemble::{System, UnknownKind};
 use crate::fabric::{Dim, Fabric};
@@ -114,6 +114,7 @@ pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, ti
         .tol_feas(1e-11)
         .build()
         .expect("valid clarabel settings");
+    kkt_within_budget(&a, &cones, memory_budget())?;
     let mut solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings).map_err(|e| SolveError::Conic { status: format!("{e}"), hint: String::new() })?;
     solver.solve();
     let status = solver.solution.status;
@@ -129,6 +130,82 @@ pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, ti
         return Err(SolveError::Conic { status: format!("{status:?}"), hint: hint.into() });
     }
     Ok(ConicOutput { x: solver.solution.x[..n].to_vec(), iterations: solver.solution.iterations as usize, status: format!("{status:?}") })
+}
+
+/// What the clarabel solve is called in a [`SolveError::FactorTooLarge`].
+pub const KKT_WHAT: &str = "conic solve by clarabel (LDLᵀ of its KKT system)";
+
+/// Refuses, before clarabel allocates anything, a conic problem whose KKT factor would not fit
+/// in `budget` ([`memory_budget`]; `None`: no check), as the other factorisations are refused
+/// ([`SolveError::FactorTooLarge`]): an interior point that runs out of memory is killed, with
+/// nothing said, after minutes of work.
+///
+/// The estimate is the fill of an AMD-ordered `LDLᵀ` of the pattern clarabel factorises:
+/// `[P + δI, Aᵀ; A, −H]` with `H` diagonal over zero and non-negative cones, a dense block per
+/// second-order cone of at most 4 rows, and for a larger one (the misfit cone) its sparse
+/// expansion: two more rows coupled to every row of the cone. It leaves out clarabel's workspace
+/// and copies, so it is a lower bound of what the solve takes.
+pub fn kkt_within_budget(a: &CscMatrix<f64>, cones: &[SupportedConeT<f64>], budget: Option<(u64, String)>) -> Result<(), SolveError> {
+    let Some((budget_bytes, source)) = budget else { return Ok(()) };
+    let (nz, m) = (a.n, a.m);
+    let big: Vec<(usize, usize)> = {
+        let mut row = 0;
+        let mut v = Vec::new();
+        for c in cones {
+            let d = cone_dim(c);
+            if matches!(c, SupportedConeT::SecondOrderConeT(_)) && d > 4 {
+                v.push((row, d));
+            }
+            row += d;
+        }
+        v
+    };
+    let dim = nz + m + 2 * big.len();
+    // Upper triangle, column by column: the x block's diagonal, then each constraint row's
+    // column holds its row of A (as Aᵀ) and its diagonal.
+    let mut cols: Vec<Vec<(usize, f64)>> = (0..dim).map(|j| vec![(j, 1.0)]).collect();
+    for j in 0..nz {
+        for k in a.colptr[j]..a.colptr[j + 1] {
+            cols[nz + a.rowval[k]].push((j, 1.0));
+        }
+    }
+    let mut row = 0;
+    for c in cones {
+        let d = cone_dim(c);
+        if matches!(c, SupportedConeT::SecondOrderConeT(_)) && d <= 4 {
+            for j in row..row + d {
+                for i in row..j {
+                    cols[nz + j].push((nz + i, 1.0));
+                }
+            }
+        }
+        row += d;
+    }
+    for (e, &(r0, d)) in big.iter().enumerate() {
+        for extra in [nz + m + 2 * e, nz + m + 2 * e + 1] {
+            cols[extra].extend((r0..r0 + d).map(|i| (nz + i, 1.0)));
+        }
+    }
+    for c in &mut cols {
+        c.sort_unstable_by_key(|&(i, _)| i);
+        c.dedup_by_key(|&mut (i, _)| i);
+    }
+    let pattern = from_columns(dim, dim, cols);
+    let symbolic = Factor::analyse(pattern.as_ref(), None);
+    let need = (symbolic.len_val() * std::mem::size_of::<f64>()) as u64;
+    if need > budget_bytes {
+        let e = FactorError::TooLarge { need, budget: budget_bytes, source };
+        return Err(super::factor_too_large(&e, KKT_WHAT, nz.saturating_sub(1), "use --conic-solver admm (no factorisation), or run on a machine with more memory"));
+    }
+    Ok(())
+}
+
+/// Rows of one of the cones this module builds.
+fn cone_dim(c: &SupportedConeT<f64>) -> usize {
+    match *c {
+        SupportedConeT::ZeroConeT(d) | SupportedConeT::NonnegativeConeT(d) | SupportedConeT::SecondOrderConeT(d) => d,
+        _ => unreachable!("only zero, non-negative and second-order cones are built here"),
+    }
 }
 
 /// `P` for variables (x, t): τI on x (upper triangle), nothing on t.
@@ -261,4 +338,33 @@ pub fn cone_rows(sys: &System, fabric: &Fabric, friction: Option<f64>) -> Result
         });
     }
     Ok(cr)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One unknown, one non-negative row: the KKT matrix `[[·, a], [a, ·]]` has a 2 × 2 factor
+    /// with 3 stored values, 24 bytes.
+    #[test]
+    fn the_kkt_estimate_is_the_factor_of_the_kkt_pattern() {
+        let a = CscMatrix::new(1, 1, vec![0, 1], vec![0], vec![-1.0]);
+        let cones = [SupportedConeT::NonnegativeConeT(1)];
+        assert!(kkt_within_budget(&a, &cones, None).is_ok(), "no budget, no check");
+        assert!(kkt_within_budget(&a, &cones, Some((24, "test".into()))).is_ok());
+        match kkt_within_budget(&a, &cones, Some((23, "test".into()))) {
+            Err(SolveError::FactorTooLarge { need_bytes: 24, budget_bytes: 23, hint, .. }) => assert!(hint.contains("--conic-solver admm")),
+            other => panic!("{other:?}"),
+        }
+        // A second-order cone over 3 unknowns (A = I): a dense 3 × 3 cone block; AMD eliminates
+        // the unknowns first (no fill): 3 × 2 + 6 = 12 values. Over 5 unknowns the cone is
+        // expanded instead: two rows coupled to its 5 rows, 5 × 2 + 5 × 3 + 2 + 1 = 28 values.
+        let need = |k: usize, cone: SupportedConeT<f64>| match kkt_within_budget(&CscMatrix::new(k, k, (0..=k).collect(), (0..k).collect(), vec![1.0; k]), &[cone], Some((0, "test".into()))) {
+            Err(SolveError::FactorTooLarge { need_bytes, .. }) => need_bytes / 8,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(need(3, SupportedConeT::SecondOrderConeT(3)), 12);
+        assert_eq!(need(5, SupportedConeT::SecondOrderConeT(5)), 28);
+        assert_eq!(need(5, SupportedConeT::NonnegativeConeT(5)), 15);
+    }
 }

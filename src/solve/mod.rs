@@ -773,36 +773,50 @@ pub fn solve_cached(sys: &System, fabric: &Fabric, params: &SolveParams, cache: 
             let (x, it) = equilibrium(sys, &w)?;
             (x, it, None)
         }
-        Method::Conic { friction } if admm => {
-            // ADMM over grains where every cone is closed-form in its unknowns; otherwise the
-            // projector ADMM (prescribed components).
-            let (out, by_grains) = match consensus::solve(sys, fabric, &w, friction, params.tikhonov, &consensus::default_params())? {
-                Some(out) => (out, true),
-                None => (admm::solve(sys, fabric, &w, friction, params.tikhonov, &admm::AdmmParams::default())?, false),
-            };
-            if !out.converged {
-                return Err(SolveError::Conic {
-                    status: format!("ADMM did not converge in {} iterations (primal residual {:.1e}, dual {:.1e})", out.iterations, out.primal_residual, out.dual_residual),
-                    hint: ": the problem may be infeasible (check the friction coefficient, the boundary totals and the contact normals), or use --conic-solver clarabel".into(),
-                });
+        Method::Conic { friction } if admm => conic_by_admm(sys, fabric, &w, friction, params.tikhonov, None)?,
+        Method::Conic { friction } => match conic::solve(sys, fabric, &w, friction, params.tikhonov) {
+            Ok(out) => (out.x, out.iterations, Some(out.status)),
+            // `auto` picked clarabel for the size, but its KKT factor does not fit: the ADMM
+            // needs none, and reaches the same minimiser to its tolerance.
+            Err(SolveError::FactorTooLarge { need_bytes, budget_bytes, .. }) if params.conic_solver == ConicSolver::Auto => {
+                let why = format!("clarabel's KKT factor would take {}, more than the {} budget: ADMM instead", sparse::human_bytes(need_bytes), sparse::human_bytes(budget_bytes));
+                conic_by_admm(sys, fabric, &w, friction, params.tikhonov, Some(why))?
             }
-            let status = if by_grains {
-                let balance = out.balance.map_or(String::new(), |b| match b.unbalanced_rows {
-                    0 => format!(", then balanced exactly: imbalance {:.1e} → {:.1e}", b.before, b.after),
-                    k => format!(", then balanced: imbalance {:.1e} → {:.1e}, {k} balance rows left above 1e-12 of the largest force", b.before, b.after),
-                });
-                format!("Solved (ADMM over grains: {} iterations, residuals {:.1e} / {:.1e}{balance})", out.iterations, out.primal_residual, out.dual_residual)
-            } else {
-                format!("Solved (ADMM: {} iterations, {} CG steps, residuals {:.1e} / {:.1e})", out.iterations, out.inner_iterations, out.primal_residual, out.dual_residual)
-            };
-            (out.x, out.iterations, Some(status))
-        }
-        Method::Conic { friction } => {
-            let out = conic::solve(sys, fabric, &w, friction, params.tikhonov)?;
-            (out.x, out.iterations, Some(out.status))
-        }
+            Err(e) => return Err(e),
+        },
     };
     Ok(finish(sys, &w, x, rank, iterations, conic_status, params.method))
+}
+
+/// The conic estimator by ADMM: over grains where every cone is closed-form in its unknowns,
+/// otherwise the projector ADMM (prescribed components). `why`: a note for the status line (why
+/// not clarabel).
+fn conic_by_admm(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, tikhonov: f64, why: Option<String>) -> Result<(Vec<f64>, usize, Option<String>), SolveError> {
+    // ADMM over grains where every cone is closed-form in its unknowns; otherwise the
+    // projector ADMM (prescribed components).
+    let (out, by_grains) = match consensus::solve(sys, fabric, w, friction, tikhonov, &consensus::default_params())? {
+        Some(out) => (out, true),
+        None => (admm::solve(sys, fabric, w, friction, tikhonov, &admm::AdmmParams::default())?, false),
+    };
+    if !out.converged {
+        return Err(SolveError::Conic {
+            status: format!("ADMM did not converge in {} iterations (primal residual {:.1e}, dual {:.1e})", out.iterations, out.primal_residual, out.dual_residual),
+            hint: ": the problem may be infeasible (check the friction coefficient, the boundary totals and the contact normals), or use --conic-solver clarabel".into(),
+        });
+    }
+    let mut status = if by_grains {
+        let balance = out.balance.map_or(String::new(), |b| match b.unbalanced_rows {
+            0 => format!(", then balanced exactly: imbalance {:.1e} → {:.1e}", b.before, b.after),
+            k => format!(", then balanced: imbalance {:.1e} → {:.1e}, {k} balance rows left above 1e-12 of the largest force", b.before, b.after),
+        });
+        format!("Solved (ADMM over grains: {} iterations, residuals {:.1e} / {:.1e}{balance})", out.iterations, out.primal_residual, out.dual_residual)
+    } else {
+        format!("Solved (ADMM: {} iterations, {} CG steps, residuals {:.1e} / {:.1e})", out.iterations, out.inner_iterations, out.primal_residual, out.dual_residual)
+    };
+    if let Some(why) = why {
+        status = format!("{status}; {why}");
+    }
+    Ok((out.x, out.iterations, Some(status)))
 }
 
 /// The first row of `K` or `b` with a non-finite value.

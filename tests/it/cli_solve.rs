@@ -182,4 +182,29 @@ fn factors_over_the_memory_budget_are_refused_with_what_to_do() {
         let o = run("8G", extra, "ok.csv");
         assert!(o.status.success(), "{extra:?} within the budget: {}", String::from_utf8_lossy(&o.stderr));
     }
+    // The interior point's KKT factor: refused when asked for by name; `auto` (clarabel at this
+    // size) goes to the ADMM instead, says why, and gives the same forces.
+    let conic = ["--method", "conic", "--friction", "0.5"];
+    let o = run("64K", &[&conic[..], &["--conic-solver", "clarabel"]].concat(), "refused.csv");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("conic solve by clarabel (LDLᵀ of its KKT system)") && err.contains("--conic-solver admm") && err.contains("GRAINFORCE_MEMORY_BUDGET=64K"), "{err}");
+    assert!(!d.join("refused.csv").exists());
+    let o = bin()
+        .current_dir(d)
+        .env("GRAINFORCE_MEMORY_BUDGET", "64K")
+        .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "--boundaries", "boundaries.toml"])
+        .args(conic)
+        .args(["-o", "fallback.csv", "--summary", "fallback.json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("fallback.json")).unwrap()).unwrap();
+    let status = js["conic_status"].as_str().unwrap_or("");
+    assert!(status.contains("ADMM over grains") && status.contains("clarabel's KKT factor would take") && status.contains("ADMM instead"), "{status}");
+    let o = run("8G", &[&conic[..], &["--conic-solver", "clarabel"]].concat(), "clarabel.csv");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (a, b) = (read_forces(&d.join("fallback.csv")), read_forces(&d.join("clarabel.csv")));
+    let num: f64 = a.iter().zip(&b).map(|(a, b)| (a - b).norm_squared()).sum();
+    let den: f64 = b.iter().map(|b| b.norm_squared()).sum();
+    assert!((num / den).sqrt() < 1e-4, "ADMM fallback vs clarabel: {:.2e}", (num / den).sqrt());
 }
