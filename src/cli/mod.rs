@@ -555,7 +555,8 @@ pub enum BackendArg {
 /// The solver of the conic estimator.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ConicSolverArg {
-    /// `clarabel` up to 20,000 unknowns (≈ 2,000 grains), `admm` beyond.
+    /// `clarabel` up to 20,000 unknowns (≈ 2,000 grains), `admm` beyond (and where clarabel's
+    /// KKT factor would exceed the memory budget).
     Auto,
     /// Interior point (clarabel): the reference, to 1e-11.
     Clarabel,

@@ -369,7 +369,8 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
                     status: format!("the SVD of a node's {} × {nl} balance rows did not converge", eq.len()),
                     hint: ": use --conic-solver clarabel".into(),
                 })?;
-                (q.clone(), q.ncols(), y0)
+                let r = q.ncols();
+                (q, r, y0)
             };
             // W = (I − QQᵀ)A_pᵀ, BBᵀ = A_p W, d = c − A_p y₀.
             let at = a.transpose();
@@ -458,8 +459,9 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
 ///
 /// faer's SVD, not nalgebra's: on grain balance matrices nalgebra's (0.34, dynamic size) returned
 /// wrong singular values with right vectors in about 1 of 160, so that `E y₀` missed `e` by up
-/// to 7e-5 (dimforge/nalgebra#1172) and the copies balanced the wrong loads
-/// (`balance_basis_is_exact_on_grain_balance_rows` is that case).
+/// to 7e-5 (dimforge/nalgebra#1172; `balance_basis_is_exact_on_grain_balance_rows` is that case).
+/// The grains' loads `e` are zero today (no body forces), so `y₀ = 0` whatever the SVD; the
+/// copies would balance the wrong loads as soon as they are not.
 fn balance_basis(e: &DMatrix<f64>, be: &DVector<f64>) -> Option<(DMatrix<f64>, DVector<f64>)> {
     let (me, nl) = e.shape();
     let svd = faer::Mat::<f64>::from_fn(me, nl, |i, j| e[(i, j)]).thin_svd().ok()?;

@@ -91,7 +91,8 @@ pub const AUTO_ITERATIVE_UNKNOWNS: usize = 60_000;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ConicSolver {
     /// [`ConicSolver::Clarabel`] up to [`AUTO_ADMM_UNKNOWNS`] unknowns, [`ConicSolver::Admm`]
-    /// beyond (where the interior-point factorisations take minutes).
+    /// beyond (where the interior-point factorisations take minutes), and where clarabel's KKT
+    /// factor would exceed the memory budget ([`conic::kkt_within_budget`]).
     Auto,
     /// Interior point (`clarabel`, [`conic`]): the reference answer, to 1e-11.
     Clarabel,
@@ -792,8 +793,6 @@ pub fn solve_cached(sys: &System, fabric: &Fabric, params: &SolveParams, cache: 
 /// otherwise the projector ADMM (prescribed components). `why`: a note for the status line (why
 /// not clarabel).
 fn conic_by_admm(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, tikhonov: f64, why: Option<String>) -> Result<(Vec<f64>, usize, Option<String>), SolveError> {
-    // ADMM over grains where every cone is closed-form in its unknowns; otherwise the
-    // projector ADMM (prescribed components).
     let (out, by_grains) = match consensus::solve(sys, fabric, w, friction, tikhonov, &consensus::default_params())? {
         Some(out) => (out, true),
         None => (admm::solve(sys, fabric, w, friction, tikhonov, &admm::AdmmParams::default())?, false),
