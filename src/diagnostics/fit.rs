@@ -345,6 +345,13 @@ struct Base {
 /// system is factorised anew.
 const MAX_DOWNDATE_ROWS: usize = 384;
 
+/// Whether a downdate's `Z` (`n × r` values) fits in a quarter of the memory budget `budget`
+/// (bytes; `None`: no budget known), the share a kept factor may take ([`crate::solve::reuse`]).
+/// Beyond, the system is factorised anew, under the budget's own check.
+fn downdate_fits(n: usize, r: usize, budget: Option<u64>) -> bool {
+    budget.is_none_or(|b| (n as u64).saturating_mul(r as u64).saturating_mul(8) <= b / 4)
+}
+
 /// An eigenvalue of `S` at or below this (a removed row of leverage ≥ 1 − 1e-10) means the
 /// downdated system has lost the rank.
 const DOWNDATE_RANK_TOL: f64 = 1e-10;
@@ -1082,10 +1089,13 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
             if it > 0 {
                 sol.rank = first_rank.clone();
             }
-            let removed = base.as_ref().map(|_| removed_rows(&full_csr, &full_rows, &full_w, (0..ng).filter(|&g| flagged[g]))).filter(|r| r.len() <= max_downdate_rows);
+            let n = sys.unknowns.len();
+            let budget = solve::sparse::memory_budget().map(|(b, _)| b);
+            let removed = base.as_ref().map(|_| removed_rows(&full_csr, &full_rows, &full_w, (0..ng).filter(|&g| flagged[g]))).filter(|r| r.len() <= max_downdate_rows && downdate_fits(n, r.len(), budget));
             if removed.is_none() {
-                // Too many rows for a downdate: a new factor, and the first one is let go (else
-                // three factors could be alive at once: the first, the last solve's, the new).
+                // Too many rows for a downdate (or a `Z` too large for the memory budget): a new
+                // factor, and the first one is let go (else three factors could be alive at
+                // once: the first, the last solve's, the new).
                 base = None;
             }
             match (&base, &removed) {
@@ -1251,6 +1261,18 @@ pub fn force_std(sys: &System, params: &SolveParams, noise_scale: f64) -> Result
 
 #[cfg(test)]
 mod tests {
+    /// `Z` of the largest downdate (384 rows) at 60,000 unknowns is 184 MB: kept under an 8 GiB
+    /// budget, refused under 512 MiB (a quarter: 128 MiB), always without a budget.
+    #[test]
+    fn a_downdate_whose_z_exceeds_a_quarter_of_the_budget_is_not_made() {
+        assert!(super::downdate_fits(60_000, 384, Some(8 << 30)));
+        assert!(!super::downdate_fits(60_000, 384, Some(512 << 20)));
+        assert!(super::downdate_fits(60_000, 384, Some(4 * 60_000 * 384 * 8)), "exactly a quarter");
+        assert!(!super::downdate_fits(60_000, 384, Some(4 * 60_000 * 384 * 8 - 1)));
+        assert!(super::downdate_fits(usize::MAX, 384, None));
+        assert!(!super::downdate_fits(usize::MAX, 384, Some(u64::MAX)), "no overflow");
+    }
+
     use super::*;
 
     #[test]
