@@ -252,8 +252,9 @@ pub enum SolveError {
         /// The first non-finite row.
         row: usize,
     },
-    /// A sparse Cholesky factor would not fit in the memory there is ([`sparse::memory_budget`]).
-    #[error("the {what} needs a sparse Cholesky factor of {} for {unknowns} unknowns, more than the {} it may use ({source_of_budget}); {hint}", sparse::human_bytes(*need_bytes), sparse::human_bytes(*budget_bytes))]
+    /// A sparse factor (Cholesky, or `LDLᵀ` of a KKT system) would not fit in the memory there is
+    /// ([`sparse::memory_budget`]).
+    #[error("the {what} needs a sparse factor of {} for {unknowns} unknowns, more than the {} it may use ({source_of_budget}); {hint}", sparse::human_bytes(*need_bytes), sparse::human_bytes(*budget_bytes))]
     FactorTooLarge {
         /// What needed it.
         what: &'static str,
