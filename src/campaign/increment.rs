@@ -41,9 +41,10 @@ pub struct VolumeSpec {
 }
 
 /// The scale κ of the measurement noise in a fit (docs/diagnostics.md): the stress residuals
-/// scatter as κ × the stated std.
+/// scatter as κ × the stated std. (These are the values; [`diagnostics::NoiseScale`] is the rule
+/// that picks the reported one.)
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct NoiseScale {
+pub struct FitNoise {
     /// κ of the reported χ², p-values and force std: 1 where every measured grain states a std,
     /// else the robust estimate ([`diagnostics::FitOutcome::noise_scale`]).
     pub reported: f64,
@@ -80,7 +81,7 @@ pub struct IncrementResult {
     /// The fit of every grain, where it ran ([`diagnostics::fit_and_flag`]).
     pub fit: Option<Vec<diagnostics::GrainFit>>,
     /// The fit's noise scales, where it ran.
-    pub noise_scale: Option<NoiseScale>,
+    pub noise_scale: Option<FitNoise>,
     /// What the increment's `status_message` says besides the physics warnings (e.g. why a fit
     /// that was asked for is missing).
     pub notes: Vec<String>,

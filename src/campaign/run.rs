@@ -35,7 +35,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::increment::{process_cached, process_solved, IncrementResult, NoiseScale, VolumeSpec};
+use super::increment::{process_cached, process_solved, FitNoise, IncrementResult, VolumeSpec};
 use super::load::{expected_keys, load_increment_cached, LoadedIncrement};
 use super::manifest::{parse_ids, IncrementSpec, Manifest};
 use crate::diagnostics;
@@ -514,11 +514,11 @@ fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec, fa
         res.flagged = Some(fit.grains.iter().map(|g| g.flagged).collect());
     }
     res.fit = Some(fit.grains);
-    res.noise_scale = Some(NoiseScale { reported: fit.noise_scale, estimate: fit.noise_scale_estimate });
+    res.noise_scale = Some(FitNoise { reported: fit.noise_scale, estimate: fit.noise_scale_estimate });
     Ok((res, fit.force_std))
 }
 
-/// Per-increment variables of the fit ([`NoiseScale`]), written where the fit ran.
+/// Per-increment variables of the fit ([`FitNoise`]), written where the fit ran.
 const FIT_INCREMENT_VARIABLES: [(&str, &str, &str); 2] = [
     ("noise_scale", "1", "noise scale kappa of grain_chi2, grain_p_value and contact_force_std: 1 where every measured grain states a std, else noise_scale_estimate"),
     ("noise_scale_estimate", "1", "robust estimate of the grains' stress residuals over their stated std (unflagged grains; about 1 when the stds are right)"),

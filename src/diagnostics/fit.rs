@@ -1089,9 +1089,8 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
             if it > 0 {
                 sol.rank = first_rank.clone();
             }
-            let n = sys.unknowns.len();
-            let budget = solve::sparse::memory_budget().map(|(b, _)| b);
-            let removed = base.as_ref().map(|_| removed_rows(&full_csr, &full_rows, &full_w, (0..ng).filter(|&g| flagged[g]))).filter(|r| r.len() <= max_downdate_rows && downdate_fits(n, r.len(), budget));
+            let fits = |r: &Vec<Vec<(usize, f64)>>| r.len() <= max_downdate_rows && downdate_fits(sys.unknowns.len(), r.len(), solve::sparse::memory_budget().map(|(b, _)| b));
+            let removed = base.as_ref().map(|_| removed_rows(&full_csr, &full_rows, &full_w, (0..ng).filter(|&g| flagged[g]))).filter(fits);
             if removed.is_none() {
                 // Too many rows for a downdate (or a `Z` too large for the memory budget): a new
                 // factor, and the first one is let go (else three factors could be alive at

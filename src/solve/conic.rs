@@ -133,7 +133,7 @@ pub fn solve(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>, ti
 }
 
 /// What the clarabel solve is called in a [`SolveError::FactorTooLarge`].
-pub const KKT_WHAT: &str = "conic solve by clarabel (LDLᵀ of its KKT system)";
+const KKT_WHAT: &str = "conic solve by clarabel (LDLᵀ of its KKT system)";
 
 /// Refuses, before clarabel allocates anything, a conic problem whose KKT factor would not fit
 /// in `budget` ([`memory_budget`]; `None`: no check), as the other factorisations are refused
@@ -148,48 +148,41 @@ pub const KKT_WHAT: &str = "conic solve by clarabel (LDLᵀ of its KKT system)";
 pub fn kkt_within_budget(a: &CscMatrix<f64>, cones: &[SupportedConeT<f64>], budget: Option<(u64, String)>) -> Result<(), SolveError> {
     let Some((budget_bytes, source)) = budget else { return Ok(()) };
     let (nz, m) = (a.n, a.m);
-    let big: Vec<(usize, usize)> = {
-        let mut row = 0;
-        let mut v = Vec::new();
-        for c in cones {
-            let d = cone_dim(c);
-            if matches!(c, SupportedConeT::SecondOrderConeT(_)) && d > 4 {
-                v.push((row, d));
-            }
-            row += d;
-        }
-        v
-    };
-    let dim = nz + m + 2 * big.len();
     // Upper triangle, column by column: the x block's diagonal, then each constraint row's
-    // column holds its row of A (as Aᵀ) and its diagonal.
-    let mut cols: Vec<Vec<(usize, f64)>> = (0..dim).map(|j| vec![(j, 1.0)]).collect();
+    // column holds its row of A (as Aᵀ) and its diagonal, and each expanded cone's two columns
+    // its rows and their own diagonal.
+    let mut cols: Vec<Vec<usize>> = (0..nz + m).map(|j| vec![j]).collect();
     for j in 0..nz {
         for k in a.colptr[j]..a.colptr[j + 1] {
-            cols[nz + a.rowval[k]].push((j, 1.0));
+            cols[nz + a.rowval[k]].push(j);
         }
     }
-    let mut row = 0;
+    let mut row = nz;
     for c in cones {
         let d = cone_dim(c);
-        if matches!(c, SupportedConeT::SecondOrderConeT(_)) && d <= 4 {
-            for j in row..row + d {
-                for i in row..j {
-                    cols[nz + j].push((nz + i, 1.0));
+        if matches!(c, SupportedConeT::SecondOrderConeT(_)) {
+            if d <= 4 {
+                for (k, col) in cols[row..row + d].iter_mut().enumerate() {
+                    col.extend(row..row + k);
+                }
+            } else {
+                for _ in 0..2 {
+                    let j = cols.len();
+                    cols.push((row..row + d).chain(std::iter::once(j)).collect());
                 }
             }
         }
         row += d;
     }
-    for (e, &(r0, d)) in big.iter().enumerate() {
-        for extra in [nz + m + 2 * e, nz + m + 2 * e + 1] {
-            cols[extra].extend((r0..r0 + d).map(|i| (nz + i, 1.0)));
-        }
-    }
-    for c in &mut cols {
-        c.sort_unstable_by_key(|&(i, _)| i);
-        c.dedup_by_key(|&mut (i, _)| i);
-    }
+    let dim = cols.len();
+    let cols: Vec<Vec<(usize, f64)>> = cols
+        .into_iter()
+        .map(|mut c| {
+            c.sort_unstable();
+            c.dedup();
+            c.into_iter().map(|i| (i, 1.0)).collect()
+        })
+        .collect();
     let pattern = from_columns(dim, dim, cols);
     let symbolic = Factor::analyse(pattern.as_ref(), None);
     let need = (symbolic.len_val() * std::mem::size_of::<f64>()) as u64;

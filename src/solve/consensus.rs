@@ -465,19 +465,12 @@ pub fn prepare(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>) 
 fn balance_basis(e: &DMatrix<f64>, be: &DVector<f64>) -> Option<(DMatrix<f64>, DVector<f64>)> {
     let (me, nl) = e.shape();
     let svd = faer::Mat::<f64>::from_fn(me, nl, |i, j| e[(i, j)]).thin_svd().ok()?;
-    let (u, s, v) = (svd.U(), svd.S().column_vector(), svd.V());
+    let s = svd.S().column_vector();
     let smax = (0..s.nrows()).fold(0.0f64, |m, k| m.max(s[k]));
-    let tol = 1e-10 * smax.max(f64::MIN_POSITIVE);
-    let keep: Vec<usize> = (0..s.nrows()).filter(|&k| s[k] > tol).collect();
-    let mut y0 = DVector::zeros(nl);
-    for &k in &keep {
-        let c = (0..me).map(|i| u[(i, k)] * be[i]).sum::<f64>() / s[k];
-        for j in 0..nl {
-            y0[j] += c * v[(j, k)];
-        }
-    }
+    let (y0, keep) = super::dense::svd_solve(&svd, be.as_slice(), 1e-10 * smax.max(f64::MIN_POSITIVE));
+    let v = svd.V();
     let q = DMatrix::from_fn(nl, keep.len(), |j, c| v[(j, keep[c])]);
-    Some((q, y0))
+    Some((q, DVector::from_vec(y0)))
 }
 
 /// The rank of each of the first `ngr` grains in the Morton (Z-order) curve of their centroids

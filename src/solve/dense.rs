@@ -26,22 +26,28 @@ pub fn lsq(sys: &System, w: &[f64], limit: usize) -> Result<(Vec<f64>, Vec<f64>)
     let m = a.nrows();
     let bw: Vec<f64> = sys.b.iter().zip(w).map(|(b, w)| b * w).collect();
     let svd = a.thin_svd().map_err(|_| SolveError::DenseSvdFailed { rows: m, unknowns: n })?;
-    let (u, s, v) = (svd.U(), svd.S().column_vector(), svd.V());
+    let s = svd.S().column_vector();
     let sv: Vec<f64> = (0..s.nrows()).map(|k| s[k]).collect();
     let smax = sv.iter().fold(0.0f64, |a, &b| a.max(b));
-    let tol = smax * f64::EPSILON * (m.max(n) as f64);
-    let mut x = vec![0.0; n];
-    for (k, &sk) in sv.iter().enumerate() {
-        if sk > tol {
-            let c = (0..m).map(|i| u[(i, k)] * bw[i]).sum::<f64>() / sk;
-            for (j, xj) in x.iter_mut().enumerate() {
-                *xj += c * v[(j, k)];
-            }
-        }
-    }
+    let (x, _) = svd_solve(&svd, &bw, smax * f64::EPSILON * (m.max(n) as f64));
     let mut sorted = sv;
     sorted.sort_by(|a, b| b.total_cmp(a));
     Ok((x, sorted))
+}
+
+/// The minimum-norm least-squares solution `x = Σ_{σ_k > tol} v_k (u_k·b)/σ_k` from the thin SVD
+/// `A = U Σ Vᵀ`, and the indices `k` it kept (their `v_k` span the range of `Aᵀ`).
+pub(crate) fn svd_solve(svd: &faer::linalg::solvers::Svd<f64>, b: &[f64], tol: f64) -> (Vec<f64>, Vec<usize>) {
+    let (u, s, v) = (svd.U(), svd.S().column_vector(), svd.V());
+    let keep: Vec<usize> = (0..s.nrows()).filter(|&k| s[k] > tol).collect();
+    let mut x = vec![0.0; v.nrows()];
+    for &k in &keep {
+        let c = (0..u.nrows()).map(|i| u[(i, k)] * b[i]).sum::<f64>() / s[k];
+        for (j, xj) in x.iter_mut().enumerate() {
+            *xj += c * v[(j, k)];
+        }
+    }
+    (x, keep)
 }
 
 /// `W K` as a dense matrix.

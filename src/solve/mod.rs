@@ -324,19 +324,21 @@ impl NormalSystem {
     /// As [`NormalSystem::new`], with a fill-reducing permutation of the unknowns (e.g.
     /// [`ordering::nested_dissection`]; `None`: AMD).
     pub fn with_ordering(sys: &System, w: &[f64], perm: Option<&[usize]>) -> NormalSystem {
-        let kw = weighted(sys, w);
-        let h = normal_upper(kw.as_ref(), None, 0.0);
-        let factor = Factor::llt_ordered(h.as_ref(), perm).map(std::sync::Arc::new);
-        NormalSystem { kw, w: w.to_vec(), factor }
+        Self::formed(sys, w, |h| Factor::llt_ordered(h, perm).map(std::sync::Arc::new))
     }
 
     /// As [`NormalSystem::new`], the factor taken from (or put into) `cache`: shared with an
     /// earlier solve of the same `KᵀW²K`, or made on its symbolic analysis if only the pattern is
     /// the same ([`reuse::FactorCache::llt`]).
     pub fn cached(sys: &System, w: &[f64], cache: &reuse::FactorCache) -> NormalSystem {
+        Self::formed(sys, w, |h| cache.llt(h))
+    }
+
+    /// `W K`, and `factorise` of the upper triangle of `KᵀW²K`.
+    fn formed(sys: &System, w: &[f64], factorise: impl FnOnce(faer::sparse::SparseColMatRef<'_, usize, f64>) -> Result<std::sync::Arc<Factor>, sparse::FactorError>) -> NormalSystem {
         let kw = weighted(sys, w);
         let h = normal_upper(kw.as_ref(), None, 0.0);
-        let factor = cache.llt(h.as_ref());
+        let factor = factorise(h.as_ref());
         NormalSystem { kw, w: w.to_vec(), factor }
     }
 

@@ -126,6 +126,16 @@ fn same_values(a: &[f64], b: &[f64]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
+/// The same matrix: pattern and values, bit for bit.
+fn same_matrix(a: SparseColMatRef<'_, usize, f64>, b: SparseColMatRef<'_, usize, f64>) -> bool {
+    same_pattern(a, b) && same_values(a.val(), b.val())
+}
+
+/// An owned copy of `m` (a key of the cache), `None` if it cannot be allocated.
+fn copy(m: SparseColMatRef<'_, usize, f64>) -> Option<SparseColMat<usize, f64>> {
+    m.symbolic().to_owned().ok().map(|pattern| SparseColMat::new(pattern, m.val().to_vec()))
+}
+
 impl FactorCache {
     /// A cache of two factors: in a campaign, an increment's full normal matrix and the one
     /// without its flagged grains' stress rows.
@@ -156,7 +166,7 @@ impl FactorCache {
     /// kept factor of the same `h`, or one made on a kept symbolic analysis of `h`'s pattern, or
     /// a new one. Errors as [`Factor::llt`].
     pub fn llt(&self, h: SparseColMatRef<'_, usize, f64>) -> Result<Arc<Factor>, FactorError> {
-        let same = |a: &SparseColMat<usize, f64>| same_pattern(a.as_ref(), h) && same_values(a.val(), h.val());
+        let same = |a: &SparseColMat<usize, f64>| same_matrix(a.as_ref(), h);
         let mut pending = PendingGuard { cache: self, ticket: None };
         let symbolic = {
             let mut st = self.lock();
@@ -185,9 +195,9 @@ impl FactorCache {
             // Known to be in progress, if it is to be kept (a key that cannot be allocated is
             // simply not shared).
             if self.capacity > 0 {
-                if let Ok(pattern) = h.symbolic().to_owned() {
+                if let Some(key) = copy(h) {
                     *clock += 1;
-                    in_progress.push((*clock, SparseColMat::new(pattern, h.val().to_vec())));
+                    in_progress.push((*clock, key));
                     pending.ticket = Some(*clock);
                 }
             }
@@ -201,9 +211,9 @@ impl FactorCache {
         let small = memory_budget().is_none_or(|(budget, _)| (factor.factor_nnz() as u64) * 8 <= budget / 4);
         if self.capacity > 0 && small {
             let mut st = self.lock();
-            // The key of the pending entry becomes the kept entry's.
+            // The key of the pending entry becomes the kept entry's (none: it could not be
+            // allocated, and the factor is not kept).
             let key = pending.ticket.and_then(|t| st.pending.iter().position(|(k, _)| *k == t)).map(|i| st.pending.swap_remove(i).1);
-            let key = key.or_else(|| h.symbolic().to_owned().ok().map(|pattern| SparseColMat::new(pattern, h.val().to_vec())));
             // The guard, dropped on return, wakes the threads waiting for this matrix: they
             // find it kept (or, if it was not, factorise it themselves).
             if let Some(key) = key {
@@ -222,7 +232,7 @@ impl FactorCache {
         let st = self.lock();
         let e = st.entries.iter().find(|e| Arc::ptr_eq(&e.factor, factor))?;
         let (k, l, r) = e.rank.as_ref()?;
-        (*l == limit.to_bits() && same_pattern(k.as_ref(), kw) && same_values(k.val(), kw.val())).then(|| r.clone())
+        (*l == limit.to_bits() && same_matrix(k.as_ref(), kw)).then(|| r.clone())
     }
 
     /// Keeps `report`, the rank analysis of `kw` with `factor` at the condition limit `limit`,
@@ -230,8 +240,8 @@ impl FactorCache {
     pub fn keep_rank(&self, factor: &Arc<Factor>, kw: SparseColMatRef<'_, usize, f64>, limit: f64, report: &RankReport) {
         let mut st = self.lock();
         if let Some(e) = st.entries.iter_mut().find(|e| Arc::ptr_eq(&e.factor, factor)) {
-            if let Ok(pattern) = kw.symbolic().to_owned() {
-                e.rank = Some((SparseColMat::new(pattern, kw.val().to_vec()), limit.to_bits(), report.clone()));
+            if let Some(key) = copy(kw) {
+                e.rank = Some((key, limit.to_bits(), report.clone()));
             }
         }
     }
