@@ -753,3 +753,82 @@ fn the_documented_example_reads() {
 fn show_check() {
     println!("{}", check(&ensure_fixture().join("campaign.toml")).unwrap().render());
 }
+
+/// A strain table keyed by CT label (no positions) is paired by id: only the ids that are not CT
+/// grains are unmatched (they used to be counted again as "without a position"); and a `[material]`
+/// with its own constants but no `stress_unit` reads them in the campaign's (issue 3:
+/// `stress_unit = "MPa"  # of stresses, stiffnesses and applied_stress`).
+#[test]
+fn a_strain_table_without_positions_pairs_by_id_and_the_material_takes_the_campaign_unit() {
+    let fixture = ensure_fixture();
+    let dir = std::env::temp_dir().join(format!("gf-by-id-{}", std::process::id()));
+    for f in ["grains.csv", "contacts.csv"] {
+        write(&dir, &format!("fabric/{f}"), &std::fs::read_to_string(fixture.join("fabric").join(f)).unwrap());
+    }
+    // Grains 1..=18 but 5, and 999 (not a CT grain); a uniaxial strain with a shear.
+    let eps = |i: usize| [1e-4 * i as f64, -2e-5, 3e-5, 0.0, 1e-5, -4e-5];
+    let mut strain = String::from("grain,exx,eyy,ezz,eyz,exz,exy\n");
+    for i in (1..=18).filter(|&i| i != 5).chain([999]) {
+        let e = eps(i);
+        strain += &format!("{i},{},{},{},{},{},{}\n", e[0], e[1], e[2], e[3], e[4], e[5]);
+    }
+    write(&dir, "strain.csv", &strain);
+    let manifest = r#"[campaign]
+name = "by-id"
+dimensions = 3
+length_unit = "mm"
+stress_unit = "MPa"
+force_unit = "N"
+
+[material]
+model = "isotropic"
+youngs_modulus = 70000.0
+poisson_ratio = 0.2
+
+[[boundary]]
+name = "zmin"
+normal = [0.0, 0.0, -1.0]
+smooth = true
+
+[[boundary]]
+name = "zmax"
+normal = [0.0, 0.0, 1.0]
+smooth = true
+
+[matching]
+tolerance = 0.2
+frame_transform = { rotation_vector_deg = [0.0, 0.0, 0.0], translation = [0.0, 0.0, 0.0] }
+
+[[increment]]
+id = 0
+grains = "fabric/grains.csv"
+contacts = "fabric/contacts.csv"
+strain = "strain.csv"
+strain_format = "table"
+"#;
+    let mp = write(&dir, "campaign.toml", manifest);
+    let m = Manifest::read(&mp).unwrap();
+    let li = load_increment(&m, &m.increments[0]).unwrap();
+    let mo = li.report.matching.as_ref().unwrap();
+    assert!(mo.by_id);
+    assert_eq!(mo.pairs, 17);
+    assert_eq!(mo.unmatched_dif, vec![999]);
+    assert!(mo.no_position.is_empty(), "{:?}", mo.no_position);
+    assert_eq!(mo.unmatched_ct, vec![GrainId(5)]);
+    // σ = λ tr(ε) I + 2G ε with E = 70 GPa (the campaign's MPa), ν = 0.2.
+    let (e_pa, nu) = (70e9, 0.2);
+    let (lam, g2) = (e_pa * nu / ((1.0 + nu) * (1.0 - 2.0 * nu)), e_pa / (1.0 + nu));
+    for i in [1usize, 7, 18] {
+        let e = eps(i);
+        let em = Mat3::new(e[0], e[5], e[4], e[5], e[1], e[3], e[4], e[3], e[2]);
+        let want = Mat3::identity() * (lam * em.trace()) + em * g2;
+        let got = li.stresses.stress[i - 1].unwrap().0;
+        assert!((got - want).amax() <= 1e-9 * want.amax(), "grain {i}: {got} against {want}");
+    }
+    let text = check(&mp).unwrap().render();
+    assert!(text.contains("unmatched: 1 CT, 1 diffraction"), "{text}");
+    // A material.toml on its own still needs its unit.
+    let own = Material::from_toml(&dir.join("m.toml"), "model = \"isotropic\"\nyoungs_modulus = 70000.0\npoisson_ratio = 0.2\n").unwrap_err();
+    assert_eq!(own.column.as_deref(), Some("stress_unit"), "{own}");
+    std::fs::remove_dir_all(&dir).ok();
+}

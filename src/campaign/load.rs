@@ -269,8 +269,9 @@ fn strains_to_stresses(
         })
         .collect();
     let located: Vec<usize> = (0..table.rows.len()).filter(|&i| table.rows[i].grain.position_known).collect();
-    let no_position: Vec<i64> = table.rows.iter().filter(|r| !r.grain.position_known).map(|r| r.grain.id).collect();
     let by_id = located.is_empty() && !table.rows.is_empty();
+    // Paired by id, no row needs a position (the unpaired ones are in `unmatched_dif`).
+    let no_position: Vec<i64> = if by_id { Vec::new() } else { table.rows.iter().filter(|r| !r.grain.position_known).map(|r| r.grain.id).collect() };
 
     let (transform, fit, match_report, dif_rows): (RigidTransform, Option<FitReport>, MatchReport, Vec<usize>) = if by_id {
         // A strain table without positions is keyed by CT label: pair by id, rotate by R.

@@ -485,7 +485,7 @@ impl Manifest {
         // [material]
         let material = match &raw.material {
             None => None,
-            Some(table) => Some(read_material(path, text, table, &cx)?),
+            Some(table) => Some(read_material(path, text, table, &cx, c.stress_unit.as_deref())?),
         };
 
         // [[boundary]]
@@ -755,13 +755,13 @@ fn push_unique(out: &mut Vec<IncrementSpec>, seen: &mut HashMap<i64, Option<usiz
 
 /// Reads the `[material]` table with [`Material::from_toml`] on the section's own text, so that
 /// its messages keep the manifest's line numbers.
-fn read_material(path: &Path, text: &str, table: &toml::Table, cx: &Ctx) -> Result<Material, InputError> {
+fn read_material(path: &Path, text: &str, table: &toml::Table, cx: &Ctx, stress_unit: Option<&str>) -> Result<Material, InputError> {
     if let Some(s) = cx.loc.section("material", 0) {
         let start = s.header_line; // 1-based
         let lines: Vec<&str> = text.lines().collect();
         let end = cx.loc.sections.iter().filter(|x| x.header_line > start).map(|x| x.header_line).min().unwrap_or(lines.len() + 1);
         let section = lines[start - 1..end - 1].join("\n");
-        return Material::from_toml(path, &section).map_err(|mut e| {
+        return Material::from_toml_in(path, &section, stress_unit).map_err(|mut e| {
             if let Some(l) = e.line {
                 e.line = Some(l + start - 1);
             }
@@ -773,7 +773,7 @@ fn read_material(path: &Path, text: &str, table: &toml::Table, cx: &Ctx) -> Resu
     let mut wrapped = toml::Table::new();
     wrapped.insert("material".into(), toml::Value::Table(table.clone()));
     let t = toml::to_string(&wrapped).map_err(|e| InputError::new(InputErrorKind::Format, path, format!("[material]: {e}")))?;
-    Material::from_toml(path, &t).map_err(|mut e| {
+    Material::from_toml_in(path, &t, stress_unit).map_err(|mut e| {
         e.line = cx.loc.line("", 0, "material");
         e
     })

@@ -269,9 +269,10 @@ pub struct SynthArgs {
     /// Friction coefficient of the cone the network lies in (0: frictionless).
     #[arg(long, default_value_t = 0.5)]
     pub friction: f64,
-    /// Principal boundary stresses along x,y(,z), Pa, tension positive.
-    #[arg(long, value_name = "SXX,SYY[,SZZ]", default_value = "-1e5,-1.6e5,-1e5", allow_hyphen_values = true)]
-    pub stress: String,
+    /// Principal boundary stresses along x,y(,z), Pa, tension positive [default: -1e5,-1.6e5,-1e5
+    /// in 3D, -1e5,-1.6e5 in 2D].
+    #[arg(long, value_name = "SXX,SYY[,SZZ]", allow_hyphen_values = true)]
+    pub stress: Option<String>,
     /// Radius ratio r_max / r_min.
     #[arg(long, default_value_t = 2.0)]
     pub polydispersity: f64,

@@ -11,14 +11,14 @@ use crate::tensor::{Mat3, Vec3};
 /// The generator's parameters from the arguments.
 pub(super) fn params(a: &SynthArgs) -> Result<SynthParams, CliError> {
     let dim = Dim::from_n(a.dim).ok_or_else(|| CliError::usage(anyhow::anyhow!("--dim {}: must be 2 or 3", a.dim)))?;
-    let s: Vec<f64> = a
-        .stress
+    let given = a.stress.as_deref().unwrap_or(if dim == Dim::Three { "-1e5,-1.6e5,-1e5" } else { "-1e5,-1.6e5" });
+    let s: Vec<f64> = given
         .split(',')
         .map(|t| t.trim().parse::<f64>())
         .collect::<Result<_, _>>()
-        .map_err(|_| CliError::usage(anyhow::anyhow!("--stress '{}': expected comma-separated numbers (Pa), e.g. -1e5,-1.6e5,-1e5", a.stress)))?;
+        .map_err(|_| CliError::usage(anyhow::anyhow!("--stress '{given}': expected comma-separated numbers (Pa), e.g. -1e5,-1.6e5,-1e5")))?;
     if s.len() != dim.n() {
-        return Err(CliError::usage(anyhow::anyhow!("--stress '{}': give {} principal stresses (Pa) for a {}D packing", a.stress, dim.n(), dim.n())));
+        return Err(CliError::usage(anyhow::anyhow!("--stress '{given}': give {} principal stresses (Pa) for a {}D packing", dim.n(), dim.n())));
     }
     let boundary_stress = Mat3::from_diagonal(&Vec3::new(s[0], s[1], if dim == Dim::Three { s[2] } else { 0.0 }));
     Ok(SynthParams {

@@ -380,16 +380,29 @@ impl Material {
 
     /// Parses the text of `material.toml` (`path` is used in messages).
     pub fn from_toml(path: &Path, text: &str) -> Result<Material, InputError> {
+        Self::from_toml_in(path, text, None)
+    }
+
+    /// As [`Material::from_toml`], with the unit of explicit constants that do not state their own
+    /// `stress_unit`: a manifest's `[material]` takes the campaign's `stress_unit` ("of stresses,
+    /// stiffnesses and applied_stress"), a `material.toml` on its own has none.
+    pub fn from_toml_in(path: &Path, text: &str, default_stress_unit: Option<&str>) -> Result<Material, InputError> {
         let table: toml::Table = toml::from_str(text).map_err(|e| toml_error(path, text, &e))?;
-        let raw = if table.contains_key("material") {
+        let mut raw = if table.contains_key("material") {
             toml::from_str::<Wrapped>(text).map_err(|e| toml_error(path, text, &e))?.material
         } else {
             toml::from_str::<RawMaterial>(text).map_err(|e| toml_error(path, text, &e))?
         };
-        Self::from_raw(path, text, raw)
+        let own_unit = raw.stress_unit.is_some();
+        if !own_unit {
+            raw.stress_unit = default_stress_unit.map(str::to_owned);
+        }
+        Self::from_raw(path, text, raw, own_unit)
     }
 
-    fn from_raw(path: &Path, text: &str, raw: RawMaterial) -> Result<Material, InputError> {
+    /// `own_unit`: whether `stress_unit` was written in this table (a preset's constants carry their
+    /// own unit, so there it only has to be a valid unit).
+    fn from_raw(path: &Path, text: &str, raw: RawMaterial, own_unit: bool) -> Result<Material, InputError> {
         let err = |key: &str, msg: String| {
             let e = InputError::new(InputErrorKind::Value, path, msg).in_column(key);
             match key_line(text, key) {
@@ -443,15 +456,15 @@ impl Material {
                     format!("unknown preset '{p}': expected one of {}", PRESETS.iter().map(|p| p.name).collect::<Vec<_>>().join(", ")),
                 )
             })?;
-            for (k, given) in [
-                ("stiffness", raw.stiffness.is_some()),
-                ("youngs_modulus", raw.youngs_modulus.is_some()),
-                ("poisson_ratio", raw.poisson_ratio.is_some()),
-                ("stress_unit", raw.stress_unit.is_some()),
-            ] {
+            for (k, given) in [("stiffness", raw.stiffness.is_some()), ("youngs_modulus", raw.youngs_modulus.is_some()), ("poisson_ratio", raw.poisson_ratio.is_some())] {
                 if given {
                     return Err(err(k, format!("'{k}' cannot be combined with preset = \"{}\": the preset fixes the constants", preset.name)));
                 }
+            }
+            // The issue's key list has stress_unit beside preset: accepted, checked, and without
+            // effect (the preset's constants are stored in Pa).
+            if own_unit {
+                unit()?;
             }
             let mut m = Material::preset(preset.name).expect("found above");
             match (model.as_deref(), m.model) {
@@ -507,7 +520,9 @@ impl Material {
                     let c = Stiffness::from_constants(s, &scaled).map_err(|x| err("stiffness", x.to_string()))?;
                     let fr = match frame {
                         Some(fr) => fr,
-                        None if s.orthogonal_axes() => CrystalFrame::Hexrd,
+                        // Hexagonal too: its stiffness is transversely isotropic about c, so the
+                        // 30° between the two frames' a axes leaves it unchanged.
+                        None if s.orthogonal_axes() || s == LaueClass::Hexagonal => CrystalFrame::Hexrd,
                         None => {
                             return Err(err(
                                 "symmetry",

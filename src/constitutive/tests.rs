@@ -120,6 +120,14 @@ fn material_toml_forms() {
     assert_eq!(cu.stiffness.0[(5, 5)], 94200e6);
     assert_eq!(cu.strain_measure, StrainMeasure::Small);
     assert_eq!(cu.reference_cell.unwrap().0[0], 5.77);
+    let glass = Material::from_toml(&p(), "preset = \"glass\"\nstress_unit = \"GPa\"\n").unwrap();
+    assert_eq!(glass.stiffness.0, Material::preset("glass").unwrap().stiffness.0);
+    // Hexagonal constants need no crystal_frame: C is unchanged by the 30° about c between the
+    // two frames (and by any turn about c).
+    let ti = Material::from_toml(&p(), "model = \"crystal\"\nsymmetry = \"hexagonal\"\nstiffness = { c11 = 162.4, c12 = 92.0, c13 = 69.0, c33 = 180.7, c44 = 46.7 }\nstress_unit = \"GPa\"\n").unwrap();
+    for deg in [30.0, 17.0] {
+        assert!((ti.stiffness.rotated(&rot(Vector3::z(), deg)).0 - ti.stiffness.0).amax() < 1e-4 * 162.4e9);
+    }
     let q = Material::from_toml(&p(), "model = \"crystal\"\npreset = \"quartz\"\n").unwrap();
     assert_eq!(q.preset, Some("alpha-quartz"));
     assert_eq!(q.strain_measure, StrainMeasure::Biot);
@@ -144,7 +152,10 @@ fn material_toml_errors_name_the_line() {
     let e = err("preset = \"unobtainium\"\n");
     assert_eq!(e.line, Some(1));
     assert!(e.message.contains("alpha-quartz"), "{e}");
-    let e = err("preset = \"glass\"\nstress_unit = \"GPa\"\n");
+    // Beside a preset, stress_unit is accepted (the issue lists it with preset) but must be a unit.
+    let e = err("preset = \"glass\"\nstress_unit = \"psi\"\n");
+    assert_eq!(e.line, Some(2), "{e}");
+    let e = err("preset = \"glass\"\nyoungs_modulus = 70\n");
     assert_eq!(e.line, Some(2), "{e}");
     let e = err("model = \"crystal\"\nsymmetry = \"cubic\"\nstress_unit = \"GPa\"\nreference_cell = [1, 2, 3]\nstiffness = { c11 = 1.0, c12 = 0.5, c44 = 0.3 }\n");
     assert_eq!(e.line, Some(4), "{e}");

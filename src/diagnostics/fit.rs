@@ -954,6 +954,21 @@ fn robust_kappa2(stats: &[Option<GrainStat>], use_grain: &[bool]) -> f64 {
     crate::fabric::median(&mut v).filter(|m| *m > 0.0).unwrap_or(1.0)
 }
 
+/// The smallest noise scale κ² the robust estimate may take: [`NOISE_FLOOR`]² times the median
+/// over measured grains of the mean squared weighted stress row `(w_i b_i)²`. Residuals below it are
+/// round-off and the consistency of the input (a DEM state balances to ~1e-9), not measurement
+/// noise: without the floor a noise-free increment (the YADE tables: κ̂ ≈ 2e-11) had its
+/// round-off scaled up to unit noise, and 41 of its 300 grains were flagged.
+fn noise_floor2(sys: &System, rows: &[Vec<usize>], w: &[f64]) -> f64 {
+    let mut per_grain: Vec<f64> = rows.iter().filter(|r| !r.is_empty()).map(|r| r.iter().map(|&i| (w[i] * sys.b[i]).powi(2)).sum::<f64>() / r.len() as f64).collect();
+    crate::fabric::median(&mut per_grain).map_or(0.0, |m| NOISE_FLOOR * NOISE_FLOOR * m)
+}
+
+/// Relative size of the noise floor of [`noise_floor2`]: far below any diffraction strain noise
+/// (1e-5–1e-4 on strains of 1e-3: 1e-2–1e-1 relative), far above round-off and the consistency of
+/// DEM data (YADE's states balance to ~1e-9).
+pub const NOISE_FLOOR: f64 = 1e-6;
+
 /// Wilson–Hilferty: χ²_k → approximately standard normal.
 fn wilson_hilferty(chi2: f64, k: usize) -> f64 {
     let k = k as f64;
@@ -1060,6 +1075,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
     };
     let volume = opts.volume.or_else(|| super::assembly_volume(fabric, None).ok());
     let max_it = if opts.flag { opts.max_iterations.max(1) } else { 1 };
+    let kappa2_floor = noise_floor2(&full, &full_rows, &full_w);
 
     let mut neighbours = vec![Vec::new(); ng];
     for c in &fabric.contacts {
@@ -1120,7 +1136,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         let influence = |dx: &[f64]| volume.map(|v| super::macro_stress_reconstructed(fabric, &force_change(&sys, dx), v));
         let stats = all_stats(&lin, &sys, &full, &full_csr, stresses, &sol.x, params.weighting, Some(&influence), opts.leverage);
         let present: Vec<bool> = (0..ng).map(|g| !flagged[g]).collect();
-        let kappa2_est = robust_kappa2(&stats, &present);
+        let kappa2_est = robust_kappa2(&stats, &present).max(kappa2_floor);
         let kappa2 = if known { 1.0 } else { kappa2_est };
         // A stated noise is a floor for the flags, not the scale: while many bad grains are
         // present they distort the whole fit (the balance spreads each error through its

@@ -208,3 +208,34 @@ fn factors_over_the_memory_budget_are_refused_with_what_to_do() {
     let den: f64 = b.iter().map(|b| b.norm_squared()).sum();
     assert!((num / den).sqrt() < 1e-4, "ADMM fallback vs clarabel: {:.2e}", (num / den).sqrt());
 }
+
+/// `grainforce synth --dim 2` with its default `--stress` (two principal stresses in 2D; it used
+/// to insist on the 3D default's three), then `solve` on its tables recovers the true forces.
+#[test]
+fn synth_in_2d_with_the_defaults_then_solve_recovers_the_forces() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = bin().args(["synth", "--grains", "40", "--dim", "2", "-o"]).arg(d).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let f = d.join("forces.csv");
+    let out = bin()
+        .arg("solve")
+        .args(["--grains", d.join("grains.csv").to_str().unwrap()])
+        .args(["--contacts", d.join("contacts.csv").to_str().unwrap()])
+        .args(["--stress", d.join("stress.csv").to_str().unwrap()])
+        .args(["--boundaries", d.join("boundaries.toml").to_str().unwrap()])
+        .args(["--quiet", "-o"])
+        .arg(&f)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (got, truth) = (read_forces(&f), read_forces(&d.join("forces_true.csv")));
+    assert_eq!(got.len(), truth.len());
+    let scale = truth.iter().map(|v| v.norm()).fold(0.0, f64::max);
+    let worst = got.iter().zip(&truth).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
+    assert!(worst < 1e-8 * scale, "{worst:e} of {scale:e}");
+    // The 2D boundary stress is the default's first two principal values.
+    let bad = bin().args(["synth", "--grains", "40", "--dim", "2", "--stress=-1e5,-1.6e5,-1e5", "-o"]).arg(d.join("x")).output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("give 2 principal stresses"));
+}

@@ -85,3 +85,21 @@ fn iterative_backend_recovers_yade_forces() {
         assert_eq!(iter.rank.as_ref().map(|r| r.local), Some(true));
     }
 }
+
+/// Flagging on noise-free data: the robust noise scale is floored at `NOISE_FLOOR` of the
+/// weighted stresses, so YADE's round-off (κ̂ ≈ 2e-11 without the floor, which flagged 41 of 300
+/// grains) flags nothing, while a grain whose stress is 1 % off is still found.
+#[test]
+fn flagging_yade_data_finds_the_one_bad_grain_and_no_round_off() {
+    use grainforce::diagnostics::fit::{fit_and_flag, FlagOptions};
+    let s = load_dem("triaxial3d-300-step00.json");
+    let params = SolveParams::default();
+    let opts = FlagOptions { force_std: false, ..Default::default() };
+    let clean = fit_and_flag(&s.fabric, &s.stresses, &params, &opts).unwrap();
+    assert!(clean.flagged().is_empty(), "flagged on noise-free data: {:?} (κ̂ = {:e})", clean.flagged(), clean.noise_scale_estimate);
+    let bad = (0..s.fabric.grains.len()).find(|&g| s.stresses.stress[g].is_some() && s.fabric.contacts.iter().filter(|c| c.a == g || matches!(c.b, grainforce::fabric::Partner::Grain(b) if b == g)).count() >= 6).unwrap();
+    let mut st = s.stresses.clone();
+    st.stress[bad] = st.stress[bad].map(|x| grainforce::tensor::Stress(x.0 * 1.01));
+    let out = fit_and_flag(&s.fabric, &st, &params, &opts).unwrap();
+    assert_eq!(out.flagged(), vec![bad], "κ̂ = {:e}", out.noise_scale_estimate);
+}

@@ -55,7 +55,7 @@ boundary); contact_normal_force = -contact_force . contact_normal is positive in
 contact_tangential_force = |contact_force - (contact_force . n) n|. grain_stress_measured is \
 the grain-averaged stress from the measured strain by Hooke's law; grain_stress_reconstructed is \
 (1/V_p) sum_alpha s_p_alpha sym(f_alpha (x) l_p_alpha) (Eq. 5) with the solved forces; \
-macro_stress_measured is sum_p V_p sigma_p / sum_p V_p (Eq. 11); macro_stress_reconstructed is \
+macro_stress_measured is (1/V) sum_p V_p sigma_p (Eq. 11, V the specimen volume); macro_stress_reconstructed is \
 Eq. 12 with the solved forces.";
 
 /// Status codes of an increment (`status` variable) used by grainforce; [`default_status_meanings`]
@@ -443,7 +443,7 @@ pub struct IncrementRecord {
     pub relative_residual: f64,
     /// An estimate of the condition number of `K` (after row scaling), where computed.
     pub condition_estimate: Option<f64>,
-    /// ⟨σ⟩ = Σ_p V_p σ̄_p / Σ_p V_p (Eq. 11), Pa.
+    /// ⟨σ⟩ = (1/V) Σ_p V_p σ̄_p (Eq. 11; `V` the specimen volume, given or the boundaries' box), Pa.
     pub macro_stress_measured: Mat3,
     /// ⟨σ⟩ from the solved forces, (1/V) Σ_boundary sym(f_α ⊗ x_α) (Eq. 12), Pa.
     pub macro_stress_reconstructed: Mat3,

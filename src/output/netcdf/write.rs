@@ -783,7 +783,7 @@ impl Writer<'_> {
             attrs("1", "estimated condition number of the row-scaled K"),
         )?;
         let tens = ["increment", "row", "col"];
-        self.def_f64("macro_stress_measured", &tens, attrs("Pa", "macroscopic stress from the measured grain stresses, sum V_p sigma_p / sum V_p (Eq. 11), tension positive"))?;
+        self.def_f64("macro_stress_measured", &tens, attrs("Pa", "macroscopic stress from the measured grain stresses, (1/V) sum V_p sigma_p with V the specimen volume (Eq. 11), tension positive"))?;
         self.def_f64(
             "macro_stress_reconstructed",
             &tens,
