@@ -753,3 +753,180 @@ fn the_documented_example_reads() {
 fn show_check() {
     println!("{}", check(&ensure_fixture().join("campaign.toml")).unwrap().render());
 }
+
+// ------------------------------------------------------------------ labelled volumes: platens
+
+/// A 24³ 16-bit TIFF: label 1 a top platen (the slices k ≥ 21), grain 2 a ball (centre
+/// (12, 12, 15), radius 6) pressed into it, grain 3 a ball (centre (12, 12, 4), radius 5.5) under
+/// grain 2 and through the zmin face, and grain 4 a small box on the xmin face (cut by the field
+/// of view, touching nothing). Two balls share voxels by power distance (the radical plane).
+fn platen_volume(dir: &Path) -> PathBuf {
+    let n = 24;
+    let balls = [(2u16, [12.0, 12.0, 15.0], 6.0), (3u16, [12.0, 12.0, 4.0], 5.5)];
+    let mut v = vec![0u16; n * n * n];
+    for k in 0..n {
+        for j in 0..n {
+            for i in 0..n {
+                let p = [i as f64, j as f64, k as f64];
+                let best = balls
+                    .iter()
+                    .map(|(l, c, r)| (*l, (0..3).map(|d| (p[d] - c[d]).powi(2)).sum::<f64>() - r * r))
+                    .filter(|(_, pw)| *pw <= 0.0)
+                    .min_by(|a, b| a.1.total_cmp(&b.1));
+                let idx = (k * n + j) * n + i;
+                if k >= 21 {
+                    v[idx] = 1;
+                } else if let Some((l, _)) = best {
+                    v[idx] = l;
+                } else if i < 3 && (2..5).contains(&j) && (10..13).contains(&k) {
+                    v[idx] = 4;
+                }
+            }
+        }
+    }
+    let path = dir.join("platen.tif");
+    let f = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+    let mut e = tiff::encoder::TiffEncoder::new(f).unwrap();
+    for k in 0..n {
+        e.write_image::<tiff::encoder::colortype::Gray16>(n as u32, n as u32, &v[k * n * n..(k + 1) * n * n]).unwrap();
+    }
+    path
+}
+
+const PLATEN_MANIFEST: &str = r#"[campaign]
+name = "platen"
+dimensions = 3
+length_unit = "um"
+stress_unit = "MPa"
+force_unit = "N"
+
+[[boundary]]
+name = "top"
+normal = [0.0, 0.0, 1.0]
+smooth = false
+
+[[boundary]]
+name = "bottom"
+normal = [0.0, 0.0, -1.0]
+smooth = false
+
+[[increment]]
+id = 0
+labels = "platen.tif"
+voxel_size = 10.0
+platens = { 1 = "top" }
+"#;
+
+#[test]
+fn manifest_platen_label_is_a_boundary_not_a_grain() {
+    use grainforce::fabric::volume::{extract_fabric, Face, VolumeParams};
+    use grainforce::fabric::Partner;
+    let d = tempfile::tempdir().unwrap();
+    let vol = platen_volume(d.path());
+    let mp = write(d.path(), "campaign.toml", PLATEN_MANIFEST);
+    let m = Manifest::read(&mp).unwrap();
+    let h = match &m.increments[0].fabric {
+        FabricSpec::Volume { platens, min_area, exclude_cut, voxel_size, .. } => {
+            assert_eq!(platens, &vec![(1, "top".to_string())]);
+            assert_eq!((*min_area, *exclude_cut), (None, false));
+            assert!(close(*voxel_size, 1e-5), "10 um");
+            *voxel_size
+        }
+        f => panic!("{f:?}"),
+    };
+    let f = load_increment(&m, &m.increments[0]).unwrap().fabric;
+    let ids: Vec<i64> = f.grains.iter().map(|g| g.id.0).collect();
+    assert_eq!(ids, vec![2, 3, 4], "label 1 is the platen, not a grain");
+    let partner = |c: &grainforce::fabric::Contact| match c.b {
+        Partner::Grain(b) => f.grains[b].id.0.to_string(),
+        Partner::Boundary(b) => f.boundaries[b].name.clone(),
+    };
+    let pairs: Vec<(i64, String)> = f.contacts.iter().map(|c| (f.grains[c.a].id.0, partner(c))).collect();
+    assert_eq!(pairs, vec![(2, "3".into()), (2, "top".into()), (3, "bottom".into())]);
+    let top = &f.contacts[1];
+    assert_eq!(top.normal, Some(Vec3::z()), "the declared boundary's outward normal");
+    // The shared faces lie between the slices k = 20 and 21.
+    assert!((top.point.z - 20.5e-5).abs() < 1e-15, "{}", top.point.z);
+    assert!((top.point.x - 12e-5).abs() < 1e-15 && (top.point.y - 12e-5).abs() < 1e-15, "{:?}", top.point);
+    // Exactly what `grainforce fabric --platen 1=top --boundary zmin=bottom` extracts.
+    let mut p = VolumeParams::new(h);
+    p.platen_labels = vec![(1, "top".into())];
+    p.domain_boundaries = vec![(Face::ZMin, "bottom".into())];
+    let lib = extract_fabric(&vol, &p, &|_, _| {}).unwrap();
+    assert_eq!(lib.contacts.len(), 3);
+    for (a, b) in f.contacts.iter().zip(&lib.contacts) {
+        assert_eq!((a.point, a.area), (b.point, Some(b.area)));
+    }
+
+    // Without `platens` the platen is a grain (label 1) and the top face a boundary contact of it:
+    // what a manifest could only do before.
+    let without = PLATEN_MANIFEST.replace("platens = { 1 = \"top\" }\n", "");
+    let m0 = Manifest::from_toml(&mp, &without).unwrap();
+    let f0 = load_increment(&m0, &m0.increments[0]).unwrap().fabric;
+    assert!(f0.grains.iter().any(|g| g.id.0 == 1));
+
+    // exclude_cut drops grain 4 (on the xmin face, not a boundary); min_area (um²) drops the
+    // contacts of fewer shared faces × h² than that.
+    let smallest = lib.contacts.iter().map(|c| c.faces).min().unwrap();
+    let want: Vec<(u32, String)> = lib
+        .contacts
+        .iter()
+        .filter(|c| c.faces > smallest)
+        .map(|c| (c.grain_a, match &c.partner {
+            grainforce::fabric::volume::VolumePartner::Grain(b) => b.to_string(),
+            grainforce::fabric::volume::VolumePartner::Boundary(n) => n.clone(),
+        }))
+        .collect();
+    assert_eq!(want.len(), 2, "one contact is the smallest: {:?}", lib.contacts.iter().map(|c| c.faces).collect::<Vec<_>>());
+    // In um², length_unit squared: (smallest + 1) faces of (10 um)².
+    let cut = PLATEN_MANIFEST.replace("platens =", &format!("exclude_cut = true\nmin_area = {}\nplatens =", (smallest + 1) as f64 * 100.0));
+    let m1 = Manifest::from_toml(&mp, &cut).unwrap();
+    let f1 = load_increment(&m1, &m1.increments[0]).unwrap().fabric;
+    assert_eq!(f1.grains.iter().map(|g| g.id.0).collect::<Vec<_>>(), vec![2, 3]);
+    let kept: Vec<(u32, String)> = f1
+        .contacts
+        .iter()
+        .map(|c| (f1.grains[c.a].id.0 as u32, match c.b {
+            Partner::Grain(b) => f1.grains[b].id.0.to_string(),
+            Partner::Boundary(b) => f1.boundaries[b].name.clone(),
+        }))
+        .collect();
+    assert_eq!(kept, want);
+    // A threshold of exactly a contact's faces × h² keeps it: 4 h² is 4 faces, not 5.
+    assert_eq!(grainforce::campaign::load::min_area_faces(smallest as f64 * 1e-10, 1e-5), smallest);
+    assert_eq!(grainforce::campaign::load::min_area_faces(4.0 * 6.5e-6 * 6.5e-6, 6.5e-6), 4);
+    assert_eq!(grainforce::campaign::load::min_area_faces(4.01 * 6.5e-6 * 6.5e-6, 6.5e-6), 5);
+}
+
+#[test]
+fn manifest_platen_errors_name_the_line_and_key() {
+    let d = tempfile::tempdir().unwrap();
+    platen_volume(d.path());
+    let mp = d.path().join("campaign.toml");
+    let read_err = |text: &str| Manifest::from_toml(&mp, text).unwrap_err();
+    // Line 22 is `platens = …`.
+    assert_eq!(PLATEN_MANIFEST.lines().nth(21), Some("platens = { 1 = \"top\" }"));
+    for (to, needle) in [
+        ("platens = { 1 = \"lid\" }", "'lid' is not a declared [[boundary]] (declared: top, bottom)"),
+        ("platens = { top = \"top\" }", "'top' is not a label"),
+        ("platens = { 0 = \"top\" }", "'0' is not a label"),
+        ("platens = { 1 = 3 }", "give the name of a declared [[boundary]]"),
+        ("platens = { 1 = \"top\", 01 = \"bottom\" }", "label 1 is given twice"),
+        ("platens = { 1 = \"top\" }\nmin_area = -1.0", "min_area = -1 must be ≥ 0"),
+    ] {
+        let e = read_err(&PLATEN_MANIFEST.replace("platens = { 1 = \"top\" }", to));
+        assert!(e.to_string().contains(needle), "{to}: {e}");
+        let key = if to.contains("min_area") { "min_area" } else { "platens" };
+        assert_eq!(e.column.as_deref(), Some(&*format!("increment.{key}")), "{e}");
+        assert_eq!(e.line, Some(if key == "platens" { 22 } else { 23 }), "{e}");
+    }
+    // For a fabric that is not a labelled volume.
+    let tables = PLATEN_MANIFEST.replace("labels = \"platen.tif\"\nvoxel_size = 10.0\n", "grains = \"g.csv\"\ncontacts = \"c.csv\"\n");
+    let e = read_err(&tables);
+    assert!(e.to_string().contains("platens is for a labelled volume"), "{e}");
+    // A label that is not in the volume: an error at the platens line naming the volume.
+    let m = Manifest::from_toml(&mp, &PLATEN_MANIFEST.replace("1 = \"top\"", "1 = \"top\", 9 = \"bottom\"")).unwrap();
+    let e = load_increment(&m, &m.increments[0]).unwrap_err();
+    assert_eq!(e.line, Some(22), "{e}");
+    assert!(e.to_string().contains("platen label 9 ('bottom') is not in the labelled volume") && e.to_string().contains("platen.tif"), "{e}");
+}

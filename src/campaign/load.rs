@@ -183,15 +183,22 @@ fn load_fabric(m: &Manifest, inc: &IncrementSpec, boundaries: Vec<crate::fabric:
             need_file(m, inc, "fabric", path)?;
             h5tables::read_h5_fabric(path, m.dim, &m.units, boundaries, &m.path)?
         }
-        FabricSpec::Volume { labels, dataset, voxel_size, origin, area_correction } => {
+        FabricSpec::Volume { labels, dataset, voxel_size, origin, area_correction, platens, min_area, exclude_cut } => {
             need_file(m, inc, "labels", labels)?;
-            // Each declared boundary with an axis-aligned outward normal is that face of the imaged
-            // domain (outward −x: xmin, …): the grains touching the face touch the boundary.
             let mut p = crate::fabric::volume::VolumeParams::new(*voxel_size);
             p.origin = *origin;
             p.dataset = dataset.clone();
             p.area_curvature_correction = *area_correction;
-            for b in &boundaries {
+            p.exclude_cut = *exclude_cut;
+            p.platen_labels = platens.clone();
+            if let Some(a) = min_area {
+                p.min_area_voxels = min_area_faces(*a, *voxel_size);
+            }
+            // Each declared boundary with an axis-aligned outward normal is that face of the imaged
+            // domain (outward −x: xmin, …): the grains touching the face touch the boundary. A
+            // boundary given as a platen label is that label only: a grain touching the face
+            // beside the platen is cut by the field of view.
+            for b in boundaries.iter().filter(|b| !platens.iter().any(|(_, n)| *n == b.name)) {
                 let face = ["xmin", "xmax", "ymin", "ymax", "zmin", "zmax"].iter().enumerate().find(|(k, _)| {
                     let mut n = crate::tensor::Vec3::zeros();
                     n[k / 2] = if k % 2 == 0 { -1.0 } else { 1.0 };
@@ -206,9 +213,39 @@ fn load_fabric(m: &Manifest, inc: &IncrementSpec, boundaries: Vec<crate::fabric:
                 crate::fabric::volume::VolumeError::Input(e) => e,
                 crate::fabric::volume::VolumeError::Write(w) => InputError::new(InputErrorKind::Io, labels, w.to_string()),
             })?;
+            // A platen label that is not in the volume is a mistake (a wrong label, or the wrong
+            // volume): its boundary would silently get no contacts.
+            let absent: Vec<String> = platens.iter().filter(|(l, _)| !vf.info.platens_found.contains(l)).map(|(l, n)| format!("{l} ('{n}')")).collect();
+            if !absent.is_empty() {
+                return Err(at_key(
+                    m,
+                    inc,
+                    InputErrorKind::Reference,
+                    "platens",
+                    format!(
+                        "platen label{} {} not in the labelled volume {}: give the platen's label in this segmentation, or remove it from platens",
+                        if absent.len() > 1 { "s" } else { "" },
+                        if absent.len() > 1 { format!("{} are", absent.join(", ")) } else { format!("{} is", absent[0]) },
+                        labels.display()
+                    ),
+                ));
+            }
             vf.to_fabric(m.dim, boundaries)?
         }
     })
+}
+
+/// The face-count threshold (`VolumeParams::min_area_voxels`) of a manifest's `min_area`
+/// (m²) at voxel size `h` (m): a contact is kept when its shared faces × h² ≥ `min_area`. The
+/// ratio is rounded up after allowing for its last bits (`4 h²` must give 4, not 5).
+pub fn min_area_faces(min_area: f64, h: f64) -> u64 {
+    let f = min_area / (h * h);
+    let n = f.round();
+    if (f - n).abs() <= 1e-9 * n.max(1.0) {
+        n as u64
+    } else {
+        f.ceil() as u64
+    }
 }
 
 /// The campaign's quality filters restricted to what `format` can give (HEXRD: completeness and

@@ -141,6 +141,14 @@ pub enum FabricSpec {
         /// Remove the curvature ring from the contact areas (`area_correction`, default true;
         /// false for flat-faced grains: see `fabric::volume::VolumeParams`).
         area_correction: bool,
+        /// Labels that are platens, not grains, each with the declared boundary it is
+        /// (`platens = { 1 = "top" }`), sorted by label.
+        platens: Vec<(u32, String)>,
+        /// Contacts whose shared voxel faces cover less than this (faces × h², m²) are dropped
+        /// as segmentation noise (`min_area`, length_unit²); `None`: none dropped.
+        min_area: Option<f64>,
+        /// Leave out grains cut by the field of view, with their contacts (`exclude_cut`).
+        exclude_cut: bool,
     },
 }
 
@@ -329,6 +337,12 @@ struct RawIncrement {
     origin: Option<Vec<f64>>,
     #[serde(default)]
     area_correction: Option<bool>,
+    #[serde(default)]
+    platens: Option<toml::Table>,
+    #[serde(default)]
+    min_area: Option<toml::Value>,
+    #[serde(default)]
+    exclude_cut: Option<bool>,
     #[serde(default)]
     stress: Option<String>,
     #[serde(default)]
@@ -912,7 +926,56 @@ fn increment_spec(
                 None => Vec3::zeros(),
                 Some(o) => vec_of(o, dim, units.length()).map_err(|m| e(InputErrorKind::Value, "origin", m))?,
             };
-            FabricSpec::Volume { labels: l, dataset: r.labels_dataset.clone(), voxel_size, origin, area_correction: r.area_correction.unwrap_or(true) }
+            let mut platens: Vec<(u32, String)> = Vec::new();
+            for (key, v) in r.platens.iter().flatten() {
+                let label = key.trim().parse::<u32>().ok().filter(|&l| l > 0).ok_or_else(|| {
+                    e(
+                        InputErrorKind::Value,
+                        "platens",
+                        format!("platens: '{key}' is not a label: the keys are the platens' labels in the volume (positive integers), e.g. platens = {{ 1 = \"top\" }}"),
+                    )
+                })?;
+                let name = v.as_str().ok_or_else(|| {
+                    e(InputErrorKind::Value, "platens", format!("platens.{key} = {v}: give the name of a declared [[boundary]] as a string, e.g. platens = {{ {key} = \"top\" }}"))
+                })?;
+                if !known.contains(&name) {
+                    return Err(e(
+                        InputErrorKind::Reference,
+                        "platens",
+                        format!(
+                            "platens.{key} = \"{name}\": '{name}' is not a declared [[boundary]] (declared: {})",
+                            if known.is_empty() { "none".into() } else { known.join(", ") }
+                        ),
+                    ));
+                }
+                if let Some((_, other)) = platens.iter().find(|(m, _)| *m == label) {
+                    return Err(e(InputErrorKind::Duplicate, "platens", format!("platens: label {label} is given twice ('{other}' and '{name}')")));
+                }
+                platens.push((label, name.to_string()));
+            }
+            platens.sort();
+            let min_area = match &r.min_area {
+                None => None,
+                Some(v) => {
+                    let a = v.as_float().or_else(|| v.as_integer().map(|i| i as f64)).ok_or_else(|| {
+                        e(InputErrorKind::Value, "min_area", format!("min_area = {v}: give an area as a number in length_unit² (the smallest contact kept, as shared voxel faces × voxel_size²)"))
+                    })?;
+                    if !(a.is_finite() && a >= 0.0) {
+                        return Err(e(InputErrorKind::Value, "min_area", format!("min_area = {a} must be ≥ 0 (length_unit²)")));
+                    }
+                    Some(a * units.area())
+                }
+            };
+            FabricSpec::Volume {
+                labels: l,
+                dataset: r.labels_dataset.clone(),
+                voxel_size,
+                origin,
+                area_correction: r.area_correction.unwrap_or(true),
+                platens,
+                min_area,
+                exclude_cut: r.exclude_cut.unwrap_or(false),
+            }
         }
         (None, None, None, None) => {
             return Err(e(InputErrorKind::Format, "", format!("increment {id} has no fabric: give grains and contacts (tables), fabric (an .h5 tables file) or labels (a labelled volume)")))
@@ -932,7 +995,15 @@ fn increment_spec(
         }
     };
     if !matches!(fabric, FabricSpec::Volume { .. }) {
-        for (key, given) in [("labels_dataset", r.labels_dataset.is_some()), ("voxel_size", r.voxel_size.is_some()), ("origin", r.origin.is_some()), ("area_correction", r.area_correction.is_some())] {
+        for (key, given) in [
+            ("labels_dataset", r.labels_dataset.is_some()),
+            ("voxel_size", r.voxel_size.is_some()),
+            ("origin", r.origin.is_some()),
+            ("area_correction", r.area_correction.is_some()),
+            ("platens", r.platens.is_some()),
+            ("min_area", r.min_area.is_some()),
+            ("exclude_cut", r.exclude_cut.is_some()),
+        ] {
             if given {
                 return Err(e(InputErrorKind::Format, key, format!("{key} is for a labelled volume (labels = …)")));
             }
