@@ -113,7 +113,8 @@ pub fn read_inputs(inp: &IncrementInputs) -> Result<(Fabric, GrainStresses), Inp
 
 /// 3D if the grains table's header has a `z` column, else 2D.
 pub fn detect_dim(grains: &std::path::Path) -> Result<Dim, InputError> {
-    let t = tables::Table::read(grains, &["grain"], &["x", "y", "z", "volume", "radius", "cut", "voxels"])?;
+    let optional: Vec<&str> = ["x", "y", "z", "volume"].iter().chain(tables::GRAIN_OPTIONAL).copied().collect();
+    let t = tables::Table::read(grains, &["grain"], &optional)?;
     Ok(if t.has("z") { Dim::Three } else { Dim::Two })
 }
 

@@ -15,9 +15,20 @@ fn pair<'a>(s: &'a str, flag: &str) -> Result<(&'a str, &'a str), CliError> {
 }
 
 pub(super) fn run(a: FabricArgs) -> Result<i32, CliError> {
-    let voxel = parse_length(&a.voxel_size).map_err(CliError::usage)?;
+    let file = a.labels.display();
+    let voxel = match a.voxel_size.as_deref() {
+        None => {
+            return Err(CliError::usage(anyhow::anyhow!(
+                "{file}: no voxel size: give the edge of a voxel of this labelled volume with its unit, e.g. --voxel-size 6.5um (or 1e-5m, 0.0065mm)"
+            )))
+        }
+        Some(s) => parse_length(s).map_err(|e| CliError::usage(anyhow::anyhow!("{file}: --voxel-size {s}: {e}")))?,
+    };
     if voxel <= 0.0 {
-        return Err(CliError::usage(anyhow::anyhow!("--voxel-size {}: must be positive", a.voxel_size)));
+        let s = a.voxel_size.as_deref().unwrap_or_default();
+        return Err(CliError::usage(anyhow::anyhow!(
+            "{file}: --voxel-size {s}: the voxel size must be a positive length: give the edge of a voxel of this volume with its unit, e.g. --voxel-size 6.5um"
+        )));
     }
     let mut p = VolumeParams::new(voxel);
     if let Some(o) = &a.origin {

@@ -417,9 +417,12 @@ pub struct FabricArgs {
     /// Path of the dataset inside an HDF5 file, e.g. /labels.
     #[arg(long, value_name = "PATH")]
     pub dataset: Option<String>,
-    /// Voxel size with its unit, e.g. 6.5um, 1e-5m, 0.0065mm.
+    /// Voxel size with its unit, e.g. 6.5um, 1e-5m, 0.0065mm (required).
+    ///
+    /// Optional to clap so that a missing size is reported by `grainforce fabric` itself, naming
+    /// the labels file, rather than by clap's generic message.
     #[arg(long, value_name = "LENGTH")]
-    pub voxel_size: String,
+    pub voxel_size: Option<String>,
     /// Position (m) of the centre of voxel (0, 0, 0), as x,y,z.
     #[arg(long, value_name = "X,Y,Z")]
     pub origin: Option<String>,

@@ -18,6 +18,14 @@
 //! Values are in the declared units; the unit attributes, where present, must agree with the
 //! declared ones (a file written by [`write_h5_tables`] is SI and says so). Errors name the file
 //! and the dataset path (`grains/volume[3]` for the fourth row).
+//!
+//! The file `grainforce fabric --format h5` writes ([`crate::fabric::volume::VolumeFabric::write_h5`])
+//! is this layout with extra datasets, accepted and not read: `/grains/{radius, cut, voxels,
+//! xmin, ymin, zmin, xmax, ymax, zmax, second_moment (n×3×3)}`, `/contacts/{plane_fit, faces}`.
+//! The layout that command wrote before (`/grains/label`, `/contacts/id`, `grain_b` as text
+//! holding a grain id or a boundary's name, no `boundary`) is read too. A dataset stored through
+//! a filter the HDF5 library lacks is reported as such
+//! ([`crate::fabric::volume::source::missing_filter`]).
 
 use std::path::Path;
 
@@ -32,6 +40,14 @@ use crate::units::InputUnits;
 
 /// The value of the root `format` attribute.
 pub const FORMAT: &str = "grainforce-tables";
+
+/// Optional datasets that are not columns but arrays with one row per grain (first dimension
+/// the group's length): the second moments `grainforce fabric` writes (n×3×3). Not read.
+const ARRAYS: &[&str] = &["second_moment"];
+
+/// Optional datasets of `/grains` that are not read: what `grainforce fabric --format h5`
+/// writes beside the table's columns (see `docs/fabric-from-volumes.md`).
+const GRAIN_EXTRA: &[&str] = &["radius", "cut", "voxels", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "second_moment"];
 
 /// Whether `path` names an HDF5 file by its extension (`.h5`, `.hdf5`).
 pub fn is_h5(path: &Path) -> bool {
@@ -74,8 +90,11 @@ impl<'a> Columns<'a> {
         for m in &members {
             let col = format!("{name}/{m}");
             let ds = group.dataset(m).map_err(|e| fmt(&col, format!("not a dataset: {e}")))?;
+            if let Some(msg) = crate::fabric::volume::source::missing_filter(&ds) {
+                return Err(InputError::new(InputErrorKind::Format, path, msg).in_column(col));
+            }
             let shape = ds.shape();
-            if shape.len() != 1 {
+            if shape.len() != 1 && !(ARRAYS.contains(&m.as_str()) && !shape.is_empty()) {
                 return Err(fmt(&col, format!("shape {shape:?}: columns are 1-D datasets")));
             }
             match len {
@@ -177,25 +196,37 @@ pub fn read_h5_fabric(path: &Path, dim: Dim, units: &InputUnits, boundaries: Vec
     let d3 = dim == Dim::Three;
     let (l, v, a, f) = (units.length(), units.volume(), units.area(), units.force());
 
-    let greq: &[&str] = if d3 { &["grain", "x", "y", "z", "volume"] } else { &["grain", "x", "y", "volume"] };
-    let g = Columns::new(&file, path, "grains", greq, &["radius", "cut", "voxels"])?;
-    let ids = g.i64s("grain")?;
+    // The layout `grainforce fabric --format h5` wrote before it wrote this one (`label`, `id`,
+    // `grain_b` as text with a boundary's name in it, no `boundary`) is read as well.
+    let legacy = |group: &str, old: &str, new: &str| file.group(group).is_ok_and(|g| g.link_exists(old) && !g.link_exists(new));
+    let gid = if legacy("grains", "label", "grain") { "label" } else { "grain" };
+    let greq: Vec<&str> = if d3 { vec![gid, "x", "y", "z", "volume"] } else { vec![gid, "x", "y", "volume"] };
+    let g = Columns::new(&file, path, "grains", &greq, GRAIN_EXTRA)?;
+    let ids = g.i64s(gid)?;
     let (x, y) = (g.f64s("x", false)?, g.f64s("y", false)?);
     let z = if d3 { g.f64s("z", false)? } else { vec![0.0; g.len] };
     let vol = g.f64s("volume", false)?;
     let grains: Vec<Grain> =
         (0..g.len).map(|i| Grain { id: GrainId(ids[i]), centroid: Vec3::new(x[i], y[i], z[i]) * l, volume: vol[i] * v }).collect();
 
-    let (creq, copt): (&[&str], &[&str]) = if d3 {
-        (&["contact", "grain_a", "grain_b", "boundary", "x", "y", "z"], &["nx", "ny", "nz", "area", "fx", "fy", "fz"])
-    } else {
-        (&["contact", "grain_a", "grain_b", "boundary", "x", "y"], &["nx", "ny", "area", "fx", "fy"])
-    };
-    let c = Columns::new(&file, path, "contacts", creq, copt)?;
-    let cid = c.i64s("contact")?;
+    let old_contacts = legacy("contacts", "id", "contact");
+    let cid_col = if old_contacts { "id" } else { "contact" };
+    let mut creq: Vec<&str> = vec![cid_col, "grain_a", "grain_b"];
+    if !old_contacts {
+        creq.push("boundary");
+    }
+    creq.extend(if d3 { &["x", "y", "z"][..] } else { &["x", "y"][..] });
+    let copt: &[&str] = if d3 { &["nx", "ny", "nz", "area", "fx", "fy", "fz", "plane_fit", "faces"] } else { &["nx", "ny", "area", "fx", "fy", "plane_fit", "faces"] };
+    let c = Columns::new(&file, path, "contacts", &creq, copt)?;
+    let cid = c.i64s(cid_col)?;
     let ga = c.i64s("grain_a")?;
-    let gb = c.i64s("grain_b")?;
-    let bname = c.strings("boundary")?;
+    let (gb, bname) = if old_contacts {
+        // grain_b as text: a grain id, or a boundary's name.
+        let t = c.strings("grain_b")?;
+        t.iter().map(|s| s.trim().parse::<i64>().map_or((-1, s.trim().to_string()), |b| (b, String::new()))).unzip()
+    } else {
+        (c.i64s("grain_b")?, c.strings("boundary")?)
+    };
     let (cx, cy) = (c.f64s("x", false)?, c.f64s("y", false)?);
     let cz = if d3 { c.f64s("z", false)? } else { vec![0.0; c.len] };
     let ncols: &[&str] = if d3 { &["nx", "ny", "nz"] } else { &["nx", "ny"] };

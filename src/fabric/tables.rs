@@ -5,7 +5,8 @@
 //! an error (a typo must not be silently ignored). Values are in the declared [`InputUnits`] and
 //! are converted to SI here, once.
 //!
-//! - `grains.csv`: `grain,x,y,z,volume` (2D: `grain,x,y,volume`); optional `radius`, `cut`, `voxels`.
+//! - `grains.csv`: `grain,x,y,z,volume` (2D: `grain,x,y,volume`); optional `radius`, `cut`, `voxels`
+//!   and the bounding box `xmin,ymin,zmin,xmax,ymax,zmax` (written by `grainforce fabric`, not read).
 //! - `contacts.csv`: `contact,grain_a,grain_b,x,y,z`; optional `nx,ny,nz` (unit normal from a to b),
 //!   `area`, `fx,fy,fz` (prescribed force on `grain_a`; empty = unknown), `plane_fit`.
 //!   `grain_b` is a grain id or the name of a declared boundary.
@@ -190,7 +191,9 @@ fn csv_error(path: &Path, e: csv::Error) -> InputError {
     }
 }
 
-const GRAIN_OPTIONAL: &[&str] = &["radius", "cut", "voxels"];
+/// Optional columns of `grains.csv`, accepted and not read: what `grainforce fabric` writes
+/// beside the table's columns (equivalent radius, cut flag, voxel count, bounding box).
+pub const GRAIN_OPTIONAL: &[&str] = &["radius", "cut", "voxels", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax"];
 
 /// Reads `grains.csv`. Returns the grains (SI) and the line of each.
 pub fn read_grains(path: &Path, dim: Dim, units: &InputUnits) -> Result<(Vec<Grain>, Vec<usize>), InputError> {

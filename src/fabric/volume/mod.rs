@@ -230,6 +230,14 @@ impl VolumeGrain {
         !self.cut_faces.is_empty()
     }
 
+    /// The bounding box in metres, `(lower, upper)` corners: the outer faces of the grain's
+    /// extreme voxels (`origin + h (i_min − ½, j_min − ½, k_min − ½)` to
+    /// `origin + h (i_max + ½, …)`), so that a one-voxel grain's box is that voxel, not a point.
+    pub fn bounding_box(&self, voxel_size: f64, origin: Vec3) -> (Vec3, Vec3) {
+        let at = |v: [usize; 3], d: f64| origin + Vec3::new(v[0] as f64 + d, v[1] as f64 + d, v[2] as f64 + d) * voxel_size;
+        (at(self.bbox_min, -0.5), at(self.bbox_max, 0.5))
+    }
+
     /// Principal moments of inertia (unit density, m⁵) `I = tr(M) 𝟙 − M`, ascending, and their
     /// axes (columns).
     pub fn principal_axes(&self) -> ([f64; 3], Mat3) {
@@ -676,9 +684,9 @@ impl VolumeFabric {
         s
     }
 
-    /// Writes `grains.csv` (`grain,x,y,z,volume,radius,cut,voxels`) and `contacts.csv`
-    /// (`contact,grain_a,grain_b,x,y,z,nx,ny,nz,area,plane_fit`) into `dir` (created if needed),
-    /// in SI, each atomically, with the provenance as `#` comments.
+    /// Writes `grains.csv` (`grain,x,y,z,volume,radius,cut,voxels,xmin,ymin,zmin,xmax,ymax,zmax`)
+    /// and `contacts.csv` (`contact,grain_a,grain_b,x,y,z,nx,ny,nz,area,plane_fit`) into `dir`
+    /// (created if needed), in SI, each atomically, with the provenance as `#` comments.
     pub fn write_tables(&self, dir: &Path) -> Result<(), WriteError> {
         std::fs::create_dir_all(dir).map_err(|source| WriteError { path: dir.to_path_buf(), source })?;
         let head = self.provenance();
@@ -688,13 +696,32 @@ impl VolumeFabric {
             }
             Ok(())
         };
+        let (h, o) = (self.params.voxel_size, self.params.origin);
         write_atomic(&dir.join("grains.csv"), |w| {
             comment(w)?;
-            writeln!(w, "# units: m, m^3; cut = 1 if the field of view cuts the grain")?;
-            writeln!(w, "grain,x,y,z,volume,radius,cut,voxels")?;
+            writeln!(w, "# units: m, m^3; cut = 1 if the field of view cuts the grain; xmin..zmax: bounding box, the outer faces of the extreme voxels")?;
+            writeln!(w, "grain,x,y,z,volume,radius,cut,voxels,xmin,ymin,zmin,xmax,ymax,zmax")?;
             for g in &self.grains {
                 let c = g.centroid;
-                writeln!(w, "{},{:e},{:e},{:e},{:e},{:e},{},{}", g.label, c.x, c.y, c.z, g.volume, g.radius, g.cut() as u8, g.voxels)?;
+                let (lo, hi) = g.bounding_box(h, o);
+                writeln!(
+                    w,
+                    "{},{:e},{:e},{:e},{:e},{:e},{},{},{:e},{:e},{:e},{:e},{:e},{:e}",
+                    g.label,
+                    c.x,
+                    c.y,
+                    c.z,
+                    g.volume,
+                    g.radius,
+                    g.cut() as u8,
+                    g.voxels,
+                    lo.x,
+                    lo.y,
+                    lo.z,
+                    hi.x,
+                    hi.y,
+                    hi.z
+                )?;
             }
             Ok(())
         })?;
@@ -714,9 +741,20 @@ impl VolumeFabric {
         })
     }
 
-    /// Writes one HDF5 file: groups `/grains` (`label, x, y, z, volume, radius, voxels, cut,
-    /// second_moment (n×3×3, m⁵)`) and `/contacts` (`id, grain_a, grain_b (text), x, y, z, nx,
-    /// ny, nz, area, faces, plane_fit`), provenance in attributes of `/`. Written atomically.
+    /// Writes one HDF5 file in the HDF5 tables layout that `fabric = "….h5"` in a manifest reads
+    /// ([`crate::fabric::h5tables`]), with the volume's extra columns:
+    ///
+    /// ```text
+    /// /          format = "grainforce-tables", version = 1, length_unit = "m"; provenance
+    /// /grains/   grain, x, y, z, volume, radius, voxels, cut, xmin, ymin, zmin, xmax, ymax, zmax,
+    ///            second_moment (n×3×3, m⁵)
+    /// /contacts/ contact, grain_a, grain_b (−1 for a boundary), boundary (name, or empty),
+    ///            x, y, z, nx, ny, nz, area, plane_fit, faces
+    /// ```
+    ///
+    /// Every numeric dataset has a `units` attribute (`1` for ids, counts and flags). Only
+    /// `length_unit` is declared at the root: the file has no stresses or forces, and a
+    /// `stress_unit` would wrongly clash with a manifest's. Written atomically.
     pub fn write_h5(&self, path: &Path) -> Result<(), WriteError> {
         let tmp = temp_path_for(path);
         let res = self.write_h5_to(&tmp);
@@ -734,6 +772,9 @@ impl VolumeFabric {
         let attr_s = |loc: &hdf5::Location, name: &str, v: &str| -> hdf5::Result<()> {
             loc.new_attr::<VarLenUnicode>().shape(()).create(name)?.write_scalar(&text(v)?)
         };
+        attr_s(&f, "format", crate::fabric::h5tables::FORMAT)?;
+        f.new_attr::<i64>().shape(()).create("version")?.write_scalar(&1i64)?;
+        attr_s(&f, "length_unit", "m")?;
         attr_s(&f, "source", &self.source.display().to_string())?;
         attr_s(&f, "dataset", self.dataset.as_deref().unwrap_or(""))?;
         attr_s(&f, "provenance", &self.provenance())?;
@@ -741,44 +782,61 @@ impl VolumeFabric {
         f.new_attr::<f64>().shape([3]).create("origin_m")?.write(&[self.params.origin.x, self.params.origin.y, self.params.origin.z][..])?;
         f.new_attr::<u64>().shape([3]).create("shape_zyx")?.write(&self.shape.map(|v| v as u64)[..])?;
         f.new_attr::<u64>().shape(()).create("min_area_voxels")?.write_scalar(&self.params.min_area_voxels)?;
-        let g = f.create_group("grains")?;
-        let col = |grp: &hdf5::Group, name: &str, v: Vec<f64>, units: &str| -> hdf5::Result<()> {
-            let ds = grp.new_dataset_builder().with_data(&v[..]).create(name)?;
-            ds.new_attr::<VarLenUnicode>().shape(()).create("units")?.write_scalar(&text(units)?)
-        };
-        g.new_dataset_builder().with_data(&self.grains.iter().map(|g| g.label).collect::<Vec<u32>>()[..]).create("label")?;
-        for (d, name) in ["x", "y", "z"].iter().enumerate() {
-            col(&g, name, self.grains.iter().map(|g| g.centroid[d]).collect(), "m")?;
+        fn col<T: hdf5::H5Type>(grp: &hdf5::Group, name: &str, v: &[T], units: &str) -> hdf5::Result<()> {
+            let ds = grp.new_dataset_builder().with_data(v).create(name)?;
+            let u = units.parse::<VarLenUnicode>().map_err(|e| hdf5::Error::from(e.to_string().as_str()))?;
+            ds.new_attr::<VarLenUnicode>().shape(()).create("units")?.write_scalar(&u)
         }
-        col(&g, "volume", self.grains.iter().map(|g| g.volume).collect(), "m^3")?;
-        col(&g, "radius", self.grains.iter().map(|g| g.radius).collect(), "m")?;
-        g.new_dataset_builder().with_data(&self.grains.iter().map(|g| g.voxels).collect::<Vec<u64>>()[..]).create("voxels")?;
-        g.new_dataset_builder().with_data(&self.grains.iter().map(|g| g.cut() as u8).collect::<Vec<u8>>()[..]).create("cut")?;
+        let g = f.create_group("grains")?;
+        col(&g, "grain", &self.grains.iter().map(|g| g.label as i64).collect::<Vec<i64>>(), "1")?;
+        for (d, name) in ["x", "y", "z"].iter().enumerate() {
+            col(&g, name, &self.grains.iter().map(|g| g.centroid[d]).collect::<Vec<f64>>(), "m")?;
+        }
+        col(&g, "volume", &self.grains.iter().map(|g| g.volume).collect::<Vec<f64>>(), "m^3")?;
+        col(&g, "radius", &self.grains.iter().map(|g| g.radius).collect::<Vec<f64>>(), "m")?;
+        col(&g, "voxels", &self.grains.iter().map(|g| g.voxels).collect::<Vec<u64>>(), "1")?;
+        col(&g, "cut", &self.grains.iter().map(|g| g.cut() as u8).collect::<Vec<u8>>(), "1")?;
+        let boxes: Vec<(Vec3, Vec3)> = self.grains.iter().map(|g| g.bounding_box(self.params.voxel_size, self.params.origin)).collect();
+        for (d, name) in ["xmin", "ymin", "zmin"].iter().enumerate() {
+            col(&g, name, &boxes.iter().map(|b| b.0[d]).collect::<Vec<f64>>(), "m")?;
+        }
+        for (d, name) in ["xmax", "ymax", "zmax"].iter().enumerate() {
+            col(&g, name, &boxes.iter().map(|b| b.1[d]).collect::<Vec<f64>>(), "m")?;
+        }
         let sm: Vec<f64> = self.grains.iter().flat_map(|g| (0..9).map(move |t| g.second_moment[(t / 3, t % 3)])).collect();
         let ds = g.new_dataset::<f64>().shape((self.grains.len(), 3, 3)).create("second_moment")?;
         ds.write_raw(&sm[..])?;
         ds.new_attr::<VarLenUnicode>().shape(()).create("units")?.write_scalar(&text("m^5")?)?;
         let c = f.create_group("contacts")?;
-        c.new_dataset_builder().with_data(&self.contacts.iter().map(|c| c.id.0).collect::<Vec<i64>>()[..]).create("id")?;
-        c.new_dataset_builder().with_data(&self.contacts.iter().map(|c| c.grain_a).collect::<Vec<u32>>()[..]).create("grain_a")?;
-        let gb: Vec<VarLenUnicode> = self
+        col(&c, "contact", &self.contacts.iter().map(|c| c.id.0).collect::<Vec<i64>>(), "1")?;
+        col(&c, "grain_a", &self.contacts.iter().map(|c| c.grain_a as i64).collect::<Vec<i64>>(), "1")?;
+        let gb: Vec<i64> = self
             .contacts
             .iter()
             .map(|c| match &c.partner {
-                VolumePartner::Grain(b) => text(&b.to_string()),
+                VolumePartner::Grain(b) => *b as i64,
+                VolumePartner::Boundary(_) => -1,
+            })
+            .collect();
+        col(&c, "grain_b", &gb, "1")?;
+        let names: Vec<VarLenUnicode> = self
+            .contacts
+            .iter()
+            .map(|c| match &c.partner {
+                VolumePartner::Grain(_) => text(""),
                 VolumePartner::Boundary(n) => text(n),
             })
             .collect::<hdf5::Result<_>>()?;
-        c.new_dataset_builder().with_data(&gb[..]).create("grain_b")?;
+        c.new_dataset_builder().with_data(&names[..]).create("boundary")?;
         for (d, name) in ["x", "y", "z"].iter().enumerate() {
-            col(&c, name, self.contacts.iter().map(|c| c.point[d]).collect(), "m")?;
+            col(&c, name, &self.contacts.iter().map(|c| c.point[d]).collect::<Vec<f64>>(), "m")?;
         }
         for (d, name) in ["nx", "ny", "nz"].iter().enumerate() {
-            col(&c, name, self.contacts.iter().map(|c| c.normal[d]).collect(), "1")?;
+            col(&c, name, &self.contacts.iter().map(|c| c.normal[d]).collect::<Vec<f64>>(), "1")?;
         }
-        col(&c, "area", self.contacts.iter().map(|c| c.area).collect(), "m^2")?;
-        col(&c, "plane_fit", self.contacts.iter().map(|c| c.plane_fit).collect(), "degree")?;
-        c.new_dataset_builder().with_data(&self.contacts.iter().map(|c| c.faces).collect::<Vec<u64>>()[..]).create("faces")?;
+        col(&c, "area", &self.contacts.iter().map(|c| c.area).collect::<Vec<f64>>(), "m^2")?;
+        col(&c, "plane_fit", &self.contacts.iter().map(|c| c.plane_fit).collect::<Vec<f64>>(), "degree")?;
+        col(&c, "faces", &self.contacts.iter().map(|c| c.faces).collect::<Vec<u64>>(), "1")?;
         Ok(())
     }
 

@@ -319,6 +319,55 @@ fn h5_err(path: &Path, name: &str, e: impl std::fmt::Display) -> InputError {
     InputError::new(InputErrorKind::Format, path, format!("HDF5 error: {e}")).in_column(name)
 }
 
+/// The registered name of an HDF5 filter id (the common ones; see the HDF Group's registry).
+fn filter_name(id: hdf5::filters::H5Z_filter_t) -> Option<&'static str> {
+    Some(match id {
+        1 => "gzip (deflate)",
+        2 => "shuffle",
+        3 => "fletcher32",
+        4 => "szip",
+        5 => "nbit",
+        6 => "scaleoffset",
+        307 => "bzip2",
+        32000 => "lzf",
+        32001 => "blosc",
+        32004 => "lz4",
+        32008 => "bitshuffle",
+        32013 => "zfp",
+        32015 => "zstd",
+        32026 => "blosc2",
+        _ => return None,
+    })
+}
+
+/// If `ds` is stored through a filter that this process's HDF5 library cannot decode (h5py's
+/// built-in `lzf`, or a plugin such as blosc that is not installed), what to say about it. The
+/// HDF5 library's own message at the first read is a failure to open its plugin directory,
+/// which does not say that the file is fine and a filter is missing. The filter ids come from
+/// the dataset creation property list.
+pub fn missing_filter(ds: &hdf5::Dataset) -> Option<String> {
+    let filters = ds.dcpl().and_then(|p| p.get_filters()).ok()?;
+    let missing: Vec<String> = filters
+        .iter()
+        .map(|f| f.id())
+        .filter(|&id| {
+            let info = hdf5::filters::Filter::get_info(id);
+            !(info.is_available && info.decode_enabled)
+        })
+        .map(|id| match filter_name(id) {
+            Some(n) => format!("{n} (filter id {id})"),
+            None => format!("filter id {id}"),
+        })
+        .collect();
+    if missing.is_empty() {
+        return None;
+    }
+    Some(format!(
+        "the dataset is compressed with the HDF5 filter {}, which the HDF5 library grainforce uses does not have: re-save it with gzip (h5py: create_dataset(..., compression=\"gzip\")), or install the filter's HDF5 plugin (e.g. from hdf5plugin) and point HDF5_PLUGIN_PATH at it",
+        missing.join(" and ")
+    ))
+}
+
 /// Opens dataset `name` of the HDF5 file `path`; returns it, its shape `[nz, ny, nx]`, stored type
 /// and the label type to read it as.
 pub fn probe_h5(path: &Path, name: &str) -> Result<(hdf5::Dataset, [usize; 3], hdf5::types::TypeDescriptor, LabelType), InputError> {
@@ -336,6 +385,9 @@ pub fn probe_h5(path: &Path, name: &str) -> Result<(hdf5::Dataset, [usize; 3], h
         )
         .in_column(name)
     })?;
+    if let Some(msg) = missing_filter(&ds) {
+        return Err(InputError::new(InputErrorKind::Format, path, msg).in_column(name));
+    }
     let sh = ds.shape();
     if sh.len() != 3 {
         return Err(InputError::new(
