@@ -108,9 +108,17 @@ pub enum RunError {
     /// A bad option.
     #[error("{0}")]
     Option(String),
-    /// Reading a checkpoint or an existing output for `--resume`, or writing the output.
+    /// Writing the output (or reading the checkpoints back into it).
     #[error(transparent)]
     Results(#[from] NetcdfError),
+    /// `--resume` cannot read the existing output file, whose increments it would reuse. Not
+    /// recomputed silently: the output is the user's file, and replacing it would destroy what
+    /// may still be recovered from it (a damaged checkpoint, grainforce's own, is recomputed).
+    #[error("{error}; --resume cannot reuse it: move it aside (or remove it) and rerun with --resume (the checkpoints are still used, the rest is computed again)")]
+    Resume {
+        /// Why it cannot be read (names the file).
+        error: NetcdfError,
+    },
     /// `--resume` found results made with other settings.
     #[error("{}: cannot resume: it was written with other settings ({what}); rerun without --resume (the file is then replaced), or with the settings it was made with", path.display())]
     Incompatible {
@@ -298,6 +306,9 @@ pub struct RunReport {
     /// How the Cholesky factorisations of the run's normal matrices were made: increments on
     /// one fabric with the same stds share one ([`crate::solve::reuse`]).
     pub factorisations: ReuseCounts,
+    /// What the user must know though the run went on: damaged checkpoints that `--resume` did
+    /// not use (their increments were computed again), each naming the file.
+    pub warnings: Vec<String>,
 }
 
 impl RunReport {
@@ -651,6 +662,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     // by the final write) and its summary row. No record is kept.
     let mut done: BTreeMap<i64, IncrementSource> = BTreeMap::new();
     let mut rows: Vec<RunRow> = Vec::new();
+    let mut warnings: Vec<String> = Vec::new();
     if opts.resume {
         let wanted: BTreeSet<i64> = specs.iter().map(|s| s.id).collect();
         let mut sources: Vec<PathBuf> = Vec::new();
@@ -667,12 +679,31 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
             sources.extend(parts);
         }
         for src in sources {
-            let index = read_index(&src)?;
+            // A checkpoint that cannot be read (damaged on disk, cut short, …) is not used: its
+            // increment is computed again, and the checkpoint replaced. The existing output
+            // cannot be read: an error (see `RunError::Resume`).
+            let checkpoint = src.as_path() != output;
+            let unusable = |e: NetcdfError| format!("checkpoint not used, its increment is computed again: {e}");
+            let index = match read_index(&src) {
+                Ok(ix) => ix,
+                Err(e) if checkpoint => {
+                    warnings.push(unusable(e));
+                    continue;
+                }
+                Err(error) => return Err(RunError::Resume { error }),
+            };
             check_compatible(&src, &index.meta, index.dim, &meta, dim)?;
             for (position, (&id, &st)) in index.increment_ids.iter().zip(&index.statuses).enumerate() {
                 // Failed increments are computed again (their input may have been fixed).
                 if st == status::OK && wanted.contains(&id) && !done.contains_key(&id) {
-                    let rec = read_increment(&src, position)?;
+                    let rec = match read_increment(&src, position) {
+                        Ok(rec) => rec,
+                        Err(e) if checkpoint => {
+                            warnings.push(unusable(e));
+                            continue;
+                        }
+                        Err(error) => return Err(RunError::Resume { error }),
+                    };
                     rows.push(RunRow::of_record(&rec, true));
                     done.insert(id, IncrementSource { id, path: src.clone(), position });
                 }
@@ -764,7 +795,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     }
     // The output is in place: the checkpoints are no longer needed.
     let _ = std::fs::remove_dir_all(&dir);
-    Ok(RunReport { output: output.to_path_buf(), rows, seconds: t0.elapsed().as_secs_f64(), factorisations: factors.counts() })
+    Ok(RunReport { output: output.to_path_buf(), rows, seconds: t0.elapsed().as_secs_f64(), factorisations: factors.counts(), warnings })
 }
 
 /// The temporary name of the output written during a run: in the checkpoint directory (so that a

@@ -8,10 +8,11 @@ pub(super) fn run(a: MergeArgs) -> Result<i32, CliError> {
     if let Some(p) = a.parts.iter().find(|p| **p == a.output) {
         return Err(CliError::usage(anyhow::anyhow!("{}: the output is also a part; write the merge to a new file", p.display())));
     }
-    // Parts that cannot be merged are bad input (exit 2); a failed write is exit 1.
+    // Parts that cannot be merged or read are bad input (exit 2); a failed write is exit 1.
     let mut plan = MergePlan::new(&a.parts).map_err(CliError::usage)?;
     plan.meta.history = format!("{}\n{}", plan.meta.history, command_line());
-    let file = plan.write(&a.output).map_err(CliError::failed)?;
+    // A part found malformed only when its increments are read is bad input too.
+    let file = plan.write(&a.output).map_err(|e| if a.parts.iter().any(|p| p == e.path()) { CliError::usage(e) } else { CliError::failed(e) })?;
     if !a.quiet {
         let ids = &file.increment_ids;
         println!(

@@ -73,6 +73,19 @@ pub enum Command {
     /// Write the weighted, scaled least-squares system as Matrix Market files (K.mtx, b.mtx,
     /// w.mtx, x.mtx) for comparisons with other solvers.
     ExportSystem(ExportArgs),
+    /// Internal: read a netCDF file whole in this process and exit 0, or 2 with the error. The
+    /// readers of the other commands run it on every file before opening it, so that a damaged
+    /// file that crashes or hangs the netCDF library fails here, in a child process.
+    #[command(name = "probe-netcdf", hide = true)]
+    ProbeNetcdf(ProbeArgs),
+}
+
+/// `grainforce probe-netcdf` (internal).
+#[derive(Debug, clap::Args)]
+pub struct ProbeArgs {
+    /// The netCDF file.
+    #[arg(value_name = "FILE")]
+    pub file: PathBuf,
 }
 
 /// `grainforce run`.
@@ -742,6 +755,13 @@ pub struct ReportArgs {
 
 /// Runs the command; returns the process exit code.
 pub fn run(args: Args) -> i32 {
+    if !matches!(args.command, Command::ProbeNetcdf(_)) {
+        // Every netCDF file is read by a child process first: a damaged one may crash or hang the
+        // C library (`output::netcdf::guard`). Without the executable's path, no probe.
+        if let Ok(exe) = std::env::current_exe() {
+            crate::output::netcdf::enable_probe(exe);
+        }
+    }
     let result = match args.command {
         Command::Run(a) => run::run(a),
         Command::Merge(a) => merge::run(a),
@@ -756,6 +776,7 @@ pub fn run(args: Args) -> i32 {
         Command::ExportVtk(a) => vtk::run(a),
         Command::Report(a) => report::run(a),
         Command::ExportSystem(a) => export::run(a),
+        Command::ProbeNetcdf(a) => crate::output::netcdf::probe_file(&a.file).map(|()| EXIT_OK).map_err(CliError::usage),
     };
     match result {
         Ok(code) => code,

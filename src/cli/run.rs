@@ -69,12 +69,15 @@ pub(super) fn run(a: RunArgs) -> Result<i32, CliError> {
         run_campaign(&m, &opts, &a.output, &NoProgress)
     };
     let report = report.map_err(|e| match e {
-        crate::campaign::run::RunError::Input(_) | crate::campaign::run::RunError::Option(_) | crate::campaign::run::RunError::Incompatible { .. } => CliError::usage(e),
+        crate::campaign::run::RunError::Input(_) | crate::campaign::run::RunError::Option(_) | crate::campaign::run::RunError::Incompatible { .. } | crate::campaign::run::RunError::Resume { .. } => CliError::usage(e),
         _ => CliError::failed(e),
     })?;
     if let Some(p) = &a.summary {
         let json = serde_json::to_string_pretty(&report.rows).expect("rows serialise");
         crate::output::atomic::write_atomic(p, |w| w.write_all(json.as_bytes())).map_err(CliError::failed)?;
+    }
+    for w in &report.warnings {
+        eprintln!("warning: {w}");
     }
     let failed = report.failed();
     if !a.quiet {

@@ -28,6 +28,7 @@ use std::path::PathBuf;
 use crate::output::atomic::WriteError;
 use crate::tensor::{Mat3, Vec3};
 
+mod guard;
 mod merge;
 mod read;
 mod stream;
@@ -36,6 +37,7 @@ mod write;
 #[cfg(test)]
 mod tests;
 
+pub use guard::{enable_probe, probe_file, probe_timeout, PROBE_SUBCOMMAND, PROBE_TIMEOUT_ENV};
 pub use merge::{merge, MergePlan};
 pub use read::{read_increment, read_index, read_results, ResultsIndex};
 pub use stream::{write_results_from, IncrementSource, LiveResults, StreamedFile};
@@ -129,9 +131,52 @@ pub enum NetcdfError {
         /// The conflict, naming the other file.
         message: String,
     },
+    /// The file is damaged: reading it made the netCDF stack panic, crash or hang (caught by
+    /// [`guard`]: the file is never read in-process beyond that point).
+    #[error("{}: damaged file: {detail}; restore it from a copy, or compute it again (rerun the run or shard that wrote it; grainforce run --resume recomputes a damaged checkpoint)", path.display())]
+    Damaged {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        detail: String,
+    },
+    /// The child process that checks a file before it is read ([`guard`]) rejected it, with the
+    /// error the reader would give (the file is then not read in-process).
+    #[error("{}", located(path, message))]
+    Probe {
+        /// The file.
+        path: PathBuf,
+        /// The child's message.
+        message: String,
+    },
     /// The temporary file could not be moved into place.
     #[error(transparent)]
     Write(#[from] WriteError),
+}
+
+/// `message`, prefixed by the file unless it already starts with it.
+fn located(path: &std::path::Path, message: &str) -> String {
+    let p = path.display().to_string();
+    if message.starts_with(&p) {
+        message.to_string()
+    } else {
+        format!("{p}: {message}")
+    }
+}
+
+impl NetcdfError {
+    /// The file the error is about.
+    pub fn path(&self) -> &std::path::Path {
+        match self {
+            NetcdfError::Library { path, .. }
+            | NetcdfError::Layout { path, .. }
+            | NetcdfError::Invalid { path, .. }
+            | NetcdfError::Merge { path, .. }
+            | NetcdfError::Damaged { path, .. }
+            | NetcdfError::Probe { path, .. } => path,
+            NetcdfError::Write(w) => &w.path,
+        }
+    }
 }
 
 /// A contact as identified across increments: by its pair of grains, or by its grain and the

@@ -9,6 +9,7 @@ use std::path::Path;
 
 use ::netcdf::{AttributeValue, File, NcTypeDescriptor};
 
+use super::guard::{contained, probe};
 use super::write::{nc, CHECKPOINT_BOUNDARIES, CHECKPOINT_BOUNDARY_INDEX, EXTRA_ATTR};
 use super::{
     ContactKey, ContactRecordOut, ExtraKind, ExtraVariable, GrainRecord, IncrementRecord, NcStr,
@@ -25,7 +26,7 @@ pub fn read_results(path: &Path) -> Result<ResultsFile, NetcdfError> {
     let _serialised = super::library_lock();
     super::quiet_hdf5();
     let file = open(path)?;
-    Reader { path, file: &file }.read()
+    contained(path, || Reader { path, file: &file }.read())
 }
 
 /// What a results file holds apart from its per-increment values: its metadata, its grain ids
@@ -60,7 +61,7 @@ pub fn read_index(path: &Path) -> Result<ResultsIndex, NetcdfError> {
     let _serialised = super::library_lock();
     super::quiet_hdf5();
     let file = open(path)?;
-    Reader { path, file: &file }.index()
+    contained(path, || Reader { path, file: &file }.index())
 }
 
 /// Reads the increment at `position` along the `increment` dimension of a results file (see
@@ -70,16 +71,21 @@ pub fn read_increment(path: &Path, position: usize) -> Result<IncrementRecord, N
     let _serialised = super::library_lock();
     super::quiet_hdf5();
     let file = open(path)?;
-    let r = Reader { path, file: &file };
-    let (meta, d) = r.meta()?;
-    let (grain_ids, contacts) = r.keys()?;
-    let ids = r.increment_ids()?;
-    r.one(&meta, d, &grain_ids, &contacts, &ids, position)
+    contained(path, || {
+        let r = Reader { path, file: &file };
+        let (meta, d) = r.meta()?;
+        let (grain_ids, contacts) = r.keys()?;
+        let ids = r.increment_ids()?;
+        r.one(&meta, d, &grain_ids, &contacts, &ids, position)
+    })
 }
 
-/// Opens `path` for reading (the caller holds [`super::library_lock`]).
+/// Opens `path` for reading (the caller holds [`super::library_lock`]), once a child process has
+/// read it without crashing or hanging ([`probe`]). The caller reads it inside [`contained`]:
+/// the `netcdf` crate panics on some damaged files.
 pub(super) fn open(path: &Path) -> Result<File, NetcdfError> {
-    nc(path, ::netcdf::open(path), || "cannot open as netCDF".into())
+    probe(path)?;
+    contained(path, || nc(path, ::netcdf::open(path), || "cannot open as netCDF".into()))
 }
 
 /// Reads the parts of one open results file.
@@ -703,7 +709,7 @@ impl Reader<'_> {
 }
 
 /// Copies the strings netCDF allocated on a get and frees them.
-fn take_strings(mut ptrs: Vec<NcStr>) -> Vec<String> {
+pub(super) fn take_strings(mut ptrs: Vec<NcStr>) -> Vec<String> {
     let out = ptrs
         .iter()
         .map(|p| {

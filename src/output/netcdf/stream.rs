@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 
 use ::netcdf::{File, FileMut};
 
+use super::guard::contained;
 use super::read::{open, Reader};
 use super::write::{
     create, locate_increment, validate_layout, write_atomically, Form, Layout, Writer,
@@ -60,9 +61,11 @@ impl Open {
     fn new(path: &Path) -> Result<Open, NetcdfError> {
         let file = open(path)?;
         let r = Reader { path, file: &file };
-        let (meta, dim) = r.meta()?;
-        let (grain_ids, contacts) = r.keys()?;
-        let ids = r.increment_ids()?;
+        let (meta, dim, grain_ids, contacts, ids) = contained(path, || {
+            let (meta, dim) = r.meta()?;
+            let (grain_ids, contacts) = r.keys()?;
+            Ok((meta, dim, grain_ids, contacts, r.increment_ids()?))
+        })?;
         Ok(Open {
             path: path.to_path_buf(),
             file,
@@ -83,14 +86,16 @@ impl Open {
 
     /// The record at `position`, checked to be increment `id`.
     fn increment(&self, id: i64, position: usize) -> Result<IncrementRecord, NetcdfError> {
-        let rec = self.reader().one(
-            &self.meta,
-            self.dim,
-            &self.grain_ids,
-            &self.contacts,
-            &self.ids,
-            position,
-        )?;
+        let rec = contained(&self.path, || {
+            self.reader().one(
+                &self.meta,
+                self.dim,
+                &self.grain_ids,
+                &self.contacts,
+                &self.ids,
+                position,
+            )
+        })?;
         if rec.id != id {
             return Err(NetcdfError::Layout {
                 path: self.path.clone(),
@@ -156,39 +161,42 @@ pub fn write_results_from(
     for (src, positions) in &taken {
         let file = open(src)?;
         let r = Reader { path: src, file: &file };
-        let (_, d) = r.meta()?;
-        if d != dim {
-            return Err(NetcdfError::Merge {
-                path: src.to_path_buf(),
-                message: format!("spatial dimension {d}, the file being written is {dim}D"),
-            });
-        }
-        let (g, c) = r.keys()?;
-        let n = r.increment_ids()?.len();
-        if let Some(&p) = positions.iter().find(|&&p| p >= n) {
-            return Err(NetcdfError::Layout {
-                path: src.to_path_buf(),
-                variable: Some("increment".into()),
-                message: format!("no increment at position {p}: the file holds {n}"),
-            });
-        }
-        if positions.len() == n {
-            grain_ids.extend_from_slice(&g);
-            contacts.extend(c);
-        } else {
-            // Only some increments are taken: their keys only (the file's coordinates may hold
-            // grains and contacts of increments not taken, which a run over the others lacks).
-            for &p in positions {
-                let (gp, cp) = r.presence(p..p + 1)?;
-                grain_ids.extend(g.iter().zip(&gp).filter(|(_, &x)| x == 1).map(|(id, _)| *id));
-                contacts.extend(
-                    c.iter()
-                        .zip(&cp)
-                        .filter(|(_, &x)| x == 1)
-                        .map(|(k, _)| k.clone()),
-                );
+        contained(src, || {
+            let (_, d) = r.meta()?;
+            if d != dim {
+                return Err(NetcdfError::Merge {
+                    path: src.to_path_buf(),
+                    message: format!("spatial dimension {d}, the file being written is {dim}D"),
+                });
             }
-        }
+            let (g, c) = r.keys()?;
+            let n = r.increment_ids()?.len();
+            if let Some(&p) = positions.iter().find(|&&p| p >= n) {
+                return Err(NetcdfError::Layout {
+                    path: src.to_path_buf(),
+                    variable: Some("increment".into()),
+                    message: format!("no increment at position {p}: the file holds {n}"),
+                });
+            }
+            if positions.len() == n {
+                grain_ids.extend_from_slice(&g);
+                contacts.extend(c);
+            } else {
+                // Only some increments are taken: their keys only (the file's coordinates may hold
+                // grains and contacts of increments not taken, which a run over the others lacks).
+                for &p in positions {
+                    let (gp, cp) = r.presence(p..p + 1)?;
+                    grain_ids.extend(g.iter().zip(&gp).filter(|(_, &x)| x == 1).map(|(id, _)| *id));
+                    contacts.extend(
+                        c.iter()
+                            .zip(&cp)
+                            .filter(|(_, &x)| x == 1)
+                            .map(|(k, _)| k.clone()),
+                    );
+                }
+            }
+            Ok(())
+        })?;
     }
     sort_union(&mut grain_ids, &mut contacts);
     let layout = Layout {
@@ -386,6 +394,7 @@ impl LiveResults {
             return Err(e);
         }
         crate::output::atomic::finish_atomic(&self.tmp, &self.path)?;
+        super::guard::trust(&self.path);
         Ok(Some(StreamedFile {
             increment_ids: std::mem::take(&mut self.ids),
             grains: self.grain_ids.len(),

@@ -218,20 +218,28 @@ pub(super) fn write_atomically(
         nc(&tmp, file.close(), || "close".into())
     })();
     match res {
-        Ok(()) => Ok(finish_atomic(&tmp, path)?),
+        Ok(()) => {
+            finish_atomic(&tmp, path)?;
+            // Written here: the readers need not probe it (`guard`).
+            super::guard::trust(path);
+            Ok(())
+        }
         Err(e) => {
             let _ = std::fs::remove_file(&tmp);
             // Name the target, not the temporary file, in the message.
-            Err(rename_path(e, path))
+            Err(rename_path(e, &tmp, path))
         }
     }
 }
 
-fn rename_path(e: NetcdfError, path: &Path) -> NetcdfError {
+/// `e` naming `path` where it names the temporary file `tmp`. An error about another file (a
+/// source being read into the file, in [`write_results_from`](super::write_results_from)) keeps
+/// its own path: it is that file that is damaged.
+fn rename_path(e: NetcdfError, tmp: &Path, path: &Path) -> NetcdfError {
     match e {
         NetcdfError::Library {
-            context, source, ..
-        } => NetcdfError::Library {
+            path: p, context, source,
+        } if p == tmp => NetcdfError::Library {
             path: path.to_path_buf(),
             context,
             source,
