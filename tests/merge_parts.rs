@@ -96,8 +96,9 @@ fn damaged_parts_are_named_and_leave_no_output() {
     assert!(!out.exists());
     assert!(leftovers(d.path()).is_empty(), "{:?}", leftovers(d.path()));
 
-    // The binary: exit 2 for parts that cannot be merged, 1 for a failed write; no output.
-    for (bad, code, needle) in [(&text, 2, "notes.nc"), (&missing, 2, "grain_flagged"), (&damaged, 1, "grain_present")] {
+    // The binary: exit 2 for parts that cannot be merged or read (a part found damaged only
+    // when its increments are read too: it is bad input, not a failed write); no output.
+    for (bad, code, needle) in [(&text, 2, "notes.nc"), (&missing, 2, "grain_flagged"), (&damaged, 2, "grain_present")] {
         let (c, stderr) = merge_binary(&[&good1, bad], &out);
         assert_eq!(c, Some(code), "{}: {stderr}", bad.display());
         assert!(stderr.contains(needle), "{stderr}");

@@ -538,18 +538,18 @@ fn fabric_h5_of_the_earlier_layout_still_loads() {
     let d = tempfile::tempdir().unwrap();
     let p = d.path().join("old.h5");
     let _g = child_or_hdf5();
-    {
+    let write = |p: &Path, labels: [u32; 2], ids: [i64; 2]| {
         use hdf5_metno::types::VarLenUnicode;
-        let f = hdf5_metno::File::create(&p).unwrap();
+        let f = hdf5_metno::File::create(p).unwrap();
         let g = f.create_group("grains").unwrap();
-        g.new_dataset_builder().with_data(&[3u32, 8][..]).create("label").unwrap();
+        g.new_dataset_builder().with_data(&labels[..]).create("label").unwrap();
         for (c, v) in [("x", [0.0, 2e-5]), ("y", [0.0, 0.0]), ("z", [0.0, 0.0]), ("volume", [1e-15, 1e-15]), ("radius", [6e-6, 6e-6])] {
             g.new_dataset_builder().with_data(&v[..]).create(c).unwrap();
         }
         g.new_dataset_builder().with_data(&[100u64, 100][..]).create("voxels").unwrap();
         g.new_dataset::<f64>().shape((2, 3, 3)).create("second_moment").unwrap().write_raw(&[0.0; 18][..]).unwrap();
         let c = f.create_group("contacts").unwrap();
-        c.new_dataset_builder().with_data(&[0i64, 1][..]).create("id").unwrap();
+        c.new_dataset_builder().with_data(&ids[..]).create("id").unwrap();
         c.new_dataset_builder().with_data(&[3u32, 8][..]).create("grain_a").unwrap();
         let gb: Vec<VarLenUnicode> = ["8", "top"].iter().map(|s| s.parse().unwrap()).collect();
         c.new_dataset_builder().with_data(&gb[..]).create("grain_b").unwrap();
@@ -557,14 +557,22 @@ fn fabric_h5_of_the_earlier_layout_still_loads() {
             c.new_dataset_builder().with_data(&v[..]).create(n).unwrap();
         }
         c.new_dataset_builder().with_data(&[10u64, 20][..]).create("faces").unwrap();
-    }
+    };
+    write(&p, [3, 8], [0, 1]);
     let top = Boundary { name: "top".into(), normal: Vec3::z(), smooth: false, total_force: None, area: None };
-    let f = read_h5_fabric(&p, Dim::Three, &InputUnits::default(), vec![top], Path::new("b")).unwrap();
+    let f = read_h5_fabric(&p, Dim::Three, &InputUnits::default(), vec![top.clone()], Path::new("b")).unwrap();
     assert_eq!(f.grains.iter().map(|g| g.id.0).collect::<Vec<_>>(), vec![3, 8]);
     assert_eq!(f.contacts.len(), 2);
     assert!(matches!(f.contacts[0].b, grainforce::fabric::Partner::Grain(1)));
     assert!(matches!(f.contacts[1].b, grainforce::fabric::Partner::Boundary(0)));
     assert_eq!(f.contacts[1].area, Some(2e-11));
+    // A repeated grain label or contact id: the error names the rows (HDF5 tables have no lines).
+    for (labels, ids, needle) in [([3, 3], [0, 1], "grain 3 appears twice (rows 0 and 1 of the table, from 0)"), ([3, 8], [5, 5], "contact 5 appears twice (rows 0 and 1 of the table, from 0)")] {
+        let dup = d.path().join("dup.h5");
+        write(&dup, labels, ids);
+        let e = read_h5_fabric(&dup, Dim::Three, &InputUnits::default(), vec![top.clone()], Path::new("b")).unwrap_err().to_string();
+        assert!(e.contains("dup.h5") && e.contains(needle), "{e}");
+    }
 }
 
 #[test]

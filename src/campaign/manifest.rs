@@ -85,6 +85,9 @@ impl SolverDefaults {
 pub struct DiagnosticsSettings {
     /// Flag grains whose misfit is an outlier.
     pub flag_outliers: bool,
+    /// Compute the standard deviation of every contact force component (`contact_force_std`;
+    /// `grainforce run --force-std`).
+    pub force_std: bool,
     /// Outlier threshold, in robust standard deviations of the misfit: when given, `run` flags by
     /// `FlagRule::MedianMad { k_mad: threshold }`; when absent, by the χ² test at α = 1e-3.
     pub outlier_threshold: Option<f64>,
@@ -95,7 +98,7 @@ pub struct DiagnosticsSettings {
 
 impl Default for DiagnosticsSettings {
     fn default() -> Self {
-        DiagnosticsSettings { flag_outliers: false, outlier_threshold: None, symmetry_tolerance: 1e-3 }
+        DiagnosticsSettings { flag_outliers: false, force_std: false, outlier_threshold: None, symmetry_tolerance: 1e-3 }
     }
 }
 
@@ -261,6 +264,8 @@ struct RawSolver {
 struct RawDiagnostics {
     #[serde(default)]
     flag_outliers: Option<bool>,
+    #[serde(default)]
+    force_std: Option<bool>,
     #[serde(default)]
     outlier_threshold: Option<f64>,
     #[serde(default)]
@@ -568,6 +573,9 @@ impl Manifest {
             let e = |key: &str, msg: String| cx.err(InputErrorKind::Value, "diagnostics", 0, key, msg);
             if let Some(f) = d.flag_outliers {
                 diagnostics.flag_outliers = f;
+            }
+            if let Some(f) = d.force_std {
+                diagnostics.force_std = f;
             }
             if let Some(t) = d.outlier_threshold {
                 if !(t.is_finite() && t > 0.0) {

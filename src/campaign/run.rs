@@ -92,7 +92,8 @@ pub struct RunOptions {
     pub resume: bool,
     /// Worker threads (`None`: rayon's default, one per core).
     pub threads: Option<usize>,
-    /// Compute the standard deviation of every force component from the solution covariance.
+    /// Compute the standard deviation of every force component from the solution covariance
+    /// (`true`), or as the manifest's `[diagnostics] force_std` says (`false`).
     pub force_std: bool,
     /// The `history` attribute (the command line).
     pub history: String,
@@ -166,7 +167,7 @@ impl Settings {
             params: opts.solver.unwrap_or_else(|| m.solver.params()),
             flag_outliers: opts.flag_outliers.unwrap_or(m.diagnostics.flag_outliers),
             flag_rule: m.diagnostics.outlier_threshold.map_or(diagnostics::FlagRule::ChiSquare { alpha: 1e-3 }, |k| diagnostics::FlagRule::MedianMad { k_mad: k }),
-            force_std: opts.force_std,
+            force_std: opts.force_std || m.diagnostics.force_std,
         }
     }
 
@@ -220,6 +221,7 @@ pub fn network_variables() -> Vec<ExtraVariable> {
         .iter()
         .map(|&(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() })
         .collect();
+    v.extend(MACRO_INCREMENT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() }));
     v.extend(FIT_INCREMENT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() }));
     v.extend(GRAIN_FIT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Grain, units: u.to_string(), long_name: l.to_string() }));
     v
@@ -469,6 +471,7 @@ pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &S
             }
             add_network_stats(&mut r, &res, settings);
             add_fit_variables(&mut r, &res);
+            add_macro_differences(&mut r, m.dim.n());
             r
         }
         Err(e) => {
@@ -527,6 +530,24 @@ fn process_loaded(l: &LoadedIncrement, settings: &Settings, vol: &VolumeSpec, fa
     res.fit = Some(fit.grains);
     res.noise_scale = Some(FitNoise { reported: fit.noise_scale, estimate: fit.noise_scale_estimate });
     Ok((res, fit.force_std))
+}
+
+/// Per-increment relative differences of the macroscopic stresses, `‖a − b‖_F / ‖b‖_F` (the three
+/// of `grainforce report`), NaN where either is unknown or `b` is zero.
+const MACRO_INCREMENT_VARIABLES: [(&str, &str, &str); 3] = [
+    ("macro_difference_reconstructed_applied", "1", "|macro_stress_reconstructed - macro_stress_applied| / |macro_stress_applied| (Frobenius)"),
+    ("macro_difference_reconstructed_measured", "1", "|macro_stress_reconstructed - macro_stress_measured| / |macro_stress_measured| (Frobenius)"),
+    ("macro_difference_measured_applied", "1", "|macro_stress_measured - macro_stress_applied| / |macro_stress_applied| (Frobenius)"),
+];
+
+/// [`MACRO_INCREMENT_VARIABLES`] of `r` into its extra values, where known.
+fn add_macro_differences(r: &mut IncrementRecord, dim: usize) {
+    let [rm, ra, ma] = diagnostics::macro_differences(&r.macro_stress_measured, &r.macro_stress_reconstructed, r.macro_stress_applied.as_ref(), dim);
+    for ((name, _, _), d) in MACRO_INCREMENT_VARIABLES.iter().zip([ra, rm, ma]) {
+        if let Some(d) = d {
+            r.extra.insert(name.to_string(), d);
+        }
+    }
 }
 
 /// Per-increment variables of the fit ([`FitNoise`]), written where the fit ran.
@@ -930,4 +951,34 @@ fn check_compatible(path: &Path, file_meta: &ResultsMeta, file_dim: usize, meta:
         return Err(incompatible("its global attributes differ (another grainforce version?)".into()));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// schemas/results.cdl lists the extra variables `grainforce run` declares, in their order,
+    /// with their units and long names, and docs/results-file.md names each.
+    #[test]
+    fn the_results_schema_lists_every_extra_variable_of_run() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let cdl = std::fs::read_to_string(root.join("schemas/results.cdl")).unwrap();
+        let docs = std::fs::read_to_string(root.join("docs/results-file.md")).unwrap();
+        let declared: Vec<&str> = cdl.lines().filter_map(|l| l.trim().strip_prefix("double ")).collect();
+        let mut at = declared.iter().position(|d| d.starts_with("coordination_number(")).expect("the extras' list");
+        for v in network_variables() {
+            let dims = match v.kind {
+                ExtraKind::Increment => "increment",
+                ExtraKind::Grain => "increment, grain",
+                ExtraKind::Contact => "increment, contact",
+            };
+            assert_eq!(declared.get(at).copied(), Some(format!("{}({dims}) ;", v.name).as_str()), "in order");
+            at += 1;
+            for line in [format!("{}:units = \"{}\" ;", v.name, v.units), format!("{}:long_name = \"{}\" ;", v.name, v.long_name)] {
+                assert!(cdl.lines().any(|l| l.trim() == line), "schemas/results.cdl lacks: {line}");
+            }
+            assert!(docs.contains(&format!("`{}`", v.name)), "docs/results-file.md does not name `{}`", v.name);
+        }
+        assert_eq!(declared.len(), at, "no extra beyond run's");
+    }
 }

@@ -5,6 +5,7 @@ use super::{command_line, CliError, MergeArgs, EXIT_OK};
 use crate::output::netcdf::MergePlan;
 
 pub(super) fn run(a: MergeArgs) -> Result<i32, CliError> {
+    super::check_output_dir(&a.output, "-o")?;
     if let Some(p) = a.parts.iter().find(|p| **p == a.output) {
         return Err(CliError::usage(anyhow::anyhow!("{}: the output is also a part; write the merge to a new file", p.display())));
     }

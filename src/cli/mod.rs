@@ -1,7 +1,7 @@
 //! The command-line interface: arguments, commands, printing and exit codes.
 //!
-//! Exit codes: 0 all good; 1 the command ran but something failed (a solve, an increment, flags
-//! over a threshold); 2 the command could not start (bad arguments, unreadable or malformed input).
+//! Exit codes: 0 all good; 1 the command ran but something failed (a solve, an increment, a
+//! write); 2 the command could not start (bad arguments, unreadable or malformed input).
 //! Errors are printed once, as `error: …` with their cause chain.
 
 mod bench;
@@ -123,7 +123,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub flag_outliers: bool,
     /// Also compute the standard deviation of every force component (`contact_force_std`) from
-    /// the covariance of the solution (costly on large increments: one solve per unknown).
+    /// the covariance of the solution (costly on large increments: one solve per unknown; also
+    /// `[diagnostics] force_std = true`).
     #[arg(long)]
     pub force_std: bool,
     /// Increments to run, by id: `3..10` (10 excluded), `3..=10`, `0..=99:5`, lists `1,4,7`.
@@ -143,7 +144,7 @@ pub struct RunArgs {
     /// Also write the summary table as JSON.
     #[arg(long, value_name = "JSON")]
     pub summary: Option<PathBuf>,
-    /// No progress bar and no summary table; errors only.
+    /// No progress bar and no summary table; warnings and errors only (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -206,7 +207,7 @@ pub struct MergeArgs {
     /// The merged results file.
     #[arg(short, long, value_name = "NC")]
     pub output: PathBuf,
-    /// Print nothing but errors.
+    /// Print nothing but warnings and errors (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -254,7 +255,7 @@ pub struct ExportArgs {
     /// Output directory.
     #[arg(short, long, value_name = "DIR")]
     pub output: PathBuf,
-    /// Print nothing but errors.
+    /// Print nothing but warnings and errors (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -307,7 +308,7 @@ pub struct SynthArgs {
     /// Output directory: grains.csv, contacts.csv, stress.csv, boundaries.toml, forces_true.csv.
     #[arg(short, long, value_name = "DIR")]
     pub output: PathBuf,
-    /// Print nothing but errors.
+    /// Print nothing but warnings and errors (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -330,7 +331,7 @@ pub struct DemoArgs {
     /// Standard deviation of the noise on every strain component of the 3DXRD files.
     #[arg(long, value_name = "STD", default_value_t = 1e-4)]
     pub strain_noise: f64,
-    /// Print nothing but errors.
+    /// Print nothing but warnings and errors (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -466,7 +467,7 @@ pub struct FabricArgs {
     /// Output directory.
     #[arg(short, long, value_name = "DIR")]
     pub output: PathBuf,
-    /// Print nothing but errors.
+    /// Print nothing but warnings and errors (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -516,7 +517,7 @@ pub struct StressArgs {
     /// Also write the strains: grain,x,y,z,exx,eyy,ezz,eyz,exz,exy (tensor shear).
     #[arg(long, value_name = "CSV")]
     pub strain_out: Option<PathBuf>,
-    /// Print nothing but errors.
+    /// Print nothing but warnings and errors (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -687,7 +688,7 @@ pub struct SolveArgs {
     /// Also write the summary as JSON.
     #[arg(long, value_name = "JSON")]
     pub summary: Option<PathBuf>,
-    /// Print nothing but errors.
+    /// Print nothing but warnings and errors (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -712,7 +713,7 @@ pub struct PlotArgs {
     /// unit (e.g. 2mm); default: project every grain.
     #[arg(long, value_name = "LENGTH")]
     pub slab: Option<String>,
-    /// Print nothing but errors.
+    /// Print nothing but warnings and errors (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -738,7 +739,7 @@ pub struct ExportVtkArgs {
     /// Dataset kind.
     #[arg(long, value_enum, default_value = "vtp")]
     pub format: VtkFormatArg,
-    /// Print nothing but errors.
+    /// Print nothing but warnings and errors (on stderr).
     #[arg(short, long)]
     pub quiet: bool,
 }
@@ -813,4 +814,24 @@ impl CliError {
 /// The command line as typed, for provenance headers.
 pub fn command_line() -> String {
     std::env::args().collect::<Vec<_>>().join(" ")
+}
+
+/// Bad input (exit 2), before any work, if the directory the output file `path` goes into does
+/// not exist or is not a directory: a run would otherwise compute everything and fail at the
+/// write (the atomic write's temporary file goes beside `path`).
+pub(crate) fn check_output_dir(path: &std::path::Path, flag: &str) -> Result<(), CliError> {
+    let parent = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => return Ok(()), // the current directory
+    };
+    if parent.is_dir() {
+        return Ok(());
+    }
+    let why = if parent.exists() { "is not a directory" } else { "does not exist" };
+    Err(CliError::usage(anyhow::anyhow!(
+        "{}: the directory of the output ({flag} {}) {why}; create it (mkdir -p {}) or choose another",
+        parent.display(),
+        path.display(),
+        parent.display()
+    )))
 }

@@ -40,6 +40,7 @@ impl Progress for Bar {
 }
 
 pub(super) fn run(a: RunArgs) -> Result<i32, CliError> {
+    super::check_output_dir(&a.output, "-o")?;
     let m = Manifest::read(&a.manifest).map_err(CliError::usage)?;
     let solver = a.solver(&m.solver.params()).map_err(|e| CliError::usage(anyhow::anyhow!(e)))?;
     let shard = a.shard.as_deref().map(str::parse::<Shard>).transpose().map_err(|e| CliError::usage(anyhow::anyhow!(e)))?;

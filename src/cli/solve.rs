@@ -29,6 +29,7 @@ fn describe(p: &SolveProgress) -> String {
 }
 
 pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
+    super::check_output_dir(&a.output, "-o")?;
     let units = a.units.resolve().map_err(CliError::usage)?;
     let params = a.solver.resolve().map_err(|e| CliError::usage(anyhow::anyhow!(e)))?;
     let inputs = IncrementInputs {
@@ -48,7 +49,11 @@ pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
     }
     let (fabric, stresses) = read_inputs(&inputs).map_err(CliError::usage)?;
     let vol = VolumeSpec { volume: a.volume.map(|v| v * units.volume()), thickness: a.thickness.map(|t| t * units.length()) };
-    let result = with_solver_progress(!a.quiet && std::io::stderr().is_terminal(), || process(fabric, stresses, &params, &vol)).map_err(CliError::failed)?;
+    let result = with_solver_progress(!a.quiet && std::io::stderr().is_terminal(), || process(fabric, stresses, &params, &vol)).map_err(|e| match e {
+        // Contacts without a normal cannot take a friction cone: bad input, not a failed solve.
+        crate::solve::SolveError::MissingNormals { .. } => CliError::usage(e),
+        e => CliError::failed(e),
+    })?;
     let header = format!("grainforce {} forces\n{}", env!("CARGO_PKG_VERSION"), command_line());
     write_forces(&a.output, &result.fabric, &result.solution.forces, &header).map_err(CliError::failed)?;
     let warnings = crate::campaign::check::physics_warnings(&result.fabric, &result.stresses, &result.counts, None, result.volume.is_some(), 1e-3, vol.thickness);

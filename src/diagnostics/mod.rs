@@ -247,9 +247,57 @@ pub fn relative_difference(a: &Mat3, b: &Mat3) -> Option<f64> {
     (any && den > 0.0).then(|| (num / den).sqrt())
 }
 
+/// `m` as a results file stores it: in 2D (`dim` = 2) with its z row and column zeroed (they are
+/// not stored, and read back as 0).
+pub fn stored_block(m: &Mat3, dim: usize) -> Mat3 {
+    let mut b = *m;
+    if dim == 2 {
+        for k in 0..3 {
+            b[(2, k)] = 0.0;
+            b[(k, 2)] = 0.0;
+        }
+    }
+    b
+}
+
+/// The three relative differences of an increment's macroscopic stresses, [`relative_difference`]
+/// of (reconstructed, measured), (reconstructed, applied) and (measured, applied); in 2D (`dim`
+/// = 2) over the in-plane block only (the z row and column are not stored). `None` where the
+/// first of a pair is not finite, the applied stress unknown, or nothing is comparable.
+pub fn macro_differences(measured: &Mat3, reconstructed: &Mat3, applied: Option<&Mat3>, dim: usize) -> [Option<f64>; 3] {
+    let block = |m: &Mat3| stored_block(m, dim);
+    let (mea, rec) = (block(measured), block(reconstructed));
+    let app = applied.map(block);
+    let rel = |a: &Mat3, b: &Mat3| {
+        if a.iter().all(|v| v.is_finite()) {
+            relative_difference(a, b).filter(|v| v.is_finite())
+        } else {
+            None
+        }
+    };
+    [rel(&rec, &mea), app.as_ref().and_then(|a| rel(&rec, a)), app.as_ref().and_then(|a| rel(&mea, a))]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn macro_differences_in_2d_and_3d() {
+        let mea = Mat3::new(-2.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 7.0);
+        let rec = Mat3::new(-2.0, 0.0, 0.0, 0.0, -2.0, 0.0, 0.0, 0.0, 0.0);
+        let app = Mat3::new(-2.0, f64::NAN, 0.0, f64::NAN, -2.0, 0.0, 0.0, 0.0, 0.0);
+        let [rm, ra, ma] = macro_differences(&mea, &rec, Some(&app), 2);
+        // In 2D the zz = 7 is not compared: |(0, 1)| / |(2, 1)|, 0, |(0, 1)| / |(2, 2)|.
+        assert!((rm.unwrap() - 1.0 / 5f64.sqrt()).abs() < 1e-15);
+        assert_eq!(ra, Some(0.0));
+        assert!((ma.unwrap() - 1.0 / 8f64.sqrt()).abs() < 1e-15);
+        // In 3D it is: |(0, 1, 7)| / |(2, 1, 7)|.
+        assert!((macro_differences(&mea, &rec, None, 3)[0].unwrap() - (50.0f64 / 54.0).sqrt()).abs() < 1e-15);
+        assert_eq!(macro_differences(&mea, &rec, None, 3)[1], None, "no applied stress");
+        let nan = Mat3::from_element(f64::NAN);
+        assert_eq!(macro_differences(&nan, &rec, Some(&app), 3)[2], None, "no measured stress");
+    }
 
     #[test]
     fn relative_difference_skips_unknown_components() {

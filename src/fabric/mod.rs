@@ -184,6 +184,38 @@ pub struct Fabric {
     grain_index: HashMap<GrainId, usize>,
 }
 
+/// The 1-based line, in the TOML file `file`, of `key` (or, where the block does not set it, of
+/// the `name`) in the `occurrence`-th (from 0) `[[boundary]]` block named `name`; `None` where
+/// `file` cannot be read or holds no such block.
+fn boundary_line(file: &std::path::Path, name: &str, occurrence: usize, key: Option<&str>) -> Option<usize> {
+    let text = std::fs::read_to_string(file).ok()?;
+    fn value_of<'a>(t: &'a str, k: &str) -> Option<&'a str> {
+        t.strip_prefix(k).map(str::trim_start).and_then(|r| r.strip_prefix('=')).map(str::trim)
+    }
+    // Per block: (line of `name = …`, its value, line of `key = …`).
+    let mut blocks: Vec<(Option<(usize, String)>, Option<usize>)> = Vec::new();
+    for (i, l) in text.lines().enumerate() {
+        let t = l.trim_start();
+        if t.starts_with("[[boundary]]") {
+            blocks.push((None, None));
+        } else if t.starts_with('[') {
+            blocks.push((None, None)); // another table ends the block
+            blocks.last_mut()?.0 = Some((0, String::new()));
+        } else if let Some(b) = blocks.last_mut() {
+            if let Some(v) = value_of(t, "name") {
+                let v = v.split('#').next().unwrap_or("").trim().trim_matches(|c| c == '"' || c == '\'');
+                b.0.get_or_insert((i + 1, v.to_string()));
+            } else if let Some(k) = key {
+                if value_of(t, k).is_some() {
+                    b.1.get_or_insert(i + 1);
+                }
+            }
+        }
+    }
+    let (name_line, key_line) = blocks.into_iter().filter(|(n, _)| n.as_ref().is_some_and(|(l, v)| *l > 0 && v == name)).nth(occurrence)?;
+    key_line.or(name_line.map(|(l, _)| l))
+}
+
 impl Fabric {
     /// Builds and validates a fabric. `grain_lines`/contact `line`s and `source` only serve the
     /// error messages (the file the records came from).
@@ -208,7 +240,12 @@ impl Fabric {
                 }
             };
             if let Some(prev) = grain_index.insert(g.id, i) {
-                let prev_line = sources.grain_lines.get(prev).map(|l| format!(" (first on line {l})")).unwrap_or_default();
+                // A table without lines (HDF5): the rows, counted from 0 as in h5py.
+                let prev_line = match (sources.grain_lines.get(prev), line) {
+                    (Some(l), _) => format!(" (first on line {l})"),
+                    (None, None) => format!(" (rows {prev} and {i} of the table, from 0)"),
+                    (None, Some(_)) => String::new(),
+                };
                 return Err(err(InputErrorKind::Duplicate, "grain", format!("grain {} appears twice{prev_line}: grain ids must be unique", g.id)));
             }
             if g.id.0 < 0 {
@@ -234,7 +271,17 @@ impl Fabric {
         let mut names = HashMap::new();
         let mut bounds = boundaries;
         for (i, b) in bounds.iter_mut().enumerate() {
-            let e = |kind, msg: String| InputError::new(kind, bfile, msg).in_column(format!("boundary '{}'", b.name));
+            // The line: of the key in the boundary's `[[boundary]]` block where the file is TOML
+            // (boundaries.toml, a manifest), found only on error.
+            let occurrence = names.contains_key(&b.name) as usize;
+            let e = |kind, msg: String| {
+                let key = ["normal", "total_force", "area"].into_iter().find(|k| msg.starts_with(k));
+                let err = InputError::new(kind, bfile, msg).in_column(format!("boundary '{}'", b.name));
+                match boundary_line(bfile, &b.name, occurrence, key) {
+                    Some(l) => err.at_line(l),
+                    None => err,
+                }
+            };
             if b.name.is_empty() {
                 return Err(InputError::new(InputErrorKind::Value, bfile, "a boundary has an empty name"));
             }
@@ -265,7 +312,8 @@ impl Fabric {
         }
         let mut seen = HashMap::with_capacity(contacts.len());
         let mut out = Vec::with_capacity(contacts.len());
-        for c in contacts {
+        let mut seen_row: HashMap<ContactId, usize> = HashMap::new();
+        for (row, c) in contacts.into_iter().enumerate() {
             let err = |kind, col: &str, msg: String| {
                 let e = InputError::new(kind, cfile, msg).in_column(col);
                 match c.line {
@@ -273,8 +321,13 @@ impl Fabric {
                     None => e,
                 }
             };
+            let prev_row = seen_row.insert(c.id, row);
             if let Some(prev) = seen.insert(c.id, c.line) {
-                let prev = prev.map(|l| format!(" (first on line {l})")).unwrap_or_default();
+                let prev = match (prev, prev_row) {
+                    (Some(l), _) => format!(" (first on line {l})"),
+                    (None, Some(r)) if c.line.is_none() => format!(" (rows {r} and {row} of the table, from 0)"),
+                    _ => String::new(),
+                };
                 return Err(err(InputErrorKind::Duplicate, "contact", format!("contact {} appears twice{prev}: contact ids must be unique", c.id)));
             }
             let a = *grain_index.get(&c.grain_a).ok_or_else(|| {

@@ -843,4 +843,24 @@ mod tests {
         let e = read_boundaries(&b, Dim::Three, &InputUnits::default()).unwrap_err();
         assert!(e.to_string().contains("expected 3"), "{e}");
     }
+
+    /// The checks of a fabric's boundaries (unit normal, unique names, positive area) name the
+    /// line in the boundaries file: of the key, or of the second `name` of a repeated one.
+    #[test]
+    fn boundary_semantic_errors_have_lines() {
+        let d = tempfile::tempdir().unwrap();
+        let base = "# walls\n[[boundary]]\nname = \"bottom\"\nnormal = [0, 0, -1]\n\n[[boundary]]\nname = \"top\"  # the platen\nsmooth = true\nnormal = [0, 0, 1]\narea = 4.0\n";
+        for (edit, line, needle) in [
+            (("normal = [0, 0, 1]", "normal = [0, 0, 2]"), 9, "normal has length 2"),
+            (("area = 4.0", "area = -4.0"), 10, "area -4 must be positive"),
+            (("name = \"top\"", "name = \"bottom\""), 7, "boundary 'bottom' is declared twice"),
+        ] {
+            let b = write(d.path(), "b.toml", &base.replace(edit.0, edit.1));
+            let bounds = read_boundaries(&b, Dim::Three, &InputUnits::default()).unwrap();
+            let sources = FabricSources { boundaries: b.clone(), ..FabricSources::generated() };
+            let e = Fabric::new(Dim::Three, Vec::new(), Vec::new(), bounds, &sources).unwrap_err();
+            assert_eq!(e.line, Some(line), "{e}");
+            assert!(e.to_string().starts_with(&format!("{}:{line}:", b.display())) && e.to_string().contains(needle), "{e}");
+        }
+    }
 }

@@ -1518,13 +1518,46 @@ fn histogram_figure(
     fig
 }
 
+/// The χ² rule's threshold on the misfit axis, `chi2inv(1 − α, dof)/dof · max(1, (κ̂/κ)²)`, for
+/// the most common `grain_dof` of the increment, with that dof. The misfit is χ²/dof at the
+/// written κ (`noise_scale`), and a grain is flagged at κ_f² = max(κ², κ̂²) (κ̂ the written
+/// `noise_scale_estimate`: with stated stds κ = 1 and the stated noise is a floor; otherwise
+/// κ = κ̂) — docs/diagnostics.md. `None` for another rule, or without α, the dofs or the scales.
+fn chi2_misfit_threshold(rule: &str, inc: &IncrementRecord) -> Option<(f64, usize)> {
+    let rest = &rule[rule.find("chi2inv(1 -")? + "chi2inv(1 -".len()..];
+    let alpha: f64 = rest[..rest.find(',')?].trim().parse().ok()?;
+    if !(alpha > 0.0 && alpha < 1.0) {
+        return None;
+    }
+    let mut counts: std::collections::BTreeMap<usize, usize> = std::collections::BTreeMap::new();
+    for g in &inc.grains {
+        if let Some(&d) = g.extra.get("grain_dof") {
+            if d.is_finite() && d >= 1.0 {
+                *counts.entry(d as usize).or_default() += 1;
+            }
+        }
+    }
+    // The most common dof; on a tie the larger (the full one of a well-contacted grain).
+    let (&dof, _) = counts.iter().max_by_key(|&(&d, &n)| (n, d))?;
+    let kappa = *inc.extra.get("noise_scale")?;
+    let estimate = *inc.extra.get("noise_scale_estimate")?;
+    if !(kappa > 0.0 && kappa.is_finite() && estimate.is_finite()) {
+        return None;
+    }
+    let ratio = (estimate / kappa).powi(2).max(1.0);
+    let t = crate::diagnostics::stats::chi2_quantile(dof as f64, 1.0 - alpha) / dof as f64 * ratio;
+    t.is_finite().then_some((t, dof))
+}
+
 fn misfit_figure(results: &ResultsFile, inc: &IncrementRecord) -> Figure {
     let vals: Vec<f64> = inc.grains.iter().filter_map(|g| g.misfit).collect();
     let nflag = inc.grains.iter().filter(|g| g.flagged == Some(true)).count();
     let rule = &results.meta.flag_rule;
     let marks: Vec<(f64, Rgb, String)> = rule_threshold(rule)
-        .map(|t| vec![(t, RED, format!("threshold {}", sig(t)))])
-        .unwrap_or_default();
+        .map(|t| (t, RED, format!("threshold {}", sig(t))))
+        .or_else(|| chi2_misfit_threshold(rule, inc).map(|(t, dof)| (t, RED, format!("threshold {} (dof {dof})", sig(t)))))
+        .into_iter()
+        .collect();
     let subtitle = if rule.is_empty() {
         format!("{} grains with a misfit; no flag rule in the file", vals.iter().filter(|v| v.is_finite()).count())
     } else {
@@ -1542,14 +1575,26 @@ fn misfit_figure(results: &ResultsFile, inc: &IncrementRecord) -> Figure {
     )
 }
 
+/// The compressive grain–grain normal forces of `inc` (the contacts of the network statistics'
+/// `mean_normal_force`, docs/diagnostics.md), and the number of solved normal forces in all.
+fn compressive_normal_forces(inc: &IncrementRecord) -> (Vec<f64>, usize) {
+    let solved: Vec<(bool, f64)> =
+        inc.contacts.iter().filter_map(|c| c.normal_force.filter(|v| v.is_finite()).map(|f| (c.key.grain_b.is_some(), f))).collect();
+    (solved.iter().filter(|&&(gg, f)| gg && f > 0.0).map(|&(_, f)| f).collect(), solved.len())
+}
+
 fn normal_force_figure(inc: &IncrementRecord) -> Figure {
-    let fns: Vec<f64> = inc.contacts.iter().filter_map(|c| c.normal_force).filter(|v| v.is_finite()).collect();
+    let (fns, solved) = compressive_normal_forces(inc);
     let mean = if fns.is_empty() { f64::NAN } else { fns.iter().sum::<f64>() / fns.len() as f64 };
     let (vals, sub, marks) = if mean.is_finite() && mean > 0.0 {
         let (mf, mu) = si_scale(mean, "N");
         (
             fns.iter().map(|v| v / mean).collect::<Vec<_>>(),
-            format!("{} contacts, mean normal force ⟨fn⟩ = {} {mu}", fns.len(), sig(mean / mf)),
+            format!(
+                "{} compressive grain–grain contacts (of {solved} solved; as mean_normal_force), mean normal force ⟨fn⟩ = {} {mu}",
+                fns.len(),
+                sig(mean / mf)
+            ),
             vec![(1.0, RED, "mean".to_string())],
         )
     } else {
@@ -1611,6 +1656,50 @@ mod tests {
         assert_eq!(rule_threshold("median/MAD > 3.5"), Some(3.5));
         assert_eq!(rule_threshold("chi-square quantile 0.999"), None);
         assert_eq!(rule_threshold(""), None);
+    }
+
+    #[test]
+    fn the_normal_force_histogram_takes_the_contacts_of_mean_normal_force() {
+        use crate::output::netcdf::{ContactKey, ContactRecordOut};
+        let mut inc = IncrementRecord::new(1);
+        let n = Vec3::new(0.0, 0.0, 1.0);
+        // fn = −f·n: 2 and 4 N compressive grain–grain, −1 N tensile, 9 N on a wall.
+        for (key, fz) in [
+            (ContactKey::grains(1, 2), -2.0),
+            (ContactKey::grains(1, 3), -4.0),
+            (ContactKey::grains(2, 3), 1.0),
+            (ContactKey::boundary(1, "zmin"), -9.0),
+        ] {
+            inc.contacts.push(ContactRecordOut::new(key, Vec3::zeros(), Some(n), Some(Vec3::new(0.0, 0.0, fz)), None));
+        }
+        let (fns, solved) = compressive_normal_forces(&inc);
+        assert_eq!((fns, solved), (vec![2.0, 4.0], 4));
+    }
+
+    #[test]
+    fn chi2_threshold_on_the_misfit_axis() {
+        let rule = "chi2 > chi2inv(1 - 1e-3, dof) of the standardised stress misfit (noise: stated)";
+        let mut inc = IncrementRecord::new(1);
+        // Four grains of 6 dof, one of 3: the threshold is that of 6 dof.
+        for (i, dof) in [6.0, 6.0, 3.0, 6.0, 6.0].into_iter().enumerate() {
+            let mut g = GrainRecord::new(i as i64, Vec3::zeros(), 1e-9);
+            g.extra.insert("grain_dof".into(), dof);
+            inc.grains.push(g);
+        }
+        assert_eq!(chi2_misfit_threshold(rule, &inc), None, "no noise scales: no threshold");
+        inc.extra.insert("noise_scale".into(), 1.0);
+        inc.extra.insert("noise_scale_estimate".into(), 0.5);
+        // chi2inv(0.999, 6) = 22.4577 (tables): the stated noise is the floor.
+        let (t, dof) = chi2_misfit_threshold(rule, &inc).unwrap();
+        assert_eq!(dof, 6);
+        assert!((t - 22.4577 / 6.0).abs() < 1e-4, "{t}");
+        // A robust estimate above the stated noise raises the flags' threshold by (κ̂/κ)².
+        inc.extra.insert("noise_scale_estimate".into(), 2.0);
+        assert!((chi2_misfit_threshold(rule, &inc).unwrap().0 - 4.0 * 22.4577 / 6.0).abs() < 1e-3);
+        // Reported at the robust scale (κ = κ̂): no factor.
+        inc.extra.insert("noise_scale".into(), 2.0);
+        assert!((chi2_misfit_threshold(rule, &inc).unwrap().0 - 22.4577 / 6.0).abs() < 1e-4);
+        assert_eq!(chi2_misfit_threshold("grain_misfit > 3 (robust z-score)", &inc), None);
     }
 
     #[test]

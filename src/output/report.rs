@@ -10,7 +10,6 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::diagnostics::relative_difference;
 use crate::output::netcdf::{ExtraKind, IncrementRecord, ResultsFile};
 use crate::tensor::Mat3;
 
@@ -193,20 +192,10 @@ pub fn build_report(results: &ResultsFile, source: &Path, increment: Option<i64>
 fn increment_report(results: &ResultsFile, inc: &IncrementRecord) -> IncrementReport {
     let d = results.dim;
     // In 2D the z row and column are not stored (read back as 0): compare the stored block only.
-    let block = |m: &Mat3| {
-        let mut b = *m;
-        if d == 2 {
-            for k in 0..3 {
-                b[(2, k)] = 0.0;
-                b[(k, 2)] = 0.0;
-            }
-        }
-        b
-    };
+    let block = |m: &Mat3| crate::diagnostics::stored_block(m, d);
     let (mea, rec) = (block(&inc.macro_stress_measured), block(&inc.macro_stress_reconstructed));
     let app = inc.macro_stress_applied.as_ref().map(block);
-    let ok = |a: &Mat3| a.iter().all(|v| v.is_finite());
-    let rel = |a: &Mat3, b: &Mat3| if ok(a) { relative_difference(a, b).filter(|v| v.is_finite()) } else { None };
+    let diffs = crate::diagnostics::macro_differences(&inc.macro_stress_measured, &inc.macro_stress_reconstructed, inc.macro_stress_applied.as_ref(), d);
     let macro_stress = MacroStress {
         components: if d == 2 { vec!["xx", "yy", "xy"] } else { vec!["xx", "yy", "zz", "yz", "xz", "xy"] }
             .into_iter()
@@ -215,9 +204,9 @@ fn increment_report(results: &ResultsFile, inc: &IncrementRecord) -> IncrementRe
         measured: voigt(&mea, d),
         reconstructed: voigt(&rec, d),
         applied: app.as_ref().map(|a| voigt(a, d)),
-        reconstructed_vs_measured: rel(&rec, &mea),
-        reconstructed_vs_applied: app.as_ref().and_then(|a| rel(&rec, a)),
-        measured_vs_applied: app.as_ref().and_then(|a| rel(&mea, a)),
+        reconstructed_vs_measured: diffs[0],
+        reconstructed_vs_applied: diffs[1],
+        measured_vs_applied: diffs[2],
     };
     let extra = results
         .meta

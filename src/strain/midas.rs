@@ -25,6 +25,7 @@ pub fn read_midas(path: &Path, _options: &ReadOptions) -> Result<Vec<Diffraction
     let mut header: Option<(HashMap<String, usize>, usize, usize)> = None; // columns, count, line
     let mut last_pct: Option<(usize, &str)> = None;
     let mut out = Vec::new();
+    let mut seen: HashMap<i64, usize> = HashMap::new();
     for (i, raw) in text.lines().enumerate() {
         let line = i + 1;
         let t = raw.trim_end_matches(['\r', '\n']);
@@ -64,6 +65,11 @@ pub fn read_midas(path: &Path, _options: &ReadOptions) -> Result<Vec<Diffraction
         }
         let get = |c: &str| number(path, line, c, fields[cols[c]]);
         let id = integer(path, line, "GrainID", fields[cols["GrainID"]])?;
+        if let Some(prev) = seen.insert(id, line) {
+            return Err(InputError::new(InputErrorKind::Duplicate, path, format!("grain {id} appears twice (first on line {prev})"))
+                .at_line(line)
+                .in_column("GrainID"));
+        }
         let mut o = [0.0; 9];
         let mut e = [0.0; 9];
         for k in 0..9 {

@@ -381,8 +381,14 @@ fn midas_strain_scaling_and_malformed() {
         let e = read_midas(&p, &ReadOptions::default()).unwrap_err();
         assert_located(&e, &p, at, needle);
     }
-    // No header at all.
+    // A grain id twice (row 11 a copy of row 10): an error at the second, naming the first.
     let text = std::fs::read_to_string(&src).unwrap();
+    let row10 = text.lines().nth(9).unwrap().to_string();
+    let (_d, p) = temp_file("Grains.csv", &edit_line(&src, 11, |_| row10.clone()));
+    let e = read_midas(&p, &ReadOptions::default()).unwrap_err();
+    assert_located(&e, &p, 11, "appears twice (first on line 10)");
+    assert_eq!(e.column.as_deref(), Some("GrainID"), "{e}");
+    // No header at all.
     let body: String = text.lines().filter(|l| !l.starts_with('%')).map(|l| format!("{l}\n")).collect();
     let (_d, p) = temp_file("Grains.csv", &body);
     assert_located(&read_midas(&p, &ReadOptions::default()).unwrap_err(), &p, 1, "missing header");

@@ -266,12 +266,24 @@ fn a_killed_run_leaves_no_results_file_and_resume_completes_it() {
         assert!(now >= done + wait && now < 101, "round {round}: {now} checkpoints after {done}");
         done = now;
     }
+    // One checkpoint damaged on disk (cut to half its size): not used, its increment computed
+    // again, with a warning naming it.
+    let damaged = std::fs::read_dir(&parts)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "nc"))
+        .min()
+        .unwrap();
+    let bytes = std::fs::read(&damaged).unwrap();
+    std::fs::write(&damaged, &bytes[..bytes.len() / 2]).unwrap();
     let o = run(d, &["run", "campaign.toml", "-o", "results.nc", "--resume", "--summary", "s.json"]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("(resumed)"), "{}", text(&o));
+    let warning = format!("warning: checkpoint not used, its increment is computed again: results.nc.parts/{}: ", damaged.file_name().unwrap().to_str().unwrap());
+    assert!(text(&o).contains(&warning), "{}", text(&o));
     let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("s.json")).unwrap()).unwrap();
     let reused = js.as_array().unwrap().iter().filter(|r| r["reused"] == true).count();
-    assert_eq!(reused, done, "every complete checkpoint is reused");
+    assert_eq!(reused, done - 1, "every complete checkpoint but the damaged one is reused");
     let resumed = read_results(&d.join("results.nc")).unwrap();
     assert_eq!(resumed.increments.len(), 101);
     assert!(!parts.exists());
@@ -284,6 +296,14 @@ fn a_killed_run_leaves_no_results_file_and_resume_completes_it() {
     let o = run(d, &["run", "campaign.toml", "-o", "results.nc", "--resume", "--method", "equilibrium", "-q"]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(text(&o).contains("results.nc: cannot resume"), "{}", text(&o));
+
+    // A damaged output is not replaced by --resume: the user's file, refused with exit 2.
+    let bytes = std::fs::read(d.join("fresh.nc")).unwrap();
+    std::fs::write(d.join("fresh.nc"), &bytes[..bytes.len() / 2]).unwrap();
+    let o = run(d, &["run", "campaign.toml", "-o", "fresh.nc", "--resume", "-q"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("fresh.nc") && text(&o).contains("--resume cannot reuse it"), "{}", text(&o));
+    assert_eq!(std::fs::read(d.join("fresh.nc")).unwrap().len(), bytes.len() / 2, "left as it was");
 }
 
 #[test]
@@ -365,6 +385,27 @@ fn flag_outliers_and_force_std_reach_the_results_file() {
         den += truth[&c.key].norm_squared();
     }
     assert!((num / den).sqrt() < 0.1, "force error after the re-solve {}", (num / den).sqrt());
+    // The relative differences of the macroscopic stresses, as `report` computes them (2D: the
+    // in-plane block).
+    let diffs = grainforce::diagnostics::macro_differences(&inc.macro_stress_measured, &inc.macro_stress_reconstructed, inc.macro_stress_applied.as_ref(), 2);
+    for (name, want) in ["macro_difference_reconstructed_measured", "macro_difference_reconstructed_applied", "macro_difference_measured_applied"].iter().zip(diffs) {
+        let want = want.expect("all three stresses known");
+        assert!(want > 0.0 && want < 0.2, "{name} = {want}");
+        assert_eq!(inc.extra.get(*name), Some(&want), "{name}");
+    }
+
+    // The same from the manifest's [diagnostics] keys, without the options.
+    let mut toml = std::fs::read_to_string(d.join("campaign.toml")).unwrap();
+    toml += "\n[diagnostics]\nflag_outliers = true\nforce_std = true\n";
+    std::fs::write(d.join("campaign.toml"), toml).unwrap();
+    let o = run(d, &["run", "campaign.toml", "-o", "m.nc", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let m = read_results(&d.join("m.nc")).unwrap();
+    let mi = &m.increments[0];
+    assert_eq!(mi.n_flagged, inc.n_flagged);
+    for (a, b) in mi.contacts.iter().zip(&inc.contacts) {
+        assert_eq!(a.force_std, b.force_std, "contact_force_std from [diagnostics] force_std = true");
+    }
 }
 
 #[test]
@@ -498,4 +539,24 @@ fn the_output_written_during_the_run_holds_what_the_records_written_at_once_hold
     assert!(got.same_data(&expected), "the output written at the end differs from the records written at once");
     let leftovers: Vec<_> = walk(d).into_iter().filter(|p| p.to_string_lossy().ends_with(".tmp")).collect();
     assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}
+
+#[test]
+fn an_output_in_a_missing_directory_is_refused_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    write_campaign(d, Dim::Two, 40, &loads(Dim::Two, 1), "");
+    std::fs::write(d.join("a_file"), "").unwrap();
+    for (args, parent) in [
+        (vec!["run", "campaign.toml", "-o", "missing/results.nc"], "missing"),
+        (vec!["run", "campaign.toml", "-o", "a_file/results.nc"], "a_file"),
+        (vec!["merge", "p1.nc", "p2.nc", "-o", "missing/merged.nc"], "missing"),
+        (vec!["stress", "grains.out", "--format", "hexrd", "--material", "m.toml", "-o", "missing/stress.csv"], "missing"),
+    ] {
+        let o = run(d, &args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", text(&o));
+        let why = if parent == "a_file" { "is not a directory" } else { "does not exist" };
+        assert!(text(&o).contains(&format!("error: {parent}: the directory of the output (-o {}) {why}", args[args.len() - 1])), "{args:?}: {}", text(&o));
+    }
+    assert!(!d.join("missing").exists());
 }

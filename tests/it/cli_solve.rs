@@ -239,3 +239,31 @@ fn synth_in_2d_with_the_defaults_then_solve_recovers_the_forces() {
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("give 2 principal stresses"));
 }
+
+/// A conic solve of contacts without normals is bad input (exit 2), naming what to add.
+#[test]
+fn a_conic_solve_without_contact_normals_is_exit_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = bin().args(["synth", "--grains", "30", "-q", "-o"]).arg(d).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // Drop the nx, ny, nz columns (the last three).
+    let text = std::fs::read_to_string(d.join("contacts.csv")).unwrap();
+    let stripped: String = text
+        .lines()
+        .map(|l| if l.starts_with('#') { l.to_string() } else { l.split(',').take(6).collect::<Vec<_>>().join(",") })
+        .map(|l| l + "\n")
+        .collect();
+    assert!(stripped.contains("\ncontact,grain_a,grain_b,x,y,z\n"), "{stripped}");
+    std::fs::write(d.join("contacts.csv"), stripped).unwrap();
+    let out = bin()
+        .current_dir(d)
+        .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "--boundaries", "boundaries.toml"])
+        .args(["--method", "conic", "--friction", "0.5", "-q", "-o", "f.csv"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("the conic solve needs contact normals") && err.contains("give nx,ny(,nz) in contacts.csv"), "{err}");
+    assert!(!d.join("f.csv").exists());
+}

@@ -195,7 +195,7 @@ pub(crate) fn probe(path: &Path) -> Result<(), NetcdfError> {
     let stderr = reader.join().unwrap_or_default();
     let Some(status) = status else {
         return Err(damaged(format!(
-            "the netCDF library did not finish reading it in {:.0} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
+            "the netCDF library did not finish reading it in {:.1} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
             timeout.as_secs_f64()
         )));
     };

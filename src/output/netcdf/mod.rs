@@ -239,6 +239,33 @@ impl ContactKey {
     }
 }
 
+impl ContactKey {
+    /// The same grain–grain contact seen from the other grain (`None` for a boundary contact).
+    pub fn reversed(&self) -> Option<ContactKey> {
+        self.grain_b.map(|b| ContactKey::grains(b, self.grain_a))
+    }
+}
+
+/// Makes a sorted, deduplicated union of contact keys hold each grain–grain contact once: where a
+/// pair is listed both ways (a fabric whose contacts table lists it as `5,3` in one increment and
+/// `3,5` in another, or two parts of a merge), the key with `grain_a < grain_b` is kept and the
+/// records under the other are written flipped ([`ContactRecordOut::flipped`]). A pair listed one
+/// way only keeps its orientation.
+pub(crate) fn one_way(contacts: &mut Vec<ContactKey>) {
+    // Sorted: the reversed key is found by bisection, without a second copy of the keys.
+    let drop: Vec<bool> = contacts
+        .iter()
+        .map(|k| k.grain_b.is_some_and(|b| b < k.grain_a) && k.reversed().is_some_and(|r| contacts.binary_search(&r).is_ok()))
+        .collect();
+    if drop.iter().any(|&d| d) {
+        let mut i = 0;
+        contacts.retain(|_| {
+            i += 1;
+            !drop[i - 1]
+        });
+    }
+}
+
 impl PartialOrd for ContactKey {
     fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
         Some(self.cmp(other))
@@ -439,6 +466,18 @@ impl ContactRecordOut {
 }
 
 impl ContactRecordOut {
+    /// The same contact seen from the other grain: key reversed, force and normal negated (the
+    /// force on the other grain, Newton's third law); point, area, fn, ft, stds and extras kept.
+    /// A boundary contact is returned as it is.
+    pub fn flipped(mut self) -> Self {
+        if let Some(r) = self.key.reversed() {
+            self.key = r;
+            self.force = self.force.map(|f| -f);
+            self.normal = self.normal.map(|n| -n);
+        }
+        self
+    }
+
     /// The record of `contact` of `fabric` with the solved `force` (on `grain_a`, N) and its
     /// standard deviations: point, area and normal from the fabric (a boundary contact without a
     /// normal of its own takes the boundary's, as [`Fabric::normal`](crate::fabric::Fabric::normal)
@@ -690,6 +729,28 @@ impl ResultsFile {
         self.grain_ids.dedup();
         self.contacts.sort();
         self.contacts.dedup();
+        // A pair listed both ways: one contact, its records under the other key flipped.
+        let n = self.contacts.len();
+        one_way(&mut self.contacts);
+        if self.contacts.len() < n {
+            for inc in &mut self.increments {
+                let mut flipped = false;
+                for c in std::mem::take(&mut inc.contacts) {
+                    if self.contacts.binary_search(&c.key).is_err() {
+                        flipped = true;
+                        inc.contacts.push(c.flipped());
+                    } else {
+                        inc.contacts.push(c);
+                    }
+                }
+                if flipped {
+                    inc.contacts.sort_by(|a, b| a.key.cmp(&b.key));
+                    if let Some(w) = inc.contacts.windows(2).find(|w| w[0].key == w[1].key) {
+                        return Err(invalid(gen, format!("increment {}: contact {} appears twice (listed both ways)", inc.id, w[0].key)));
+                    }
+                }
+            }
+        }
         Ok(())
     }
 

@@ -116,6 +116,7 @@ fn sort_union(grain_ids: &mut Vec<i64>, contacts: &mut Vec<ContactKey>) {
     grain_ids.dedup();
     contacts.sort();
     contacts.dedup();
+    super::one_way(contacts);
 }
 
 /// Reads the increments of `sources`, one at a time, into a new results file at `path` with the

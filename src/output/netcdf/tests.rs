@@ -524,6 +524,40 @@ fn checkpoints(dir: &tempfile::TempDir, dim: usize, ks: &[i64]) -> Vec<Increment
         .collect()
 }
 
+/// A contact listed as 3-4 in one increment and 4-3 in another (another segmentation's order) is
+/// one contact, 3-4, the 4-3 records flipped: force and normal negated, the rest kept. In memory,
+/// and in the streamed write from files that each hold one orientation.
+#[test]
+fn a_pair_listed_both_ways_is_one_contact() {
+    for dim in [3, 2] {
+        let dir = tempfile::tempdir().unwrap();
+        let straight = sample(dim, &[0, 1]);
+        let mut reversed = increment(1, dim);
+        let at = reversed.contacts.iter().position(|c| c.key == ContactKey::grains(3, 4)).unwrap();
+        let c = reversed.contacts[at].clone().flipped();
+        assert_eq!(c.key, ContactKey::grains(4, 3));
+        assert_eq!(c.force.map(|f| -f), reversed.contacts[at].force);
+        assert_eq!((c.normal_force, c.tangential_force), (reversed.contacts[at].normal_force, reversed.contacts[at].tangential_force));
+        reversed.contacts[at] = c;
+        // Listed one way only, it keeps that way.
+        let alone = ResultsFile::from_increments(meta(), dim, vec![reversed.clone()]).unwrap();
+        assert!(alone.contacts.contains(&ContactKey::grains(4, 3)) && !alone.contacts.contains(&ContactKey::grains(3, 4)));
+        // Both ways: one contact, as if listed 3-4 throughout.
+        let both = ResultsFile::from_increments(meta(), dim, vec![increment(0, dim), reversed.clone()]).unwrap();
+        assert!(both.same_content(&straight), "{dim}D in memory");
+        let whole = tmp(&dir, "whole.nc");
+        write_results(&whole, &straight).unwrap();
+        let (p0, p1) = (tmp(&dir, "p0.nc"), tmp(&dir, "p1.nc"));
+        write_results(&p0, &sample(dim, &[0])).unwrap();
+        write_results(&p1, &alone).unwrap();
+        let id = |k: i64| increment(k, dim).id;
+        let sources = vec![IncrementSource { id: id(0), path: p0, position: 0 }, IncrementSource { id: id(1), path: p1, position: 0 }];
+        let streamed = tmp(&dir, "streamed.nc");
+        write_results_from(&streamed, &straight.meta, dim, &sources).unwrap();
+        assert_same_file_content(&whole, &streamed);
+    }
+}
+
 #[test]
 fn streamed_file_equals_the_file_written_from_memory() {
     for dim in [3, 2] {
@@ -836,7 +870,9 @@ fn schema() -> Vec<(String, String, Vec<String>, String)> {
             in_vars = true;
             continue;
         }
-        if t.starts_with("//") && t.contains("global attributes") {
+        // The extras `grainforce run` declares are listed after the built-in variables
+        // (checked by campaign::run's tests), the global attributes last.
+        if t.starts_with("//") && (t.contains("global attributes") || t.contains("The extra variables of `grainforce run`")) {
             in_vars = false;
         }
         if !in_vars || t.is_empty() || t.starts_with("//") {

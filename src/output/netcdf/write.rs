@@ -149,6 +149,9 @@ pub(crate) const CHECKPOINT_BOUNDARY_INDEX: &str = "contact_boundary_index";
 pub(super) struct Positions {
     pub(super) grains: Vec<usize>,
     pub(super) contacts: Vec<usize>,
+    /// Per contact record, whether the union holds it the other way round ([`super::one_way`]):
+    /// its force and normal are then written negated. Empty: none is.
+    pub(super) flipped: Vec<bool>,
 }
 
 /// The position in `layout` (strictly increasing) of each of `keys`, found by one merge walk
@@ -392,13 +395,36 @@ pub(super) fn locate_increment(
             invalid(path, format!("increment {}: grain {g} {}", inc.id, if twice { "appears twice" } else { "is not in grain_ids" }))
         })?,
     };
-    let contacts = match merge_positions(contacts, inc.contacts.iter().map(|c| &c.key)) {
-        Some(p) => p,
-        None => hashed_positions(contacts, inc.contacts.iter().map(|c| &c.key)).map_err(|(c, twice)| {
+    let (contacts, flipped) = match merge_positions(contacts, inc.contacts.iter().map(|c| &c.key)) {
+        Some(p) => (p, Vec::new()),
+        None => oriented_positions(contacts, inc.contacts.iter().map(|c| &c.key)).map_err(|(c, twice)| {
             invalid(path, format!("increment {}: contact {c} {}", inc.id, if twice { "appears twice" } else { "is not in contacts" }))
         })?,
     };
-    Ok(Positions { grains, contacts })
+    Ok(Positions { grains, contacts, flipped })
+}
+
+/// [`hashed_positions`] for contact keys, where a grain–grain key absent from `union` may be
+/// there reversed ([`super::one_way`]): the positions, and which records are held reversed.
+fn oriented_positions<'k>(union: &[ContactKey], keys: impl Iterator<Item = &'k ContactKey>) -> Result<(Vec<usize>, Vec<bool>), (ContactKey, bool)> {
+    let at: HashMap<&ContactKey, usize> = union.iter().enumerate().map(|(i, k)| (k, i)).collect();
+    let mut seen = HashSet::new();
+    let (mut out, mut flipped) = (Vec::new(), Vec::new());
+    for k in keys {
+        let (p, flip) = match at.get(k) {
+            Some(&p) => (p, false),
+            None => match k.reversed().and_then(|r| at.get(&r).copied()) {
+                Some(p) => (p, true),
+                None => return Err((k.clone(), false)),
+            },
+        };
+        if !seen.insert(p) {
+            return Err((k.clone(), true));
+        }
+        out.push(p);
+        flipped.push(flip);
+    }
+    Ok((out, flipped))
 }
 
 /// Where each of `keys` is in `union`, by hashing (records out of canonical order); the key at
@@ -1013,13 +1039,16 @@ impl Writer<'_> {
         let mut area = vec![f64::NAN; nk];
         let mut fnorm = vec![f64::NAN; nk];
         let mut ftan = vec![f64::NAN; nk];
-        for (c, &p) in inc.contacts.iter().zip(&at.contacts) {
+        for (i, (c, &p)) in inc.contacts.iter().zip(&at.contacts).enumerate() {
             present[p] = 1;
             let s = p * d..(p + 1) * d;
+            // Held the other way round in the file: the force on, and normal from, the other grain.
+            let flip = at.flipped.get(i).copied().unwrap_or(false);
+            let signed = |v: Option<&Vec3>| v.map(|v| if flip { -v } else { *v });
             put_vec(&mut point[s.clone()], Some(&c.point));
-            put_vec(&mut normal[s.clone()], c.normal.as_ref());
+            put_vec(&mut normal[s.clone()], signed(c.normal.as_ref()).as_ref());
             area[p] = c.area.unwrap_or(f64::NAN);
-            put_vec(&mut force[s.clone()], c.force.as_ref());
+            put_vec(&mut force[s.clone()], signed(c.force.as_ref()).as_ref());
             put_vec(&mut fstd[s], c.force_std.as_ref());
             fnorm[p] = c.normal_force.unwrap_or(f64::NAN);
             ftan[p] = c.tangential_force.unwrap_or(f64::NAN);

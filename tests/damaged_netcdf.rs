@@ -1,0 +1,136 @@
+//! Damaged results files: every command that reads one fails with exit 2 and a message naming the
+//! file, and never panics, crashes or hangs (src/output/netcdf/guard.rs).
+//!
+//! `tests/data/damaged-netcdf/sound.nc` is the results file of `grainforce demo --grains 60
+//! --increments 2`. The damaged files are made from it by the byte edits below, found by random
+//! byte flips (docs/robustness.md): without the guard, reading the first makes the `netcdf` crate
+//! panic (`Netcdf(-107)` unwrapped), the second makes libhdf5 dereference a bad pointer (SIGSEGV)
+//! and the third makes glibc abort on a bad `free` (SIGABRT).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use grainforce::output::netcdf::{read_index, read_results, NetcdfError};
+
+/// Name, and (offset, new byte) edits of `sound.nc`.
+const DAMAGED: [(&str, &[(usize, u8)]); 3] =
+    [("panic", &[(5699, 0o235)]), ("sigsegv", &[(9593, 0o302)]), ("sigabrt", &[(9295, 0o46), (9480, 0o211)])];
+
+fn sound() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/damaged-netcdf/sound.nc")
+}
+
+/// Writes the damaged copies into `dir`; returns their paths, in the order of [`DAMAGED`].
+fn damaged(dir: &Path) -> Vec<PathBuf> {
+    let bytes = std::fs::read(sound()).unwrap();
+    DAMAGED
+        .iter()
+        .map(|(name, edits)| {
+            let mut b = bytes.clone();
+            for &(at, v) in *edits {
+                assert_ne!(b[at], v, "{name}: the edit at {at} changes the byte");
+                b[at] = v;
+            }
+            let p = dir.join(format!("{name}.nc"));
+            std::fs::write(&p, b).unwrap();
+            p
+        })
+        .collect()
+}
+
+fn grainforce(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_grainforce")).current_dir(dir).args(args).output().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn the_sound_file_reads() {
+    let r = read_results(&sound()).unwrap();
+    assert_eq!(r.increments.len(), 2);
+    let dir = tempfile::tempdir().unwrap();
+    let o = grainforce(dir.path(), &["report", sound().to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}
+
+/// The reproducers are what they claim: read in a process of its own without the child-process
+/// guard, the second and third kill it with a signal (if they stopped doing so, e.g. with a fixed
+/// libhdf5, this test says so and the guard's need should be looked at again).
+#[test]
+fn unguarded_the_damaged_files_crash_the_netcdf_stack() {
+    let dir = tempfile::tempdir().unwrap();
+    let files = damaged(dir.path());
+    // The hidden probe subcommand reads the file in-process, panics contained but crashes not.
+    let o = grainforce(dir.path(), &["probe-netcdf", files[0].to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("the netCDF library failed on it"), "{}", stderr(&o));
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        for (f, sig) in files[1..].iter().zip([11, 6]) {
+            let o = grainforce(dir.path(), &["probe-netcdf", f.to_str().unwrap()]);
+            assert_eq!(o.status.signal(), Some(sig), "{}: {:?} {}", f.display(), o.status, stderr(&o));
+        }
+    }
+}
+
+/// In a library (no child-process probe): the panic is an error naming the file.
+#[test]
+fn the_library_turns_the_crates_panic_into_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = &damaged(dir.path())[0];
+    for e in [read_results(p).map(|_| ()).unwrap_err(), read_index(p).map(|_| ()).unwrap_err()] {
+        assert!(matches!(e, NetcdfError::Damaged { .. }), "{e:?}");
+        let s = e.to_string();
+        assert!(s.starts_with(&p.display().to_string()) && s.contains("damaged file"), "{s}");
+    }
+}
+
+#[test]
+fn every_reader_command_reports_a_damaged_file_with_exit_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let sound = sound();
+    for f in damaged(d) {
+        let name = f.file_name().unwrap().to_str().unwrap().to_string();
+        let commands: Vec<Vec<&str>> = vec![
+            vec!["report", &name],
+            vec!["plot", &name, "-o", "figs"],
+            vec!["export-vtk", &name, "-o", "vtk"],
+            vec!["merge", sound.to_str().unwrap(), &name, "-o", "merged.nc"],
+        ];
+        for args in commands {
+            let o = grainforce(d, &args);
+            let err = stderr(&o);
+            assert_eq!(o.status.code(), Some(2), "{args:?}: {:?}\n{err}", o.status);
+            assert!(err.contains(&format!("{name}: damaged file")), "{args:?}: the error names the file: {err}");
+            assert!(!err.contains("panicked"), "{args:?}: {err}");
+            assert!(!d.join("merged.nc").exists(), "{args:?}: no output from a damaged part");
+        }
+    }
+}
+
+/// A probe past its timeout is reported as a hang, naming the setting that changes it: a named
+/// pipe that nobody writes stands in for a file that makes libhdf5 loop (reading it blocks for
+/// ever), and the reader never opens it in-process.
+#[cfg(unix)]
+#[test]
+fn a_probe_past_its_timeout_is_reported_as_a_hang() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("stuck.nc");
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let t = std::time::Instant::now();
+    let o = Command::new(env!("CARGO_BIN_EXE_grainforce"))
+        .current_dir(dir.path())
+        .env("GRAINFORCE_PROBE_TIMEOUT", "0.5")
+        .args(["report", "stuck.nc"])
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("stuck.nc: damaged file") && err.contains("did not finish reading it in"), "{err}");
+    assert!(err.contains("GRAINFORCE_PROBE_TIMEOUT"), "{err}");
+    assert!(t.elapsed().as_secs_f64() < 30.0, "the child was killed at the timeout");
+}
