@@ -3,5 +3,6 @@ use clap::Parser;
 
 fn main() {
     let args = grainforce::cli::Args::parse();
+    grainforce::cli::enable_netcdf_probe(&args);
     std::process::exit(grainforce::cli::run(args));
 }

@@ -53,6 +53,18 @@ fn the_sound_file_reads() {
     let dir = tempfile::tempdir().unwrap();
     let o = grainforce(dir.path(), &["report", sound().to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    // A name that looks like an option reaches the probe as a file; a timeout beyond any
+    // duration is "never", not a panic.
+    std::fs::copy(sound(), dir.path().join("-run1.nc")).unwrap();
+    let o = grainforce(dir.path(), &["report", "--", "-run1.nc"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let o = Command::new(env!("CARGO_BIN_EXE_grainforce"))
+        .current_dir(dir.path())
+        .env("GRAINFORCE_PROBE_TIMEOUT", "1e30")
+        .args(["report", "--", "-run1.nc"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
 }
 
 /// The reproducers are what they claim: read in a process of its own without the child-process

@@ -273,7 +273,8 @@ pub struct RunRow {
 impl RunRow {
     fn of_record(r: &IncrementRecord, reused: bool) -> RunRow {
         let ok = r.status == status::OK || r.status == status::RANK_DEFICIENT;
-        let rec = r.macro_stress_reconstructed;
+        // The file's values (add_macro_differences): absent (—, null) where the increment failed.
+        let extra = |name: &str| r.extra.get(name).copied().filter(|v| v.is_finite());
         RunRow {
             id: r.id,
             status: r.status,
@@ -284,8 +285,8 @@ impl RunRow {
             rank: (ok && r.rank >= 0 && r.n_unknowns > 0).then_some(r.rank as usize),
             condition: r.condition_estimate,
             relative_residual: r.relative_residual.is_finite().then_some(r.relative_residual),
-            macro_vs_applied: r.macro_stress_applied.as_ref().and_then(|a| diagnostics::relative_difference(&rec, a)),
-            macro_vs_measured: diagnostics::relative_difference(&rec, &r.macro_stress_measured),
+            macro_vs_applied: extra(MACRO_INCREMENT_VARIABLES[0].0),
+            macro_vs_measured: extra(MACRO_INCREMENT_VARIABLES[1].0),
             flagged: r.grains.iter().any(|g| g.flagged.is_some()).then_some(r.n_flagged as usize),
             reused,
         }
@@ -699,16 +700,23 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
             parts.sort();
             sources.extend(parts);
         }
-        for src in sources {
+        // Every file checked for damage first, several at a time (a child process each).
+        let checks = crate::output::netcdf::probe_each(&sources.iter().map(PathBuf::as_path).collect::<Vec<_>>());
+        for (src, check) in sources.into_iter().zip(checks) {
             // A checkpoint that cannot be read (damaged on disk, cut short, …) is not used: its
             // increment is computed again, and the checkpoint replaced. The existing output
             // cannot be read: an error (see `RunError::Resume`).
             let checkpoint = src.as_path() != output;
-            let unusable = |e: NetcdfError| format!("checkpoint not used, its increment is computed again: {e}");
-            let index = match read_index(&src) {
+            // Checkpoints are `increment_{id}.nc`, one increment each.
+            let id = src.file_stem().and_then(|s| s.to_str()).and_then(|s| s.strip_prefix("increment_")).and_then(|s| s.parse::<i64>().ok());
+            let unusable = |e: NetcdfError, done: &BTreeMap<i64, IncrementSource>| match id {
+                Some(id) if wanted.contains(&id) && !done.contains_key(&id) => format!("checkpoint not used, increment {id} is computed again: {e}"),
+                _ => format!("checkpoint not used: {e}"),
+            };
+            let index = match check.and_then(|()| read_index(&src)) {
                 Ok(ix) => ix,
                 Err(e) if checkpoint => {
-                    warnings.push(unusable(e));
+                    warnings.push(unusable(e, &done));
                     continue;
                 }
                 Err(error) => return Err(RunError::Resume { error }),
@@ -720,7 +728,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
                     let rec = match read_increment(&src, position) {
                         Ok(rec) => rec,
                         Err(e) if checkpoint => {
-                            warnings.push(unusable(e));
+                            warnings.push(unusable(e, &done));
                             continue;
                         }
                         Err(error) => return Err(RunError::Resume { error }),

@@ -758,15 +758,20 @@ pub struct ReportArgs {
     pub json: bool,
 }
 
-/// Runs the command; returns the process exit code.
-pub fn run(args: Args) -> i32 {
+/// Before [`run`] in the `grainforce` executable (only there: the probe re-invokes the running
+/// executable as `grainforce probe-netcdf`): every netCDF file is first read by a child process,
+/// since a damaged one may crash or hang the C library (`output::netcdf::guard`). Without the
+/// executable's path, no probe.
+pub fn enable_netcdf_probe(args: &Args) {
     if !matches!(args.command, Command::ProbeNetcdf(_)) {
-        // Every netCDF file is read by a child process first: a damaged one may crash or hang the
-        // C library (`output::netcdf::guard`). Without the executable's path, no probe.
         if let Ok(exe) = std::env::current_exe() {
             crate::output::netcdf::enable_probe(exe);
         }
     }
+}
+
+/// Runs the command; returns the process exit code.
+pub fn run(args: Args) -> i32 {
     let result = match args.command {
         Command::Run(a) => run::run(a),
         Command::Merge(a) => merge::run(a),

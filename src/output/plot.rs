@@ -1576,10 +1576,20 @@ fn misfit_figure(results: &ResultsFile, inc: &IncrementRecord) -> Figure {
 }
 
 /// The compressive grain–grain normal forces of `inc` (the contacts of the network statistics'
-/// `mean_normal_force`, docs/diagnostics.md), and the number of solved normal forces in all.
+/// `mean_normal_force`, docs/diagnostics.md: a contact without a normal takes the direction from
+/// grain_a's centroid to grain_b's, as there), and the number of solved contacts in all.
 fn compressive_normal_forces(inc: &IncrementRecord) -> (Vec<f64>, usize) {
+    let centroid: HashMap<i64, Vec3> = inc.grains.iter().map(|g| (g.id, g.centroid)).collect();
+    let normal_force = |c: &crate::output::netcdf::ContactRecordOut| -> Option<f64> {
+        if let Some(f) = c.normal_force {
+            return Some(f);
+        }
+        let (f, b) = (c.force?, c.key.grain_b?);
+        let n = (centroid.get(&b)? - centroid.get(&c.key.grain_a)?).try_normalize(0.0)?;
+        Some(-f.dot(&n))
+    };
     let solved: Vec<(bool, f64)> =
-        inc.contacts.iter().filter_map(|c| c.normal_force.filter(|v| v.is_finite()).map(|f| (c.key.grain_b.is_some(), f))).collect();
+        inc.contacts.iter().filter_map(|c| normal_force(c).filter(|v| v.is_finite()).map(|f| (c.key.grain_b.is_some(), f))).collect();
     (solved.iter().filter(|&&(gg, f)| gg && f > 0.0).map(|&(_, f)| f).collect(), solved.len())
 }
 
@@ -1674,6 +1684,13 @@ mod tests {
         }
         let (fns, solved) = compressive_normal_forces(&inc);
         assert_eq!((fns, solved), (vec![2.0, 4.0], 4));
+        // Without a normal: the centroid-to-centroid direction, here from grain 1 at 0 to grain 4
+        // at (0, 0, 2): fn = 3 N.
+        inc.grains.push(GrainRecord::new(1, Vec3::zeros(), 1e-9));
+        inc.grains.push(GrainRecord::new(4, Vec3::new(0.0, 0.0, 2.0), 1e-9));
+        inc.contacts.push(ContactRecordOut::new(ContactKey::grains(1, 4), Vec3::zeros(), None, Some(Vec3::new(0.0, 0.0, -3.0)), None));
+        let (fns, solved) = compressive_normal_forces(&inc);
+        assert_eq!((fns, solved), (vec![2.0, 4.0, 3.0], 5));
     }
 
     #[test]

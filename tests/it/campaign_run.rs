@@ -167,10 +167,18 @@ fn a_broken_increment_is_recorded_and_the_others_finish() {
     lines[data_line] = cells.join(",");
     std::fs::write(d.join("bad/stress.csv"), lines.join("\n") + "\n").unwrap();
 
-    let o = run(d, &["run", "campaign.toml", "-o", "results.nc"]);
+    let o = run(d, &["run", "campaign.toml", "-o", "results.nc", "--summary", "s.json"]);
     assert_eq!(o.status.code(), Some(1), "something failed: exit 1\n{}", text(&o));
     let all = text(&o);
     assert!(all.contains("2 of 4 increment(s) failed"), "{all}");
+    // What a failed increment does not have is —, and null in the summary, not NaN.
+    for id in ["10", "11"] {
+        let row = all.lines().find(|l| l.split_whitespace().next() == Some(id)).unwrap_or_else(|| panic!("row {id}: {all}"));
+        assert!(!row.contains("NaN") && row.contains('—'), "{row}");
+    }
+    let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("s.json")).unwrap()).unwrap();
+    assert!(js[0]["macro_vs_applied"].as_f64().is_some_and(|v| (0.0..0.5).contains(&v)), "{}", js[0]);
+    assert!(js[2]["macro_vs_applied"].is_null() && js[3]["macro_vs_measured"].is_null(), "{}", js[2]);
     assert!(all.contains("missing/stress.csv"), "the reason names the file: {all}");
     let r = read_results(&d.join("results.nc")).unwrap();
     assert_eq!(r.increment_ids(), vec![0, 1, 10, 11]);
@@ -279,7 +287,9 @@ fn a_killed_run_leaves_no_results_file_and_resume_completes_it() {
     let o = run(d, &["run", "campaign.toml", "-o", "results.nc", "--resume", "--summary", "s.json"]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("(resumed)"), "{}", text(&o));
-    let warning = format!("warning: checkpoint not used, its increment is computed again: results.nc.parts/{}: ", damaged.file_name().unwrap().to_str().unwrap());
+    let name = damaged.file_name().unwrap().to_str().unwrap();
+    let id = name.trim_start_matches("increment_").trim_end_matches(".nc");
+    let warning = format!("warning: checkpoint not used, increment {id} is computed again: results.nc.parts/{name}: ");
     assert!(text(&o).contains(&warning), "{}", text(&o));
     let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("s.json")).unwrap()).unwrap();
     let reused = js.as_array().unwrap().iter().filter(|r| r["reused"] == true).count();

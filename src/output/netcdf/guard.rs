@@ -132,9 +132,9 @@ pub fn probe_timeout(bytes: u64) -> Duration {
     let base = std::env::var(PROBE_TIMEOUT_ENV)
         .ok()
         .and_then(|s| s.trim().parse::<f64>().ok())
-        .filter(|s| s.is_finite() && *s > 0.0)
-        .map_or(PROBE_BASE_TIMEOUT, Duration::from_secs_f64);
-    base + Duration::from_secs_f64(bytes as f64 / PROBE_BYTES_PER_SECOND as f64)
+        .filter(|s| !s.is_nan() && *s > 0.0)
+        .map_or(PROBE_BASE_TIMEOUT, |s| Duration::try_from_secs_f64(s).unwrap_or(Duration::MAX));
+    base.saturating_add(Duration::from_secs_f64(bytes as f64 / PROBE_BYTES_PER_SECOND as f64))
 }
 
 /// Checks, in a child process, that reading `path` neither crashes nor hangs the netCDF stack
@@ -153,6 +153,7 @@ pub(crate) fn probe(path: &Path) -> Result<(), NetcdfError> {
     let damaged = |detail: String| NetcdfError::Damaged { path: path.to_path_buf(), detail };
     let Ok(mut child) = Command::new(exe)
         .arg(PROBE_SUBCOMMAND)
+        .arg("--") // a file named `-x.nc` is not an option
         .arg(path)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
@@ -161,14 +162,25 @@ pub(crate) fn probe(path: &Path) -> Result<(), NetcdfError> {
     else {
         return Ok(());
     };
-    // Read stderr while waiting: a child blocked on a full pipe would look like a hang.
+    // Read stderr to its end while waiting (a child blocked on a full pipe would look like a
+    // hang), keeping its last 64 KiB: the error is the last line.
     let mut pipe = child.stderr.take();
     let reader = std::thread::spawn(move || {
-        let mut s = String::new();
+        const KEEP: usize = 64 * 1024;
+        let mut kept: Vec<u8> = Vec::new();
         if let Some(p) = pipe.as_mut() {
-            let _ = p.take(64 * 1024).read_to_string(&mut s);
+            let mut buf = [0u8; 8192];
+            while let Ok(n) = p.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                kept.extend_from_slice(&buf[..n]);
+                if kept.len() > 2 * KEEP {
+                    kept.drain(..kept.len() - KEEP);
+                }
+            }
         }
-        s
+        String::from_utf8_lossy(&kept).into_owned()
     });
     let timeout = probe_timeout(s.0);
     let t0 = Instant::now();
@@ -226,6 +238,12 @@ pub(crate) fn probe(path: &Path) -> Result<(), NetcdfError> {
         .or_else(|| stderr.lines().rev().find(|l| !l.trim().is_empty()))
         .unwrap_or("")
         .trim();
+    // The child's own finding that the file is damaged (a contained panic) is that error here.
+    let prefix = format!("{}: damaged file: ", path.display());
+    if let Some(rest) = message.strip_prefix(&prefix) {
+        let detail = rest.split("; restore it from a copy").next().unwrap_or(rest);
+        return Err(damaged(detail.to_string()));
+    }
     match status.code() {
         Some(2) if !message.is_empty() => Err(NetcdfError::Probe { path: path.to_path_buf(), message: message.to_string() }),
         code => Err(damaged(format!(
@@ -234,6 +252,21 @@ pub(crate) fn probe(path: &Path) -> Result<(), NetcdfError> {
             if message.is_empty() { String::new() } else { format!(": {message}") }
         ))),
     }
+}
+
+/// [`probe`] of each of `paths`, several at a time (each is a child process that mostly waits on
+/// the disk); the first error, in the order of `paths`.
+pub(crate) fn probe_files(paths: &[&Path]) -> Result<(), NetcdfError> {
+    probe_each(paths).into_iter().collect()
+}
+
+/// [`probe`] of each of `paths`, several at a time; the outcome of each, in the order of `paths`.
+pub fn probe_each(paths: &[&Path]) -> Vec<Result<(), NetcdfError>> {
+    use rayon::prelude::*;
+    if PROBE_EXE.get().is_none() {
+        return paths.iter().map(|_| Ok(())).collect();
+    }
+    paths.par_iter().map(|p| probe(p)).collect()
 }
 
 /// What the child of [`probe`] does: opens `path` and reads what every crash and hang found in

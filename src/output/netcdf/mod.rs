@@ -37,7 +37,7 @@ mod write;
 #[cfg(test)]
 mod tests;
 
-pub use guard::{enable_probe, probe_file, probe_timeout, PROBE_SUBCOMMAND, PROBE_TIMEOUT_ENV};
+pub use guard::{enable_probe, probe_each, probe_file, probe_timeout, PROBE_SUBCOMMAND, PROBE_TIMEOUT_ENV};
 pub use merge::{merge, MergePlan};
 pub use read::{read_increment, read_index, read_results, ResultsIndex};
 pub use stream::{write_results_from, IncrementSource, LiveResults, StreamedFile};

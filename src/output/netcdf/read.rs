@@ -23,6 +23,8 @@ use crate::tensor::{Mat3, Vec3};
 /// Errors name the file and the variable or attribute: a file that is not a grainforce results
 /// file, a missing variable, a variable with the wrong dimensions, an unreadable value.
 pub fn read_results(path: &Path) -> Result<ResultsFile, NetcdfError> {
+    // The child-process check first, without the library lock (the child needs none).
+    probe(path)?;
     let _serialised = super::library_lock();
     super::quiet_hdf5();
     let file = open(path)?;
@@ -58,6 +60,8 @@ impl ResultsIndex {
 /// Reads the metadata, ids and keys of a results file, not its per-increment values (a few
 /// variables, whatever the number of increments). Errors as [`read_results`].
 pub fn read_index(path: &Path) -> Result<ResultsIndex, NetcdfError> {
+    // The child-process check first, without the library lock (the child needs none).
+    probe(path)?;
     let _serialised = super::library_lock();
     super::quiet_hdf5();
     let file = open(path)?;
@@ -68,6 +72,8 @@ pub fn read_index(path: &Path) -> Result<ResultsIndex, NetcdfError> {
 /// [`ResultsIndex::increment_ids`]): the same record [`read_results`] would give there, reading
 /// only that increment's slice of each variable.
 pub fn read_increment(path: &Path, position: usize) -> Result<IncrementRecord, NetcdfError> {
+    // The child-process check first, without the library lock (the child needs none).
+    probe(path)?;
     let _serialised = super::library_lock();
     super::quiet_hdf5();
     let file = open(path)?;
@@ -81,7 +87,8 @@ pub fn read_increment(path: &Path, position: usize) -> Result<IncrementRecord, N
 }
 
 /// Opens `path` for reading (the caller holds [`super::library_lock`]), once a child process has
-/// read it without crashing or hanging ([`probe`]). The caller reads it inside [`contained`]:
+/// read it without crashing or hanging ([`probe`]; the callers probe before taking the lock, so
+/// that this one finds the file already checked). The caller reads it inside [`contained`]:
 /// the `netcdf` crate panics on some damaged files.
 pub(super) fn open(path: &Path) -> Result<File, NetcdfError> {
     probe(path)?;

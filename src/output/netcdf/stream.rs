@@ -147,6 +147,12 @@ pub fn write_results_from(
             ),
         ));
     }
+    // The child-process check of every source, in parallel and before the library lock (the
+    // children need none); the opens below find them checked.
+    let mut paths: Vec<&Path> = order.iter().map(|s| s.path.as_path()).collect();
+    paths.sort_unstable();
+    paths.dedup();
+    super::guard::probe_files(&paths)?;
     let _serialised = super::library_lock();
     super::quiet_hdf5();
     // Each chunk is touched once: no cache worth the memory (dropped before the lock).
