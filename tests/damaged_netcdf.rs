@@ -58,6 +58,11 @@ fn the_sound_file_reads() {
     std::fs::copy(sound(), dir.path().join("-run1.nc")).unwrap();
     let o = grainforce(dir.path(), &["report", "--", "-run1.nc"]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    // Not netCDF at all: the library's words once, not once more for each cause.
+    std::fs::write(dir.path().join("notes.nc"), "not a netCDF file\n").unwrap();
+    let o = grainforce(dir.path(), &["report", "notes.nc"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert_eq!(stderr(&o).matches("Unknown file format").count(), 1, "{}", stderr(&o));
     let o = Command::new(env!("CARGO_BIN_EXE_grainforce"))
         .current_dir(dir.path())
         .env("GRAINFORCE_PROBE_TIMEOUT", "1e30")

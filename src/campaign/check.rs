@@ -377,7 +377,7 @@ pub fn physics_warnings(
             w.push(Warning { kind, count, message });
         }
     };
-    warn(WarningKind::Rattlers, counts.rattlers, "rattlers (grains without contact): they keep no equations".into());
+    warn(WarningKind::Rattlers, counts.rattlers, "grains without contact: they keep no equations (the network statistic `rattlers` counts also those with too few force-carrying contacts)".into());
     warn(
         WarningKind::FewContacts,
         few,
@@ -403,7 +403,12 @@ pub fn physics_warnings(
         warn(WarningKind::NothingMeasured, 1, "no grain has a measured stress: only prescribed forces and boundary totals constrain the forces".into());
     }
     if !volume_known {
-        warn(WarningKind::NoVolume, 1, "no volume given and no box bounded by the boundaries: ⟨σ⟩ (Eq. 11) cannot be computed; give volume".into());
+        let what = if f.dim == Dim::Two && thickness.is_none() {
+            "no volume given and no thickness for the 2D box bounded by the boundaries: ⟨σ⟩ (Eq. 11) cannot be computed; give the thickness (solve --thickness, the manifest's thickness) or the volume"
+        } else {
+            "no volume given and no box bounded by the boundaries: ⟨σ⟩ (Eq. 11) cannot be computed; give volume"
+        };
+        warn(WarningKind::NoVolume, 1, what.into());
     }
     if let Some(far) = misplaced_contact_points(f, thickness, CONTACT_POINT_TOLERANCE) {
         let examples: Vec<String> = far.iter().take(5).map(|&i| f.describe_contact(i)).collect();

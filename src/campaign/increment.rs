@@ -114,7 +114,12 @@ pub fn read_inputs(inp: &IncrementInputs) -> Result<(Fabric, GrainStresses), Inp
 /// 3D if the grains table's header has a `z` column, else 2D.
 pub fn detect_dim(grains: &std::path::Path) -> Result<Dim, InputError> {
     let optional: Vec<&str> = ["x", "y", "z", "volume"].iter().chain(tables::GRAIN_OPTIONAL).copied().collect();
-    let t = tables::Table::read(grains, &["grain"], &optional)?;
+    let t = tables::Table::read(grains, &["grain"], &optional).map_err(|mut e| {
+        // Only `grain` is required to tell the dimension, but the table needs x, y, (z,) volume.
+        let listed = format!("expected grain (optional: {})", optional.join(","));
+        e.message = e.message.replace(&listed, &format!("expected grain,x,y,z,volume (z in 3D only; optional: {})", tables::GRAIN_OPTIONAL.join(",")));
+        e
+    })?;
     Ok(if t.has("z") { Dim::Three } else { Dim::Two })
 }
 
@@ -280,7 +285,8 @@ impl Summary {
                 let _ = writeln!(s, "volume Ω          {v:.4e} m³ ({src})");
             }
             _ => {
-                let _ = writeln!(s, "volume Ω          unknown: give --volume (or boundaries on every side) for ⟨σ⟩");
+                let hint = if n == 2 { "--thickness with boundaries on every side, or --volume" } else { "--volume (or boundaries on every side)" };
+                let _ = writeln!(s, "volume Ω          unknown: give {hint} for ⟨σ⟩");
             }
         }
         if let Some(m) = &self.macro_stress_measured {

@@ -209,7 +209,7 @@ pub fn results_meta(m: &Manifest, settings: &Settings, history: &str) -> Results
 /// The rule by which grains are flagged (the `flag_rule` attribute of `grain_flagged`).
 pub fn flag_rule(settings: &Settings) -> String {
     if settings.flag_outliers {
-        settings.flag_rule.describe("the measurement std where every measured grain has one, else a robust scale of the residuals", true)
+        settings.flag_rule.describe("the stated measurement std, or the robust scale estimate where larger, where every measured grain states one; else the robust scale estimate", true)
     } else {
         "none: flagging not requested (grainforce run --flag-outliers, or [diagnostics] flag_outliers = true)".into()
     }
@@ -676,7 +676,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     let t0 = Instant::now();
     let specs = select(m, opts.increments.as_deref(), opts.shard)?;
     let settings = Settings::of(m, opts);
-    let meta = results_meta(m, &settings, &opts.history);
+    let mut meta = results_meta(m, &settings, &opts.history);
     let dim = m.dim.n();
     let dir = checkpoint_dir(output);
 
@@ -722,6 +722,10 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
                 Err(error) => return Err(RunError::Resume { error }),
             };
             check_compatible(&src, &index.meta, index.dim, &meta, dim)?;
+            if !checkpoint && !index.meta.history.is_empty() {
+                // The output resumed keeps its history: one line per command that made it.
+                meta.history = format!("{}\n{}", index.meta.history, opts.history);
+            }
             for (position, (&id, &st)) in index.increment_ids.iter().zip(&index.statuses).enumerate() {
                 // Failed increments are computed again (their input may have been fixed).
                 if st == status::OK && wanted.contains(&id) && !done.contains_key(&id) {

@@ -791,10 +791,28 @@ pub fn run(args: Args) -> i32 {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {:#}", e.error);
+            eprintln!("error: {}", error_text(&e.error));
             e.code
         }
     }
+}
+
+/// The error and its causes, `: `-joined as anyhow's `{:#}`, but without a cause whose text the
+/// message before it already holds (our errors often quote their source's text, e.g. the netCDF
+/// library's, which the chain would then repeat).
+fn error_text(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let t = cause.to_string();
+        if out.contains(&t) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&t);
+    }
+    out
 }
 
 /// An error with the exit code it maps to.

@@ -41,6 +41,9 @@ impl Progress for Bar {
 
 pub(super) fn run(a: RunArgs) -> Result<i32, CliError> {
     super::check_output_dir(&a.output, "-o")?;
+    if let Some(p) = &a.summary {
+        super::check_output_dir(p, "--summary")?;
+    }
     let m = Manifest::read(&a.manifest).map_err(CliError::usage)?;
     let solver = a.solver(&m.solver.params()).map_err(|e| CliError::usage(anyhow::anyhow!(e)))?;
     let shard = a.shard.as_deref().map(str::parse::<Shard>).transpose().map_err(|e| CliError::usage(anyhow::anyhow!(e)))?;

@@ -30,6 +30,9 @@ fn describe(p: &SolveProgress) -> String {
 
 pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
     super::check_output_dir(&a.output, "-o")?;
+    if let Some(p) = &a.summary {
+        super::check_output_dir(p, "--summary")?;
+    }
     let units = a.units.resolve().map_err(CliError::usage)?;
     let params = a.solver.resolve().map_err(|e| CliError::usage(anyhow::anyhow!(e)))?;
     let inputs = IncrementInputs {

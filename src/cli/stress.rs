@@ -6,6 +6,9 @@ use crate::strain::{stress_table, write_strain_table, write_stress_table, Qualit
 
 pub(super) fn run(a: StressArgs) -> Result<i32, CliError> {
     super::check_output_dir(&a.output, "-o")?;
+    if let Some(p) = &a.strain_out {
+        super::check_output_dir(p, "--strain-out")?;
+    }
     let material = Material::read(&a.material).map_err(CliError::usage)?;
     let length_unit = a.length_unit.as_deref().map(str::parse).transpose().map_err(CliError::usage)?;
     let format = match a.format {

@@ -50,7 +50,12 @@ pub(super) fn write_tables(dir: &Path, syn: &Synthetic, header: &str) -> Result<
 pub(super) fn run(a: SynthArgs) -> Result<i32, CliError> {
     let p = params(&a)?;
     let syn = generate(&p).map_err(CliError::failed)?;
-    let header = format!("grainforce {} synthetic packing\n{}", env!("CARGO_PKG_VERSION"), command_line());
+    let mut header = format!("grainforce {} synthetic packing\n{}", env!("CARGO_PKG_VERSION"), command_line());
+    // A 2D packing's volume is its area times a thickness that the tables do not hold.
+    let thickness = (p.dim == crate::fabric::Dim::Two).then_some(p.thickness);
+    if let Some(t) = thickness {
+        header += &format!("\n2D, thickness {t:?} m: give it to solve as --thickness {t:?} (SI units)");
+    }
     write_tables(&a.output, &syn, &header)?;
     if !a.quiet {
         let c = &syn.fabric;
@@ -63,8 +68,9 @@ pub(super) fn run(a: SynthArgs) -> Result<i32, CliError> {
             a.output.display()
         );
         println!(
-            "solve it: grainforce solve --grains {d}/grains.csv --contacts {d}/contacts.csv --stress {d}/stress.csv --boundaries {d}/boundaries.toml -o forces.csv",
-            d = a.output.display()
+            "solve it: grainforce solve --grains {d}/grains.csv --contacts {d}/contacts.csv --stress {d}/stress.csv --boundaries {d}/boundaries.toml{t} -o forces.csv",
+            d = a.output.display(),
+            t = thickness.map(|t| format!(" --thickness {t:?}")).unwrap_or_default()
         );
     }
     Ok(EXIT_OK)

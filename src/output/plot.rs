@@ -1561,7 +1561,9 @@ fn misfit_figure(results: &ResultsFile, inc: &IncrementRecord) -> Figure {
     let subtitle = if rule.is_empty() {
         format!("{} grains with a misfit; no flag rule in the file", vals.iter().filter(|v| v.is_finite()).count())
     } else {
-        format!("{} grains with a misfit; flag rule: {rule}", vals.iter().filter(|v| v.is_finite()).count())
+        // The rule up to its noise clause: the whole of it overflows the figure (it is in the file).
+        let short = rule.split(" (noise:").next().unwrap_or(rule);
+        format!("{} grains with a misfit; flag rule: {short}", vals.iter().filter(|v| v.is_finite()).count())
     };
     histogram_figure(
         &vals,

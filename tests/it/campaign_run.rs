@@ -560,13 +560,31 @@ fn an_output_in_a_missing_directory_is_refused_before_any_work() {
     for (args, parent) in [
         (vec!["run", "campaign.toml", "-o", "missing/results.nc"], "missing"),
         (vec!["run", "campaign.toml", "-o", "a_file/results.nc"], "a_file"),
+        (vec!["run", "campaign.toml", "-o", "r.nc", "--summary", "missing/s.json"], "missing"),
         (vec!["merge", "p1.nc", "p2.nc", "-o", "missing/merged.nc"], "missing"),
         (vec!["stress", "grains.out", "--format", "hexrd", "--material", "m.toml", "-o", "missing/stress.csv"], "missing"),
     ] {
         let o = run(d, &args);
         assert_eq!(o.status.code(), Some(2), "{args:?}: {}", text(&o));
         let why = if parent == "a_file" { "is not a directory" } else { "does not exist" };
-        assert!(text(&o).contains(&format!("error: {parent}: the directory of the output (-o {}) {why}", args[args.len() - 1])), "{args:?}: {}", text(&o));
+        let flag = args[args.len() - 2];
+        assert!(text(&o).contains(&format!("error: {parent}: the directory of the output ({flag} {}) {why}", args[args.len() - 1])), "{args:?}: {}", text(&o));
     }
-    assert!(!d.join("missing").exists());
+    assert!(!d.join("missing").exists() && !d.join("r.nc").exists(), "nothing computed");
+}
+
+#[test]
+fn resuming_an_output_keeps_its_history() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    write_campaign(d, Dim::Two, 40, &loads(Dim::Two, 2), "");
+    let o = run(d, &["run", "campaign.toml", "-o", "r.nc", "--increments", "0", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = run(d, &["run", "campaign.toml", "-o", "r.nc", "--resume", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let r = read_results(&d.join("r.nc")).unwrap();
+    assert_eq!(r.increment_ids(), vec![0, 1]);
+    let lines: Vec<&str> = r.meta.history.lines().collect();
+    assert_eq!(lines.len(), 2, "{}", r.meta.history);
+    assert!(lines[0].ends_with("--increments 0 -q") && lines[1].ends_with("--resume -q"), "{}", r.meta.history);
 }

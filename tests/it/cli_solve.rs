@@ -217,6 +217,9 @@ fn synth_in_2d_with_the_defaults_then_solve_recovers_the_forces() {
     let d = dir.path();
     let out = bin().args(["synth", "--grains", "40", "--dim", "2", "-o"]).arg(d).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // The thickness the tables lack is in the hint and in their headers.
+    assert!(String::from_utf8_lossy(&out.stdout).contains("boundaries.toml --thickness 0.001 -o forces.csv"), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(std::fs::read_to_string(d.join("grains.csv")).unwrap().contains("# 2D, thickness 0.001 m: give it to solve as --thickness 0.001"));
     let f = d.join("forces.csv");
     let out = bin()
         .arg("solve")
@@ -266,4 +269,20 @@ fn a_conic_solve_without_contact_normals_is_exit_2() {
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("the conic solve needs contact normals") && err.contains("give nx,ny(,nz) in contacts.csv"), "{err}");
     assert!(!d.join("f.csv").exists());
+}
+
+/// An unknown column in the grains table names the required columns as required.
+#[test]
+fn an_unknown_grains_column_lists_the_required_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("grains.csv"), "grain,x,y,z,volume,colour\n1,0,0,0,1,red\n").unwrap();
+    let out = bin()
+        .current_dir(d)
+        .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "-o", "f.csv"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("grains.csv:1: column 'colour': unknown column 'colour': expected grain,x,y,z,volume (z in 3D only; optional: radius,"), "{err}");
 }
