@@ -241,6 +241,8 @@ fn plot_2d_writes_every_figure_and_one_segment_per_contact() {
     assert_eq!(count_class(&fig.join("macro_stress.svg"), "point"), 3 * (2 + 2 + napplied.min(2)));
     let macro_svg = std::fs::read_to_string(fig.join("macro_stress.svg")).unwrap();
     assert!(macro_svg.contains("applied load (N)"), "x axis is the applied load");
+    // Measured dashed, applied dotted (the legend at least; the series where known).
+    assert!(macro_svg.contains(r#"stroke-dasharray="6 4""#) && macro_svg.contains(r#"stroke-dasharray="2 3""#), "line styles");
     let misfit_svg = std::fs::read_to_string(fig.join("misfit_20.svg")).unwrap();
     assert!(misfit_svg.contains("threshold 0.05"), "the threshold of the flag rule is drawn");
     assert!(misfit_svg.contains("increment 20"));

@@ -273,6 +273,10 @@ enum Anchor {
     End,
 }
 
+/// Dash patterns (on, off), px.
+const DASHED: (f64, f64) = (6.0, 4.0);
+const DOTTED: (f64, f64) = (2.0, 3.0);
+
 #[derive(Debug, Clone)]
 enum Item {
     Line {
@@ -280,7 +284,8 @@ enum Item {
         b: (f64, f64),
         width: f64,
         color: Rgb,
-        dash: bool,
+        /// Dash pattern (on, off) in px; `None`: solid.
+        dash: Option<(f64, f64)>,
         class: Option<&'static str>,
         title: Option<String>,
     },
@@ -333,18 +338,18 @@ impl Figure {
             b,
             width,
             color,
-            dash: false,
+            dash: None,
             class: None,
             title: None,
         });
     }
-    fn dashed(&mut self, a: (f64, f64), b: (f64, f64), width: f64, color: Rgb) {
+    fn patterned(&mut self, a: (f64, f64), b: (f64, f64), width: f64, color: Rgb, dash: (f64, f64)) {
         self.items.push(Item::Line {
             a,
             b,
             width,
             color,
-            dash: true,
+            dash: Some(dash),
             class: None,
             title: None,
         });
@@ -415,7 +420,7 @@ impl Figure {
         for it in &self.items {
             match it {
                 Item::Line { a, b, width, color, dash, class, title: t } => {
-                    let d = if *dash { r#" stroke-dasharray="6 4""# } else { "" };
+                    let d = dash.map(|(on, off)| format!(r#" stroke-dasharray="{on} {off}""#)).unwrap_or_default();
                     let body = title(t);
                     let _ = write!(
                         s,
@@ -534,8 +539,8 @@ impl Figure {
             match it {
                 Item::Line { a, b, width, color, dash, .. } => {
                     let st = style(*color, *width);
-                    if *dash {
-                        for (u, v) in dash_pieces(*a, *b, 6.0, 4.0) {
+                    if let Some((on, off)) = *dash {
+                        for (u, v) in dash_pieces(*a, *b, on, off) {
                             be.draw_line(p(u), p(v), &st).map_err(e)?;
                         }
                     } else {
@@ -973,17 +978,17 @@ fn macro_figure(results: &ResultsFile, notes: &mut Vec<String>) -> Figure {
         ),
     );
     // Legend.
+    // Solid, dashed and dotted: the three stay apart without their colours too.
     let legend = [
-        (BLUE, false, "reconstructed from the forces (Eq. 12)"),
-        (ORANGE, true, "measured, volume average of the grains (Eq. 11)"),
-        (BLACK, true, "applied (load cell / boundaries)"),
+        (BLUE, None, "reconstructed from the forces (Eq. 12)"),
+        (ORANGE, Some(DASHED), "measured, volume average of the grains (Eq. 11)"),
+        (BLACK, Some(DOTTED), "applied (load cell / boundaries)"),
     ];
     let mut lx = ml;
     for (c, d, label) in legend {
-        if d {
-            fig.dashed((lx, 55.0), (lx + 30.0, 55.0), 2.0, c);
-        } else {
-            fig.line((lx, 55.0), (lx + 30.0, 55.0), 2.0, c);
+        match d {
+            Some(d) => fig.patterned((lx, 55.0), (lx + 30.0, 55.0), 2.0, c, d),
+            None => fig.line((lx, 55.0), (lx + 30.0, 55.0), 2.0, c),
         }
         fig.text((lx + 36.0, 60.0), 13.0, Anchor::Start, label);
         lx += 36.0 + 7.2 * label.chars().count() as f64 + 30.0;
@@ -1011,10 +1016,9 @@ fn macro_figure(results: &ResultsFile, notes: &mut Vec<String>) -> Figure {
                 .collect();
             for w in pts.windows(2) {
                 if let (Some(a), Some(b)) = (w[0], w[1]) {
-                    if dash {
-                        fig.dashed(a, b, 2.0, color);
-                    } else {
-                        fig.line(a, b, 2.0, color);
+                    match dash {
+                        Some(d) => fig.patterned(a, b, 2.0, color, d),
+                        None => fig.line(a, b, 2.0, color),
                     }
                 }
             }
@@ -1253,9 +1257,9 @@ fn network_figure(results: &ResultsFile, inc: &IncrementRecord, proj: &Proj, not
     let n = segs.len();
     for (fnv, p, q, label) in segs {
         let (width, color, dash) = if fnv.is_finite() {
-            (0.6 + 5.4 * fnv.abs() / fabs.max(f64::MIN_POSITIVE), colormap((fnv - fmin) / span), false)
+            (0.6 + 5.4 * fnv.abs() / fabs.max(f64::MIN_POSITIVE), colormap((fnv - fmin) / span), None)
         } else {
-            (0.8, GREY, true)
+            (0.8, GREY, Some(DASHED))
         };
         let title = if fnv.is_finite() {
             format!("contact {label}: fn = {} {fu}", sig(fnv / ff))
@@ -1356,7 +1360,7 @@ fn principal_figure(results: &ResultsFile, inc: &IncrementRecord, proj: &Proj) -
                 b: (c.0 + dx, c.1 + dy),
                 width: 1.8,
                 color: if l < 0.0 { BLUE } else { RED },
-                dash: false,
+                dash: None,
                 class: Some("principal"),
                 title: Some(format!("grain {}: {} {su}", g.id, sig(l / sf))),
             });
@@ -1497,7 +1501,7 @@ fn histogram_figure(
             b: (px, f.y0 + f.h),
             width: 2.0,
             color: *color,
-            dash: true,
+            dash: Some(DASHED),
             class: Some("mark"),
             title: None,
         });
