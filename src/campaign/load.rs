@@ -114,6 +114,25 @@ pub fn load_increment_cached(m: &Manifest, inc: &IncrementSpec, cache: &TableCac
         b.total_force = Some(*f);
     }
     let fabric = load_fabric(m, inc, boundaries, cache)?;
+    if let Some((i, j)) = fabric.duplicate_pair() {
+        // The results file keys a contact by its pair: a second contact of a pair has no place.
+        let file = match &inc.fabric {
+            FabricSpec::Tables { contacts, .. } => contacts.clone(),
+            FabricSpec::Hdf5 { path } => path.clone(),
+            _ => m.path.clone(),
+        };
+        return Err(InputError::new(
+            InputErrorKind::Duplicate,
+            &file,
+            format!(
+                "increment {}: {} and {} join the same pair (either way round): a campaign's results file keys a contact by its pair, so it takes one contact per pair; give one row at the mean point with the summed area (grainforce solve takes both, into forces.csv by contact id)",
+                inc.id,
+                fabric.describe_contact(i),
+                fabric.describe_contact(j)
+            ),
+        )
+        .in_column("grain_b"));
+    }
     let mut report = LoadReport::default();
     let stresses = match &inc.stress {
         StressSpec::None => {

@@ -124,6 +124,26 @@ pub struct Contact {
     pub prescribed: [Option<f64>; 3],
 }
 
+impl Fabric {
+    /// The first pair of contacts (indices, in order) that join the same two grains (either way
+    /// round) or the same grain and boundary, if any. A fabric may hold such a pair (non-convex
+    /// grains touching at two places: two forces, both determined where the points differ); a
+    /// results file, which keys a contact by its pair, cannot.
+    pub fn duplicate_pair(&self) -> Option<(usize, usize)> {
+        let mut seen: HashMap<(usize, Partner), usize> = HashMap::with_capacity(self.contacts.len());
+        for (i, c) in self.contacts.iter().enumerate() {
+            let key = match c.b {
+                Partner::Grain(b) => (c.a.min(b), Partner::Grain(c.a.max(b))),
+                Partner::Boundary(k) => (c.a, Partner::Boundary(k)),
+            };
+            if let Some(first) = seen.insert(key, i) {
+                return Some((first, i));
+            }
+        }
+        None
+    }
+}
+
 impl Contact {
     /// Whether any component of the force is prescribed.
     pub fn has_prescribed(&self) -> bool {
@@ -313,7 +333,6 @@ impl Fabric {
         let mut seen = HashMap::with_capacity(contacts.len());
         let mut out = Vec::with_capacity(contacts.len());
         let mut seen_row: HashMap<ContactId, usize> = HashMap::new();
-        let mut pairs: HashMap<(usize, Partner), (Option<usize>, usize)> = HashMap::with_capacity(contacts.len());
         for (row, c) in contacts.into_iter().enumerate() {
             let err = |kind, col: &str, msg: String| {
                 let e = InputError::new(kind, cfile, msg).in_column(col);
@@ -360,27 +379,6 @@ impl Fabric {
                     })?)
                 }
             };
-            // One contact per pair: results are keyed by the pair (either way round), and two
-            // rows for it would be two unknown forces with one place in the file.
-            let pair = match b {
-                Partner::Grain(b) => (a.min(b), Partner::Grain(a.max(b))),
-                Partner::Boundary(k) => (a, Partner::Boundary(k)),
-            };
-            if let Some((line, r)) = pairs.insert(pair, (c.line, row)) {
-                let first = match line {
-                    Some(l) => format!("line {l}"),
-                    None => format!("row {r} of the table, from 0"),
-                };
-                let what = match &c.grain_b {
-                    PartnerRef::Grain(gb) => format!("grains {} and {gb}", c.grain_a),
-                    PartnerRef::Boundary(name) => format!("grain {} and boundary '{name}'", c.grain_a),
-                };
-                return Err(err(
-                    InputErrorKind::Duplicate,
-                    "grain_b",
-                    format!("contact {}: {what} already have a contact ({first}, either way round): give one contact per pair (for a pair that touches at two places, one row at the mean point with the summed area)", c.id),
-                ));
-            }
             if !c.point.iter().all(|v| v.is_finite()) {
                 return Err(err(InputErrorKind::Value, "x", format!("contact {} has a non-finite contact point", c.id)));
             }

@@ -759,6 +759,24 @@ mod tests {
         assert_eq!(st2, st);
     }
 
+    /// Two contacts between one pair (non-convex grains touching at two places) are a valid
+    /// fabric; `duplicate_pair` finds them, either way round, and per grain and boundary.
+    #[test]
+    fn a_pair_with_two_contacts_is_a_fabric_and_is_found() {
+        let d = tempfile::tempdir().unwrap();
+        let g = write(d.path(), "grains.csv", "grain,x,y,z,volume\n1,0,0,0,1\n2,1,0,0,1\n");
+        let b = || vec![Boundary { name: "top".into(), normal: Vec3::z(), smooth: true, total_force: None, area: None }];
+        for (text, want) in [
+            ("contact,grain_a,grain_b,x,y,z\n1,1,2,0.5,0,0\n2,2,1,0.5,0.1,0\n", Some((0, 1))),
+            ("contact,grain_a,grain_b,x,y,z\n1,1,top,0,0,0.5\n2,2,top,1,0,0.5\n3,1,top,0.1,0,0.5\n", Some((0, 2))),
+            ("contact,grain_a,grain_b,x,y,z\n1,1,2,0.5,0,0\n2,1,top,0,0,0.5\n", None),
+        ] {
+            let c = write(d.path(), "contacts.csv", text);
+            let (f, _) = read_increment(&g, &c, None, b(), Path::new("b.toml"), Dim::Three, &InputUnits::default()).unwrap();
+            assert_eq!(f.duplicate_pair(), want, "{text}");
+        }
+    }
+
     fn expect_err(text_g: &str, text_c: &str, needle: &str, line: Option<usize>) {
         let d = tempfile::tempdir().unwrap();
         let g = write(d.path(), "grains.csv", text_g);
@@ -785,10 +803,6 @@ mod tests {
         expect_err(g, "contact,grain_a,grain_b,x,y,z\n1,1,7,0.5,0,0\n", "grain 7 which is not in the grains table", Some(2));
         expect_err(g, "contact,grain_a,grain_b,x,y,z\n1,1,1,0.5,0,0\n", "joins grain 1 with itself", Some(2));
         expect_err(g, "contact,grain_a,grain_b,x,y,z\n1,1,2,0.5,0,0\n1,2,top,0.5,0,0\n", "contact 1 appears twice", Some(3));
-        // One contact per pair, either way round, and per grain and boundary.
-        expect_err(g, "contact,grain_a,grain_b,x,y,z\n1,1,2,0.5,0,0\n2,2,1,0.5,0,0\n", "contact 2: grains 2 and 1 already have a contact (line 2, either way round)", Some(3));
-        expect_err(g, "contact,grain_a,grain_b,x,y,z\n1,1,2,0.5,0,0\n2,1,2,0.6,0,0\n", "contact 2: grains 1 and 2 already have a contact (line 2,", Some(3));
-        expect_err(g, "contact,grain_a,grain_b,x,y,z\n1,1,top,0,0,0.5\n2,1,top,0.1,0,0.5\n", "contact 2: grain 1 and boundary 'top' already have a contact (line 2,", Some(3));
         expect_err(g, "contact,grain_a,grain_b,x,y,z\n1,1,floor,0.5,0,0\n", "boundary 'floor' which is not declared", Some(2));
         expect_err(g, "contact,grain_a,grain_b,x,y,z,nx,ny,nz\n1,1,2,0.5,0,0,2,0,0\n", "normal of length 2", Some(2));
         expect_err(g, "contact,grain_a,grain_b,x,y,z,nx,ny,nz\n1,1,2,0.5,0,0,0,0,0\n", "normal of length 0", Some(2));

@@ -1114,9 +1114,8 @@ mod tests {
 
     #[test]
     fn rank_deficiency_names_the_contacts() {
-        // A contact given twice at the same point: only the sum of the two forces is determined,
-        // which the dense SVD confirms. (Tables cannot give it — `Fabric::new` refuses a second
-        // contact of a pair — but a fabric built in code can.)
+        // A contact given twice at the same point (as a segmentation can do): only the sum of the
+        // two forces is determined, which the dense SVD confirms.
         let base = lattice(Dim::Two, 3, 9);
         let (_, stresses) = equilibrium_network(&base, 4);
         let mut records: Vec<ContactRecord> = base
@@ -1128,13 +1127,8 @@ mod tests {
         let mut dup = records[first_gg].clone();
         dup.id = ContactId(999);
         records.push(dup);
-        let e = Fabric::new(Dim::Two, base.grains.clone(), records.clone(), base.boundaries.clone(), &FabricSources::generated()).unwrap_err();
-        assert!(e.to_string().contains("already have a contact"), "{e}");
-        records.pop();
-        let mut fabric = Fabric::new(Dim::Two, base.grains.clone(), records, base.boundaries.clone(), &FabricSources::generated()).unwrap();
-        let mut twin = fabric.contacts[first_gg].clone();
-        twin.id = ContactId(999);
-        fabric.contacts.push(twin);
+        let fabric = Fabric::new(Dim::Two, base.grains.clone(), records, base.boundaries.clone(), &FabricSources::generated()).unwrap();
+        assert_eq!(fabric.duplicate_pair(), Some((first_gg, fabric.contacts.len() - 1)));
         let sys = assemble(&fabric, &stresses, &AssembleParams::default());
         let w = row_weights(&sys, Weighting::Unit);
         let (rank, _) = dense::rank_and_condition(&sys, &w, 1e-10).expect("SVD");

@@ -588,3 +588,30 @@ fn resuming_an_output_keeps_its_history() {
     assert_eq!(lines.len(), 2, "{}", r.meta.history);
     assert!(lines[0].ends_with("--increments 0 -q") && lines[1].ends_with("--resume -q"), "{}", r.meta.history);
 }
+
+#[test]
+fn a_campaign_refuses_a_second_contact_of_a_pair_and_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    write_campaign(d, Dim::Two, 40, &loads(Dim::Two, 1), "");
+    // A second fabric, its first grain–grain contact repeated the other way round.
+    let table = std::fs::read_to_string(d.join("fabric/contacts.csv")).unwrap();
+    let mut lines: Vec<String> = table.lines().map(String::from).collect();
+    let at = lines.iter().position(|l| l.split(',').nth(2).is_some_and(|b| b.parse::<i64>().is_ok())).unwrap();
+    let f: Vec<&str> = lines[at].split(',').collect();
+    let mut twin: Vec<String> = f.iter().map(|s| s.to_string()).collect();
+    twin[0] = "99999".into();
+    twin.swap(1, 2);
+    lines.push(twin.join(","));
+    std::fs::write(d.join("fabric/twice.csv"), lines.join("\n") + "\n").unwrap();
+    let toml = std::fs::read_to_string(d.join("campaign.toml")).unwrap();
+    let extra = "\n[[increment]]\nid = 5\ngrains = \"fabric/grains.csv\"\ncontacts = \"fabric/twice.csv\"\nstress = \"inc000/stress.csv\"\n";
+    std::fs::write(d.join("campaign.toml"), toml + extra).unwrap();
+    let o = run(d, &["run", "campaign.toml", "-o", "r.nc"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let r = read_results(&d.join("r.nc")).unwrap();
+    assert_eq!(r.increment(0).unwrap().status, status::OK);
+    let i5 = r.increment(5).unwrap();
+    assert_eq!(i5.status, status::INPUT_ERROR);
+    assert!(i5.message.contains("twice.csv") && i5.message.contains("join the same pair") && i5.message.contains("contact 99999"), "{}", i5.message);
+}
