@@ -310,7 +310,7 @@ pub struct RunReport {
     /// one fabric with the same stds share one ([`crate::solve::reuse`]).
     pub factorisations: ReuseCounts,
     /// What the user must know though the run went on: damaged checkpoints that `--resume` did
-    /// not use (their increments were computed again), each naming the file.
+    /// not use (their increments computed again where the run takes them), each naming the file.
     pub warnings: Vec<String>,
 }
 

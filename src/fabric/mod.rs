@@ -205,35 +205,16 @@ pub struct Fabric {
 }
 
 /// The 1-based line, in the TOML file `file`, of `key` (or, where the block does not set it, of
-/// the `name`) in the `occurrence`-th (from 0) `[[boundary]]` block named `name`; `None` where
-/// `file` cannot be read or holds no such block.
-fn boundary_line(file: &std::path::Path, name: &str, occurrence: usize, key: Option<&str>) -> Option<usize> {
+/// its `name`) in its `k`-th `[[boundary]]` block, the declaration of boundary `name`; `None`
+/// where `file` cannot be read or that block is not this boundary's.
+fn boundary_line(file: &std::path::Path, k: usize, name: &str, key: Option<&str>) -> Option<usize> {
     let text = std::fs::read_to_string(file).ok()?;
-    fn value_of<'a>(t: &'a str, k: &str) -> Option<&'a str> {
-        t.strip_prefix(k).map(str::trim_start).and_then(|r| r.strip_prefix('=')).map(str::trim)
+    let name_line = tables::boundary_key_line(&text, k, "name")?;
+    let value = text.lines().nth(name_line - 1)?.split_once('=')?.1.split('#').next()?.trim();
+    if value.trim_matches(|c| c == '"' || c == '\'') != name {
+        return None;
     }
-    // Per block: (line of `name = …`, its value, line of `key = …`).
-    let mut blocks: Vec<(Option<(usize, String)>, Option<usize>)> = Vec::new();
-    for (i, l) in text.lines().enumerate() {
-        let t = l.trim_start();
-        if t.starts_with("[[boundary]]") {
-            blocks.push((None, None));
-        } else if t.starts_with('[') {
-            blocks.push((None, None)); // another table ends the block
-            blocks.last_mut()?.0 = Some((0, String::new()));
-        } else if let Some(b) = blocks.last_mut() {
-            if let Some(v) = value_of(t, "name") {
-                let v = v.split('#').next().unwrap_or("").trim().trim_matches(|c| c == '"' || c == '\'');
-                b.0.get_or_insert((i + 1, v.to_string()));
-            } else if let Some(k) = key {
-                if value_of(t, k).is_some() {
-                    b.1.get_or_insert(i + 1);
-                }
-            }
-        }
-    }
-    let (name_line, key_line) = blocks.into_iter().filter(|(n, _)| n.as_ref().is_some_and(|(l, v)| *l > 0 && v == name)).nth(occurrence)?;
-    key_line.or(name_line.map(|(l, _)| l))
+    key.and_then(|key| tables::boundary_key_line(&text, k, key)).or(Some(name_line))
 }
 
 impl Fabric {
@@ -291,13 +272,13 @@ impl Fabric {
         let mut names = HashMap::new();
         let mut bounds = boundaries;
         for (i, b) in bounds.iter_mut().enumerate() {
-            // The line: of the key in the boundary's `[[boundary]]` block where the file is TOML
-            // (boundaries.toml, a manifest), found only on error.
-            let occurrence = names.contains_key(&b.name) as usize;
+            // The line: of the key in the boundary's `[[boundary]]` block (the i-th: boundaries
+            // are in declaration order) where the file is TOML (boundaries.toml, a manifest),
+            // found only on error.
             let e = |kind, msg: String| {
                 let key = ["normal", "total_force", "area"].into_iter().find(|k| msg.starts_with(k));
                 let err = InputError::new(kind, bfile, msg).in_column(format!("boundary '{}'", b.name));
-                match boundary_line(bfile, &b.name, occurrence, key) {
+                match boundary_line(bfile, i, &b.name, key) {
                     Some(l) => err.at_line(l),
                     None => err,
                 }

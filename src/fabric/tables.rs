@@ -408,7 +408,7 @@ pub fn read_boundaries(path: &Path, dim: Dim, units: &InputUnits) -> Result<Vec<
 
 /// The 1-based line where `key` is set in the `k`-th `[[boundary]]` table of `text`, so that a
 /// wrong vector length is reported on its line (serde does not keep spans past parsing).
-fn boundary_key_line(text: &str, k: usize, key: &str) -> Option<usize> {
+pub(crate) fn boundary_key_line(text: &str, k: usize, key: &str) -> Option<usize> {
     let mut block = None;
     for (i, l) in text.lines().enumerate() {
         let t = l.trim_start();

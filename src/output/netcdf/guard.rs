@@ -275,8 +275,9 @@ pub fn probe_each(paths: &[&Path]) -> Vec<Result<(), NetcdfError>> {
 /// variables along `increment` one increment at a time, so that memory stays that of one
 /// increment). All of these live in HDF5's object headers and global heap, where a flipped
 /// byte makes the library crash or loop. The numeric values are not read: where they are damaged
-/// the library returns an error, which the reader reports (random byte flips of a part, 300
-/// files, 2 commands each, found no crash or hang beyond what this reads; docs/robustness.md),
+/// the library returns an error, which the reader reports (when this was written, 300 parts
+/// with random byte flips, each read by `report` and `merge`, crashed or hung nowhere else; the
+/// later flips of docs/robustness.md were read by this function, so they do not test that),
 /// and reading them would double the time of every read. Errors are the library's, contained as
 /// in the readers; what the values mean is the reader's to check.
 pub fn probe_file(path: &Path) -> Result<(), NetcdfError> {
