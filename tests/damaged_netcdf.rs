@@ -151,3 +151,38 @@ fn a_probe_past_its_timeout_is_reported_as_a_hang() {
     assert!(err.contains("GRAINFORCE_PROBE_TIMEOUT"), "{err}");
     assert!(t.elapsed().as_secs_f64() < 30.0, "the child was killed at the timeout");
 }
+
+/// A results file that does not fit on its disk: the netCDF library says only "HDF error"; the
+/// message says the device is full and what to do, and no partial file is left. Needs a small
+/// tmpfs, so it runs where the test may mount one (as root, as in CI); elsewhere it says so.
+#[test]
+fn a_full_disk_is_named_and_leaves_no_partial_file() {
+    let dir = tempfile::tempdir().unwrap();
+    assert!(!grainforce::output::netcdf::no_space_left(dir.path()), "a temporary directory with room is not full");
+    let full = dir.path().join("full");
+    std::fs::create_dir(&full).unwrap();
+    let mounted = Command::new("mount").args(["-t", "tmpfs", "-o", "size=300k", "tmpfs"]).arg(&full).output();
+    if !mounted.as_ref().is_ok_and(|o| o.status.success()) {
+        eprintln!("skipped: cannot mount a small tmpfs here (needs root)");
+        return;
+    }
+    struct Unmount<'a>(&'a Path);
+    impl Drop for Unmount<'_> {
+        fn drop(&mut self) {
+            let _ = Command::new("umount").arg(self.0).status();
+        }
+    }
+    let _unmount = Unmount(&full);
+    assert!(grainforce::output::netcdf::no_space_left(&full), "300 KiB free is less than the 1 MiB probe: full");
+    let demo = grainforce(dir.path(), &["demo", "d", "--grains", "300", "--increments", "2", "-q"]);
+    assert!(demo.status.success(), "{}", stderr(&demo));
+    let out = full.join("r.nc");
+    let o = grainforce(&dir.path().join("d"), &["run", "campaign.toml", "-q", "-o", out.to_str().unwrap()]);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(e.contains("no space left on the device") && e.contains("r.nc") && e.contains("-o"), "{e}");
+    assert!(!e.contains("panicked"), "{e}");
+    // Neither a partial results file nor an empty checkpoint directory.
+    let left: Vec<_> = std::fs::read_dir(&full).unwrap().map(|d| d.unwrap().file_name()).collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}

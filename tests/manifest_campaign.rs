@@ -827,6 +827,24 @@ strain_format = "table"
     }
     let text = check(&mp).unwrap().render();
     assert!(text.contains("unmatched: 1 CT, 1 diffraction"), "{text}");
+    // Paired by id, the table needs no [matching]: no tolerance, and its tensors are in the CT
+    // frame (the identity transform). The same stresses.
+    let bare = manifest.replace("[matching]\ntolerance = 0.2\nframe_transform = { rotation_vector_deg = [0.0, 0.0, 0.0], translation = [0.0, 0.0, 0.0] }\n", "");
+    assert!(!bare.contains("[matching]"));
+    let bp = write(&dir, "bare.toml", &bare);
+    let mb = Manifest::read(&bp).unwrap();
+    let lb = load_increment(&mb, &mb.increments[0]).unwrap();
+    assert!(lb.report.matching.as_ref().unwrap().by_id);
+    assert_eq!(lb.stresses.stress, li.stresses.stress);
+    // With positions, a table is matched by position: then the tolerance is needed, and its
+    // absence is the increment's error at the manifest's `strain` line.
+    let mut located = String::from("grain,x,y,z,exx,eyy,ezz,eyz,exz,exy\n");
+    for i in 1..=3 {
+        located += &format!("{i},0,0,{i},1e-4,0,0,0,0,0\n");
+    }
+    write(&dir, "strain.csv", &located);
+    let e = load_increment(&mb, &mb.increments[0]).unwrap_err().to_string();
+    assert!(e.contains("bare.toml:") && e.contains("increment 0") && e.contains("set [matching] tolerance"), "{e}");
     // A material.toml on its own still needs its unit.
     let own = Material::from_toml(&dir.join("m.toml"), "model = \"isotropic\"\nyoungs_modulus = 70000.0\npoisson_ratio = 0.2\n").unwrap_err();
     assert_eq!(own.column.as_deref(), Some("stress_unit"), "{own}");

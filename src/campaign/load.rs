@@ -304,9 +304,7 @@ fn strains_to_stresses(
     report.diffraction_grains = table.rows.len();
     report.rejected = table.rejected.clone();
 
-    let spec = inc.frame_transform.as_ref().or(m.matching.frame_transform.as_ref()).ok_or_else(|| {
-        at_key(m, inc, InputErrorKind::Format, "strain", "gives strains: set [matching] frame_transform (a table with rotation and translation, or \"fit\")".into())
-    })?;
+    let spec = inc.frame_transform.as_ref().or(m.matching.frame_transform.as_ref());
     let ft_key = if inc.frame_transform.is_some() { "frame_transform" } else { "strain" };
     let ft_line = if inc.frame_transform.is_some() { inc.line_of("frame_transform") } else { None };
     let merr = |e: crate::strain::matching::MatchError| {
@@ -330,10 +328,12 @@ fn strains_to_stresses(
     let no_position: Vec<i64> = if by_id { Vec::new() } else { table.rows.iter().filter(|r| !r.grain.position_known).map(|r| r.grain.id).collect() };
 
     let (transform, fit, match_report, dif_rows): (RigidTransform, Option<FitReport>, MatchReport, Vec<usize>) = if by_id {
-        // A strain table without positions is keyed by CT label: pair by id, rotate by R.
+        // A strain table without positions is keyed by CT label: pair by id, rotate by R (its
+        // tensors are in the CT frame where no transform is given).
         let transform = match spec {
-            FrameTransformSpec::Given(s) => s.to_transform(m.units.length()).map_err(merr)?,
-            FrameTransformSpec::Fit { .. } => {
+            None => RigidTransform::identity(),
+            Some(FrameTransformSpec::Given(s)) => s.to_transform(m.units.length()).map_err(merr)?,
+            Some(FrameTransformSpec::Fit { .. }) => {
                 return Err(at_key(m, inc, InputErrorKind::Format, ft_key, "the frame transform cannot be fitted: the strain file gives no grain positions".into()));
             }
         };
@@ -361,6 +361,14 @@ fn strains_to_stresses(
         r.unmatched_ct = (0..fabric.grains.len()).filter(|&i| !taken[i]).collect();
         (transform, None, r, rows)
     } else {
+        // Matched by position: a tolerance and a frame transform are needed (the manifest's
+        // checks leave them to here for a strain table, which may be keyed by id instead).
+        if !m.matching.tolerance_given {
+            return Err(at_key(m, inc, InputErrorKind::Format, "strain", "gives strains with grain positions, which are matched to CT grains by position: set [matching] tolerance (length_unit)".into()));
+        }
+        let spec = spec.ok_or_else(|| {
+            at_key(m, inc, InputErrorKind::Format, "strain", "gives strains: set [matching] frame_transform (the diffraction → CT transform, a table with rotation and translation, or \"fit\")".into())
+        })?;
         let mut dif: Vec<MatchPoint> = located.iter().map(|&i| MatchPoint { id: table.rows[i].grain.id, position: table.rows[i].grain.position, size: None }).collect();
         let (transform, fit) = match spec {
             FrameTransformSpec::Given(s) => (s.to_transform(m.units.length()).map_err(merr)?, None),

@@ -695,9 +695,9 @@ impl Manifest {
         for (k, r) in raw.increments.iter().enumerate() {
             let sec = "increments";
             if r.id.is_some() {
-                return Err(cx.err(InputErrorKind::Format, sec, k, "id", "a pattern [[increments]] table takes `ids` (a list or a range such as \"0..=99\"), not `id`"));
+                return Err(cx.err(InputErrorKind::Format, sec, k, "id", "a pattern [[increments]] table takes `ids` (a list or a range such as \"0..99\", both ends included), not `id`"));
             }
-            let ids_v = r.ids.as_ref().ok_or_else(|| cx.err(InputErrorKind::Format, sec, k, "ids", "this [[increments]] pattern has no `ids` (a list [0, 5, 10] or a range \"0..=99\")"))?;
+            let ids_v = r.ids.as_ref().ok_or_else(|| cx.err(InputErrorKind::Format, sec, k, "ids", "this [[increments]] pattern has no `ids` (a list [0, 5, 10] or a range \"0..99\", both ends included)"))?;
             let ids = parse_ids(ids_v).map_err(|m| cx.err(InputErrorKind::Value, sec, k, "ids", m))?;
             let templated = [&r.grains, &r.contacts, &r.fabric, &r.labels, &r.stress, &r.strain].iter().any(|p| p.as_deref().is_some_and(|s| s.contains("{id")));
             if !templated {
@@ -714,7 +714,10 @@ impl Manifest {
 
         // Strains need a material, a tolerance and a frame transform.
         for inc in &increments {
-            if let StressSpec::Strain { .. } = inc.stress {
+            if let StressSpec::Strain { format, .. } = &inc.stress {
+                // grainforce's own strain table may be keyed by CT label without positions
+                // (paired by id, no tolerance or transform needed): checked when it is read.
+                let positions_certain = *format != StrainFormat::Table;
                 let at = |msg: String| {
                     let e = InputError::new(InputErrorKind::Format, path, msg).in_column("strain");
                     match inc.line_of("strain") {
@@ -725,10 +728,10 @@ impl Manifest {
                 if material.is_none() {
                     return Err(at(format!("increment {} gives strains: a [material] table is needed to turn them into stresses", inc.id)));
                 }
-                if !matching.tolerance_given {
+                if positions_certain && !matching.tolerance_given {
                     return Err(at(format!("increment {} gives strains, which are matched to CT grains by position: set [matching] tolerance (length_unit)", inc.id)));
                 }
-                if inc.frame_transform.is_none() && matching.frame_transform.is_none() {
+                if positions_certain && inc.frame_transform.is_none() && matching.frame_transform.is_none() {
                     return Err(at(format!(
                         "increment {} gives strains: set [matching] frame_transform (the diffraction → CT transform, a table with rotation and translation, or \"fit\")",
                         inc.id
@@ -811,8 +814,9 @@ fn check_transform(ft: &FrameTransformSpec, units: &InputUnits, cx: &Ctx, sec: &
     r.map_err(|e| e.to_input_error(cx.path, cx.loc.line(sec, k, "frame_transform"), &format!("{sec}.frame_transform")))
 }
 
-/// `ids = [0, 5, 10]`, `"0..=99"` (inclusive), `"0..100"` (exclusive), optionally with a step
-/// `"0..=99:5"`.
+/// `ids = [0, 5, 10]`, or a range `"0..99"` or `"0..=99"`, both with the last id included (as a
+/// scientist reads "3..10", and as bash's `{3..10}` does: not Rust's half-open `..`), optionally
+/// with a step `"0..99:5"`.
 pub(crate) fn parse_ids(v: &toml::Value) -> Result<Vec<i64>, String> {
     match v {
         toml::Value::Array(a) => {
@@ -822,7 +826,7 @@ pub(crate) fn parse_ids(v: &toml::Value) -> Result<Vec<i64>, String> {
             a.iter().map(|x| x.as_integer().ok_or_else(|| format!("ids must be integers, found {x}"))).collect()
         }
         toml::Value::String(s) => {
-            let bad = || format!("cannot read the range \"{s}\": expected \"first..=last\", \"first..end\" (end excluded) or either with a step, \"0..=99:5\"");
+            let bad = || format!("cannot read the range \"{s}\": expected \"first..last\" (last included; also written \"first..=last\"), optionally with a step, \"0..99:5\"");
             let (range, step) = match s.split_once(':') {
                 Some((r, st)) => (r, st.trim().parse::<i64>().map_err(|_| bad())?),
                 None => (s.as_str(), 1),
@@ -830,16 +834,12 @@ pub(crate) fn parse_ids(v: &toml::Value) -> Result<Vec<i64>, String> {
             if step <= 0 {
                 return Err(format!("the step of \"{s}\" must be positive"));
             }
-            let (a, b, inclusive) = if let Some((a, b)) = range.split_once("..=") {
-                (a, b, true)
-            } else if let Some((a, b)) = range.split_once("..") {
-                (a, b, false)
-            } else {
-                return Err(bad());
+            let (a, b) = match range.split_once("..=").or_else(|| range.split_once("..")) {
+                Some(ab) => ab,
+                None => return Err(bad()),
             };
             let a: i64 = a.trim().parse().map_err(|_| bad())?;
-            let b: i64 = b.trim().parse().map_err(|_| bad())?;
-            let last = if inclusive { b } else { b - 1 };
+            let last: i64 = b.trim().parse().map_err(|_| bad())?;
             if last < a {
                 return Err(format!("the range \"{s}\" is empty"));
             }
@@ -848,7 +848,7 @@ pub(crate) fn parse_ids(v: &toml::Value) -> Result<Vec<i64>, String> {
             }
             Ok((a..=last).step_by(step as usize).collect())
         }
-        other => Err(format!("ids must be a list of integers or a range string such as \"0..=99\", found {other}")),
+        other => Err(format!("ids must be a list of integers or a range string such as \"0..99\" (both ends included), found {other}")),
     }
 }
 
@@ -1126,7 +1126,9 @@ mod tests {
         assert!(expand_template("s{id", 1).is_err());
         let v = |s: &str| parse_ids(&toml::Value::String(s.into()));
         assert_eq!(v("0..=3").unwrap(), vec![0, 1, 2, 3]);
-        assert_eq!(v("0..3").unwrap(), vec![0, 1, 2]);
+        assert_eq!(v("0..3").unwrap(), vec![0, 1, 2, 3], "the last id included, as in 0..=3");
+        assert_eq!(v("3..10:7").unwrap(), vec![3, 10]);
+        assert_eq!(v("4..4").unwrap(), vec![4]);
         assert_eq!(v("0..=10:5").unwrap(), vec![0, 5, 10]);
         assert!(v("3..=1").is_err());
         assert!(v("0-3").is_err());

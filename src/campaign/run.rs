@@ -477,17 +477,25 @@ pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &S
         }
         Err(e) => {
             let code = match e {
-                SolveError::RankDeficient { .. } => status::RANK_DEFICIENT,
+                // Fewer equations than unknowns: rank deficient by counting alone.
+                SolveError::RankDeficient { .. } | SolveError::Underdetermined { .. } => status::RANK_DEFICIENT,
                 SolveError::Conic { .. } => status::NOT_CONVERGED,
                 _ => status::FAILED,
             };
             let mut r = failed_record(spec, code, e.to_string());
             r.n_grains = n_grains as i64;
             r.n_contacts = n_contacts as i64;
-            if let SolveError::RankDeficient { rank, unknowns, condition, .. } = e {
-                r.rank = rank as i64;
-                r.n_unknowns = unknowns as i64;
-                r.condition_estimate = Some(condition);
+            match e {
+                SolveError::RankDeficient { rank, unknowns, condition, .. } => {
+                    r.rank = rank as i64;
+                    r.n_unknowns = unknowns as i64;
+                    r.condition_estimate = Some(condition);
+                }
+                SolveError::Underdetermined { unknowns, equations, .. } => {
+                    r.n_unknowns = unknowns as i64;
+                    r.n_equations = equations as i64;
+                }
+                _ => {}
             }
             r
         }
@@ -603,6 +611,7 @@ fn failed_record(spec: &IncrementSpec, code: i32, message: String) -> IncrementR
     r.message = message;
     r.macro_stress_applied = spec.applied_stress;
     r.rank = -1;
+    r.n_flagged = -1;
     r
 }
 
@@ -635,7 +644,8 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
     }
     r.macro_stress_applied = spec.applied_stress.or(res.macro_applied);
     let flagged = res.flagged.as_ref();
-    r.n_flagged = flagged.map_or(0, |f| f.iter().filter(|x| **x).count() as i64);
+    // −1 where no grain was assessed (flagging not asked for), as `rank` where not computed.
+    r.n_flagged = flagged.map_or(-1, |f| f.iter().filter(|x| **x).count() as i64);
     r.grains = f
         .grains
         .iter()
@@ -645,7 +655,8 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
             gr.stress_measured = res.stresses.stress[p].map(|s| s.0);
             gr.stress_reconstructed = Some(res.reconstructed[p].0);
             gr.misfit = res.misfit[p];
-            gr.flagged = flagged.map(|fl| fl[p]);
+            // A grain without a measured stress has no misfit: not assessed (fill −1).
+            gr.flagged = flagged.filter(|_| res.stresses.stress[p].is_some()).map(|fl| fl[p]);
             gr
         })
         .collect();
@@ -805,6 +816,10 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
         None => work(),
     }
     if let Some(e) = failure.into_inner().unwrap_or_else(|p| p.into_inner()) {
+        // The checkpoints written are kept for --resume; a checkpoint directory left empty
+        // (the first write failed: a full disk) is not.
+        drop(sink);
+        let _ = std::fs::remove_dir(&dir);
         return Err(e);
     }
     let computed = computed.into_inner().unwrap_or_else(|p| p.into_inner());

@@ -127,7 +127,7 @@ pub struct RunArgs {
     /// `[diagnostics] force_std = true`).
     #[arg(long)]
     pub force_std: bool,
-    /// Increments to run, by id: `3..10` (10 excluded), `3..=10`, `0..=99:5`, lists `1,4,7`.
+    /// Increments to run, by id: `3..10` (3 to 10, both included; also `3..=10`), `0..99:5` (every 5th), lists `1,4,7`.
     #[arg(long, value_name = "IDS")]
     pub increments: Option<String>,
     /// Run part k of n (every n-th increment of the selection, starting with the k-th; 1 ≤ k ≤ n),

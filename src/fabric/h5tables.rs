@@ -323,7 +323,7 @@ pub fn read_h5_stress(path: &Path, fabric: &Fabric, units: &InputUnits) -> Resul
 /// unit attributes `m`, `Pa`, `N`; atomically.
 pub fn write_h5_tables(path: &Path, fabric: &Fabric, stresses: Option<&GrainStresses>) -> Result<(), WriteError> {
     let tmp = temp_path_for(path);
-    let res = write_into(&tmp, fabric, stresses).map_err(|e| WriteError { path: path.to_path_buf(), source: std::io::Error::other(e.to_string()) });
+    let res = write_into(&tmp, fabric, stresses).map_err(|e| crate::output::atomic::hdf5_write_error(path, &e.to_string()));
     if let Err(e) = res {
         let _ = std::fs::remove_file(&tmp);
         return Err(e);
@@ -415,6 +415,10 @@ fn write_into(tmp: &Path, fabric: &Fabric, stresses: Option<&GrainStresses>) -> 
             f64col(&s, "std", &rows.iter().map(|r| r.2.unwrap_or(f64::NAN)).collect::<Vec<_>>())?;
         }
     }
+    // HDF5 writes much of the file when it is closed, and dropping a handle ignores that error
+    // (a full disk would leave a truncated file, renamed into place): close it explicitly, the
+    // other handles first.
+    drop((g, c));
     file.flush()?;
-    Ok(())
+    file.close()
 }

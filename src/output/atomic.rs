@@ -21,9 +21,23 @@ fn hint(e: &io::Error) -> &'static str {
     match e.kind() {
         io::ErrorKind::PermissionDenied => " (check that the output directory is writable)",
         io::ErrorKind::NotFound => " (does the output directory exist?)",
-        io::ErrorKind::StorageFull => " (the disk is full: free some space; no partial file was left)",
+        io::ErrorKind::StorageFull | io::ErrorKind::QuotaExceeded => " (the disk is full: free some space; no partial file was left)",
         _ => "",
     }
+}
+
+/// The error of an HDF5 writer for `path`: HDF5 gives the operating system's error only as text
+/// (`errno = 28, error message = 'No space left on device'`); a full disk (ENOSPC) or quota
+/// (EDQUOT) becomes that `io::Error`, with its hint, instead of HDF5's multi-line report.
+pub fn hdf5_write_error(path: &Path, message: &str) -> WriteError {
+    let source = if message.contains("errno = 28,") {
+        io::Error::from_raw_os_error(28)
+    } else if message.contains("errno = 122,") {
+        io::Error::from_raw_os_error(122)
+    } else {
+        io::Error::other(message.to_string())
+    };
+    WriteError { path: path.to_path_buf(), source }
 }
 
 /// Writes `path` atomically: `fill` writes into a buffered temporary file in the same directory,

@@ -270,9 +270,23 @@ pub fn read_imaged11_h5(path: &Path, options: &ReadOptions) -> Result<Vec<Diffra
         let npks = if g.link_exists("npks") {
             let nn = format!("grains/{n}/npks");
             let d = g.dataset("npks").map_err(|e| h5err(&nn, format!("cannot read: {e}")))?;
+            // ImageD11's own write_grain_file_h5 stores npks as it read it from a .map: as the
+            // text "322\n" (a variable-length string); other writers store a number.
+            let text = || -> Option<String> {
+                d.read_scalar::<hdf5_metno::types::VarLenUnicode>()
+                    .map(|s| s.as_str().to_string())
+                    .or_else(|_| d.read_scalar::<hdf5_metno::types::VarLenAscii>().map(|s| s.as_str().to_string()))
+                    .ok()
+            };
             let val: f64 = match d.read_scalar::<i64>() {
                 Ok(i) => i as f64,
-                Err(_) => d.read_scalar::<f64>().map_err(|e| h5err(&nn, format!("not a number: {e}")))?,
+                Err(_) => match d.read_scalar::<f64>() {
+                    Ok(v) => v,
+                    Err(e) => match text() {
+                        Some(t) => t.trim().parse::<f64>().map_err(|_| InputError::new(InputErrorKind::Value, path, format!("npks '{}' is not a count", t.trim())).in_column(nn.clone()))?,
+                        None => return Err(h5err(&nn, format!("not a number: {e}"))),
+                    },
+                },
             };
             if !(val >= 0.0 && val.fract() == 0.0) {
                 return Err(InputError::new(InputErrorKind::Value, path, format!("npks {val} is not a count")).in_column(nn));

@@ -313,7 +313,14 @@ fn imaged11_h5_layout() {
             sub.new_dataset::<f64>().shape((3, 3)).create("ubi").unwrap().write_raw(&ubi).unwrap();
             let t = from_map[k].position / 1e-6;
             sub.new_dataset::<f64>().shape(3).create("translation").unwrap().write_raw(&[t.x, t.y, t.z]).unwrap();
-            sub.new_dataset::<i64>().create("npks").unwrap().write_scalar(&(from_map[k].quality.npks.unwrap() as i64)).unwrap();
+            let npks = from_map[k].quality.npks.unwrap();
+            if k == 1 {
+                // As ImageD11's write_grain_file_h5 stores it after reading a .map: text.
+                let v: hdf5_metno::types::VarLenUnicode = format!("{npks}\n").parse().unwrap();
+                sub.new_dataset::<hdf5_metno::types::VarLenUnicode>().create("npks").unwrap().write_scalar(&v).unwrap();
+            } else {
+                sub.new_dataset::<i64>().create("npks").unwrap().write_scalar(&(npks as i64)).unwrap();
+            }
         }
     }
     let got = read_strain(&p, StrainFormat::Imaged11, &o).unwrap().grains;
@@ -333,6 +340,17 @@ fn imaged11_h5_layout() {
     }
     let e = read_imaged11_h5(&bad, &o).unwrap_err();
     assert!(e.to_string().contains("bad_grains.h5: column 'grains/0/ubi': shape [2, 3]"), "{e}");
+    // npks as text that is not a number.
+    let bad_npks = dir.path().join("npks_grains.h5");
+    {
+        let f = hdf5_metno::File::create(&bad_npks).unwrap();
+        let sub = f.create_group("grains").unwrap().create_group("0").unwrap();
+        sub.new_dataset::<f64>().shape((3, 3)).create("ubi").unwrap().write_raw(&rows[0..3].concat()).unwrap();
+        let v: hdf5_metno::types::VarLenUnicode = "many".parse().unwrap();
+        sub.new_dataset::<hdf5_metno::types::VarLenUnicode>().create("npks").unwrap().write_scalar(&v).unwrap();
+    }
+    let e = read_imaged11_h5(&bad_npks, &o).unwrap_err();
+    assert!(e.to_string().contains("npks_grains.h5: column 'grains/0/npks': npks 'many' is not a count"), "{e}");
     let empty = dir.path().join("empty.h5");
     hdf5_metno::File::create(&empty).unwrap();
     assert!(read_imaged11_h5(&empty, &o).unwrap_err().to_string().contains("no group 'grains'"));

@@ -215,8 +215,8 @@ fn sharded_runs_merged_equal_a_single_run_and_threads_do_not_change_the_file() {
     assert!(a.same_data(&b), "--threads 1 and --threads 2 give the same file");
     assert!(a.same_data(&m), "shards merged give the single run's file");
     assert!(m.meta.history.contains("--shard 2/3") && m.meta.history.contains("merge part1.nc"), "{}", m.meta.history);
-    // A subset by id: the manifest's range syntax (end excluded).
-    let o = run(d, &["run", "campaign.toml", "-o", "sub.nc", "--increments", "1..3", "-q"]);
+    // A subset by id: the manifest's range syntax (both ends included, as issue 4's "3..10").
+    let o = run(d, &["run", "campaign.toml", "-o", "sub.nc", "--increments", "1..2", "-q"]);
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(read_results(&d.join("sub.nc")).unwrap().increment_ids(), vec![1, 2]);
     // Bad selections and shards are usage errors.
@@ -614,4 +614,47 @@ fn a_campaign_refuses_a_second_contact_of_a_pair_and_goes_on() {
     let i5 = r.increment(5).unwrap();
     assert_eq!(i5.status, status::INPUT_ERROR);
     assert!(i5.message.contains("twice.csv") && i5.message.contains("join the same pair") && i5.message.contains("contact 99999"), "{}", i5.message);
+}
+
+/// What was not assessed is not reported as assessed: a grain without a measured stress has
+/// `grain_flagged` fill (not 0); without flagging `n_flagged` is −1 (not 0); an increment with
+/// fewer equations than unknowns (no stress rows at all) is `rank_deficient` with its counts.
+#[test]
+fn unassessed_grains_and_an_underdetermined_increment_are_recorded_as_such() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let seq = write_campaign(d, Dim::Two, 200, &loads(Dim::Two, 2), "");
+    // Increment 0 loses the stress row of one grain, increment 1 every row.
+    let s0 = d.join("inc000/stress.csv");
+    let text0 = std::fs::read_to_string(&s0).unwrap();
+    let mut lines: Vec<&str> = text0.lines().collect();
+    let header = lines.iter().position(|l| l.starts_with("grain,")).unwrap();
+    let dropped: i64 = lines[header + 1].split(',').next().unwrap().parse().unwrap();
+    lines.remove(header + 1);
+    std::fs::write(&s0, lines.join("\n") + "\n").unwrap();
+    let s1 = d.join("inc001/stress.csv");
+    let text1 = std::fs::read_to_string(&s1).unwrap();
+    std::fs::write(&s1, text1.lines().take_while(|l| !l.starts_with("grain,")).chain(["grain,sxx,syy,sxy"]).collect::<Vec<_>>().join("\n") + "\n").unwrap();
+
+    let o = run(d, &["run", "campaign.toml", "-o", "f.nc", "--flag-outliers", "-q"]);
+    assert_eq!(o.status.code(), Some(1), "increment 1 fails: {}", text(&o));
+    let r = read_results(&d.join("f.nc")).unwrap();
+    let (i0, i1) = (&r.increments[0], &r.increments[1]);
+    assert_eq!(i0.status, status::OK, "{}", i0.message);
+    for g in &i0.grains {
+        assert_eq!(g.flagged.is_none(), g.id == dropped, "grain {}: flagged {:?}", g.id, g.flagged);
+    }
+    assert!(i0.n_flagged >= 0);
+    assert_eq!(i1.status, status::RANK_DEFICIENT, "{}", i1.message);
+    assert!(i1.message.contains("unknowns but only"), "{}", i1.message);
+    let contacts = seq[1].fabric.contacts.len() as i64;
+    assert!(i1.n_unknowns > i1.n_equations && i1.n_equations > 0 && i1.n_unknowns <= 2 * contacts, "{} unknowns, {} equations", i1.n_unknowns, i1.n_equations);
+    assert_eq!((i1.n_grains, i1.n_contacts), (200, contacts));
+    assert_eq!(i1.n_flagged, -1);
+
+    let o = run(d, &["run", "campaign.toml", "-o", "n.nc", "--increments", "0", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let r = read_results(&d.join("n.nc")).unwrap();
+    assert_eq!(r.increments[0].n_flagged, -1, "no flagging asked for: none assessed");
+    assert!(r.increments[0].grains.iter().all(|g| g.flagged.is_none()));
 }

@@ -760,7 +760,7 @@ impl VolumeFabric {
         let res = self.write_h5_to(&tmp);
         if let Err(e) = res {
             let _ = std::fs::remove_file(&tmp);
-            return Err(WriteError { path: path.to_path_buf(), source: std::io::Error::other(e.to_string()) });
+            return Err(crate::output::atomic::hdf5_write_error(path, &e.to_string()));
         }
         finish_atomic(&tmp, path)
     }
@@ -837,7 +837,12 @@ impl VolumeFabric {
         col(&c, "area", &self.contacts.iter().map(|c| c.area).collect::<Vec<f64>>(), "m^2")?;
         col(&c, "plane_fit", &self.contacts.iter().map(|c| c.plane_fit).collect::<Vec<f64>>(), "degree")?;
         col(&c, "faces", &self.contacts.iter().map(|c| c.faces).collect::<Vec<u64>>(), "1")?;
-        Ok(())
+        // HDF5 writes much of the file when it is closed, and dropping a handle ignores that
+        // error (a full disk would leave a truncated file, renamed into place): close it
+        // explicitly, the other handles first.
+        drop((g, c, ds));
+        f.flush()?;
+        f.close()
     }
 
     /// The fabric for the solver (3D only). `boundaries` must declare every boundary name the

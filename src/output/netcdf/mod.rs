@@ -149,9 +149,48 @@ pub enum NetcdfError {
         /// The child's message.
         message: String,
     },
+    /// Writing failed because the file system holding the file has no space left (the netCDF
+    /// library reports it only as an HDF error; [`no_space_left`] tells).
+    #[error("{}: {context}: no space left on the device (the netCDF library says: {source}); free some space, or write the results elsewhere with -o; no partial file was left", path.display())]
+    NoSpace {
+        /// The file.
+        path: PathBuf,
+        /// What was being done.
+        context: String,
+        /// The library's error.
+        #[source]
+        source: ::netcdf::Error,
+    },
     /// The temporary file could not be moved into place.
     #[error(transparent)]
     Write(#[from] WriteError),
+}
+
+/// Whether the file system of `dir` is out of space: a 1 MiB probe file written and synced there
+/// fails with "no space" (ENOSPC, or EDQUOT for a quota). The netCDF library reports a full
+/// disk only as "NetCDF: HDF error"; its writers ask this on a failure, before their partial
+/// temporary file is removed (so that the space it holds still counts).
+pub fn no_space_left(dir: &std::path::Path) -> bool {
+    use std::io::Write as _;
+    let dir = if dir.as_os_str().is_empty() { std::path::Path::new(".") } else { dir };
+    let Ok(mut f) = tempfile::Builder::new().prefix(".grainforce-space-probe.").tempfile_in(dir) else {
+        return false;
+    };
+    let full = |e: &std::io::Error| e.kind() == std::io::ErrorKind::StorageFull || e.kind() == std::io::ErrorKind::QuotaExceeded || matches!(e.raw_os_error(), Some(28 | 122));
+    let block = vec![0u8; 1 << 20];
+    match f.write_all(&block).and_then(|_| f.flush()).and_then(|_| f.as_file().sync_all()) {
+        Ok(()) => false,
+        Err(e) => full(&e),
+    }
+}
+
+/// `e`, as [`NetcdfError::NoSpace`] where it is a library error writing into `dir` and that
+/// file system is [full](no_space_left).
+pub(crate) fn explain_write_failure(e: NetcdfError, dir: &std::path::Path) -> NetcdfError {
+    match e {
+        NetcdfError::Library { path, context, source } if no_space_left(dir) => NetcdfError::NoSpace { path, context, source },
+        other => other,
+    }
 }
 
 /// `message`, prefixed by the file unless it already starts with it.
@@ -173,7 +212,8 @@ impl NetcdfError {
             | NetcdfError::Invalid { path, .. }
             | NetcdfError::Merge { path, .. }
             | NetcdfError::Damaged { path, .. }
-            | NetcdfError::Probe { path, .. } => path,
+            | NetcdfError::Probe { path, .. }
+            | NetcdfError::NoSpace { path, .. } => path,
             NetcdfError::Write(w) => &w.path,
         }
     }

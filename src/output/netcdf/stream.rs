@@ -367,6 +367,7 @@ impl LiveResults {
             Err(e) => {
                 // A half-written slice: the file is given up.
                 drop(file);
+                let e = super::explain_write_failure(e, self.tmp.parent().unwrap_or(Path::new(".")));
                 let _ = std::fs::remove_file(&self.tmp);
                 Err(e)
             }
@@ -397,6 +398,7 @@ impl LiveResults {
             super::write::nc(&self.path, file.close(), || "close".into())
         };
         if let Err(e) = closed {
+            let e = super::explain_write_failure(e, self.tmp.parent().unwrap_or(Path::new(".")));
             let _ = std::fs::remove_file(&self.tmp);
             return Err(e);
         }

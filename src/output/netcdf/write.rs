@@ -228,6 +228,8 @@ pub(super) fn write_atomically(
             Ok(())
         }
         Err(e) => {
+            // Asked before the partial file goes, so that the space it holds still counts.
+            let e = super::explain_write_failure(e, tmp.parent().unwrap_or(Path::new(".")));
             let _ = std::fs::remove_file(&tmp);
             // Name the target, not the temporary file, in the message.
             Err(rename_path(e, &tmp, path))
@@ -243,6 +245,13 @@ fn rename_path(e: NetcdfError, tmp: &Path, path: &Path) -> NetcdfError {
         NetcdfError::Library {
             path: p, context, source,
         } if p == tmp => NetcdfError::Library {
+            path: path.to_path_buf(),
+            context,
+            source,
+        },
+        NetcdfError::NoSpace {
+            path: p, context, source,
+        } if p == tmp => NetcdfError::NoSpace {
             path: path.to_path_buf(),
             context,
             source,
