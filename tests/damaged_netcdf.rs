@@ -185,4 +185,25 @@ fn a_full_disk_is_named_and_leaves_no_partial_file() {
     // Neither a partial results file nor an empty checkpoint directory.
     let left: Vec<_> = std::fs::read_dir(&full).unwrap().map(|d| d.unwrap().file_name()).collect();
     assert!(left.is_empty(), "left behind: {left:?}");
+
+    // HDF5 writes much of a file at its close: a fabric.h5 that does not fit was once left
+    // truncated and renamed into place, with exit 0. Fill the disk to 8 KiB of the end.
+    let spheres = grainforce::fabric::volume::phantom::cubic_lattice(4, 6.0, 1.0, grainforce::tensor::Vec3::repeat(7.0));
+    let labels = dir.path().join("labels.tif");
+    grainforce::fabric::volume::phantom::write_tiff_u16(&labels, &spheres, [56, 56, 56]).unwrap();
+    let filler = full.join("filler");
+    {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&filler).unwrap();
+        while f.write_all(&[0u8; 4096]).is_ok() {}
+        let len = f.metadata().unwrap().len();
+        f.set_len(len.saturating_sub(8192)).unwrap();
+    }
+    let fab = full.join("fab");
+    let o = grainforce(dir.path(), &["fabric", labels.to_str().unwrap(), "--voxel-size", "10um", "--format", "h5", "-q", "-o", fab.to_str().unwrap()]);
+    let e = stderr(&o);
+    assert_ne!(o.status.code(), Some(0), "a fabric that does not fit is an error: {e}");
+    assert!(e.contains("fabric.h5") && e.contains("the disk is full"), "{e}");
+    let left: Vec<_> = std::fs::read_dir(&fab).map(|r| r.map(|d| d.unwrap().file_name()).collect()).unwrap_or_default();
+    assert!(left.is_empty(), "left behind: {left:?}");
 }

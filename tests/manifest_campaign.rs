@@ -106,7 +106,7 @@ fn pattern_form_expands_ranges_and_lists() {
     );
     let m = Manifest::from_toml(Path::new("c/campaign.toml"), &text).unwrap();
     let ids: Vec<i64> = m.increments.iter().map(|i| i.id).collect();
-    assert_eq!(ids, vec![0, 1, 2, 10, 20, 30, 35]);
+    assert_eq!(ids, vec![0, 1, 2, 10, 20, 30, 35, 40], "both ends of a range included");
     match &m.increments[2].fabric {
         FabricSpec::Tables { grains, .. } => assert_eq!(grains, &PathBuf::from("c/scan_002/grains.csv")),
         f => panic!("{f:?}"),

@@ -197,6 +197,20 @@ fn bad_volumes_are_named() {
     let m = input_err(extract_fabric(&cut, &params(), &no_progress));
     assert!(m.contains("cut.tif") && m.contains("page"), "{m}");
 
+    // A damaged directory: the first page's StripOffsets (tag 273) claims 2³⁰ values (4 GiB,
+    // more than the file). Unlimited, the TIFF decoder allocated what a count asked for, and a
+    // fuzzed file (one byte of a tag's count) aborted the process on an 88 GB allocation.
+    let mut b = bytes.clone();
+    assert_eq!(&b[..4], b"II*\0", "a little-endian TIFF");
+    let ifd = u32::from_le_bytes(b[4..8].try_into().unwrap()) as usize;
+    let n = u16::from_le_bytes(b[ifd..ifd + 2].try_into().unwrap()) as usize;
+    let entry = (0..n).map(|k| ifd + 2 + 12 * k).find(|&e| u16::from_le_bytes(b[e..e + 2].try_into().unwrap()) == 273).expect("StripOffsets");
+    b[entry + 4..entry + 8].copy_from_slice(&(1u32 << 30).to_le_bytes());
+    let huge = d.path().join("huge_count.tif");
+    std::fs::write(&huge, &b).unwrap();
+    let m = input_err(extract_fabric(&huge, &params(), &no_progress));
+    assert!(m.contains("huge_count.tif") && m.contains("damaged"), "{m}");
+
     // Floating-point pixels: a reconstruction, not labels.
     let fl = d.path().join("float.tif");
     {

@@ -139,13 +139,16 @@ pub fn export_system(dir: &Path, sys: &System, w: &[f64], x: Option<&[f64]>, com
     let all: Vec<usize> = (0..sys.rows.len()).collect();
     let wk = crate::solve::sparse::select_rows(sys.k.as_ref(), &all, Some(w));
     let bw: Vec<f64> = sys.b.iter().zip(w).map(|(b, w)| b * w).collect();
-    write_atomic(&dir.join("K.mtx"), |f| write_mtx_sparse(f, wk.as_ref(), &format!("{comment}\nW K: the weighted, scaled GEM matrix")))?;
-    write_atomic(&dir.join("b.mtx"), |f| write_mtx_vector(f, &bw, &format!("{comment}\nW b: the weighted, scaled right-hand side")))?;
-    write_atomic(&dir.join("w.mtx"), |f| write_mtx_vector(f, w, &format!("{comment}\nW: the row weights")))?;
-    if let Some(x) = x {
-        write_atomic(&dir.join("x.mtx"), |f| write_mtx_vector(f, x, &format!("{comment}\nx: grainforce's least-squares answer (scaled unknowns), preconditioned CGLS to |e|_H <= 1e-12 |Wb|")))?;
-    }
-    Ok(())
+    // One system: all its files replaced, or none.
+    crate::output::atomic::all_or_none(|| {
+        write_atomic(&dir.join("K.mtx"), |f| write_mtx_sparse(f, wk.as_ref(), &format!("{comment}\nW K: the weighted, scaled GEM matrix")))?;
+        write_atomic(&dir.join("b.mtx"), |f| write_mtx_vector(f, &bw, &format!("{comment}\nW b: the weighted, scaled right-hand side")))?;
+        write_atomic(&dir.join("w.mtx"), |f| write_mtx_vector(f, w, &format!("{comment}\nW: the row weights")))?;
+        if let Some(x) = x {
+            write_atomic(&dir.join("x.mtx"), |f| write_mtx_vector(f, x, &format!("{comment}\nx: grainforce's least-squares answer (scaled unknowns), preconditioned CGLS to |e|_H <= 1e-12 |Wb|")))?;
+        }
+        Ok(())
+    })
 }
 
 pub(super) fn run(a: ExportArgs) -> Result<i32, CliError> {

@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::{command_line, CliError, RunArgs, EXIT_FAILED, EXIT_OK};
+use super::{command_line, CliError, RunArgs, EXIT_FAILED, EXIT_OK, EXIT_USAGE};
 use crate::campaign::manifest::Manifest;
 use crate::campaign::run::{run_campaign, NoProgress, Progress, RunOptions, RunRow, Shard};
 
@@ -91,6 +91,13 @@ pub(super) fn run(a: RunArgs) -> Result<i32, CliError> {
     }
     if failed > 0 {
         eprintln!("error: {failed} of {} increment(s) failed (their status and reason are in the results file)", report.rows.len());
+        // Not one increment's inputs could be read (missing or malformed files): the run could
+        // not start (issue 7's exit 2), though the results file records each reason.
+        let input = crate::output::netcdf::status::INPUT_ERROR;
+        if !report.rows.is_empty() && report.rows.iter().all(|r| r.status == input) {
+            eprintln!("error: no increment could start: every one's input files are missing or malformed (the reasons are in the results file; `grainforce check {}` lists them)", a.manifest.display());
+            return Ok(EXIT_USAGE);
+        }
         return Ok(EXIT_FAILED);
     }
     Ok(EXIT_OK)

@@ -39,12 +39,15 @@ pub(super) fn params(a: &SynthArgs) -> Result<SynthParams, CliError> {
 /// Writes the tables of `syn` into `dir`.
 pub(super) fn write_tables(dir: &Path, syn: &Synthetic, header: &str) -> Result<(), CliError> {
     std::fs::create_dir_all(dir).map_err(|e| CliError::failed(anyhow::anyhow!("cannot create {}: {e}", dir.display())))?;
-    tables::write_grains(&dir.join("grains.csv"), &syn.fabric, header).map_err(CliError::failed)?;
-    tables::write_contacts(&dir.join("contacts.csv"), &syn.fabric, header).map_err(CliError::failed)?;
-    tables::write_stress(&dir.join("stress.csv"), &syn.fabric, &syn.stresses, header).map_err(CliError::failed)?;
-    tables::write_boundaries(&dir.join("boundaries.toml"), &syn.fabric, header).map_err(CliError::failed)?;
-    write_forces(&dir.join("forces_true.csv"), &syn.fabric, &syn.true_forces, &format!("{header}\nthe TRUE forces of the generated network")).map_err(CliError::failed)?;
-    Ok(())
+    // The tables belong together: all of them replaced, or none.
+    crate::output::atomic::all_or_none(|| {
+        tables::write_grains(&dir.join("grains.csv"), &syn.fabric, header)?;
+        tables::write_contacts(&dir.join("contacts.csv"), &syn.fabric, header)?;
+        tables::write_stress(&dir.join("stress.csv"), &syn.fabric, &syn.stresses, header)?;
+        tables::write_boundaries(&dir.join("boundaries.toml"), &syn.fabric, header)?;
+        write_forces(&dir.join("forces_true.csv"), &syn.fabric, &syn.true_forces, &format!("{header}\nthe TRUE forces of the generated network"))
+    })
+    .map_err(CliError::failed)
 }
 
 pub(super) fn run(a: SynthArgs) -> Result<i32, CliError> {

@@ -69,12 +69,57 @@ where
         w.flush().map_err(werr)?;
     }
     tmp.as_file().sync_all().map_err(werr)?;
-    tmp.persist(path).map_err(|e| werr(e.error))?;
+    let staged = STAGED.with(|s| match s.borrow_mut().as_mut() {
+        Some(list) => {
+            list.push((tmp, path.to_path_buf(), dir.clone()));
+            None
+        }
+        None => Some(tmp),
+    });
+    match staged {
+        Some(tmp) => persist(tmp, path, &dir),
+        None => Ok(()),
+    }
+}
+
+fn persist(tmp: tempfile::NamedTempFile, path: &Path, dir: &Path) -> Result<(), WriteError> {
+    tmp.persist(path).map_err(|e| WriteError { path: path.to_path_buf(), source: e.error })?;
     // Sync the directory so that the rename itself survives a crash.
-    if let Ok(d) = fs::File::open(&dir) {
+    if let Ok(d) = fs::File::open(dir) {
         let _ = d.sync_all();
     }
     Ok(())
+}
+
+type Staged = Vec<(tempfile::NamedTempFile, PathBuf, PathBuf)>;
+
+thread_local! {
+    /// The files [`write_atomic`] wrote inside [`all_or_none`], not yet renamed into place.
+    static STAGED: std::cell::RefCell<Option<Staged>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `write`, whose [`write_atomic`] calls (on this thread) are each written and synced to a
+/// temporary file but renamed into place only when `write` has succeeded: a set of files that
+/// belong together (grains.csv and contacts.csv of one volume) is replaced whole or not at all.
+/// A full disk on the second file used to leave the first one new and the second one old: a
+/// mismatched pair. On an error every temporary file is removed and the old files stay.
+pub fn all_or_none<T, E: From<WriteError>>(write: impl FnOnce() -> Result<T, E>) -> Result<T, E> {
+    let outer = STAGED.with(|s| s.borrow_mut().replace(Vec::new()));
+    let r = write();
+    let staged = STAGED.with(|s| std::mem::replace(&mut *s.borrow_mut(), outer)).unwrap_or_default();
+    // On an error the staged temporary files are dropped here, which removes them.
+    let v = r?;
+    // Nested in another set: that one renames these with its own.
+    let mut staged = Some(staged);
+    STAGED.with(|s| {
+        if let Some(list) = s.borrow_mut().as_mut() {
+            list.extend(staged.take().unwrap_or_default());
+        }
+    });
+    for (tmp, path, dir) in staged.unwrap_or_default() {
+        persist(tmp, &path, &dir)?;
+    }
+    Ok(v)
 }
 
 /// A temporary path beside `path` for writers (such as netCDF) that need a file name rather than
@@ -101,6 +146,35 @@ pub fn finish_atomic(tmp: &Path, path: &Path) -> Result<(), WriteError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_set_of_files_is_replaced_whole_or_not_at_all() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("grains.csv"), dir.path().join("contacts.csv"));
+        write_atomic(&a, |w| w.write_all(b"old a")).unwrap();
+        write_atomic(&b, |w| w.write_all(b"old b")).unwrap();
+        // The second write fails (a full disk): the first is not renamed into place either.
+        let r: Result<(), WriteError> = all_or_none(|| {
+            write_atomic(&a, |w| w.write_all(b"new a"))?;
+            assert_eq!(fs::read(&a).unwrap(), b"old a", "staged, not yet in place");
+            write_atomic(&b, |_| Err(io::Error::from_raw_os_error(28)))
+        });
+        assert!(r.unwrap_err().to_string().contains("the disk is full"));
+        assert_eq!((fs::read(&a).unwrap(), fs::read(&b).unwrap()), (b"old a".to_vec(), b"old b".to_vec()));
+        let left: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(left.len(), 2, "no temporary file left: {left:?}");
+        // Both succeed, nested in an outer set: in place when the outer set ends.
+        all_or_none(|| {
+            all_or_none(|| write_atomic(&a, |w| w.write_all(b"new a")))?;
+            assert_eq!(fs::read(&a).unwrap(), b"old a", "the outer set renames it");
+            write_atomic(&b, |w| w.write_all(b"new b"))
+        })
+        .unwrap();
+        assert_eq!((fs::read(&a).unwrap(), fs::read(&b).unwrap()), (b"new a".to_vec(), b"new b".to_vec()));
+        // Outside a set, a write is in place at once.
+        write_atomic(&a, |w| w.write_all(b"third")).unwrap();
+        assert_eq!(fs::read(&a).unwrap(), b"third");
+    }
 
     #[test]
     fn failed_fill_leaves_nothing_and_keeps_old_file() {

@@ -206,7 +206,7 @@ pub enum SolveError {
         described: Vec<String>,
     },
     /// More unknowns than equations: the system cannot have a unique solution.
-    #[error("{unknowns} unknowns but only {equations} equations: N_c/N_p = {ratio:.2} exceeds what the data can determine (bound N_sd + 1 = {bound}); measure more grains' stresses or prescribe some forces")]
+    #[error("{unknowns} unknowns but only {equations} equations: the data cannot determine every force ({}); measure more grains' stresses or prescribe some forces", if ratio > bound { format!("N_c/N_p = {ratio:.2} exceeds the bound N_sd + 1 = {bound}") } else { format!("N_c/N_p = {ratio:.2} is within the bound N_sd + 1 = {bound} only where every grain's stress is measured: grains without a stress have their balance rows alone") })]
     Underdetermined {
         /// Unknowns.
         unknowns: usize,

@@ -658,3 +658,19 @@ fn unassessed_grains_and_an_underdetermined_increment_are_recorded_as_such() {
     assert_eq!(r.increments[0].n_flagged, -1, "no flagging asked for: none assessed");
     assert!(r.increments[0].grains.iter().all(|g| g.flagged.is_none()));
 }
+
+/// Issue 7's exit codes: a run in which not one increment can read its inputs (here the shared
+/// contacts table is missing) could not start: exit 2, the reason named, each increment recorded.
+#[test]
+fn a_run_where_no_increment_can_read_its_inputs_exits_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    write_campaign(d, Dim::Two, 100, &loads(Dim::Two, 2), "");
+    std::fs::remove_file(d.join("fabric/contacts.csv")).unwrap();
+    let o = run(d, &["run", "campaign.toml", "-o", "x.nc", "-q"]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(t.contains("no increment could start") && t.contains("grainforce check campaign.toml"), "{t}");
+    let r = read_results(&d.join("x.nc")).unwrap();
+    assert!(r.increments.iter().all(|i| i.status == status::INPUT_ERROR && i.message.contains("contacts.csv")));
+}

@@ -686,9 +686,15 @@ impl VolumeFabric {
 
     /// Writes `grains.csv` (`grain,x,y,z,volume,radius,cut,voxels,xmin,ymin,zmin,xmax,ymax,zmax`)
     /// and `contacts.csv` (`contact,grain_a,grain_b,x,y,z,nx,ny,nz,area,plane_fit`) into `dir`
-    /// (created if needed), in SI, each atomically, with the provenance as `#` comments.
+    /// (created if needed), in SI, both atomically (both replaced or neither), with the provenance
+    /// as `#` comments.
     pub fn write_tables(&self, dir: &Path) -> Result<(), WriteError> {
         std::fs::create_dir_all(dir).map_err(|source| WriteError { path: dir.to_path_buf(), source })?;
+        // The two tables belong together: both replaced, or neither.
+        crate::output::atomic::all_or_none(|| self.write_tables_into(dir))
+    }
+
+    fn write_tables_into(&self, dir: &Path) -> Result<(), WriteError> {
         let head = self.provenance();
         let comment = |w: &mut dyn std::io::Write| -> std::io::Result<()> {
             for l in head.lines() {

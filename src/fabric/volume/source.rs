@@ -203,18 +203,33 @@ fn tiff_err(path: &Path, page: Option<usize>, nz: usize, e: impl std::fmt::Displ
     let e = e.to_string();
     let hint = if e.contains("end of file") || e.contains("UnexpectedEof") || e.contains("failed to fill whole buffer") {
         " (the file looks truncated: was it copied completely?)"
+    } else if e.to_lowercase().contains("limit") {
+        " (a size in the file is larger than the file itself, or a page is over 4 GiB: the file is damaged)"
     } else {
         ""
     };
     InputError::new(InputErrorKind::Format, path, format!("{at}cannot decode the TIFF: {e}{hint}"))
 }
 
+/// The largest decoded TIFF page (one z-slice) accepted, bytes.
+pub const MAX_TIFF_PAGE_BYTES: usize = 4 << 30;
+
 fn open_decoder(path: &Path) -> Result<Decoder<BufReader<File>>, InputError> {
     let f = File::open(path).map_err(|e| InputError::io(path, &e))?;
     // A small buffer: page data (larger) is then read straight into the decoder's buffer, one
     // copy fewer; only the directories go through this one.
+    // Limits that a damaged file cannot talk past: a directory value or a compressed segment
+    // is stored in the file, so it is no larger than the file; a decoded page (a z-slice) of
+    // more than 4 GiB is no label image. Unlimited, a flipped byte in a tag's count asked for
+    // 88 GB and aborted the process.
+    let len = f.metadata().map(|m| m.len()).unwrap_or(u64::MAX);
+    let in_file = usize::try_from(len).unwrap_or(usize::MAX).max(1 << 20);
+    let mut limits = Limits::unlimited();
+    limits.ifd_value_size = in_file;
+    limits.intermediate_buffer_size = in_file;
+    limits.decoding_buffer_size = MAX_TIFF_PAGE_BYTES;
     Decoder::new(BufReader::with_capacity(64 << 10, f))
-        .map(|d| d.with_limits(Limits::unlimited()))
+        .map(|d| d.with_limits(limits))
         .map_err(|e| tiff_err(path, None, 0, e))
 }
 

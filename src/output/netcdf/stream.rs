@@ -294,6 +294,7 @@ impl LiveResults {
         let file = match create(tmp, &layout, Form::Full) {
             Ok(w) => w.into_file(),
             Err(e) => {
+                let e = super::explain_write_failure(e, tmp.parent().unwrap_or(Path::new(".")));
                 let _ = std::fs::remove_file(tmp);
                 return Err(e);
             }
