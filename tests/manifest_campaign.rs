@@ -951,6 +951,14 @@ fn manifest_platen_label_is_a_boundary_not_a_grain() {
     p.domain_boundaries = vec![(Face::ZMin, "bottom".into())];
     let lib = extract_fabric(&vol, &p, &|_, _| {}).unwrap();
     assert_eq!(lib.contacts.len(), 3);
+    // The command refuses a platen label absent from the volume (a typo), as `platens` does,
+    // before writing anything.
+    let out = vol.with_file_name("typo");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_grainforce")).arg("fabric").arg(&vol).args(["--voxel-size", "10um", "--platen", "99=top", "-q", "-o"]).arg(&out).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("--platen 99=top") && e.contains("no voxel has that label"), "{e}");
+    assert!(!out.exists());
     for (a, b) in f.contacts.iter().zip(&lib.contacts) {
         assert_eq!((a.point, a.area), (b.point, Some(b.area)));
     }

@@ -72,6 +72,16 @@ pub(super) fn run(a: FabricArgs) -> Result<i32, CliError> {
     if let Some(b) = bar {
         b.finish_and_clear();
     }
+    // A platen label that is not in the volume is a mistake (a typo, or another segmentation):
+    // the real platen would silently be a grain. As the manifest's `platens` refuses it.
+    let absent: Vec<String> = p.platen_labels.iter().filter(|(l, _)| !fab.info.platens_found.contains(l)).map(|(l, n)| format!("{l}={n}")).collect();
+    if !absent.is_empty() {
+        return Err(CliError::usage(anyhow::anyhow!(
+            "{}: --platen {}: no voxel has that label: give the platen's label in this segmentation (nothing was written)",
+            a.labels.display(),
+            absent.join(", --platen ")
+        )));
+    }
     match a.format {
         FabricFormat::Csv => fab.write_tables(&a.output).map_err(CliError::failed)?,
         FabricFormat::H5 => {
