@@ -959,6 +959,12 @@ fn manifest_platen_label_is_a_boundary_not_a_grain() {
     assert_eq!(o.status.code(), Some(2), "{e}");
     assert!(e.contains("--platen 99=top") && e.contains("no voxel has that label"), "{e}");
     assert!(!out.exists());
+    // An output that is a file is refused before the extraction.
+    std::fs::write(&out, "not a directory").unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_grainforce")).arg("fabric").arg(&vol).args(["--voxel-size", "10um", "-q", "-o"]).arg(&out).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("is a file") && e.contains("typo"), "{e}");
     for (a, b) in f.contacts.iter().zip(&lib.contacts) {
         assert_eq!((a.point, a.area), (b.point, Some(b.area)));
     }
