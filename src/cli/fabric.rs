@@ -15,6 +15,13 @@ fn pair<'a>(s: &'a str, flag: &str) -> Result<(&'a str, &'a str), CliError> {
 }
 
 pub(super) fn run(a: FabricArgs) -> Result<i32, CliError> {
+    // Up front, not after the extraction: the output is a directory.
+    if a.output.exists() && !a.output.is_dir() {
+        return Err(CliError::usage(anyhow::anyhow!(
+            "-o {}: is a file; grainforce fabric writes a directory (grains.csv and contacts.csv, or fabric.h5): give a directory",
+            a.output.display()
+        )));
+    }
     let file = a.labels.display();
     let voxel = match a.voxel_size.as_deref() {
         None => {
@@ -68,13 +75,6 @@ pub(super) fn run(a: FabricArgs) -> Result<i32, CliError> {
             b.set_position(done as u64);
         }
     };
-    // Up front, not after the extraction: the output is a directory.
-    if a.output.exists() && !a.output.is_dir() {
-        return Err(CliError::usage(anyhow::anyhow!(
-            "-o {}: is a file; grainforce fabric writes a directory (grains.csv and contacts.csv, or fabric.h5): give a directory",
-            a.output.display()
-        )));
-    }
     let fab = extract_fabric(&a.labels, &p, &progress).map_err(CliError::usage)?;
     if let Some(b) = bar {
         b.finish_and_clear();

@@ -19,10 +19,30 @@ pub struct WriteError {
 
 fn hint(e: &io::Error) -> &'static str {
     match e.kind() {
+        _ if is_no_space(e) => " (the disk is full: free some space; no partial file was left)",
         io::ErrorKind::PermissionDenied => " (check that the output directory is writable)",
         io::ErrorKind::NotFound => " (does the output directory exist?)",
-        io::ErrorKind::StorageFull | io::ErrorKind::QuotaExceeded => " (the disk is full: free some space; no partial file was left)",
         _ => "",
+    }
+}
+
+/// A full disk (ENOSPC) or quota (EDQUOT).
+fn is_no_space(e: &io::Error) -> bool {
+    matches!(e.kind(), io::ErrorKind::StorageFull | io::ErrorKind::QuotaExceeded) || matches!(e.raw_os_error(), Some(28 | 122))
+}
+
+/// Whether the file system of `dir` is out of space: a 1 MiB probe file written and synced there
+/// fails with "no space" (ENOSPC, or EDQUOT for a quota). The netCDF library reports a full
+/// disk only as "NetCDF: HDF error"; its writers ask this on a failure, before their partial
+/// temporary file is removed (so that the space it holds still counts).
+pub fn no_space_left(dir: &Path) -> bool {
+    let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
+    let Ok(mut f) = tempfile::Builder::new().prefix(".grainforce-space-probe.").tempfile_in(dir) else {
+        return false;
+    };
+    match f.write_all(&vec![0u8; 1 << 20]).and_then(|_| f.flush()).and_then(|_| f.as_file().sync_all()) {
+        Ok(()) => false,
+        Err(e) => is_no_space(&e),
     }
 }
 
@@ -110,13 +130,14 @@ pub fn all_or_none<T, E: From<WriteError>>(write: impl FnOnce() -> Result<T, E>)
     // On an error the staged temporary files are dropped here, which removes them.
     let v = r?;
     // Nested in another set: that one renames these with its own.
-    let mut staged = Some(staged);
-    STAGED.with(|s| {
-        if let Some(list) = s.borrow_mut().as_mut() {
-            list.extend(staged.take().unwrap_or_default());
+    let ours = STAGED.with(|s| match s.borrow_mut().as_mut() {
+        Some(outer) => {
+            outer.extend(staged);
+            Vec::new()
         }
+        None => staged,
     });
-    for (tmp, path, dir) in staged.unwrap_or_default() {
+    for (tmp, path, dir) in ours {
         persist(tmp, &path, &dir)?;
     }
     Ok(v)

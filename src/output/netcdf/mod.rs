@@ -166,27 +166,13 @@ pub enum NetcdfError {
     Write(#[from] WriteError),
 }
 
-/// Whether the file system of `dir` is out of space: a 1 MiB probe file written and synced there
-/// fails with "no space" (ENOSPC, or EDQUOT for a quota). The netCDF library reports a full
-/// disk only as "NetCDF: HDF error"; its writers ask this on a failure, before their partial
-/// temporary file is removed (so that the space it holds still counts).
-pub fn no_space_left(dir: &std::path::Path) -> bool {
-    use std::io::Write as _;
-    let dir = if dir.as_os_str().is_empty() { std::path::Path::new(".") } else { dir };
-    let Ok(mut f) = tempfile::Builder::new().prefix(".grainforce-space-probe.").tempfile_in(dir) else {
-        return false;
-    };
-    let full = |e: &std::io::Error| e.kind() == std::io::ErrorKind::StorageFull || e.kind() == std::io::ErrorKind::QuotaExceeded || matches!(e.raw_os_error(), Some(28 | 122));
-    let block = vec![0u8; 1 << 20];
-    match f.write_all(&block).and_then(|_| f.flush()).and_then(|_| f.as_file().sync_all()) {
-        Ok(()) => false,
-        Err(e) => full(&e),
-    }
-}
+pub use crate::output::atomic::no_space_left;
 
-/// `e`, as [`NetcdfError::NoSpace`] where it is a library error writing into `dir` and that
-/// file system is [full](no_space_left).
-pub(crate) fn explain_write_failure(e: NetcdfError, dir: &std::path::Path) -> NetcdfError {
+/// `e`, as [`NetcdfError::NoSpace`] where it is a library error writing the temporary file
+/// `tmp` and its file system is [full](no_space_left). Asked before `tmp` is removed, so that the
+/// space it holds still counts.
+pub(crate) fn explain_write_failure(e: NetcdfError, tmp: &std::path::Path) -> NetcdfError {
+    let dir = tmp.parent().unwrap_or(std::path::Path::new("."));
     match e {
         NetcdfError::Library { path, context, source } if no_space_left(dir) => NetcdfError::NoSpace { path, context, source },
         other => other,

@@ -294,7 +294,7 @@ impl LiveResults {
         let file = match create(tmp, &layout, Form::Full) {
             Ok(w) => w.into_file(),
             Err(e) => {
-                let e = super::explain_write_failure(e, tmp.parent().unwrap_or(Path::new(".")));
+                let e = super::explain_write_failure(e, tmp);
                 let _ = std::fs::remove_file(tmp);
                 return Err(e);
             }
@@ -368,7 +368,7 @@ impl LiveResults {
             Err(e) => {
                 // A half-written slice: the file is given up.
                 drop(file);
-                let e = super::explain_write_failure(e, self.tmp.parent().unwrap_or(Path::new(".")));
+                let e = super::explain_write_failure(e, &self.tmp);
                 let _ = std::fs::remove_file(&self.tmp);
                 Err(e)
             }
@@ -399,7 +399,7 @@ impl LiveResults {
             super::write::nc(&self.path, file.close(), || "close".into())
         };
         if let Err(e) = closed {
-            let e = super::explain_write_failure(e, self.tmp.parent().unwrap_or(Path::new(".")));
+            let e = super::explain_write_failure(e, &self.tmp);
             let _ = std::fs::remove_file(&self.tmp);
             return Err(e);
         }

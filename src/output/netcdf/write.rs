@@ -228,8 +228,7 @@ pub(super) fn write_atomically(
             Ok(())
         }
         Err(e) => {
-            // Asked before the partial file goes, so that the space it holds still counts.
-            let e = super::explain_write_failure(e, tmp.parent().unwrap_or(Path::new(".")));
+            let e = super::explain_write_failure(e, &tmp);
             let _ = std::fs::remove_file(&tmp);
             // Name the target, not the temporary file, in the message.
             Err(rename_path(e, &tmp, path))
