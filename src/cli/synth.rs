@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use super::{command_line, CliError, SynthArgs, EXIT_OK};
-use crate::fabric::{tables, Dim};
+use crate::fabric::{tables, Dim, GrainStresses};
 use crate::output::csv::write_forces;
 use crate::synth::{generate, Admissibility, CorruptCount, Corruption, CorruptionMode, Noise, NoiseStd, SynthParams, Synthetic};
 use crate::tensor::{Mat3, Vec3};
@@ -45,7 +45,12 @@ pub(super) fn write_tables(dir: &Path, syn: &Synthetic, header: &str) -> Result<
         tables::write_contacts(&dir.join("contacts.csv"), &syn.fabric, header)?;
         tables::write_stress(&dir.join("stress.csv"), &syn.fabric, &syn.stresses, header)?;
         tables::write_boundaries(&dir.join("boundaries.toml"), &syn.fabric, header)?;
-        write_forces(&dir.join("forces_true.csv"), &syn.fabric, &syn.true_forces, &format!("{header}\nthe TRUE forces of the generated network"))
+        write_forces(&dir.join("forces_true.csv"), &syn.fabric, &syn.true_forces, &format!("{header}\nthe TRUE forces of the generated network"))?;
+        // The truth behind stress.csv: what a noise or outlier study compares against.
+        let truth = GrainStresses::from_stresses(syn.true_stress.clone());
+        tables::write_stress(&dir.join("stress_true.csv"), &syn.fabric, &truth, &format!("{header}\nthe TRUE grain stresses (Eq. 5 of the true forces), before noise and corruption"))?;
+        let ids: Vec<i64> = syn.corrupted.iter().map(|&g| syn.fabric.grains[g].id.0).collect();
+        tables::write_grain_list(&dir.join("corrupted.csv"), &ids, &format!("{header}\nthe grains whose stress in stress.csv was corrupted (the outliers to find)"))
     })
     .map_err(CliError::failed)
 }

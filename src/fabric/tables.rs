@@ -681,6 +681,19 @@ pub fn write_stress(path: &Path, fabric: &Fabric, stresses: &GrainStresses, head
     })
 }
 
+/// Writes a one-column table `grain` of grain ids (e.g. `synth`'s `corrupted.csv`); a header
+/// and no rows when `ids` is empty.
+pub fn write_grain_list(path: &Path, ids: &[i64], header_comment: &str) -> Result<(), WriteError> {
+    write_atomic(path, |w| {
+        comment(w, header_comment)?;
+        writeln!(w, "grain")?;
+        for id in ids {
+            writeln!(w, "{id}")?;
+        }
+        Ok(())
+    })
+}
+
 /// Writes `boundaries.toml` in SI.
 pub fn write_boundaries(path: &Path, fabric: &Fabric, header_comment: &str) -> Result<(), WriteError> {
     let n = fabric.dim.n();

@@ -286,3 +286,39 @@ fn an_unknown_grains_column_lists_the_required_ones() {
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("grains.csv:1: column 'colour': unknown column 'colour': expected grain,x,y,z,volume (z in 3D only; optional: radius,"), "{err}");
 }
+
+/// `synth --corrupt` says which grains it corrupted and writes the stresses before noise and
+/// corruption: the corrupted grains' stresses are `--corrupt-factor` times the true ones, every
+/// other grain's differs from the truth by the noise only.
+#[test]
+fn synth_writes_the_corrupted_grains_and_the_true_stresses() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = bin().args(["synth", "--grains", "200", "--seed", "4", "--noise", "0.01", "--corrupt", "7", "--corrupt-factor", "5", "-q", "-o"]).arg(d).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let ids: Vec<i64> = tables::Table::read(&d.join("corrupted.csv"), &["grain"], &[]).unwrap().rows().map(|r| r.i64("grain").unwrap()).collect();
+    assert_eq!(ids.len(), 7, "{ids:?}");
+    let cols = ["grain", "sxx", "syy", "szz", "syz", "sxz", "sxy"];
+    let read = |f: &str| -> std::collections::BTreeMap<i64, Vec<f64>> {
+        tables::Table::read(&d.join(f), &cols, &["std"]).unwrap().rows().map(|r| (r.i64("grain").unwrap(), cols[1..].iter().map(|c| r.f64(c).unwrap()).collect())).collect()
+    };
+    let (meas, truth) = (read("stress.csv"), read("stress_true.csv"));
+    assert_eq!(meas.len(), truth.len());
+    let std = tables::Table::read(&d.join("stress.csv"), &cols, &["std"]).unwrap().rows().next().unwrap().f64("std").unwrap();
+    assert!(std > 0.0);
+    for (g, t) in &truth {
+        let m = &meas[g];
+        let dev = m.iter().zip(t).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        if ids.contains(g) {
+            // σ_measured = 5 σ_true + noise: far from the truth.
+            assert!(dev > 0.5 * t.iter().map(|v| v.abs()).fold(0.0, f64::max), "grain {g} corrupted but {m:?} ≈ {t:?}");
+        } else {
+            // Noise only: within 6 of its standard deviations.
+            assert!(dev < 6.0 * std, "grain {g}: {m:?} against {t:?} (std {std})");
+        }
+    }
+    // Without --corrupt the list is there and empty.
+    let out = bin().args(["synth", "--grains", "30", "-q", "-o"]).arg(d.join("clean")).output().unwrap();
+    assert!(out.status.success());
+    assert_eq!(tables::Table::read(&d.join("clean/corrupted.csv"), &["grain"], &[]).unwrap().rows().count(), 0);
+}
