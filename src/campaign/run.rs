@@ -222,6 +222,8 @@ pub fn network_variables() -> Vec<ExtraVariable> {
         .map(|&(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() })
         .collect();
     v.extend(MACRO_INCREMENT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() }));
+    let (n, u, l) = VOLUME_INCREMENT_VARIABLE;
+    v.push(ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() });
     v.extend(FIT_INCREMENT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() }));
     v.extend(GRAIN_FIT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Grain, units: u.to_string(), long_name: l.to_string() }));
     v
@@ -559,6 +561,11 @@ fn add_macro_differences(r: &mut IncrementRecord, dim: usize) {
     }
 }
 
+/// The specimen volume Ω of the increment's ⟨σ⟩ (Eq. 11 and 12), where known: what a reader
+/// needs to go from ⟨σ⟩ back to Σ V_p σ̄_p or to the boundary forces.
+const VOLUME_INCREMENT_VARIABLE: (&str, &str, &str) =
+    ("specimen_volume", "m3", "specimen volume V of macro_stress_measured and macro_stress_reconstructed: the volume given in the manifest, or the box bounded by the boundary planes (2D: area times thickness); NaN where unknown");
+
 /// Per-increment variables of the fit ([`FitNoise`]), written where the fit ran.
 const FIT_INCREMENT_VARIABLES: [(&str, &str, &str); 2] = [
     ("noise_scale", "1", "noise scale kappa of grain_chi2, grain_p_value and contact_force_std: 1 where every measured grain states a std, else noise_scale_estimate"),
@@ -643,6 +650,9 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
         r.macro_stress_reconstructed = m;
     }
     r.macro_stress_applied = spec.applied_stress.or(res.macro_applied);
+    if let Some((v, _)) = res.volume {
+        r.extra.insert(VOLUME_INCREMENT_VARIABLE.0.to_string(), v);
+    }
     let flagged = res.flagged.as_ref();
     // −1 where no grain was assessed (flagging not asked for), as `rank` where not computed.
     r.n_flagged = flagged.map_or(-1, |f| f.iter().filter(|x| **x).count() as i64);

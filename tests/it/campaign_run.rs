@@ -404,6 +404,17 @@ fn flag_outliers_and_force_std_reach_the_results_file() {
         assert_eq!(inc.extra.get(*name), Some(&want), "{name}");
     }
 
+    // The specimen volume is the generator's box (2D: area × thickness), and Eq. 11 recomputed
+    // from the file alone (grain volumes, measured stresses, V) gives macro_stress_measured.
+    let v = inc.extra.get("specimen_volume").copied().expect("specimen_volume written");
+    assert!((v - seq[0].volume).abs() <= 1e-12 * seq[0].volume, "V = {v}, box {}", seq[0].volume);
+    let mut sum = grainforce::tensor::Mat3::zeros();
+    for g in inc.grains.iter().filter(|g| g.stress_measured.is_some()) {
+        sum += g.stress_measured.unwrap() * g.volume;
+    }
+    let eq11 = sum / v;
+    assert!((eq11 - inc.macro_stress_measured).norm() <= 1e-9 * inc.macro_stress_measured.norm(), "{eq11} against {}", inc.macro_stress_measured);
+
     // The same from the manifest's [diagnostics] keys, without the options.
     let mut toml = std::fs::read_to_string(d.join("campaign.toml")).unwrap();
     toml += "\n[diagnostics]\nflag_outliers = true\nforce_std = true\n";
