@@ -44,6 +44,9 @@ pub enum WarningKind {
     /// Contacts whose point is far from where the grains' equivalent spheres meet, for both
     /// grains ([`misplaced_contact_points`]).
     ContactPointFar,
+    /// Contacts on a smooth boundary whose prescribed force is not along the boundary's normal
+    /// ([`tangential_on_smooth`]).
+    TangentialOnSmooth,
 }
 
 /// A warning with the number of items it concerns.
@@ -422,7 +425,51 @@ pub fn physics_warnings(
             ),
         );
     }
+    let slanted = tangential_on_smooth(f);
+    if let Some(&(_, worst)) = slanted.iter().max_by(|a, b| a.1.total_cmp(&b.1)) {
+        let examples: Vec<String> = slanted.iter().take(5).map(|&(i, _)| f.describe_contact(i)).collect();
+        warn(
+            WarningKind::TangentialOnSmooth,
+            slanted.len(),
+            format!(
+                "contacts on a smooth boundary prescribe a force with a tangential part (e.g. {}{}; up to {:.1e} of the force): a smooth boundary carries normal force only, but the prescribed force is used as given; give it along the boundary's normal, or declare the boundary smooth = false",
+                examples.join(", "),
+                if slanted.len() > 5 { ", …" } else { "" },
+                worst
+            ),
+        );
+    }
     w
+}
+
+/// Relative tangential part `|f − (f·n)n| / |f|` above which a prescribed force on a smooth
+/// boundary is reported (round-off of a force written along a tilted normal stays far below).
+pub const TANGENTIAL_TOLERANCE: f64 = 1e-6;
+
+/// The contacts on a smooth boundary whose prescribed force has a tangential part above
+/// [`TANGENTIAL_TOLERANCE`] of its magnitude, with that fraction. A smooth wall's reaction is
+/// `f = λ n_B` (METHOD.md); a prescribed force is moved to the right-hand side whole (Eq. 8), so
+/// a tangential part is an inconsistency of the data the solve cannot remove.
+pub fn tangential_on_smooth(f: &crate::fabric::Fabric) -> Vec<(usize, f64)> {
+    let n = f.dim.n();
+    f.contacts
+        .iter()
+        .enumerate()
+        .filter_map(|(i, c)| {
+            let crate::fabric::Partner::Boundary(bi) = c.b else { return None };
+            let bd = &f.boundaries[bi];
+            if !bd.smooth || !c.has_prescribed() {
+                return None;
+            }
+            let mut v = crate::tensor::Vec3::zeros();
+            for k in 0..n {
+                v[k] = c.prescribed[k].unwrap_or(0.0);
+            }
+            let t = (v - bd.normal * v.dot(&bd.normal)).norm();
+            let frac = t / v.norm().max(f64::MIN_POSITIVE);
+            (t > 0.0 && frac > TANGENTIAL_TOLERANCE).then_some((i, frac))
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -486,5 +533,29 @@ mod tests {
         let w = w.iter().find(|w| w.kind == WarningKind::ContactPointFar).expect("the warning");
         assert_eq!(w.count, 2);
         assert!(w.message.contains("contact 0 (grain 1 – grain 2)") && w.message.contains("contact 1 (grain 1 – boundary 'zmin')"), "{}", w.message);
+    }
+
+    /// A prescribed force on a smooth wall: along its normal, no warning; with a tangential
+    /// part of 3/5 of it, the warning names the contact and the fraction.
+    #[test]
+    fn a_tangential_force_on_a_smooth_wall_is_reported() {
+        let mut f = pair(Vec3::new(1.0, 0.0, 0.0), Vec3::new(0.0, 0.0, -1.0));
+        f.boundaries[0].smooth = true;
+        f.contacts[1].prescribed = [Some(0.0), Some(0.0), Some(5.0)];
+        assert!(tangential_on_smooth(&f).is_empty());
+        f.contacts[1].prescribed = [Some(3.0), Some(0.0), Some(4.0)];
+        let got = tangential_on_smooth(&f);
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].0, 1);
+        assert!((got[0].1 - 0.6).abs() < 1e-15, "{got:?}");
+        let stresses = crate::fabric::GrainStresses { stress: vec![None; 2], std: vec![None; 2] };
+        let counts = assemble(&f, &stresses, &AssembleParams::default()).counts;
+        let w = physics_warnings(&f, &stresses, &counts, None, true, 1e-3, None);
+        let w = w.iter().find(|w| w.kind == WarningKind::TangentialOnSmooth).expect("the warning");
+        assert_eq!(w.count, 1);
+        assert!(w.message.contains("contact 1 (grain 1 – boundary 'zmin')") && w.message.contains("6.0e-1"), "{}", w.message);
+        // The same wall declared rough: nothing to report.
+        f.boundaries[0].smooth = false;
+        assert!(tangential_on_smooth(&f).is_empty());
     }
 }
