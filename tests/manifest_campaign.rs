@@ -1009,6 +1009,61 @@ fn manifest_platen_label_is_a_boundary_not_a_grain() {
     assert_eq!(grainforce::campaign::load::min_area_faces(4.01 * 6.5e-6 * 6.5e-6, 6.5e-6), 5);
 }
 
+/// The grains cut by the field of view reach the results file as `grain_cut`: from the labelled
+/// volume, and from the `cut` column of the fabric tables (CSV and HDF5) that `grainforce fabric`
+/// writes; a fabric without one says nothing (NaN).
+#[test]
+fn cut_grains_are_marked_in_the_results_file() {
+    let d = tempfile::tempdir().unwrap();
+    let vol = platen_volume(d.path());
+    let bin = env!("CARGO_BIN_EXE_grainforce");
+    // Grain 4 touches the undeclared xmin face: cut; 2 and 3 touch only the platen and the
+    // declared zmin face (bottom).
+    let mp = write(d.path(), "campaign.toml", PLATEN_MANIFEST);
+    let m = Manifest::read(&mp).unwrap();
+    assert_eq!(load_increment(&m, &m.increments[0]).unwrap().report.cut_grains, Some(vec![4]));
+    for fmt in ["csv", "h5"] {
+        let o = std::process::Command::new(bin)
+            .arg("fabric")
+            .arg(&vol)
+            .args(["--voxel-size", "10um", "--platen", "1=top", "--boundary", "zmin=bottom", "--format", fmt, "-q", "-o"])
+            .arg(d.path().join(fmt))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let from_tables = PLATEN_MANIFEST.replace("labels = \"platen.tif\"\nvoxel_size = 10.0\nplatens = { 1 = \"top\" }\n", "grains = \"csv/grains.csv\"\ncontacts = \"csv/contacts.csv\"\n");
+    let from_h5 = PLATEN_MANIFEST.replace("labels = \"platen.tif\"\nvoxel_size = 10.0\nplatens = { 1 = \"top\" }\n", "fabric = \"h5/fabric.h5\"\n");
+    assert_ne!(from_tables, PLATEN_MANIFEST);
+    // `grainforce fabric` writes SI.
+    let (from_tables, from_h5) = (from_tables.replace("length_unit = \"um\"", "length_unit = \"m\""), from_h5.replace("length_unit = \"um\"", "length_unit = \"m\""));
+    for text in [&from_tables, &from_h5] {
+        let m = Manifest::from_toml(&mp, text).unwrap();
+        assert_eq!(load_increment(&m, &m.increments[0]).unwrap().report.cut_grains, Some(vec![4]), "{text}");
+    }
+    // Without the column: not known.
+    let g = std::fs::read_to_string(d.path().join("csv/grains.csv")).unwrap();
+    let stripped: String = g
+        .lines()
+        .map(|l| if l.starts_with('#') { l.to_string() } else { l.split(',').take(5).collect::<Vec<_>>().join(",") })
+        .map(|l| l + "\n")
+        .collect();
+    std::fs::write(d.path().join("csv/grains.csv"), stripped).unwrap();
+    let m = Manifest::from_toml(&mp, &from_tables).unwrap();
+    assert_eq!(load_increment(&m, &m.increments[0]).unwrap().report.cut_grains, None);
+
+    // Through a run: stresses for grains 2 and 3 (uniaxial along z, compressive), the results
+    // file marks grain 4 only.
+    write(d.path(), "stress.csv", "grain,sxx,syy,szz,syz,sxz,sxy\n2,0,0,-1,0,0,0\n3,0,0,-1,0,0,0\n4,0,0,0,0,0,0\n");
+    let with_stress = PLATEN_MANIFEST.replace("voxel_size = 10.0\n", "voxel_size = 10.0\nstress = \"stress.csv\"\n");
+    write(d.path(), "campaign.toml", &with_stress);
+    let o = std::process::Command::new(bin).current_dir(d.path()).args(["run", "campaign.toml", "-o", "r.nc", "-q"]).output().unwrap();
+    let r = grainforce::output::netcdf::read_results(&d.path().join("r.nc")).unwrap_or_else(|e| panic!("{e}; {}", String::from_utf8_lossy(&o.stderr)));
+    let inc = &r.increments[0];
+    let cut: BTreeMap<i64, f64> = inc.grains.iter().map(|g| (g.id, g.extra.get("grain_cut").copied().unwrap_or(f64::NAN))).collect();
+    assert_eq!(cut, BTreeMap::from([(2, 0.0), (3, 0.0), (4, 1.0)]), "status {} {}", inc.status, inc.message);
+}
+
 #[test]
 fn manifest_platen_errors_name_the_line_and_key() {
     let d = tempfile::tempdir().unwrap();

@@ -54,6 +54,9 @@ pub struct LoadReport {
     pub rejected: Vec<(i64, String)>,
     /// The matching of diffraction to CT grains (strain files only).
     pub matching: Option<MatchingOutcome>,
+    /// The grains cut by the field of view (ids), where the fabric says: a labelled volume, or
+    /// a fabric table with a `cut` column (`grainforce fabric` writes one); `None` otherwise.
+    pub cut_grains: Option<Vec<i64>>,
 }
 
 /// How diffraction grains were paired with CT grains.
@@ -113,7 +116,7 @@ pub fn load_increment_cached(m: &Manifest, inc: &IncrementSpec, cache: &TableCac
         })?;
         b.total_force = Some(*f);
     }
-    let fabric = load_fabric(m, inc, boundaries, cache)?;
+    let (fabric, cut_grains) = load_fabric(m, inc, boundaries, cache)?;
     if let Some((i, j)) = fabric.duplicate_pair() {
         // The results file keys a contact by its pair: a second contact of a pair has no place.
         let file = match &inc.fabric {
@@ -133,7 +136,7 @@ pub fn load_increment_cached(m: &Manifest, inc: &IncrementSpec, cache: &TableCac
         )
         .in_column("grain_b"));
     }
-    let mut report = LoadReport::default();
+    let mut report = LoadReport { cut_grains, ..LoadReport::default() };
     let stresses = match &inc.stress {
         StressSpec::None => {
             report.stress_source = "none".into();
@@ -178,7 +181,7 @@ pub fn expected_keys(m: &Manifest, incs: &[&IncrementSpec], cache: &TableCache) 
     let mut contacts: Vec<ContactKey> = Vec::new();
     for inc in distinct {
         // The keys do not depend on the boundaries' totals: the declared boundaries will do.
-        if let Ok(f) = load_fabric(m, inc, m.boundaries.clone(), cache) {
+        if let Ok((f, _)) = load_fabric(m, inc, m.boundaries.clone(), cache) {
             grains.extend(f.grains.iter().map(|g| g.id.0));
             contacts.extend(f.contacts.iter().map(|c| ContactKey::of(&f, c)));
             grains.sort_unstable();
@@ -190,17 +193,19 @@ pub fn expected_keys(m: &Manifest, incs: &[&IncrementSpec], cache: &TableCache) 
     Some((grains, contacts))
 }
 
-/// The fabric of `inc` with `boundaries`.
-fn load_fabric(m: &Manifest, inc: &IncrementSpec, boundaries: Vec<crate::fabric::Boundary>, cache: &TableCache) -> Result<Fabric, InputError> {
+/// The fabric of `inc` with `boundaries`, and the ids of its grains cut by the field of view
+/// where the fabric's source says ([`LoadReport::cut_grains`]).
+fn load_fabric(m: &Manifest, inc: &IncrementSpec, boundaries: Vec<crate::fabric::Boundary>, cache: &TableCache) -> Result<(Fabric, Option<Vec<i64>>), InputError> {
     Ok(match &inc.fabric {
         FabricSpec::Tables { grains, contacts } => {
             need_file(m, inc, "grains", grains)?;
             need_file(m, inc, "contacts", contacts)?;
-            cache.fabric(grains, contacts, boundaries, &m.path, m.dim, &m.units)?
+            let f = cache.fabric(grains, contacts, boundaries, &m.path, m.dim, &m.units)?;
+            (f, cache.cut_grains(grains, m.dim, &m.units)?)
         }
         FabricSpec::Hdf5 { path } => {
             need_file(m, inc, "fabric", path)?;
-            h5tables::read_h5_fabric(path, m.dim, &m.units, boundaries, &m.path)?
+            (h5tables::read_h5_fabric(path, m.dim, &m.units, boundaries, &m.path)?, h5tables::read_h5_cut(path)?)
         }
         FabricSpec::Volume { labels, dataset, voxel_size, origin, area_correction, platens, min_area, exclude_cut } => {
             need_file(m, inc, "labels", labels)?;
@@ -249,7 +254,8 @@ fn load_fabric(m: &Manifest, inc: &IncrementSpec, boundaries: Vec<crate::fabric:
                     ),
                 ));
             }
-            vf.to_fabric(m.dim, boundaries)?
+            let cut = vf.grains.iter().filter(|g| g.cut()).map(|g| g.label as i64).collect();
+            (vf.to_fabric(m.dim, boundaries)?, Some(cut))
         }
     })
 }

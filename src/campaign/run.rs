@@ -225,6 +225,8 @@ pub fn network_variables() -> Vec<ExtraVariable> {
     let (n, u, l) = VOLUME_INCREMENT_VARIABLE;
     v.push(ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() });
     v.extend(FIT_INCREMENT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() }));
+    let (n, u, l) = CUT_GRAIN_VARIABLE;
+    v.push(ExtraVariable { name: n.to_string(), kind: ExtraKind::Grain, units: u.to_string(), long_name: l.to_string() });
     v.extend(GRAIN_FIT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Grain, units: u.to_string(), long_name: l.to_string() }));
     v
 }
@@ -566,6 +568,12 @@ fn add_macro_differences(r: &mut IncrementRecord, dim: usize) {
 const VOLUME_INCREMENT_VARIABLE: (&str, &str, &str) =
     ("specimen_volume", "m3", "specimen volume V of macro_stress_measured and macro_stress_reconstructed: the volume given in the manifest, or the box bounded by the boundary planes (2D: area times thickness); NaN where unknown");
 
+/// Per-grain flag of the grains cut by the field of view, where the fabric's source says
+/// ([`super::load::LoadReport::cut_grains`]): a cut grain's balance is incomplete, so its misfit
+/// says little about its measurement.
+const CUT_GRAIN_VARIABLE: (&str, &str, &str) =
+    ("grain_cut", "1", "1 if the field of view cuts the grain (from the labelled volume, or the fabric table's cut column), 0 if not; NaN where the fabric does not say");
+
 /// Per-increment variables of the fit ([`FitNoise`]), written where the fit ran.
 const FIT_INCREMENT_VARIABLES: [(&str, &str, &str); 2] = [
     ("noise_scale", "1", "noise scale kappa of grain_chi2, grain_p_value and contact_force_std: 1 where every measured grain states a std, else noise_scale_estimate"),
@@ -656,6 +664,7 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
     let flagged = res.flagged.as_ref();
     // −1 where no grain was assessed (flagging not asked for), as `rank` where not computed.
     r.n_flagged = flagged.map_or(-1, |f| f.iter().filter(|x| **x).count() as i64);
+    let cut: Option<std::collections::HashSet<i64>> = l.report.cut_grains.as_ref().map(|c| c.iter().copied().collect());
     r.grains = f
         .grains
         .iter()
@@ -667,6 +676,9 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
             gr.misfit = res.misfit[p];
             // A grain without a measured stress has no misfit: not assessed (fill −1).
             gr.flagged = flagged.filter(|_| res.stresses.stress[p].is_some()).map(|fl| fl[p]);
+            if let Some(cut) = &cut {
+                gr.extra.insert(CUT_GRAIN_VARIABLE.0.to_string(), if cut.contains(&g.id.0) { 1.0 } else { 0.0 });
+            }
             gr
         })
         .collect();

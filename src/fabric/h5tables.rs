@@ -189,6 +189,24 @@ fn check_units(file: &File, path: &Path, units: &InputUnits) -> Result<(), Input
     Ok(())
 }
 
+/// The ids of the grains that `/grains/cut` marks (non-zero) as cut by the field of view
+/// (`grainforce fabric --format h5` writes it); `None` where the file has no such dataset.
+pub fn read_h5_cut(path: &Path) -> Result<Option<Vec<i64>>, InputError> {
+    let file = open(path)?;
+    let Ok(group) = file.group("grains") else { return Ok(None) };
+    if !group.link_exists("cut") {
+        return Ok(None);
+    }
+    let gid = if group.link_exists("grain") { "grain" } else { "label" };
+    let g = Columns { path, name: "grains", group, len: 0 };
+    let ids = g.i64s(gid)?;
+    let cut = g.i64s("cut")?;
+    if cut.len() != ids.len() {
+        return Err(InputError::new(InputErrorKind::Format, path, format!("{} rows where '{gid}' has {}", cut.len(), ids.len())).in_column("grains/cut"));
+    }
+    Ok(Some(ids.iter().zip(&cut).filter(|(_, c)| **c != 0).map(|(i, _)| *i).collect()))
+}
+
 /// Reads `/grains` and `/contacts` of `path` into a validated fabric with `boundaries`.
 pub fn read_h5_fabric(path: &Path, dim: Dim, units: &InputUnits, boundaries: Vec<Boundary>, boundaries_source: &Path) -> Result<Fabric, InputError> {
     let file = open(path)?;

@@ -197,6 +197,12 @@ pub const GRAIN_OPTIONAL: &[&str] = &["radius", "cut", "voxels", "xmin", "ymin",
 
 /// Reads `grains.csv`. Returns the grains (SI) and the line of each.
 pub fn read_grains(path: &Path, dim: Dim, units: &InputUnits) -> Result<(Vec<Grain>, Vec<usize>), InputError> {
+    read_grains_with_cut(path, dim, units).map(|(g, l, _)| (g, l))
+}
+
+/// [`read_grains`], with the ids of the grains its optional `cut` column marks (1) as cut by the
+/// field of view (`grainforce fabric` writes it); `None` where the table has no `cut` column.
+pub fn read_grains_with_cut(path: &Path, dim: Dim, units: &InputUnits) -> Result<(Vec<Grain>, Vec<usize>, Option<Vec<i64>>), InputError> {
     let required: &[&str] = match dim {
         Dim::Three => &["grain", "x", "y", "z", "volume"],
         Dim::Two => &["grain", "x", "y", "volume"],
@@ -205,16 +211,21 @@ pub fn read_grains(path: &Path, dim: Dim, units: &InputUnits) -> Result<(Vec<Gra
     let (l, v) = (units.length(), units.volume());
     let mut grains = Vec::with_capacity(t.len());
     let mut lines = Vec::with_capacity(t.len());
+    let mut cut = t.has("cut").then(Vec::new);
     for r in t.rows() {
         let z = if dim == Dim::Three { r.f64("z")? * l } else { 0.0 };
-        grains.push(Grain {
-            id: GrainId(r.i64("grain")?),
-            centroid: Vec3::new(r.f64("x")? * l, r.f64("y")? * l, z),
-            volume: r.f64("volume")? * v,
-        });
+        let id = r.i64("grain")?;
+        grains.push(Grain { id: GrainId(id), centroid: Vec3::new(r.f64("x")? * l, r.f64("y")? * l, z), volume: r.f64("volume")? * v });
         lines.push(r.line());
+        if let Some(cut) = &mut cut {
+            match r.text("cut") {
+                "" | "0" => {}
+                "1" => cut.push(id),
+                t => return Err(r.error(InputErrorKind::Value, "cut", format!("'{t}' is not a cut flag: 1 (cut by the field of view) or 0"))),
+            }
+        }
     }
-    Ok((grains, lines))
+    Ok((grains, lines, cut))
 }
 
 /// Turns "unknown column 'z'" in a 2D table into the clearer "a 2D campaign given 3D columns".
@@ -485,7 +496,7 @@ impl FileStamp {
 /// A parsed table and what it was parsed with.
 #[derive(Clone)]
 enum Parsed {
-    Grains(Dim, InputUnits, std::sync::Arc<(Vec<Grain>, Vec<usize>)>),
+    Grains(Dim, InputUnits, std::sync::Arc<(Vec<Grain>, Vec<usize>, Option<Vec<i64>>)>),
     Contacts(Dim, InputUnits, std::sync::Arc<Vec<ContactRecord>>),
 }
 
@@ -533,15 +544,15 @@ impl TableCache {
         e.push((stamp, parsed));
     }
 
-    /// [`read_grains`], parsed once per file identity.
-    pub fn grains(&self, path: &Path, dim: Dim, units: &InputUnits) -> Result<std::sync::Arc<(Vec<Grain>, Vec<usize>)>, InputError> {
+    /// [`read_grains_with_cut`], parsed once per file identity.
+    pub fn grains(&self, path: &Path, dim: Dim, units: &InputUnits) -> Result<std::sync::Arc<(Vec<Grain>, Vec<usize>, Option<Vec<i64>>)>, InputError> {
         let stamp = FileStamp::of(path);
         if let Some(st) = &stamp {
             if let Some(Parsed::Grains(_, _, g)) = self.get(st, |p| matches!(p, Parsed::Grains(d, u, _) if *d == dim && u == units)) {
                 return Ok(g);
             }
         }
-        let g = std::sync::Arc::new(read_grains(path, dim, units)?);
+        let g = std::sync::Arc::new(read_grains_with_cut(path, dim, units)?);
         // Kept only if the file did not change while it was read.
         if let Some(st) = stamp.filter(|st| FileStamp::of(path).as_ref() == Some(st)) {
             self.put(st, Parsed::Grains(dim, *units, g.clone()));
@@ -562,6 +573,12 @@ impl TableCache {
             self.put(st, Parsed::Contacts(dim, *units, c.clone()));
         }
         Ok(c)
+    }
+
+    /// The ids of the grains that the grains table's `cut` column marks as cut; `None` without
+    /// the column.
+    pub fn cut_grains(&self, grains: &Path, dim: Dim, units: &InputUnits) -> Result<Option<Vec<i64>>, InputError> {
+        Ok(self.grains(grains, dim, units)?.2.clone())
     }
 
     /// [`read_increment`] without a stress table, the tables parsed through the cache: the same
