@@ -118,6 +118,9 @@ fn tifffile_and_h5py_files_read_correctly() {
     assert!(m.contains("labels.h5") && m.contains("2 dimensions"), "{m}");
     let m = err("labels.h5", None);
     assert!(m.contains("labels.h5") && m.contains("--dataset"), "{m}");
+    // A dataset asked of a TIFF: a mix-up of files, not ignored.
+    let m = err("labels_u16.tif", Some("/labels"));
+    assert!(m.contains("labels_u16.tif") && m.contains("a TIFF file") && m.contains("'/labels'"), "{m}");
 }
 
 fn phantom_tiff(dir: &Path) -> (PathBuf, Vec<phantom::Sphere>) {

@@ -426,12 +426,15 @@ impl Fabric {
     }
 
     /// The unit normal of contact `c` from a to b: the given one, or for a boundary contact
-    /// without one, the boundary's outward normal.
+    /// without one, the boundary's outward normal. On a smooth boundary it is always the
+    /// boundary's: its force is `λ n_B` (METHOD.md), so the image's estimate of the contact
+    /// normal (a few degrees off) would make `fn` too small and `ft` spuriously non-zero.
     pub fn normal(&self, c: &Contact) -> Option<Vec3> {
-        c.normal.or(match c.b {
-            Partner::Boundary(bi) => Some(self.boundaries[bi].normal),
-            Partner::Grain(_) => None,
-        })
+        match c.b {
+            Partner::Boundary(bi) if self.boundaries[bi].smooth => Some(self.boundaries[bi].normal),
+            Partner::Boundary(bi) => c.normal.or(Some(self.boundaries[bi].normal)),
+            Partner::Grain(_) => c.normal,
+        }
     }
 
     /// `grain_b` of a contact as users name it: the grain id or the boundary name.

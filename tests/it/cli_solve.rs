@@ -322,3 +322,54 @@ fn synth_writes_the_corrupted_grains_and_the_true_stresses() {
     assert!(out.status.success());
     assert_eq!(tables::Table::read(&d.join("clean/corrupted.csv"), &["grain"], &[]).unwrap().rows().count(), 0);
 }
+
+/// On a smooth wall the force is along the wall's normal, whatever normal the contacts table
+/// gives for the contact (an image's estimate is a few degrees off): `fn` is the force's magnitude
+/// and `ft` zero, not |f| sin(error).
+#[test]
+fn a_smooth_wall_contact_has_no_tangential_force_whatever_its_table_normal() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = bin().args(["synth", "--grains", "60", "--seed", "2", "-q", "-o"]).arg(d).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(std::fs::read_to_string(d.join("boundaries.toml")).unwrap().contains("smooth = true"));
+    // Tilt every wall contact's normal by about 5°.
+    let text = std::fs::read_to_string(d.join("contacts.csv")).unwrap();
+    let mut tilted = 0;
+    let out: String = text
+        .lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            if l.starts_with('#') || f[0] == "contact" || f[2].parse::<i64>().is_ok() {
+                return l.to_string() + "\n";
+            }
+            tilted += 1;
+            let n: Vec<f64> = f[6..9].iter().map(|v| v.parse().unwrap()).collect();
+            let t = [n[0] + 0.06, n[1] + 0.05, n[2] - 0.04];
+            let len = (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt();
+            assert_eq!(f.len(), 9, "contact,grain_a,grain_b,x,y,z,nx,ny,nz: {l}");
+            format!("{},{},{},{}\n", f[..6].join(","), t[0] / len, t[1] / len, t[2] / len)
+        })
+        .collect();
+    assert!(tilted > 5, "{tilted} wall contacts");
+    std::fs::write(d.join("contacts.csv"), out).unwrap();
+    let o = bin()
+        .current_dir(d)
+        .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "--boundaries", "boundaries.toml", "-q", "-o", "f.csv"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t = tables::Table::read(&d.join("f.csv"), &["contact", "grain_a", "grain_b", "fx", "fy", "fz", "fn", "ft"], &[]).unwrap();
+    let mut walls = 0;
+    for r in t.rows() {
+        if r.text("grain_b").parse::<i64>().is_ok() {
+            continue;
+        }
+        walls += 1;
+        let f = grainforce::tensor::Vec3::new(r.f64("fx").unwrap(), r.f64("fy").unwrap(), r.f64("fz").unwrap());
+        let (fnn, ft) = (r.f64("fn").unwrap(), r.f64("ft").unwrap());
+        assert!(ft <= 1e-12 * f.norm(), "wall contact {}: ft = {ft} of |f| = {}", r.text("contact"), f.norm());
+        assert!((fnn.abs() - f.norm()).abs() <= 1e-12 * f.norm(), "fn {fnn} against |f| {}", f.norm());
+    }
+    assert_eq!(walls, tilted);
+}

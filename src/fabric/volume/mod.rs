@@ -322,6 +322,15 @@ pub fn extract_fabric(path: &Path, params: &VolumeParams, progress: &dyn Fn(usiz
     params.validate(path)?;
     match source::sniff(path)? {
         FileKind::Tiff => {
+            if let Some(name) = &params.dataset {
+                // Silently reading the TIFF would hide a mix-up of files.
+                return Err(InputError::new(
+                    InputErrorKind::Format,
+                    path,
+                    format!("a TIFF file, which has no datasets, but the dataset '{name}' was asked for: the dataset (--dataset, the manifest's labels_dataset) is for HDF5 label volumes; remove it, or give the HDF5 file"),
+                )
+                .into());
+            }
             let (shape, ty) = source::probe_tiff(path)?;
             match ty {
                 LabelType::U8 => run(&mut TiffReader::<u8>::open(path, shape)?, params, progress),
