@@ -207,3 +207,31 @@ fn a_full_disk_is_named_and_leaves_no_partial_file() {
     let left: Vec<_> = std::fs::read_dir(&fab).map(|r| r.map(|d| d.unwrap().file_name()).collect()).unwrap_or_default();
     assert!(left.is_empty(), "left behind: {left:?}");
 }
+
+/// Under a file-size limit (`ulimit -f`) a write beyond it used to kill the process by SIGXFSZ,
+/// leaving its temporary file: now the write fails, the error names the limit, and nothing is
+/// left behind. The same for a table (`synth`'s CSV files).
+#[test]
+fn a_file_size_limit_is_named_and_leaves_no_partial_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = grainforce(dir.path(), &["demo", "d", "--grains", "300", "--increments", "2", "-q"]);
+    assert!(demo.status.success(), "{}", stderr(&demo));
+    let out = dir.path().join("out");
+    std::fs::create_dir(&out).unwrap();
+    let limited = |cwd: &Path, args: &str| {
+        // bash's ulimit -f counts KiB.
+        Command::new("bash").current_dir(cwd).arg("-c").arg(format!("ulimit -f 200 && exec {} {args}", env!("CARGO_BIN_EXE_grainforce"))).output().unwrap()
+    };
+    let o = limited(&dir.path().join("d"), &format!("run campaign.toml -q -o {}", out.join("r.nc").display()));
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(e.contains("file-size limit of 204800 bytes") && e.contains("ulimit -f") && e.contains("r.nc"), "{e}");
+    let left: Vec<_> = std::fs::read_dir(&out).unwrap().map(|d| d.unwrap().file_name()).collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+    let o = limited(&out, "synth --grains 3000 --equilibrium-only -q -o s");
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(e.contains("ulimit -f") && e.contains("no partial file"), "{e}");
+    let left: Vec<_> = std::fs::read_dir(out.join("s")).map(|r| r.map(|d| d.unwrap().file_name()).collect()).unwrap_or_default();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}

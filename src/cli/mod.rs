@@ -772,6 +772,7 @@ pub fn enable_netcdf_probe(args: &Args) {
 
 /// Runs the command; returns the process exit code.
 pub fn run(args: Args) -> i32 {
+    crate::output::atomic::ignore_file_size_signal();
     let result = match args.command {
         Command::Run(a) => run::run(a),
         Command::Merge(a) => merge::run(a),

@@ -20,6 +20,7 @@ pub struct WriteError {
 fn hint(e: &io::Error) -> &'static str {
     match e.kind() {
         _ if is_no_space(e) => " (the disk is full: free some space; no partial file was left)",
+        _ if is_too_large(e) => " (the file-size limit of this process was reached, `ulimit -f`: raise it, or write elsewhere; no partial file was left)",
         io::ErrorKind::PermissionDenied => " (check that the output directory is writable)",
         io::ErrorKind::NotFound => " (does the output directory exist?)",
         _ => "",
@@ -29,6 +30,45 @@ fn hint(e: &io::Error) -> &'static str {
 /// A full disk (ENOSPC) or quota (EDQUOT).
 fn is_no_space(e: &io::Error) -> bool {
     matches!(e.kind(), io::ErrorKind::StorageFull | io::ErrorKind::QuotaExceeded) || matches!(e.raw_os_error(), Some(28 | 122))
+}
+
+/// A write beyond the process's file-size limit (EFBIG; `ulimit -f`, with SIGXFSZ ignored, as
+/// [`ignore_file_size_signal`] makes it).
+fn is_too_large(e: &io::Error) -> bool {
+    matches!(e.kind(), io::ErrorKind::FileTooLarge) || e.raw_os_error() == Some(27)
+}
+
+/// The process's file-size limit (`ulimit -f`, RLIMIT_FSIZE) in bytes, where there is one.
+pub fn file_size_limit() -> Option<u64> {
+    #[cfg(unix)]
+    {
+        let mut r = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+        // SAFETY: getrlimit writes the struct it is given, nothing else.
+        if unsafe { libc::getrlimit(libc::RLIMIT_FSIZE, &mut r) } == 0 && r.rlim_cur != libc::RLIM_INFINITY {
+            return Some(r.rlim_cur as u64);
+        }
+    }
+    None
+}
+
+/// Makes a write beyond the file-size limit fail with EFBIG instead of killing the process by
+/// SIGXFSZ (its default action), so that the writer removes its temporary file and says why. Set
+/// once by the command line.
+pub fn ignore_file_size_signal() {
+    #[cfg(unix)]
+    // SAFETY: setting a signal's disposition to SIG_IGN installs no handler code.
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
+}
+
+/// Whether the temporary file `tmp` of a failed write reached the process's
+/// [file-size limit](file_size_limit): the netCDF library reports that only as an HDF error.
+pub fn at_file_size_limit(tmp: &Path) -> Option<u64> {
+    let limit = file_size_limit()?;
+    let len = fs::metadata(tmp).ok()?.len();
+    // HDF5 writes blocks: a failed write leaves the file at or just under the limit.
+    (len + 64 * 1024 >= limit).then_some(limit)
 }
 
 /// Whether the file system of `dir` is out of space: a 1 MiB probe file written and synced there

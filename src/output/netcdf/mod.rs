@@ -161,6 +161,20 @@ pub enum NetcdfError {
         #[source]
         source: ::netcdf::Error,
     },
+    /// Writing failed because the file reached the process's file-size limit (`ulimit -f`; the
+    /// netCDF library reports it only as an HDF error).
+    #[error("{}: {context}: the file reached this process's file-size limit of {limit} bytes (ulimit -f; the netCDF library says: {source}); raise the limit, or write the results elsewhere with -o; no partial file was left", path.display())]
+    TooLarge {
+        /// The file.
+        path: PathBuf,
+        /// What was being done.
+        context: String,
+        /// The limit, bytes.
+        limit: u64,
+        /// The library's error.
+        #[source]
+        source: ::netcdf::Error,
+    },
     /// The temporary file could not be moved into place.
     #[error(transparent)]
     Write(#[from] WriteError),
@@ -174,7 +188,11 @@ pub use crate::output::atomic::no_space_left;
 pub(crate) fn explain_write_failure(e: NetcdfError, tmp: &std::path::Path) -> NetcdfError {
     let dir = tmp.parent().unwrap_or(std::path::Path::new("."));
     match e {
-        NetcdfError::Library { path, context, source } if no_space_left(dir) => NetcdfError::NoSpace { path, context, source },
+        NetcdfError::Library { path, context, source } => match crate::output::atomic::at_file_size_limit(tmp) {
+            Some(limit) => NetcdfError::TooLarge { path, context, limit, source },
+            None if no_space_left(dir) => NetcdfError::NoSpace { path, context, source },
+            None => NetcdfError::Library { path, context, source },
+        },
         other => other,
     }
 }
@@ -199,7 +217,8 @@ impl NetcdfError {
             | NetcdfError::Merge { path, .. }
             | NetcdfError::Damaged { path, .. }
             | NetcdfError::Probe { path, .. }
-            | NetcdfError::NoSpace { path, .. } => path,
+            | NetcdfError::NoSpace { path, .. }
+            | NetcdfError::TooLarge { path, .. } => path,
             NetcdfError::Write(w) => &w.path,
         }
     }

@@ -255,6 +255,14 @@ fn rename_path(e: NetcdfError, tmp: &Path, path: &Path) -> NetcdfError {
             context,
             source,
         },
+        NetcdfError::TooLarge {
+            path: p, context, limit, source,
+        } if p == tmp => NetcdfError::TooLarge {
+            path: path.to_path_buf(),
+            context,
+            limit,
+            source,
+        },
         other => other,
     }
 }
