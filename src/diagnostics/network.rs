@@ -62,6 +62,9 @@ pub struct NetworkStats {
     pub strong_stress_fraction: f64,
     /// Mean of `f_t / f_n`.
     pub mobilised_friction: f64,
+    /// `Σ f_t / Σ f_n`: the mobilised friction weighted by normal force, which a contact with
+    /// `f_n ≈ 0` (and a large ratio under least squares) does not dominate.
+    pub mobilised_friction_weighted: f64,
     /// Fraction of contacts with `f_t / f_n ≥ near · μ` (NaN without μ).
     pub sliding_fraction: f64,
 }
@@ -82,7 +85,7 @@ pub struct NetworkScalar {
 /// Name, units (UDUNITS; "1" for dimensionless) and `long_name` of every scalar of
 /// [`NetworkStats::scalars`], in its order: what a results file declares before any increment is
 /// solved.
-pub const NETWORK_SCALARS: [(&str, &str, &str); 16] = [
+pub const NETWORK_SCALARS: [(&str, &str, &str); 17] = [
     ("coordination_number", "1", "mean number of contacts per grain"),
     ("coordination_number_no_rattlers", "1", "mean number of force-carrying contacts per grain, rattlers removed"),
     ("rattlers", "1", "number of grains with fewer than N_sd + 1 force-carrying contacts"),
@@ -98,6 +101,7 @@ pub const NETWORK_SCALARS: [(&str, &str, &str); 16] = [
     ("weak_contacts", "1", "compressive contacts with normal force at most the mean"),
     ("strong_stress_fraction", "1", "fraction of the mean stress carried by the strong network"),
     ("mobilised_friction", "1", "mean of tangential over normal force"),
+    ("mobilised_friction_weighted", "1", "sum of tangential over sum of normal force (normal-force weighted mobilised friction)"),
     ("sliding_fraction", "1", "fraction of contacts with tangential over normal force near the friction coefficient"),
 ];
 
@@ -122,6 +126,7 @@ impl NetworkStats {
             self.weak as f64,
             self.strong_stress_fraction,
             self.mobilised_friction,
+            self.mobilised_friction_weighted,
             self.sliding_fraction,
         ];
         NETWORK_SCALARS.iter().zip(values).map(|(&(name, units, long_name), value)| NetworkScalar { name, value, units, long_name }).collect()
@@ -222,6 +227,8 @@ pub fn network_stats(fabric: &Fabric, forces: &[Vec3], opts: &NetworkOptions) ->
     let strong_stress_fraction = if s_all != 0.0 { s_strong / s_all } else { nan };
     let ratios: Vec<f64> = comp.iter().map(|&i| geo[i].2 / geo[i].1).collect();
     let mobilised_friction = if ratios.is_empty() { nan } else { ratios.iter().sum::<f64>() / ratios.len() as f64 };
+    let (sum_t, sum_n) = comp.iter().fold((0.0, 0.0), |(t, n), &i| (t + geo[i].2, n + geo[i].1));
+    let mobilised_friction_weighted = if comp.is_empty() { nan } else { sum_t / sum_n };
     let sliding_fraction = match opts.friction {
         Some(mu) if !ratios.is_empty() => ratios.iter().filter(|&&m| m >= opts.near * mu).count() as f64 / ratios.len() as f64,
         _ => nan,
@@ -237,6 +244,7 @@ pub fn network_stats(fabric: &Fabric, forces: &[Vec3], opts: &NetworkOptions) ->
         weak,
         strong_stress_fraction,
         mobilised_friction,
+        mobilised_friction_weighted,
         sliding_fraction,
     }
 }
@@ -297,9 +305,11 @@ mod tests {
         assert!((s.strong_stress_fraction - (15.0 + 4.0 * r5) / (19.0 + 5.0 * r5)).abs() < 1e-14);
         // ft/fn = 0.5, 0.5, 0, 0.5: mean 0.375; 3 of 4 at ≥ 0.95 μ.
         assert!((s.mobilised_friction - 0.375).abs() < 1e-15);
+        // Σ ft / Σ fn = (0.5·2 + 0.5·1 + 0 + 0.5·5) / 12 = 4/12.
+        assert!((s.mobilised_friction_weighted - 1.0 / 3.0).abs() < 1e-15, "{}", s.mobilised_friction_weighted);
         assert!((s.sliding_fraction - 0.75).abs() < 1e-15);
         let names: Vec<&str> = s.scalars().iter().map(|v| v.name).collect();
-        assert_eq!(names.len(), 16);
+        assert_eq!(names.len(), 17);
         assert!(names.contains(&"coordination_number_no_rattlers") && names.contains(&"normal_force_tail_decay"));
     }
 
