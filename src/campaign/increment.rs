@@ -130,9 +130,17 @@ pub fn process(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vo
 
 /// [`process`], the solve's factor taken from (and kept in) `factors` ([`crate::solve::reuse`]).
 pub fn process_cached(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vol: &VolumeSpec, factors: &FactorCache) -> Result<IncrementResult, SolveError> {
+    process_counted(fabric, stresses, params, vol, factors).map_err(|(e, _)| e)
+}
+
+/// [`process_cached`], with the assembled system's counts beside the error where the solve
+/// fails (for [`Summary::failed`]).
+pub fn process_counted(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vol: &VolumeSpec, factors: &FactorCache) -> Result<IncrementResult, (SolveError, Counts)> {
     let sys: System = assemble(&fabric, &stresses, &AssembleParams::default());
-    let solution = solve_cached(&sys, &fabric, params, factors)?;
-    Ok(process_solved(fabric, stresses, sys.counts, solution, vol))
+    match solve_cached(&sys, &fabric, params, factors) {
+        Ok(solution) => Ok(process_solved(fabric, stresses, sys.counts, solution, vol)),
+        Err(e) => Err((e, sys.counts)),
+    }
 }
 
 /// The diagnostics of an increment already solved (e.g. by [`diagnostics::fit_and_flag`]).
@@ -152,6 +160,11 @@ pub fn process_solved(fabric: Fabric, stresses: GrainStresses, counts: Counts, s
 /// The summary of an increment, as printed and as written to `--summary` JSON.
 #[derive(Debug, Clone, Serialize)]
 pub struct Summary {
+    /// `"ok"`, or why the solve failed: `"rank_deficient"` (some forces are not determined by
+    /// the data) or `"solve_failed"`; the results file's status meanings.
+    pub status: String,
+    /// Why the solve failed (`None` when it did not).
+    pub message: Option<String>,
     /// Estimator.
     pub method: String,
     /// `N_sd`.
@@ -185,12 +198,12 @@ pub struct Summary {
     /// How the rank was checked: `"factorised"` (Cholesky of the normal matrix) or `"local"`
     /// (per grain, iterative backend: the condition is then a lower bound).
     pub rank_check: Option<String>,
-    /// `‖W(Kx − b)‖ / ‖Wb‖`.
-    pub relative_residual: f64,
-    /// Largest force/moment imbalance of a grain (N, N·m).
-    pub max_force_imbalance: f64,
-    /// Largest moment imbalance of a grain, N·m.
-    pub max_moment_imbalance: f64,
+    /// `‖W(Kx − b)‖ / ‖Wb‖` (`None` where the solve failed).
+    pub relative_residual: Option<f64>,
+    /// Largest force imbalance of a grain, N (`None` where the solve failed).
+    pub max_force_imbalance: Option<f64>,
+    /// Largest moment imbalance of a grain, N·m (`None` where the solve failed).
+    pub max_moment_imbalance: Option<f64>,
     /// Ω, m³.
     pub volume: Option<f64>,
     /// Where Ω came from.
@@ -219,6 +232,8 @@ impl IncrementResult {
         let maxf = imb.iter().map(|(f, _)| f.norm()).fold(0.0, f64::max);
         let maxm = imb.iter().map(|(_, m)| m.norm()).fold(0.0, f64::max);
         Summary {
+            status: "ok".to_string(),
+            message: None,
             method: self.solution.method.to_string(),
             dimensions: c.dim,
             grains: c.grains,
@@ -235,9 +250,9 @@ impl IncrementResult {
             rank: self.solution.rank.as_ref().map(|r| r.rank),
             condition: self.solution.rank.as_ref().map(|r| r.condition),
             rank_check: self.solution.rank.as_ref().map(|r| if r.local { "local".to_string() } else { "factorised".to_string() }),
-            relative_residual: self.solution.relative_residual,
-            max_force_imbalance: maxf,
-            max_moment_imbalance: maxm,
+            relative_residual: Some(self.solution.relative_residual),
+            max_force_imbalance: Some(maxf),
+            max_moment_imbalance: Some(maxm),
             volume: self.volume.map(|v| v.0),
             volume_source: self.volume.map(|v| v.1.to_string()),
             macro_stress_measured: self.macro_measured.map(|(m, _)| arr(&m)),
@@ -250,6 +265,47 @@ impl IncrementResult {
 }
 
 impl Summary {
+    /// The summary of a solve that failed with `error`: the structural counts of `counts` (and
+    /// the rank where the error knows it), no solution.
+    pub fn failed(method: &str, counts: &Counts, error: &SolveError) -> Summary {
+        let c = counts;
+        let (status, rank, condition) = match error {
+            SolveError::RankDeficient { rank, condition, .. } => ("rank_deficient", Some(*rank), Some(*condition)),
+            SolveError::Underdetermined { .. } => ("rank_deficient", None, None),
+            _ => ("solve_failed", None, None),
+        };
+        Summary {
+            status: status.to_string(),
+            message: Some(error.to_string()),
+            method: method.to_string(),
+            dimensions: c.dim,
+            grains: c.grains,
+            measured_grains: c.measured,
+            rattlers: c.rattlers,
+            contacts: c.contacts,
+            grain_contacts: c.grain_contacts,
+            boundary_contacts: c.boundary_contacts,
+            prescribed_components: c.prescribed,
+            unknowns: c.unknowns,
+            equations: c.equations,
+            contacts_per_grain: c.contacts_per_grain(),
+            uniqueness_bound: c.bound(),
+            rank,
+            condition,
+            rank_check: rank.map(|_| "factorised".to_string()),
+            relative_residual: None,
+            max_force_imbalance: None,
+            max_moment_imbalance: None,
+            volume: None,
+            volume_source: None,
+            macro_stress_measured: None,
+            measured_volume_fraction: None,
+            macro_stress_reconstructed: None,
+            macro_stress_applied: None,
+            conic_status: None,
+        }
+    }
+
     /// A few lines for the terminal.
     pub fn render(&self) -> String {
         let mut s = String::new();
@@ -269,10 +325,16 @@ impl Summary {
             if self.rank_check.as_deref() == Some("local") {
                 let _ = writeln!(s, "rank              {r} of {} (full by the local check: no dependent contacts of any one grain), condition ≥ {c:.2e}", self.unknowns);
             } else {
-                let _ = writeln!(s, "rank              {r} of {} (full), condition ≈ {c:.2e}", self.unknowns);
+                let full = if r < self.unknowns { "deficient" } else { "full" };
+                let _ = writeln!(s, "rank              {r} of {} ({full}), condition ≈ {c:.2e}", self.unknowns);
             }
         }
-        let _ = writeln!(s, "relative residual {:.3e}   max grain imbalance {:.3e} N, {:.3e} N·m", self.relative_residual, self.max_force_imbalance, self.max_moment_imbalance);
+        if self.status != "ok" {
+            return s;
+        }
+        if let (Some(r), Some(f), Some(m)) = (self.relative_residual, self.max_force_imbalance, self.max_moment_imbalance) {
+            let _ = writeln!(s, "relative residual {r:.3e}   max grain imbalance {f:.3e} N, {m:.3e} N·m");
+        }
         if let Some(st) = &self.conic_status {
             let _ = writeln!(s, "conic solver      {st}");
         }

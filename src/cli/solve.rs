@@ -1,7 +1,7 @@
 //! `grainforce solve`: one increment from its tables.
 
 use super::{command_line, CliError, SolveArgs, EXIT_OK};
-use crate::campaign::increment::{process, read_inputs, IncrementInputs, VolumeSpec};
+use crate::campaign::increment::{process_counted, read_inputs, IncrementInputs, VolumeSpec};
 use crate::output::csv::write_forces;
 use crate::solve::progress::{with_progress, SolveProgress};
 use std::io::IsTerminal;
@@ -52,11 +52,25 @@ pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
     }
     let (fabric, stresses) = read_inputs(&inputs).map_err(CliError::usage)?;
     let vol = VolumeSpec { volume: a.volume.map(|v| v * units.volume()), thickness: a.thickness.map(|t| t * units.length()) };
-    let result = with_solver_progress(!a.quiet && std::io::stderr().is_terminal(), || process(fabric, stresses, &params, &vol)).map_err(|e| match e {
+    let factors = crate::solve::reuse::FactorCache::disabled();
+    let result = match with_solver_progress(!a.quiet && std::io::stderr().is_terminal(), || process_counted(fabric, stresses, &params, &vol, &factors)) {
+        Ok(r) => r,
         // Contacts without a normal cannot take a friction cone: bad input, not a failed solve.
-        crate::solve::SolveError::MissingNormals { .. } => CliError::usage(e),
-        e => CliError::failed(e),
-    })?;
+        Err((e @ crate::solve::SolveError::MissingNormals { .. }, _)) => return Err(CliError::usage(e)),
+        Err((e, counts)) => {
+            // The structural counts (and the rank, where known) of what could not be solved,
+            // printed and in --summary: a script reading it finds why, not a missing file.
+            let summary = crate::campaign::increment::Summary::failed(&params.method.to_string(), &counts, &e);
+            if let Some(p) = &a.summary {
+                let json = serde_json::to_string_pretty(&summary).expect("summary serialises");
+                crate::output::atomic::write_atomic(p, |w| w.write_all(json.as_bytes())).map_err(CliError::failed)?;
+            }
+            if !a.quiet {
+                print!("{}", summary.render());
+            }
+            return Err(CliError::failed(e));
+        }
+    };
     let header = format!("grainforce {} forces\n{}", env!("CARGO_PKG_VERSION"), command_line());
     write_forces(&a.output, &result.fabric, &result.solution.forces, &header).map_err(CliError::failed)?;
     let warnings = crate::campaign::check::physics_warnings(&result.fabric, &result.stresses, &result.counts, None, result.volume.is_some(), 1e-3, vol.thickness);

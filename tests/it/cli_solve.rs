@@ -55,6 +55,8 @@ fn solve_dem_tables_in_millimetres() {
     assert_eq!(f.len(), s.truth.len());
     assert!(max_rel_error(&f, &s.truth) < 1e-8);
     let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("summary.json")).unwrap()).unwrap();
+    assert_summary_schema(&js);
+    assert_eq!((js["status"].as_str(), js["message"].is_null()), (Some("ok"), true));
     assert_eq!(js["unknowns"], 1721);
     let rec = js["macro_stress_reconstructed"][1][1].as_f64().unwrap();
     assert!((rec - s.boundary_stress[(1, 1)]).abs() < 1e-6 * s.boundary_stress.norm(), "{rec}");
@@ -372,4 +374,67 @@ fn a_smooth_wall_contact_has_no_tangential_force_whatever_its_table_normal() {
         assert!((fnn.abs() - f.norm()).abs() <= 1e-12 * f.norm(), "fn {fnn} against |f| {}", f.norm());
     }
     assert_eq!(walls, tilted);
+}
+
+/// A `--summary` JSON against `schemas/summary.schema.json`: every required key there, nothing
+/// else, and each value of a type the schema allows (a subset of JSON Schema: `type` only).
+fn assert_summary_schema(js: &serde_json::Value) {
+    let schema: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/schemas/summary.schema.json")).unwrap()).unwrap();
+    let obj = js.as_object().expect("an object");
+    let required: Vec<&str> = schema["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    let mut keys: Vec<&str> = obj.keys().map(String::as_str).collect();
+    let mut want = required.clone();
+    keys.sort_unstable();
+    want.sort_unstable();
+    assert_eq!(keys, want, "the summary's keys are the schema's required ones");
+    for (k, v) in obj {
+        let ty = &schema["properties"][k]["type"];
+        let types: Vec<&str> = match ty {
+            serde_json::Value::String(s) => vec![s.as_str()],
+            serde_json::Value::Array(a) => a.iter().map(|t| t.as_str().unwrap()).collect(),
+            _ => panic!("{k}: no type in the schema"),
+        };
+        let is = match v {
+            serde_json::Value::Null => "null",
+            serde_json::Value::Bool(_) => "boolean",
+            serde_json::Value::Number(n) if n.is_i64() || n.is_u64() => "integer",
+            serde_json::Value::Number(_) => "number",
+            serde_json::Value::String(_) => "string",
+            serde_json::Value::Array(_) => "array",
+            serde_json::Value::Object(_) => "object",
+        };
+        assert!(types.contains(&is) || (is == "integer" && types.contains(&"number")), "{k} = {v}: a {is}, the schema allows {types:?}");
+    }
+}
+
+/// A rank-deficient solve (two grains joined by four coplanar contacts on one line of normals:
+/// three of their forces are not determined) exits 1 without forces.csv, and its --summary says
+/// why, with the structural counts and the rank.
+#[test]
+fn a_rank_deficient_solve_writes_its_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("grains.csv"), "grain,x,y,z,volume\n1,0,0,0,1e-9\n2,0.002,0,0,1e-9\n").unwrap();
+    std::fs::write(
+        d.join("contacts.csv"),
+        "contact,grain_a,grain_b,x,y,z,nx,ny,nz\n0,1,2,0.001,0,0,1,0,0\n1,1,2,0.001,0.0001,0,1,0,0\n2,1,2,0.001,-0.0001,0,1,0,0\n3,1,2,0.001,0,0.0001,1,0,0\n",
+    )
+    .unwrap();
+    std::fs::write(d.join("stress.csv"), "grain,sxx,syy,szz,syz,sxz,sxy\n1,-1e5,0,0,0,0,0\n2,-1e5,0,0,0,0,0\n").unwrap();
+    let out = bin()
+        .current_dir(d)
+        .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "-o", "f.csv", "--summary", "s.json"])
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("rank deficient"), "{stderr}");
+    assert!(stdout.contains("rank              9 of 12 (deficient)"), "{stdout}");
+    assert!(!d.join("f.csv").exists());
+    let js: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("s.json")).unwrap()).unwrap();
+    assert_summary_schema(&js);
+    assert_eq!(js["status"], "rank_deficient");
+    assert!(js["message"].as_str().unwrap().contains("rank 9 of 12"), "{js}");
+    assert_eq!((js["grains"].as_u64(), js["contacts"].as_u64(), js["unknowns"].as_u64(), js["rank"].as_u64()), (Some(2), Some(4), Some(12), Some(9)));
+    assert!(js["relative_residual"].is_null() && js["macro_stress_reconstructed"].is_null());
 }
