@@ -111,16 +111,21 @@ pub fn read_inputs(inp: &IncrementInputs) -> Result<(Fabric, GrainStresses), Inp
     tables::read_increment(&inp.grains, &inp.contacts, inp.stress.as_deref(), bounds, &bsrc, dim, &inp.units)
 }
 
-/// 3D if the grains table's header has a `z` column, else 2D.
+/// 3D if the grains table's header has a `z` column, else 2D. Only the header is read: a table
+/// whose header cannot be read is taken as 3D, and reading it for the grains then reports what is
+/// wrong, against the columns of that dimension.
 pub fn detect_dim(grains: &std::path::Path) -> Result<Dim, InputError> {
-    let optional: Vec<&str> = ["x", "y", "z", "volume"].iter().chain(tables::GRAIN_OPTIONAL).copied().collect();
-    let t = tables::Table::read(grains, &["grain"], &optional).map_err(|mut e| {
-        // Only `grain` is required to tell the dimension, but the table needs x, y, (z,) volume.
-        let listed = format!("expected grain (optional: {})", optional.join(","));
-        e.message = e.message.replace(&listed, &format!("expected grain,x,y,z,volume (z in 3D only; optional: {})", tables::GRAIN_OPTIONAL.join(",")));
-        e
-    })?;
-    Ok(if t.has("z") { Dim::Three } else { Dim::Two })
+    let header = csv::ReaderBuilder::new()
+        .comment(Some(b'#'))
+        .trim(csv::Trim::All)
+        .flexible(true)
+        .has_headers(true)
+        .from_path(grains)
+        .and_then(|mut r| r.headers().cloned());
+    Ok(match header {
+        Ok(h) if !h.iter().any(|c| c.eq_ignore_ascii_case("z")) => Dim::Two,
+        _ => Dim::Three,
+    })
 }
 
 /// Assembles, solves and diagnoses one increment.

@@ -286,7 +286,7 @@ fn an_unknown_grains_column_lists_the_required_ones() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("grains.csv:1: column 'colour': unknown column 'colour': expected grain,x,y,z,volume (z in 3D only; optional: radius,"), "{err}");
+    assert!(err.contains("grains.csv:1: column 'colour': unknown column 'colour': expected grain,x,y,z,volume (optional: radius,"), "{err}");
 }
 
 /// `synth --corrupt` says which grains it corrupted and writes the stresses before noise and
