@@ -232,29 +232,14 @@ fn arr(m: &Mat3) -> [[f64; 3]; 3] {
 impl IncrementResult {
     /// The summary.
     pub fn summary(&self) -> Summary {
-        let c = &self.counts;
         let imb = diagnostics::grain_imbalance(&self.fabric, &self.solution.forces);
         let maxf = imb.iter().map(|(f, _)| f.norm()).fold(0.0, f64::max);
         let maxm = imb.iter().map(|(_, m)| m.norm()).fold(0.0, f64::max);
+        let rank = self.solution.rank.as_ref();
         Summary {
-            status: "ok".to_string(),
-            message: None,
-            method: self.solution.method.to_string(),
-            dimensions: c.dim,
-            grains: c.grains,
-            measured_grains: c.measured,
-            rattlers: c.rattlers,
-            contacts: c.contacts,
-            grain_contacts: c.grain_contacts,
-            boundary_contacts: c.boundary_contacts,
-            prescribed_components: c.prescribed,
-            unknowns: c.unknowns,
-            equations: c.equations,
-            contacts_per_grain: c.contacts_per_grain(),
-            uniqueness_bound: c.bound(),
-            rank: self.solution.rank.as_ref().map(|r| r.rank),
-            condition: self.solution.rank.as_ref().map(|r| r.condition),
-            rank_check: self.solution.rank.as_ref().map(|r| if r.local { "local".to_string() } else { "factorised".to_string() }),
+            rank: rank.map(|r| r.rank),
+            condition: rank.map(|r| r.condition),
+            rank_check: rank.map(|r| if r.local { "local".to_string() } else { "factorised".to_string() }),
             relative_residual: Some(self.solution.relative_residual),
             max_force_imbalance: Some(maxf),
             max_moment_imbalance: Some(maxm),
@@ -265,23 +250,18 @@ impl IncrementResult {
             macro_stress_reconstructed: self.macro_reconstructed.as_ref().map(arr),
             macro_stress_applied: self.macro_applied.as_ref().map(|m| arr(m).map(|r| r.map(|v| v.is_finite().then_some(v)))),
             conic_status: self.solution.conic_status.clone(),
+            ..Summary::of_counts("ok", None, &self.solution.method.to_string(), &self.counts)
         }
     }
 }
 
 impl Summary {
-    /// The summary of a solve that failed with `error`: the structural counts of `counts` (and
-    /// the rank where the error knows it), no solution.
-    pub fn failed(method: &str, counts: &Counts, error: &SolveError) -> Summary {
-        let c = counts;
-        let (status, rank, condition) = match error {
-            SolveError::RankDeficient { rank, condition, .. } => ("rank_deficient", Some(*rank), Some(*condition)),
-            SolveError::Underdetermined { .. } => ("rank_deficient", None, None),
-            _ => ("solve_failed", None, None),
-        };
+    /// The structural counts of `counts` with `status`, `message` and `method`; nothing of a
+    /// solution.
+    fn of_counts(status: &str, message: Option<String>, method: &str, c: &Counts) -> Summary {
         Summary {
             status: status.to_string(),
-            message: Some(error.to_string()),
+            message,
             method: method.to_string(),
             dimensions: c.dim,
             grains: c.grains,
@@ -295,9 +275,9 @@ impl Summary {
             equations: c.equations,
             contacts_per_grain: c.contacts_per_grain(),
             uniqueness_bound: c.bound(),
-            rank,
-            condition,
-            rank_check: rank.map(|_| "factorised".to_string()),
+            rank: None,
+            condition: None,
+            rank_check: None,
             relative_residual: None,
             max_force_imbalance: None,
             max_moment_imbalance: None,
@@ -309,6 +289,17 @@ impl Summary {
             macro_stress_applied: None,
             conic_status: None,
         }
+    }
+
+    /// The summary of a solve that failed with `error`: the structural counts of `counts` (and
+    /// the rank where the error knows it), no solution.
+    pub fn failed(method: &str, counts: &Counts, error: &SolveError) -> Summary {
+        let (status, rank, condition) = match error {
+            SolveError::RankDeficient { rank, condition, .. } => ("rank_deficient", Some(*rank), Some(*condition)),
+            SolveError::Underdetermined { .. } => ("rank_deficient", None, None),
+            _ => ("solve_failed", None, None),
+        };
+        Summary { rank, condition, rank_check: rank.map(|_| "factorised".to_string()), ..Summary::of_counts(status, Some(error.to_string()), method, counts) }
     }
 
     /// A few lines for the terminal.
