@@ -592,6 +592,58 @@ fn fixture_campaign_loads_the_true_stresses_in_the_ct_frame() {
     }
 }
 
+/// Matching by size: MIDAS's `GrainRadius` (µm) against the CT grains' equivalent radii
+/// (0.4 mm³: 457 µm). Radii within `size_tolerance` pair as without sizes; a third of the size
+/// pairs none, and says how many candidates its size rejected.
+#[test]
+fn use_size_compares_midas_grain_radii_with_ct_sizes() {
+    let d = tempfile::tempdir().unwrap();
+    write_fixture(d.path());
+    let md = std::fs::read_to_string(d.path().join("inc002/Grains.csv")).unwrap();
+    let with_radius = |r_um: f64| -> String {
+        md.lines()
+            .map(|l| {
+                if l.starts_with("%GrainID") {
+                    format!("{}\tGrainRadius\t\n", l.trim_end())
+                } else if l.starts_with('%') {
+                    format!("{l}\n")
+                } else {
+                    format!("{}\t{r_um}\t\n", l.trim_end())
+                }
+            })
+            .collect()
+    };
+    let manifest = std::fs::read_to_string(d.path().join("campaign.toml")).unwrap().replace("[matching]\n", "[matching]\nuse_size = true\nsize_tolerance = 0.3\n");
+    let mp = write(d.path(), "campaign.toml", &manifest);
+    let m = Manifest::read(&mp).unwrap();
+    let r_ct = (3.0 * 0.4 / (4.0 * std::f64::consts::PI)).cbrt() * 1e3;
+    for (r_um, pairs) in [(r_ct * 1.1, 17), (r_ct / 3.0, 0)] {
+        write(d.path(), "inc002/Grains.csv", &with_radius(r_um));
+        let li = load_increment(&m, &m.increments[2]).unwrap();
+        let mo = li.report.matching.as_ref().unwrap();
+        assert_eq!(mo.pairs, pairs, "GrainRadius {r_um} µm against {r_ct} µm");
+        if pairs == 0 {
+            assert!(mo.report.size_rejected > 0, "{:?}", mo.report.size_rejected);
+        }
+    }
+}
+
+/// An ImageD11 map without `#translation` lines gives no positions, and its grain numbers (the
+/// order in the file) are not CT labels: an error, not a pairing by number.
+#[test]
+fn imaged11_grains_without_positions_are_not_paired_by_number() {
+    let d = tempfile::tempdir().unwrap();
+    write_fixture(d.path());
+    let map = std::fs::read_to_string(d.path().join("inc001/grains.map")).unwrap();
+    let stripped: String = map.lines().filter(|l| !l.starts_with("#translation")).map(|l| format!("{l}\n")).collect();
+    assert_ne!(stripped, map);
+    write(d.path(), "inc001/grains.map", &stripped);
+    let m = Manifest::read(&d.path().join("campaign.toml")).unwrap();
+    let e = load_increment(&m, &m.increments[1]).unwrap_err();
+    assert!(e.to_string().contains("no #translation lines") && e.to_string().contains("3DXRD grain ids are not CT labels"), "{e}");
+    assert_eq!(e.column.as_deref(), Some("strain"), "{e}");
+}
+
 #[test]
 fn check_validates_the_fixture_campaign() {
     let dir = ensure_fixture();

@@ -329,7 +329,23 @@ fn strains_to_stresses(
         })
         .collect();
     let located: Vec<usize> = (0..table.rows.len()).filter(|&i| table.rows[i].grain.position_known).collect();
-    let by_id = located.is_empty() && !table.rows.is_empty();
+    // Only a strain table's ids can be CT labels: a 3DXRD tool numbers its grains its own way
+    // (ImageD11 by their order in the file), so without positions they cannot be paired at all.
+    let by_id = located.is_empty() && !table.rows.is_empty() && format == StrainFormat::Table;
+    if located.is_empty() && !table.rows.is_empty() && !by_id {
+        return Err(at_key(
+            m,
+            inc,
+            InputErrorKind::Format,
+            "strain",
+            format!(
+                "{}: no grain in this {} file has a position{}, and 3DXRD grain ids are not CT labels: its grains are matched to CT grains by position; give the file with the grains' positions, or a strain table keyed by CT label (strain_format = \"table\", without x,y,z)",
+                path.display(),
+                format,
+                if format == StrainFormat::Imaged11 { " (no #translation lines)" } else { "" }
+            ),
+        ));
+    }
     // Paired by id, no row needs a position (the unpaired ones are in `unmatched_dif`).
     let no_position: Vec<i64> = if by_id { Vec::new() } else { table.rows.iter().filter(|r| !r.grain.position_known).map(|r| r.grain.id).collect() };
 
@@ -375,7 +391,7 @@ fn strains_to_stresses(
         let spec = spec.ok_or_else(|| {
             at_key(m, inc, InputErrorKind::Format, "strain", "gives strains: set [matching] frame_transform (the diffraction → CT transform, a table with rotation and translation, or \"fit\")".into())
         })?;
-        let mut dif: Vec<MatchPoint> = located.iter().map(|&i| MatchPoint { id: table.rows[i].grain.id, position: table.rows[i].grain.position, size: None }).collect();
+        let mut dif: Vec<MatchPoint> = located.iter().map(|&i| MatchPoint { id: table.rows[i].grain.id, position: table.rows[i].grain.position, size: table.rows[i].grain.size }).collect();
         let (transform, fit) = match spec {
             FrameTransformSpec::Given(s) => (s.to_transform(m.units.length()).map_err(merr)?, None),
             FrameTransformSpec::Fit { initial } => {

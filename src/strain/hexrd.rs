@@ -136,6 +136,7 @@ pub fn read_hexrd(path: &Path, options: &ReadOptions) -> Result<Vec<DiffractionG
             id: r.id,
             position: Vec3::new(v[6], v[7], v[8]) * 1e-3,
             position_known: true,
+            size: None,
             strain,
             orientation: Some(r.orientation()),
             frame: Some(CrystalFrame::Hexrd),

@@ -215,6 +215,7 @@ fn make_grain(
         id,
         position,
         position_known,
+        size: None,
         strain,
         orientation: Some(u),
         frame: Some(CrystalFrame::Fable),

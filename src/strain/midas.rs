@@ -88,6 +88,11 @@ pub fn read_midas(path: &Path, _options: &ReadOptions) -> Result<Vec<Diffraction
             .in_column("O11"));
         }
         let strain = sym(&Mat3::from_row_slice(&e)) * 1e-6;
+        // GrainRadius, µm as X, Y, Z; 0 or negative where MIDAS did not estimate it.
+        let size = match cols.get("GrainRadius") {
+            Some(&k) => Some(number(path, line, "GrainRadius", fields[k])? * 1e-6).filter(|r| *r > 0.0),
+            None => None,
+        };
         let completeness = match cols.get("Confidence") {
             Some(&k) => Some(number(path, line, "Confidence", fields[k])?),
             None => None,
@@ -96,6 +101,7 @@ pub fn read_midas(path: &Path, _options: &ReadOptions) -> Result<Vec<Diffraction
             id,
             position: Vec3::new(get("X")?, get("Y")?, get("Z")?) * 1e-6,
             position_known: true,
+            size,
             strain,
             orientation: Some(super::nearest_rotation(&u)),
             frame: None,

@@ -54,6 +54,9 @@ pub struct DiffractionGrain {
     pub position: Vec3,
     /// Whether the source gave a position (a `strain.csv` without `x,y,z` does not).
     pub position_known: bool,
+    /// Equivalent radius, m, where the source gives one (MIDAS `GrainRadius`): for matching with
+    /// `[matching] use_size`.
+    pub size: Option<f64>,
     /// Elastic strain, sample frame, tensor shear, tension positive.
     pub strain: Mat3,
     /// Orientation `U`, crystal → sample (`x_sample = U x_crystal`), where known.

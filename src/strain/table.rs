@@ -115,6 +115,7 @@ pub(crate) fn read_table_with(path: &Path, dim: Dim, length: Option<f64>) -> Res
             id,
             position,
             position_known,
+            size: None,
             strain,
             orientation,
             frame: None,
