@@ -546,7 +546,6 @@ fn fixture_campaign_loads_the_true_stresses_in_the_ct_frame() {
     let g = generate();
     let n = g.centroids.len();
     let (r, t) = truth_transform();
-    let std_expected = material.stress_std(1e-5);
     for (k, inc) in m.increments.iter().enumerate() {
         let li = load_increment(&m, inc).unwrap();
         assert_eq!(li.fabric.grains.len(), n);
@@ -561,7 +560,11 @@ fn fixture_campaign_loads_the_true_stresses_in_the_ct_frame() {
             let truth = truth_stress(&material, &g.strain[k][i], &g.orient[k][i]);
             let got = got.unwrap_or_else(|| panic!("increment {k}: grain {} unmeasured", i + 1)).0;
             worst = worst.max((got - truth).amax() / truth.amax());
-            assert_eq!(li.stresses.std[i], Some(std_expected));
+            // The RMS of the stress components' stds for the grain's orientation (the file's
+            // rounded one in the tool).
+            let std_expected = material.stress_std(1e-5, Some(&g.orient[k][i]));
+            let sd = li.stresses.std[i].expect("a std");
+            assert!((sd - std_expected).abs() <= 1e-6 * std_expected, "increment {k} grain {}: std {sd} against {std_expected}", i + 1);
         }
         assert!(worst < 1e-9, "increment {k}: worst relative stress error {worst:e}");
         let mo = li.report.matching.as_ref().unwrap();

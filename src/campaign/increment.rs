@@ -294,12 +294,17 @@ impl Summary {
     /// The summary of a solve that failed with `error`: the structural counts of `counts` (and
     /// the rank where the error knows it), no solution.
     pub fn failed(method: &str, counts: &Counts, error: &SolveError) -> Summary {
-        let (status, rank, condition) = match error {
-            SolveError::RankDeficient { rank, condition, .. } => ("rank_deficient", Some(*rank), Some(*condition)),
-            SolveError::Underdetermined { .. } => ("rank_deficient", None, None),
-            _ => ("solve_failed", None, None),
+        let status = match error {
+            SolveError::RankDeficient { .. } | SolveError::Underdetermined { .. } => "rank_deficient",
+            _ => "solve_failed",
         };
-        Summary { rank, condition, rank_check: rank.map(|_| "factorised".to_string()), ..Summary::of_counts(status, Some(error.to_string()), method, counts) }
+        let mut s = Summary::of_counts(status, Some(error.to_string()), method, counts);
+        if let SolveError::RankDeficient { rank, condition, local, .. } = error {
+            s.rank = Some(*rank);
+            s.condition = condition.is_finite().then_some(*condition);
+            s.rank_check = Some(if *local { "local" } else { "factorised" }.to_string());
+        }
+        s
     }
 
     /// A few lines for the terminal.

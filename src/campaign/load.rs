@@ -431,8 +431,16 @@ fn strains_to_stresses(
                 s[(k, 2)] = 0.0;
             }
         }
+        if let Some(v) = s.iter().find(|v| !(v.abs() <= crate::fabric::MAX_STRESS)) {
+            let e = InputError::new(
+                InputErrorKind::Physics,
+                path,
+                format!("diffraction grain {}: its strain gives a stress component of {v:e} Pa, beyond ±{:e} Pa: check the strain values and the material's stiffness and unit", row.grain.id, crate::fabric::MAX_STRESS),
+            );
+            return Err(if row.grain.line > 0 { e.at_line(row.grain.line) } else { e });
+        }
         out.stress[ci] = Some(Stress(s));
-        out.std[ci] = row.stress_std.or(default_std.map(|e| material.stress_std(e)));
+        out.std[ci] = row.stress_std.or(default_std.map(|e| material.stress_std(e, row.grain.orientation.as_ref())));
     }
     let dif_id = |di: usize| table.rows[dif_rows[di]].grain.id;
     let ambiguous = match_report

@@ -840,22 +840,35 @@ pub fn command_line() -> String {
     std::env::args().collect::<Vec<_>>().join(" ")
 }
 
-/// Bad input (exit 2), before any work, if the directory the output file `path` goes into does
-/// not exist or is not a directory: a run would otherwise compute everything and fail at the
-/// write (the atomic write's temporary file goes beside `path`).
+/// Bad input (exit 2), before any work, if the output file `path` is a directory, or the
+/// directory it goes into does not exist, is not a directory or takes no new files: a run would
+/// otherwise compute everything and fail at the write (the atomic write's temporary file goes
+/// beside `path`).
 pub(crate) fn check_output_dir(path: &std::path::Path, flag: &str) -> Result<(), CliError> {
+    if path.is_dir() {
+        return Err(CliError::usage(anyhow::anyhow!("{}: the output ({flag}) is a directory: give a file name, e.g. {}", path.display(), path.join("out").display())));
+    }
     let parent = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
-        _ => return Ok(()), // the current directory
+        _ => std::path::Path::new("."),
     };
-    if parent.is_dir() {
-        return Ok(());
+    if !parent.is_dir() {
+        let why = if parent.exists() { "is not a directory" } else { "does not exist" };
+        return Err(CliError::usage(anyhow::anyhow!(
+            "{}: the directory of the output ({flag} {}) {why}; create it (mkdir -p {}) or choose another",
+            parent.display(),
+            path.display(),
+            parent.display()
+        )));
     }
-    let why = if parent.exists() { "is not a directory" } else { "does not exist" };
-    Err(CliError::usage(anyhow::anyhow!(
-        "{}: the directory of the output ({flag} {}) {why}; create it (mkdir -p {}) or choose another",
-        parent.display(),
-        path.display(),
-        parent.display()
-    )))
+    // Outputs go to a temporary file beside the target, then are renamed: the directory must
+    // take new files (a read-only mount, a directory without write permission).
+    if let Err(e) = tempfile::Builder::new().prefix(".grainforce-write-check.").tempfile_in(parent) {
+        return Err(CliError::usage(anyhow::anyhow!(
+            "{}: cannot create files in the directory of the output ({flag} {}): {e}; make it writable or choose another",
+            parent.display(),
+            path.display()
+        )));
+    }
+    Ok(())
 }

@@ -613,12 +613,25 @@ impl Material {
         Ok(crate::tensor::sym_from_voigt([e[0], e[1], e[2], e[3], e[4], e[5]]))
     }
 
-    /// The standard deviation of each stress component from that of each strain component,
-    /// `std_σ = ‖C‖ std_ε` with `‖C‖` the largest eigenvalue of the Mandel stiffness
-    /// ([`Stiffness::norm`]): a conservative bound, exact for the stiffest strain direction and an
-    /// over-estimate for the others, which is what a weighting scheme can safely use.
-    pub fn stress_std(&self, strain_std: f64) -> f64 {
-        self.stiffness.norm() * strain_std
+    /// The standard deviation of a stress component from that of each strain component, for a
+    /// grain of `orientation` (crystal → sample; ignored for isotropic materials): with the six
+    /// tensor strain components independent, each of std `s`, the stress components have the
+    /// covariance `s² M Mᵀ`, `M` the sample-frame map from tensor-strain to tensor-stress Voigt
+    /// vectors; one std for all six (what the weighting takes) is their RMS,
+    /// `std_σ = s ‖M‖_F / √6`. (It was `‖C‖ s` until session 18, `‖C‖` the largest Mandel
+    /// eigenvalue: a bound 1.3–1.6× the RMS, which made the force stds and χ² too wide.) An
+    /// orientation that is not a rotation falls back to that bound.
+    pub fn stress_std(&self, strain_std: f64, orientation: Option<&Mat3>) -> f64 {
+        let mut ss = 0.0;
+        for k in 0..6 {
+            let mut e = [0.0; 6];
+            e[k] = 1.0;
+            match self.stress(&crate::tensor::sym_from_voigt(e), orientation) {
+                Ok(s) => ss += crate::tensor::voigt_of_sym(&s.0).iter().map(|v| v * v).sum::<f64>(),
+                Err(_) => return self.stiffness.norm() * strain_std,
+            }
+        }
+        strain_std * (ss / 6.0).sqrt()
     }
 }
 

@@ -198,3 +198,31 @@ fn strain_of_stress_inverts_hookes_law_for_a_rotated_crystal() {
     let e = iso.strain_of_stress(&Mat3::from_diagonal(&crate::tensor::Vec3::new(70e6, 0.0, 0.0)), None).unwrap();
     assert!((e[(0, 0)] - 1e-3).abs() < 1e-15 && (e[(1, 1)] + 2.5e-4).abs() < 1e-15 && e[(0, 1)].abs() < 1e-18, "{e}");
 }
+
+/// The stress std of a grain is the RMS of its stress components' stds when the six tensor
+/// strain components carry independent noise of std s: checked by Monte-Carlo (40,000 draws, a
+/// rotated quartz crystal and isotropic glass; the sampling error of the mean variance is ≈ 0.3 %).
+#[test]
+fn stress_std_is_the_rms_of_the_component_stds_under_strain_noise() {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let s = 1e-4;
+    for (name, u) in [("quartz", Some(rot(Vector3::new(1.0, 2.0, -0.5), 37.0))), ("glass", None)] {
+        let m = Material::preset(name).unwrap();
+        let n = 40_000;
+        let mut var = [0.0; 6];
+        for _ in 0..n {
+            let e: [f64; 6] = std::array::from_fn(|_| { let z: f64 = StandardNormal.sample(&mut rng); s * z });
+            let sig = crate::tensor::voigt_of_sym(&m.stress(&sym_from_voigt(e), u.as_ref()).unwrap().0);
+            for k in 0..6 {
+                var[k] += sig[k] * sig[k] / n as f64;
+            }
+        }
+        let rms = (var.iter().sum::<f64>() / 6.0).sqrt();
+        let got = m.stress_std(s, u.as_ref());
+        assert!((got - rms).abs() < 0.01 * rms, "{name}: {got:e} against the Monte-Carlo {rms:e}");
+        // The former bound, ‖C‖ s, is well above it.
+        assert!(m.stiffness.norm() * s > 1.2 * got, "{name}");
+    }
+}

@@ -389,7 +389,7 @@ fn factorise(h: SparseColMatRef<'_, usize, f64>, cache: &FactorCache, sys: &Syst
 
 fn rank_error(sys: &System, what: &str) -> SolveError {
     let n = sys.unknowns.len();
-    SolveError::RankDeficient { rank: n.saturating_sub(1), unknowns: n, condition: f64::INFINITY, undetermined: vec![], described: vec![format!("(found by the {what} factorisation; run the rank analysis for the contacts)")] }
+    SolveError::RankDeficient { rank: n.saturating_sub(1), local: false, unknowns: n, condition: f64::INFINITY, undetermined: vec![], described: vec![format!("(found by the {what} factorisation; run the rank analysis for the contacts)")] }
 }
 
 /// The weight `row_weights` gives a row with this std in a system whose median std is `med`.

@@ -326,12 +326,20 @@ pub fn read_h5_stress(path: &Path, fabric: &Fabric, units: &InputUnits) -> Resul
         }
         seen[gi] = Some(i);
         let v: Vec<f64> = cols.iter().map(|c| c[i] * s).collect();
+        if let Some(k) = v.iter().position(|x| !(x.abs() <= crate::fabric::MAX_STRESS)) {
+            return Err(InputError::new(InputErrorKind::Physics, path, format!("{:e} Pa, beyond ±{:e} Pa: check the stress unit", v[k], crate::fabric::MAX_STRESS)).in_column(at(req[k + 1])));
+        }
         out.stress[gi] = Some(if d3 { Stress::from_voigt([v[0], v[1], v[2], v[3], v[4], v[5]]) } else { Stress::from_voigt_2d([v[0], v[1], v[2]]) });
         if !std[i].is_nan() {
             if std[i] <= 0.0 {
                 return Err(InputError::new(InputErrorKind::Value, path, format!("standard deviation {} must be positive", std[i])).in_column(at("std")));
             }
-            out.std[gi] = Some(std[i] * s);
+            let sd = std[i] * s;
+            if !(crate::fabric::tables::STD_RANGE.0..=crate::fabric::tables::STD_RANGE.1).contains(&sd) {
+                let (lo, hi) = crate::fabric::tables::STD_RANGE;
+                return Err(InputError::new(InputErrorKind::Physics, path, format!("standard deviation {sd:e} Pa is outside [{lo:e}, {hi:e}] Pa: check the stress unit")).in_column(at("std")));
+            }
+            out.std[gi] = Some(sd);
         }
     }
     Ok(out)

@@ -189,6 +189,18 @@ pub const NORMAL_TOLERANCE: f64 = 1e-3;
 /// them (the normal matrix KᵀK becomes infinite and its factorisation panicked).
 pub const MAX_COORDINATE: f64 = 1e9;
 
+/// Largest accepted grain volume, m³ (a cube of [`MAX_COORDINATE`]); like the coordinate bound it
+/// catches a wrong unit and keeps every product of the assembly finite.
+pub const MAX_VOLUME: f64 = MAX_COORDINATE * MAX_COORDINATE * MAX_COORDINATE;
+
+/// Largest accepted magnitude of a stress component, Pa (10¹⁵ Pa, four orders beyond any
+/// material's strength): a larger value is a wrong unit or a damaged file, and squared in the
+/// normal equations it would overflow (a stress of 10¹⁷⁰ Pa gave infinite forces).
+pub const MAX_STRESS: f64 = 1e15;
+
+/// Largest accepted magnitude of a prescribed or boundary-total force component, N.
+pub const MAX_FORCE: f64 = 1e30;
+
 /// The fabric of one increment, validated: ids unique, references resolved, volumes positive,
 /// normals unit.
 #[derive(Debug, Clone, PartialEq)]
@@ -253,7 +265,10 @@ impl Fabric {
                 return Err(err(InputErrorKind::Value, "grain", format!("grain id {} is negative: ids are CT labels (≥ 0)", g.id)));
             }
             if !(g.volume.is_finite() && g.volume > 0.0) {
-                return Err(err(InputErrorKind::Physics, "volume", format!("grain {} has volume {}: volumes must be positive and finite", g.id, g.volume)));
+                return Err(err(InputErrorKind::Physics, "volume", format!("grain {} has volume {:e} m³: volumes must be positive and finite", g.id, g.volume)));
+            }
+            if g.volume > MAX_VOLUME {
+                return Err(err(InputErrorKind::Physics, "volume", format!("grain {} has volume {:e} m³, beyond {MAX_VOLUME:e} m³: check the length unit", g.id, g.volume)));
             }
             if !g.centroid.iter().all(|v| v.is_finite()) {
                 return Err(err(InputErrorKind::Value, "x", format!("grain {} has a non-finite centroid", g.id)));
@@ -304,10 +319,13 @@ impl Fabric {
                 if !f.iter().all(|v| v.is_finite()) {
                     return Err(e(InputErrorKind::Value, "total_force is not finite".into()));
                 }
+                if f.iter().any(|v| v.abs() > MAX_FORCE) {
+                    return Err(e(InputErrorKind::Physics, format!("total_force has a component beyond ±{MAX_FORCE:e} N: check the force unit")));
+                }
             }
             if let Some(a) = b.area {
                 if !(a.is_finite() && a > 0.0) {
-                    return Err(e(InputErrorKind::Physics, format!("area {a} must be positive")));
+                    return Err(e(InputErrorKind::Physics, format!("area {a} m² must be positive")));
                 }
             }
         }
@@ -388,13 +406,16 @@ impl Fabric {
             };
             if let Some(ar) = c.area {
                 if !(ar.is_finite() && ar >= 0.0) {
-                    return Err(err(InputErrorKind::Physics, "area", format!("contact {} has area {ar}: areas must be ≥ 0", c.id)));
+                    return Err(err(InputErrorKind::Physics, "area", format!("contact {} has area {ar} m²: areas must be ≥ 0", c.id)));
                 }
             }
             for (k, p) in c.prescribed.iter().enumerate() {
                 if let Some(v) = p {
                     if !v.is_finite() {
                         return Err(err(InputErrorKind::Value, ["fx", "fy", "fz"][k], format!("contact {} has a non-finite prescribed force", c.id)));
+                    }
+                    if v.abs() > MAX_FORCE {
+                        return Err(err(InputErrorKind::Physics, ["fx", "fy", "fz"][k], format!("contact {} prescribes {v:e} N, beyond ±{MAX_FORCE:e} N: check the force unit", c.id)));
                     }
                 }
             }

@@ -330,10 +330,17 @@ pub fn read_stress(path: &Path, fabric: &Fabric, units: &InputUnits) -> Result<G
         if let Some(c) = cols.iter().find(|c| r.f64(c).is_ok_and(|v| !(v * s).is_finite())) {
             return Err(r.error(InputErrorKind::Value, c, format!("'{}' overflows when converted to Pa", r.text(c))));
         }
+        if let Some(c) = cols.iter().find(|c| r.f64(c).is_ok_and(|v| (v * s).abs() > super::MAX_STRESS)) {
+            return Err(r.error(
+                InputErrorKind::Physics,
+                c,
+                format!("'{}' is {:e} Pa, beyond ±{:e} Pa: check the stress unit", r.text(c), r.f64(c)? * s, super::MAX_STRESS),
+            ));
+        }
         let std = r.opt_f64("std")?.map(|v| v * s);
         if let Some(sd) = std {
             if sd <= 0.0 {
-                return Err(r.error(InputErrorKind::Value, "std", format!("standard deviation {sd} must be positive")));
+                return Err(r.error(InputErrorKind::Value, "std", format!("standard deviation '{}' must be positive", r.text("std"))));
             }
             // The weights are ratios of stds and are squared in the normal equations: stds
             // 1e300 apart overflowed them (and the solver's factorisation panicked).
@@ -900,7 +907,7 @@ mod tests {
         let base = "# walls\n[[boundary]]\nname = \"bottom\"\nnormal = [0, 0, -1]\n\n[[boundary]]\nname = \"top\"  # the platen\nsmooth = true\nnormal = [0, 0, 1]\narea = 4.0\n";
         for (edit, line, needle) in [
             (("normal = [0, 0, 1]", "normal = [0, 0, 2]"), 9, "normal has length 2"),
-            (("area = 4.0", "area = -4.0"), 10, "area -4 must be positive"),
+            (("area = 4.0", "area = -4.0"), 10, "area -4 m² must be positive"),
             (("name = \"top\"", "name = \"bottom\""), 7, "boundary 'bottom' is declared twice"),
         ] {
             let b = write(d.path(), "b.toml", &base.replace(edit.0, edit.1));

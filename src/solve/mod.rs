@@ -33,7 +33,7 @@ use faer::sparse::linalg::solvers::{Qr, SymbolicQr};
 use faer::linalg::solvers::SolveLstsqCore;
 use faer::Mat;
 
-use crate::assemble::System;
+use crate::assemble::{RowKind, System};
 use crate::fabric::Fabric;
 use crate::tensor::Vec3;
 use sparse::{matvec, matvec_t, norm, normal_upper, select_rows, Factor};
@@ -196,6 +196,8 @@ pub enum SolveError {
     RankDeficient {
         /// Numerical rank.
         rank: usize,
+        /// Whether the rank was found by the local (per grain) check rather than a factorisation.
+        local: bool,
         /// Number of unknowns.
         unknowns: usize,
         /// Condition estimate.
@@ -246,11 +248,19 @@ pub enum SolveError {
         /// The pivot, in the factor's ordering.
         pivot: usize,
     },
+    /// The solve gave NaN or infinite forces or residuals.
+    #[error("the {method} solve gave non-finite forces or residuals (a numerical fault): check the input magnitudes and units, or try another --method or --backend")]
+    NonFiniteSolution {
+        /// The method.
+        method: String,
+    },
     /// The system contains NaN or infinite values (input beyond the range of f64 after scaling).
-    #[error("the assembled system has non-finite values (row {row}): check the input magnitudes and units")]
+    #[error("the assembled system has non-finite values (row {row}: {what}): check the input magnitudes and units there")]
     NonFinite {
         /// The first non-finite row.
         row: usize,
+        /// Whose equation it is ("grain 12's stress equation, xx").
+        what: String,
     },
     /// A sparse factor (Cholesky, or `LDLᵀ` of a KKT system) would not fit in the memory there is
     /// ([`sparse::memory_budget`]).
@@ -682,7 +692,7 @@ pub fn solve_cached(sys: &System, fabric: &Fabric, params: &SolveParams, cache: 
         return Err(SolveError::Underdetermined { unknowns: c.unknowns, equations: c.equations, ratio: c.contacts_per_grain(), bound: c.bound() });
     }
     if let Some(row) = first_non_finite(sys) {
-        return Err(SolveError::NonFinite { row });
+        return Err(SolveError::NonFinite { row, what: describe_row(sys, fabric, row) });
     }
     let w = row_weights(sys, params.weighting);
     // The iterative backend must not factorise: its rank check is local.
@@ -747,7 +757,7 @@ pub fn solve_cached(sys: &System, fabric: &Fabric, params: &SolveParams, cache: 
         };
         if !r.full_rank {
             let described = r.undetermined.iter().map(|&ci| fabric.describe_contact(ci)).collect();
-            return Err(SolveError::RankDeficient { rank: r.rank, unknowns: n, condition: r.condition, undetermined: r.undetermined.clone(), described });
+            return Err(SolveError::RankDeficient { rank: r.rank, local: r.local, unknowns: n, condition: r.condition, undetermined: r.undetermined.clone(), described });
         }
         Some(r)
     };
@@ -789,7 +799,12 @@ pub fn solve_cached(sys: &System, fabric: &Fabric, params: &SolveParams, cache: 
             Err(e) => return Err(e),
         },
     };
-    Ok(finish(sys, &w, x, rank, iterations, conic_status, params.method))
+    let sol = finish(sys, &w, x, rank, iterations, conic_status, params.method);
+    // Bounded inputs keep this from happening; a numerical fault is reported, not written out.
+    if !sol.relative_residual.is_finite() || sol.forces.iter().any(|f| !f.iter().all(|v| v.is_finite())) {
+        return Err(SolveError::NonFiniteSolution { method: params.method.to_string() });
+    }
+    Ok(sol)
 }
 
 /// The conic estimator by ADMM: over grains where every cone is closed-form in its unknowns,
@@ -822,6 +837,19 @@ fn conic_by_admm(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>
 }
 
 /// The first row of `K` or `b` with a non-finite value.
+/// Whose equation row `row` of `sys` is, for messages: "grain 12's stress equation, xx".
+fn describe_row(sys: &System, fabric: &Fabric, row: usize) -> String {
+    let Some(r) = sys.rows.get(row) else { return format!("row {row}") };
+    let axis = |k: u8| ["x", "y", "z", "normal"].get(k as usize).copied().unwrap_or("?");
+    let grain = || fabric.grains.get(r.owner).map_or_else(|| "?".to_string(), |g| g.id.to_string());
+    match r.kind {
+        RowKind::BoundaryTotal(k) => format!("the known total force of boundary '{}', {}", fabric.boundaries.get(r.owner).map_or("?", |b| b.name.as_str()), axis(k)),
+        RowKind::Force(k) => format!("the force balance of grain {}, {}", grain(), axis(k)),
+        RowKind::Moment(k) => format!("the moment balance of grain {}, {}", grain(), axis(k)),
+        RowKind::Stress(k) => format!("the stress equation of grain {}, {}", grain(), ["xx", "yy", "zz", "yz", "xz", "xy"].get(k as usize).copied().unwrap_or("?")),
+    }
+}
+
 fn first_non_finite(sys: &System) -> Option<usize> {
     if let Some(i) = sys.b.iter().position(|v| !v.is_finite()) {
         return Some(i);

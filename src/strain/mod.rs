@@ -281,7 +281,7 @@ pub fn stress_table(input: &Path, format: StrainFormat, material: &Material, opt
             _ => None,
         };
         let stress = material.stress_of_grain(g.id, &g.strain, u.as_ref()).map_err(|e| located(e.to_string()))?;
-        let stress_std = g.strain_std.map(|s| material.stress_std(s));
+        let stress_std = g.strain_std.map(|s| material.stress_std(s, u.as_ref()));
         let mut g = g;
         if let Some(u) = u {
             // Keep the orientation the stress was computed with (the material's frame).

@@ -507,7 +507,7 @@ fn stress_table_needs_orientations_for_crystals() {
     let glass = Material::preset("glass").unwrap();
     let t = stress_table(&p, StrainFormat::Table, &glass, &ReadOptions::default()).unwrap();
     // Uniaxial strain: σxx = (λ + 2μ) ε.
-    let (e, nu) = (72e9, 0.23);
+    let (e, nu): (f64, f64) = (72e9, 0.23);
     let m = e * (1.0 - nu) / ((1.0 + nu) * (1.0 - 2.0 * nu));
     assert!((t.rows[0].stress.0[(0, 0)] - m * 1e-3).abs() < 1e-3);
 }
@@ -572,9 +572,13 @@ fn strain_std_becomes_a_stress_std() {
     let (_d, p) = temp_file("strain.csv", "grain,exx,eyy,ezz,eyz,exz,exy,std\n1,1e-3,0,0,0,0,0,1e-5\n2,0,0,0,0,0,0,\n");
     let glass = Material::preset("glass").unwrap();
     let t = stress_table(&p, StrainFormat::Table, &glass, &ReadOptions::default()).unwrap();
-    // ‖C‖ of an isotropic material is its hydrostatic eigenvalue 3K = E/(1 − 2ν).
-    let three_k = 72e9 / (1.0 - 2.0 * 0.23);
-    assert!((t.rows[0].stress_std.unwrap() - three_k * 1e-5).abs() < 1e-3);
+    // Isotropic: a normal strain gives (λ + 2μ, λ, λ) and a tensor shear strain 2μ, so
+    // ‖M‖_F² = 3(λ + 2μ)² + 6λ² + 3(2μ)², and the RMS stress std is s ‖M‖_F / √6.
+    let (e, nu): (f64, f64) = (72e9, 0.23);
+    let (lam, mu) = (e * nu / ((1.0 + nu) * (1.0 - 2.0 * nu)), e / (2.0 * (1.0 + nu)));
+    let m2 = 3.0 * (lam + 2.0 * mu).powi(2) + 6.0 * lam * lam + 3.0 * (2.0 * mu).powi(2);
+    let want = 1e-5 * (m2 / 6.0).sqrt();
+    assert!((t.rows[0].stress_std.unwrap() - want).abs() < 1e-6 * want, "{:?} against {want}", t.rows[0].stress_std);
     assert_eq!(t.rows[1].stress_std, None);
     let out = p.with_file_name("stress.csv");
     write_stress_table(&out, &t).unwrap();

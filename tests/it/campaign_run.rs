@@ -685,3 +685,49 @@ fn a_run_where_no_increment_can_read_its_inputs_exits_2() {
     let r = read_results(&d.join("x.nc")).unwrap();
     assert!(r.increments.iter().all(|i| i.status == status::INPUT_ERROR && i.message.contains("contacts.csv")));
 }
+
+/// The demo's strain noise (1e-4 on each tensor strain component, stated as `strain_std`) gives
+/// calibrated force standard deviations: the fraction of true force components within ±2σ is in
+/// issue 6's 0.9–0.99, and the robust noise scale of the good grains is about 1. (With the stress
+/// std taken as ‖C‖ std_ε, a bound, the coverage was 0.991 and the noise scale 0.75.)
+#[test]
+fn strain_based_force_stds_are_calibrated() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = run(dir.path(), &["demo", "cal", "--grains", "400", "--increments", "2", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let d = dir.path().join("cal");
+    let o = run(&d, &["run", "campaign.toml", "--force-std", "-o", "fs.nc", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let r = read_results(&d.join("fs.nc")).unwrap();
+    let (mut inside, mut n) = (0usize, 0usize);
+    for inc in &r.increments {
+        let k = inc.extra.get("noise_scale_estimate").copied().unwrap_or(f64::NAN);
+        assert!(k > 0.85 && k < 1.15, "increment {}: noise_scale_estimate {k}", inc.id);
+        let t = tables::Table::read(&d.join(format!("inc{:03}/forces_true.csv", inc.id)), &["contact", "grain_a", "grain_b", "fx", "fy", "fz", "fn", "ft"], &[]).unwrap();
+        let mut truth = HashMap::new();
+        for row in t.rows() {
+            let a = row.i64("grain_a").unwrap();
+            let f = Vec3::new(row.f64("fx").unwrap(), row.f64("fy").unwrap(), row.f64("fz").unwrap());
+            match row.text("grain_b").parse::<i64>() {
+                Ok(b) => {
+                    truth.insert(ContactKey::grains(a, b), f);
+                    truth.insert(ContactKey::grains(b, a), -f);
+                }
+                Err(_) => {
+                    truth.insert(ContactKey { grain_a: a, grain_b: None, boundary: Some(row.text("grain_b").to_string()) }, f);
+                }
+            }
+        }
+        for c in &inc.contacts {
+            let (Some(f), Some(s), Some(t)) = (c.force, c.force_std, truth.get(&c.key)) else { continue };
+            for k in 0..3 {
+                if s[k] > 0.0 {
+                    n += 1;
+                    inside += usize::from((f[k] - t[k]).abs() <= 2.0 * s[k]);
+                }
+            }
+        }
+    }
+    let cov = inside as f64 / n as f64;
+    assert!(n > 3000 && (0.9..=0.99).contains(&cov), "±2σ coverage {cov} over {n} force components");
+}

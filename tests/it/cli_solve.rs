@@ -438,3 +438,54 @@ fn a_rank_deficient_solve_writes_its_summary() {
     assert_eq!((js["grains"].as_u64(), js["contacts"].as_u64(), js["unknowns"].as_u64(), js["rank"].as_u64()), (Some(2), Some(4), Some(12), Some(9)));
     assert!(js["relative_residual"].is_null() && js["macro_stress_reconstructed"].is_null());
 }
+
+/// Finite but absurd magnitudes are bad input, located (they used to give infinite forces with
+/// exit 0): a stress of 1e170 Pa, a grain volume of 1e200 m³. An output that is a directory is
+/// refused before the solve.
+#[test]
+fn absurd_magnitudes_and_a_directory_output_are_refused_up_front() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = bin().args(["synth", "--grains", "30", "-q", "-o"]).arg(d).output().unwrap();
+    assert!(out.status.success());
+    let solve = |grains: &str, stress: &str, o: &str| {
+        bin().current_dir(d).args(["solve", "--grains", grains, "--contacts", "contacts.csv", "--stress", stress, "--boundaries", "boundaries.toml", "-q", "-o", o]).output().unwrap()
+    };
+    let replace_first_value = |file: &str, col: usize, with: &str| -> (String, usize) {
+        let text = std::fs::read_to_string(d.join(file)).unwrap();
+        let mut line_no = 0;
+        let mut done = false;
+        let mut out = String::new();
+        for (i, l) in text.lines().enumerate() {
+            if !done && !l.starts_with('#') && l.split(',').next().is_some_and(|f| f.parse::<i64>().is_ok()) {
+                let mut f: Vec<&str> = l.split(',').collect();
+                f[col] = with;
+                out += &f.join(",");
+                line_no = i + 1;
+                done = true;
+            } else {
+                out += l;
+            }
+            out += "\n";
+        }
+        let name = format!("bad_{file}");
+        std::fs::write(d.join(&name), out).unwrap();
+        (name, line_no)
+    };
+    let (stress, line) = replace_first_value("stress.csv", 1, "1e170");
+    let o = solve("grains.csv", &stress, "f.csv");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains(&format!("bad_stress.csv:{line}: column 'sxx'")) && e.contains("beyond ±1e15 Pa") && e.contains("stress unit"), "{e}");
+    let (grains, line) = replace_first_value("grains.csv", 4, "1e200");
+    let o = solve(&grains, "stress.csv", "f.csv");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains(&format!("bad_grains.csv:{line}: column 'volume'")) && e.contains("check the length unit"), "{e}");
+    assert!(!d.join("f.csv").exists());
+    std::fs::create_dir(d.join("out.csv")).unwrap();
+    let o = solve("grains.csv", "stress.csv", "out.csv");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("is a directory: give a file name"), "{e}");
+}
