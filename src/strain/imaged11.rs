@@ -97,11 +97,13 @@ struct Pending {
     npks: Option<u64>,
     rows: Vec<[f64; 3]>,
     first_row_line: usize,
+    /// The line of this grain's `#UBI:` header, once seen.
+    ubi_header: Option<usize>,
 }
 
 impl Pending {
     fn new() -> Self {
-        Pending { translation: None, npks: None, rows: Vec::new(), first_row_line: 0 }
+        Pending { translation: None, npks: None, rows: Vec::new(), first_row_line: 0, ubi_header: None }
     }
 }
 
@@ -133,6 +135,10 @@ pub fn read_imaged11_map(path: &Path, options: &ReadOptions) -> Result<Vec<Diffr
             };
             match key {
                 "translation" => {
+                    // A second grain's header before the first one's UBI: the file lost a matrix.
+                    if let Some((_, first)) = p.translation {
+                        return Err(fmt(line, format!("a second #translation before the UBI matrix of the grain whose #translation is on line {first}: a grain's UBI is missing (is the file damaged?)")));
+                    }
                     let f: Vec<&str> = rest.split_whitespace().collect();
                     if f.len() != 3 {
                         return Err(fmt(line, format!("#translation needs 3 numbers, found {}", f.len())).in_column("translation"));
@@ -154,7 +160,8 @@ pub fn read_imaged11_map(path: &Path, options: &ReadOptions) -> Result<Vec<Diffr
                     }
                     p.npks = Some(n as u64);
                 }
-                _ => {} // name, intensity_info, Rod (recomputed), nuniq, UBI header, …
+                "UBI" => p.ubi_header = Some(line),
+                _ => {} // name, intensity_info, Rod (recomputed), nuniq, …
             }
             continue;
         }
@@ -181,6 +188,10 @@ pub fn read_imaged11_map(path: &Path, options: &ReadOptions) -> Result<Vec<Diffr
     }
     if !p.rows.is_empty() {
         return Err(fmt(last_line, format!("the file ends inside the UBI matrix started on line {} ({} of 3 rows)", p.first_row_line, p.rows.len())));
+    }
+    // A grain's header without its matrix: the file was cut short (the last grain would be lost).
+    if let Some(l) = p.ubi_header.or(p.translation.map(|t| t.1)) {
+        return Err(fmt(last_line, format!("the file ends after the header of a grain (line {l}) without its UBI matrix: is it cut short?")));
     }
     if out.is_empty() {
         return Err(InputError::new(InputErrorKind::Format, path, "no UBI matrix found: is this an ImageD11 .map/.ubi file?"));

@@ -610,3 +610,35 @@ fn nearest_rotation_is_the_polar_factor_to_round_off() {
         assert!(p.symmetric_eigenvalues().min() > 0.0, "{m}: Rᵀm = {p} is not positive definite");
     }
 }
+
+/// A `.map` cut short inside a grain's header (before or after its `#UBI:` line, before the
+/// rows) loses that grain: an error naming the header's line, not 33 of 34 grains read. A
+/// grain's header that is followed by the next grain's (its matrix deleted) is one too.
+#[test]
+fn a_map_cut_in_a_grain_header_is_refused() {
+    let src = std::fs::read_to_string(fx("imaged11/CuAlBe_scan10.map")).unwrap();
+    let o = cualbe_options(StrainMeasure::Biot);
+    let whole = read_imaged11_map(&fx("imaged11/CuAlBe_scan10.map"), &o).unwrap().len();
+    // The last grain's header starts at the last "#translation".
+    let last = src.rfind("#translation").unwrap();
+    let ubi = last + src[last..].find("#UBI:").unwrap();
+    let first_row = ubi + src[ubi..].find('\n').unwrap() + 1;
+    let after_translation = last + src[last..].find('\n').unwrap() + 6;
+    for cut in [after_translation, ubi - 3, first_row] {
+        let (_d, p) = temp_file("cut.map", &src[..cut]);
+        let e = read_imaged11_map(&p, &o).unwrap_err();
+        assert!(e.to_string().contains("without its UBI matrix") && e.to_string().contains("cut short"), "cut at {cut}: {e}");
+    }
+    // Cut right after a complete grain: the grains before it, read.
+    let (_d, p) = temp_file("cut.map", &src[..last]);
+    assert_eq!(read_imaged11_map(&p, &o).unwrap().len(), whole - 1);
+    // The second-to-last grain's UBI rows deleted: its header runs into the next one's.
+    let prev = src[..last].rfind("#UBI:").unwrap();
+    let rows_end = prev + src[prev..].find("\n\n").unwrap();
+    let spliced = format!("{}{}", &src[..prev], &src[rows_end..]);
+    let (_d, p) = temp_file("spliced.map", &spliced);
+    let e = read_imaged11_map(&p, &o).unwrap_err();
+    // Named at the second header, with the line of the first.
+    let second = spliced[..spliced.rfind("#translation").unwrap()].lines().count() + 1;
+    assert!(e.to_string().contains("a second #translation") && e.line == Some(second), "{e} (second header on line {second})");
+}
