@@ -60,6 +60,18 @@ pub struct Warning {
     pub message: String,
 }
 
+impl Warning {
+    /// As printed: the count and what it counts ("3 grains with fewer than …"), or the message
+    /// alone for a warning about the increment as a whole (no volume, nothing measured, the
+    /// uniqueness bound).
+    pub fn render(&self) -> String {
+        match self.kind {
+            WarningKind::NoVolume | WarningKind::NothingMeasured | WarningKind::OverBound => self.message.clone(),
+            _ => format!("{} {}", self.count, self.message),
+        }
+    }
+}
+
 /// The counts of one increment that loaded.
 #[derive(Debug, Clone)]
 pub struct IncrementStats {
@@ -242,7 +254,7 @@ impl CheckReport {
                         }
                     }
                     for w in &st.warnings {
-                        let _ = writeln!(s, "  warning: {} {}", w.count, w.message);
+                        let _ = writeln!(s, "  warning: {}", w.render());
                         match totals.iter_mut().find(|t| t.0 == w.kind) {
                             Some(t) => {
                                 t.1 += 1;
@@ -390,7 +402,7 @@ pub fn physics_warnings(
         warn(
             WarningKind::OverBound,
             1,
-            format!("N_c/N_p = {:.2} is above the uniqueness bound N_sd + 1 = {}: the forces are not determined by the count alone", counts.contacts_per_grain(), counts.bound()),
+            format!("N_c/N_p = {}/{} = {:.4} is above the uniqueness bound N_sd + 1 = {}: the forces are not determined by the count alone", counts.contacts, counts.grains, counts.contacts_per_grain(), counts.bound()),
         );
     }
     let tol = symmetry_tolerance;

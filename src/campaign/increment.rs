@@ -135,16 +135,49 @@ pub fn process(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vo
 
 /// [`process`], the solve's factor taken from (and kept in) `factors` ([`crate::solve::reuse`]).
 pub fn process_cached(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vol: &VolumeSpec, factors: &FactorCache) -> Result<IncrementResult, SolveError> {
-    process_counted(fabric, stresses, params, vol, factors).map_err(|(e, _)| e)
+    process_counted(fabric, stresses, params, vol, factors).map_err(|f| f.error)
 }
 
-/// [`process_cached`], with the assembled system's counts beside the error where the solve
-/// fails (for [`Summary::failed`]).
-pub fn process_counted(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vol: &VolumeSpec, factors: &FactorCache) -> Result<IncrementResult, (SolveError, Counts)> {
+/// What is known of an increment whose solve failed: the error, the assembled system's counts,
+/// and what needs no solution (Ω and the measured and applied macroscopic stresses).
+#[derive(Debug)]
+pub struct FailedIncrement {
+    /// Why the solve failed.
+    pub error: SolveError,
+    /// The assembled system's counts.
+    pub counts: Counts,
+    /// Ω (m³) and where it came from.
+    pub volume: Option<(f64, &'static str)>,
+    /// ⟨σ⟩ by Eq. 11, with the measured volume fraction.
+    pub macro_measured: Option<(Mat3, f64)>,
+    /// ⟨σ⟩ from the boundary totals and areas, where known.
+    pub macro_applied: Option<Mat3>,
+}
+
+/// Ω of `fabric`: the given one, or the box bounded by its boundaries.
+fn volume_of(fabric: &Fabric, vol: &VolumeSpec) -> Option<(f64, &'static str)> {
+    match vol.volume {
+        Some(v) => Some((v, "given")),
+        None => diagnostics::assembly_volume(fabric, vol.thickness).ok().map(|v| (v, "box bounded by the boundaries")),
+    }
+}
+
+/// [`process_cached`], with what is known without a solution where the solve fails (for
+/// [`Summary::failed`]).
+pub fn process_counted(fabric: Fabric, stresses: GrainStresses, params: &SolveParams, vol: &VolumeSpec, factors: &FactorCache) -> Result<IncrementResult, Box<FailedIncrement>> {
     let sys: System = assemble(&fabric, &stresses, &AssembleParams::default());
     match solve_cached(&sys, &fabric, params, factors) {
         Ok(solution) => Ok(process_solved(fabric, stresses, sys.counts, solution, vol)),
-        Err(e) => Err((e, sys.counts)),
+        Err(error) => {
+            let volume = volume_of(&fabric, vol);
+            Err(Box::new(FailedIncrement {
+                error,
+                counts: sys.counts,
+                volume,
+                macro_measured: volume.map(|(v, _)| diagnostics::macro_stress_measured(&fabric, &stresses, v)),
+                macro_applied: diagnostics::applied_stress_from_boundaries(&fabric),
+            }))
+        }
     }
 }
 
@@ -152,10 +185,7 @@ pub fn process_counted(fabric: Fabric, stresses: GrainStresses, params: &SolvePa
 pub fn process_solved(fabric: Fabric, stresses: GrainStresses, counts: Counts, solution: Solution, vol: &VolumeSpec) -> IncrementResult {
     let reconstructed = diagnostics::grain_stress_reconstructed(&fabric, &solution.forces);
     let misfit = diagnostics::grain_misfit(&fabric, &stresses, &reconstructed);
-    let volume = match vol.volume {
-        Some(v) => Some((v, "given")),
-        None => diagnostics::assembly_volume(&fabric, vol.thickness).ok().map(|v| (v, "box bounded by the boundaries")),
-    };
+    let volume = volume_of(&fabric, vol);
     let macro_measured = volume.map(|(v, _)| diagnostics::macro_stress_measured(&fabric, &stresses, v));
     let macro_reconstructed = volume.map(|(v, _)| diagnostics::macro_stress_reconstructed(&fabric, &solution.forces, v));
     let macro_applied = diagnostics::applied_stress_from_boundaries(&fabric);
@@ -291,14 +321,20 @@ impl Summary {
         }
     }
 
-    /// The summary of a solve that failed with `error`: the structural counts of `counts` (and
-    /// the rank where the error knows it), no solution.
-    pub fn failed(method: &str, counts: &Counts, error: &SolveError) -> Summary {
+    /// The summary of a solve that failed: the structural counts (and the rank where the error
+    /// knows it), Ω and the measured and applied ⟨σ⟩; nothing of a solution.
+    pub fn failed(method: &str, failed: &FailedIncrement) -> Summary {
+        let error = &failed.error;
         let status = match error {
             SolveError::RankDeficient { .. } | SolveError::Underdetermined { .. } => "rank_deficient",
             _ => "solve_failed",
         };
-        let mut s = Summary::of_counts(status, Some(error.to_string()), method, counts);
+        let mut s = Summary::of_counts(status, Some(error.to_string()), method, &failed.counts);
+        s.volume = failed.volume.map(|v| v.0);
+        s.volume_source = failed.volume.map(|v| v.1.to_string());
+        s.macro_stress_measured = failed.macro_measured.map(|(m, _)| arr(&m));
+        s.measured_volume_fraction = failed.macro_measured.map(|(_, f)| f);
+        s.macro_stress_applied = failed.macro_applied.as_ref().map(|m| arr(m).map(|r| r.map(|v| v.is_finite().then_some(v))));
         if let SolveError::RankDeficient { rank, condition, local, .. } = error {
             s.rank = Some(*rank);
             s.condition = condition.is_finite().then_some(*condition);

@@ -691,7 +691,7 @@ pub fn record_of(spec: &IncrementSpec, l: &LoadedIncrement, res: &IncrementResul
     let volume_known = res.volume.is_some();
     let mut warnings: Vec<String> = super::check::physics_warnings(f, &res.stresses, &res.counts, Some(&l.report), volume_known, symmetry_tolerance, thickness)
         .iter()
-        .map(|w| format!("warning: {} {}", w.count, w.message))
+        .map(|w| format!("warning: {}", w.render()))
         .collect();
     if r.status == status::RANK_DEFICIENT {
         warnings.push("rank deficient: some forces are not determined by the data".into());

@@ -55,12 +55,15 @@ pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
     let factors = crate::solve::reuse::FactorCache::disabled();
     let result = match with_solver_progress(!a.quiet && std::io::stderr().is_terminal(), || process_counted(fabric, stresses, &params, &vol, &factors)) {
         Ok(r) => r,
-        // Contacts without a normal cannot take a friction cone: bad input, not a failed solve.
-        Err((e @ crate::solve::SolveError::MissingNormals { .. }, _)) => return Err(CliError::usage(e)),
-        Err((e, counts)) => {
+        // Contacts without a normal cannot take a friction cone, and a table without contacts
+        // has nothing to solve: bad input (exit 2), not a failed solve.
+        Err(f) if matches!(f.error, crate::solve::SolveError::MissingNormals { .. } | crate::solve::SolveError::Empty) => {
+            return Err(CliError::usage(anyhow::anyhow!("{}: {}", a.contacts.display(), f.error)));
+        }
+        Err(f) => {
             // The structural counts (and the rank, where known) of what could not be solved,
             // printed and in --summary: a script reading it finds why, not a missing file.
-            let summary = crate::campaign::increment::Summary::failed(&params.method.to_string(), &counts, &e);
+            let summary = crate::campaign::increment::Summary::failed(&params.method.to_string(), &f);
             if let Some(p) = &a.summary {
                 let json = serde_json::to_string_pretty(&summary).expect("summary serialises");
                 crate::output::atomic::write_atomic(p, |w| w.write_all(json.as_bytes())).map_err(CliError::failed)?;
@@ -68,7 +71,7 @@ pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
             if !a.quiet {
                 print!("{}", summary.render());
             }
-            return Err(CliError::failed(e));
+            return Err(CliError::failed(f.error));
         }
     };
     let header = format!("grainforce {} forces\n{}", env!("CARGO_PKG_VERSION"), command_line());
@@ -80,7 +83,7 @@ pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
         crate::output::atomic::write_atomic(p, |w| w.write_all(json.as_bytes())).map_err(CliError::failed)?;
     }
     for w in &warnings {
-        eprintln!("warning: {} {}", w.count, w.message);
+        eprintln!("warning: {}", w.render());
     }
     if !a.quiet {
         print!("{}", summary.render());

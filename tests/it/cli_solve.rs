@@ -423,7 +423,7 @@ fn a_rank_deficient_solve_writes_its_summary() {
     std::fs::write(d.join("stress.csv"), "grain,sxx,syy,szz,syz,sxz,sxy\n1,-1e5,0,0,0,0,0\n2,-1e5,0,0,0,0,0\n").unwrap();
     let out = bin()
         .current_dir(d)
-        .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "-o", "f.csv", "--summary", "s.json"])
+        .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "--volume", "4e-9", "-o", "f.csv", "--summary", "s.json"])
         .output()
         .unwrap();
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
@@ -437,6 +437,10 @@ fn a_rank_deficient_solve_writes_its_summary() {
     assert!(js["message"].as_str().unwrap().contains("rank 9 of 12"), "{js}");
     assert_eq!((js["grains"].as_u64(), js["contacts"].as_u64(), js["unknowns"].as_u64(), js["rank"].as_u64()), (Some(2), Some(4), Some(12), Some(9)));
     assert!(js["relative_residual"].is_null() && js["macro_stress_reconstructed"].is_null());
+    // What needs no solution is there: Ω, and Eq. 11's ⟨σ⟩ = (1e-9 · 2 · (−1e5)) / 4e-9 in xx.
+    assert_eq!(js["volume"].as_f64(), Some(4e-9));
+    let sxx = js["macro_stress_measured"][0][0].as_f64().unwrap();
+    assert!((sxx + 0.5e5).abs() < 1e-6, "{sxx}");
 }
 
 /// Finite but absurd magnitudes are bad input, located (they used to give infinite forces with
