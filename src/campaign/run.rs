@@ -588,10 +588,10 @@ const GRAIN_FIT_VARIABLES: [(&str, &str, &str); 8] = [
     ("grain_dof", "1", "degrees of freedom of grain_chi2"),
     ("grain_p_value", "1", "probability of a chi-square at least grain_chi2 for a well-measured grain"),
     ("grain_residual_relative", "1", "|sigma_measured - sigma_reconstructed| / |sigma_measured| (Frobenius)"),
-    ("grain_residual_over_std", "1", "|sigma_measured - sigma_reconstructed| / (std * sqrt(components))"),
+    ("grain_residual_over_std", "1", "rms of the independent components (6 in 3D, 3 in 2D) of sigma_measured - sigma_reconstructed, over std"),
     ("grain_force_imbalance", "N", "norm of the grain's force imbalance with the solved forces"),
     ("grain_moment_imbalance", "N m", "norm of the grain's moment imbalance with the solved forces"),
-    ("grain_macro_influence", "Pa", "|change of macro_stress_reconstructed| when the grain's stress rows are left out (flagged grains)"),
+    ("grain_macro_influence", "Pa", "|change of macro_stress_reconstructed| if the flagged grain's stress rows were put back"),
 ];
 
 fn add_fit_variables(r: &mut IncrementRecord, res: &IncrementResult) {

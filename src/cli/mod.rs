@@ -305,7 +305,8 @@ pub struct SynthArgs {
     /// Only force and moment balance (fast, for large sizes): not guaranteed compressive.
     #[arg(long)]
     pub equilibrium_only: bool,
-    /// Output directory: grains.csv, contacts.csv, stress.csv, boundaries.toml, forces_true.csv.
+    /// Output directory: grains.csv, contacts.csv, stress.csv, boundaries.toml, forces_true.csv,
+    /// stress_true.csv (before noise and corruption), corrupted.csv (the corrupted grains).
     #[arg(short, long, value_name = "DIR")]
     pub output: PathBuf,
     /// Print nothing but warnings and errors (on stderr).

@@ -694,7 +694,8 @@ impl Writer<'_> {
         self.def::<i64>(
             "increment",
             &["increment"],
-            attrs("1", "increment (load step) id").with("axis", "T"),
+            // Not `axis = "T"`: CF reserves that for time coordinates, with time units.
+            attrs("1", "increment (load step) id"),
             None,
         )?;
         self.def::<i64>("grain", &["grain"], attrs("1", "grain id"), None)?;
