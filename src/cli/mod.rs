@@ -194,6 +194,14 @@ impl RunArgs {
         if self.unweighted {
             p.weighting = Weighting::Unit;
         }
+        if !matches!(p.method, Method::Conic { .. }) {
+            if self.tikhonov.is_some_and(|t| t != 0.0) {
+                return Err("--tikhonov only applies to --method conic".into());
+            }
+            if self.conic_solver.is_some_and(|c| c != ConicSolverArg::Auto) {
+                return Err("--conic-solver only applies to --method conic".into());
+            }
+        }
         Ok(Some(p))
     }
 }
@@ -632,6 +640,15 @@ impl SolverArgs {
         }
         if !(self.tikhonov.is_finite() && self.tikhonov >= 0.0) {
             return Err(format!("--tikhonov {}: must be ≥ 0", self.tikhonov));
+        }
+        // As --friction: an option that would be ignored is refused, not silently dropped.
+        if self.method != MethodArg::Conic {
+            if self.tikhonov != 0.0 {
+                return Err("--tikhonov only applies to --method conic".into());
+            }
+            if self.conic_solver != ConicSolverArg::Auto {
+                return Err("--conic-solver only applies to --method conic".into());
+            }
         }
         Ok(SolveParams {
             method: match self.method {

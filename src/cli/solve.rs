@@ -51,6 +51,9 @@ pub(super) fn run(a: SolveArgs) -> Result<i32, CliError> {
         }
     }
     let (fabric, stresses) = read_inputs(&inputs).map_err(CliError::usage)?;
+    if a.thickness.is_some() && fabric.dim == crate::fabric::Dim::Three {
+        return Err(CliError::usage(anyhow::anyhow!("--thickness is for 2D tables (the out-of-plane thickness of the specimen); {} is 3D: give --volume instead", a.grains.display())));
+    }
     let vol = VolumeSpec { volume: a.volume.map(|v| v * units.volume()), thickness: a.thickness.map(|t| t * units.length()) };
     let factors = crate::solve::reuse::FactorCache::disabled();
     let result = match with_solver_progress(!a.quiet && std::io::stderr().is_terminal(), || process_counted(fabric, stresses, &params, &vol, &factors)) {

@@ -44,8 +44,9 @@ pub fn read_midas(path: &Path, _options: &ReadOptions) -> Result<Vec<Diffraction
                 fmt(line, "missing header: MIDAS Grains.csv starts with '%' lines, the last naming the columns (%GrainID O11 …)".into())
             })?;
             let names: Vec<&str> = h.split('\t').map(str::trim).filter(|s| !s.is_empty()).collect();
-            if names.first().copied() != Some("GrainID") {
-                return Err(fmt(hline, format!("the last '%' header line must name the columns starting with GrainID, found '{}'", h.trim())));
+            // Columns by name, in any order (MIDAS writes GrainID first).
+            if !names.contains(&"GrainID") {
+                return Err(fmt(hline, format!("the last '%' header line must name the columns, GrainID among them, found '{}'", h.trim())));
             }
             let map: HashMap<String, usize> = names.iter().enumerate().map(|(k, n)| (n.to_string(), k)).collect();
             let missing: Vec<&str> =

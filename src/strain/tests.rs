@@ -392,7 +392,7 @@ fn midas_strain_scaling_and_malformed() {
         (11, Box::new(|l: &str| l.replacen("-239.799567", "nan", 1)), 11, "column 'X': 'nan' is not finite"),
         (11, Box::new(|l: &str| l.replacen("0.958583", "0.5", 1)), 11, "not a rotation"),
         (9, Box::new(|l: &str| l.replacen("eKen22", "eKenXX", 1)), 9, "missing column eKen22"),
-        (9, Box::new(|l: &str| l.trim_start_matches('%').to_string()), 8, "must name the columns starting with GrainID"),
+        (9, Box::new(|l: &str| l.trim_start_matches('%').to_string()), 8, "must name the columns, GrainID among them"),
     ];
     for (line, edit, at, needle) in cases {
         let (_d, p) = temp_file("Grains.csv", &edit_line(&src, line, &*edit));
@@ -641,4 +641,32 @@ fn a_map_cut_in_a_grain_header_is_refused() {
     // Named at the second header, with the line of the first.
     let second = spliced[..spliced.rfind("#translation").unwrap()].lines().count() + 1;
     assert!(e.to_string().contains("a second #translation") && e.line == Some(second), "{e} (second header on line {second})");
+}
+
+/// MIDAS columns are found by their names: GrainID need not be the first.
+#[test]
+fn midas_columns_in_another_order_read_the_same() {
+    let src = std::fs::read_to_string(fx("midas/GrainsSim.csv")).unwrap();
+    let header_line = src.lines().collect::<Vec<_>>().iter().rposition(|l| l.starts_with('%')).unwrap();
+    // Swap the first two columns (GrainID, O11) of the header and of every row.
+    let swapped: String = src
+        .lines()
+        .enumerate()
+        .map(|(i, l)| {
+            if i < header_line {
+                return format!("{l}\n");
+            }
+            let body = l.strip_prefix('%').unwrap_or(l);
+            let mut f: Vec<&str> = body.split('\t').collect();
+            f.swap(0, 1);
+            format!("{}{}\n", if i == header_line { "%" } else { "" }, f.join("\t"))
+        })
+        .collect();
+    let (_d, p) = temp_file("Grains.csv", &swapped);
+    let a = read_midas(&fx("midas/GrainsSim.csv"), &ReadOptions::default()).unwrap();
+    let b = read_midas(&p, &ReadOptions::default()).unwrap();
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!((x.id, x.position, x.strain, x.orientation, x.size), (y.id, y.position, y.strain, y.orientation, y.size));
+    }
 }

@@ -493,3 +493,29 @@ fn absurd_magnitudes_and_a_directory_output_are_refused_up_front() {
     assert_eq!(o.status.code(), Some(2), "{e}");
     assert!(e.contains("is a directory: give a file name"), "{e}");
 }
+
+/// Options that would be ignored are refused (as --friction without --method conic is), so that
+/// a user learns the run did not do what was asked.
+#[test]
+fn options_that_do_not_apply_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    assert!(bin().args(["synth", "--grains", "30", "-q", "-o"]).arg(d).output().unwrap().status.success());
+    for (extra, needle) in [
+        (&["--tikhonov", "0.1"][..], "--tikhonov only applies to --method conic"),
+        (&["--conic-solver", "admm"][..], "--conic-solver only applies to --method conic"),
+        (&["--friction", "0.5"][..], "--friction only applies to --method conic"),
+        (&["--thickness", "0.001"][..], "--thickness is for 2D tables"),
+    ] {
+        let o = bin()
+            .current_dir(d)
+            .args(["solve", "--grains", "grains.csv", "--contacts", "contacts.csv", "--stress", "stress.csv", "--boundaries", "boundaries.toml", "-q", "-o", "f.csv"])
+            .args(extra)
+            .output()
+            .unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {e}");
+        assert!(e.contains(needle), "{extra:?}: {e}");
+        assert!(!d.join("f.csv").exists());
+    }
+}
