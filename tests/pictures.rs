@@ -118,7 +118,7 @@ fn results(dim: Dim, n: usize, with_load: bool) -> ResultsFile {
         inc.n_equations = s.equations as i64;
         inc.rank = s.rank.unwrap_or(s.unknowns) as i64;
         if solved {
-            inc.relative_residual = s.relative_residual;
+            inc.relative_residual = s.relative_residual.unwrap_or(f64::NAN);
             inc.macro_stress_measured = r.macro_measured.map(|m| m.0).unwrap();
             inc.macro_stress_reconstructed = r.macro_reconstructed.unwrap();
             inc.macro_stress_applied = r.macro_applied;
