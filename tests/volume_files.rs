@@ -428,7 +428,7 @@ fn bounding_boxes_of_a_phantom_with_known_extents() {
     // Every reader of grains tables takes the file: the tables reader, `solve`'s dimension check.
     let (g, _) = read_grains(&csv.join("grains.csv"), Dim::Three, &InputUnits::default()).unwrap();
     assert_eq!(g.len(), 4);
-    assert_eq!(grainforce::campaign::increment::detect_dim(&csv.join("grains.csv")).unwrap(), Dim::Three);
+    assert_eq!(grainforce::campaign::increment::detect_dim(&csv.join("grains.csv")), Dim::Three);
 }
 
 #[test]

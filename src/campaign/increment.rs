@@ -102,7 +102,7 @@ pub enum IncrementError {
 pub fn read_inputs(inp: &IncrementInputs) -> Result<(Fabric, GrainStresses), InputError> {
     let dim = match inp.dim {
         Some(d) => d,
-        None => detect_dim(&inp.grains)?,
+        None => detect_dim(&inp.grains),
     };
     let (bounds, bsrc) = match &inp.boundaries {
         Some(p) => (tables::read_boundaries(p, dim, &inp.units)?, p.clone()),
@@ -114,18 +114,11 @@ pub fn read_inputs(inp: &IncrementInputs) -> Result<(Fabric, GrainStresses), Inp
 /// 3D if the grains table's header has a `z` column, else 2D. Only the header is read: a table
 /// whose header cannot be read is taken as 3D, and reading it for the grains then reports what is
 /// wrong, against the columns of that dimension.
-pub fn detect_dim(grains: &std::path::Path) -> Result<Dim, InputError> {
-    let header = csv::ReaderBuilder::new()
-        .comment(Some(b'#'))
-        .trim(csv::Trim::All)
-        .flexible(true)
-        .has_headers(true)
-        .from_path(grains)
-        .and_then(|mut r| r.headers().cloned());
-    Ok(match header {
-        Ok(h) if !h.iter().any(|c| c.eq_ignore_ascii_case("z")) => Dim::Two,
+pub fn detect_dim(grains: &std::path::Path) -> Dim {
+    match tables::header_columns(grains) {
+        Some(h) if !h.iter().any(|c| c.eq_ignore_ascii_case("z")) => Dim::Two,
         _ => Dim::Three,
-    })
+    }
 }
 
 /// Assembles, solves and diagnoses one increment.
@@ -273,14 +266,9 @@ impl IncrementResult {
             relative_residual: Some(self.solution.relative_residual),
             max_force_imbalance: Some(maxf),
             max_moment_imbalance: Some(maxm),
-            volume: self.volume.map(|v| v.0),
-            volume_source: self.volume.map(|v| v.1.to_string()),
-            macro_stress_measured: self.macro_measured.map(|(m, _)| arr(&m)),
-            measured_volume_fraction: self.macro_measured.map(|(_, f)| f),
             macro_stress_reconstructed: self.macro_reconstructed.as_ref().map(arr),
-            macro_stress_applied: self.macro_applied.as_ref().map(|m| arr(m).map(|r| r.map(|v| v.is_finite().then_some(v)))),
             conic_status: self.solution.conic_status.clone(),
-            ..Summary::of_counts("ok", None, &self.solution.method.to_string(), &self.counts)
+            ..Summary::of_counts("ok", None, &self.solution.method.to_string(), &self.counts).with_unsolved(self.volume, self.macro_measured, self.macro_applied.as_ref())
         }
     }
 }
@@ -321,6 +309,19 @@ impl Summary {
         }
     }
 
+    /// With what needs no solution: Ω and its source, ⟨σ⟩ by Eq. 11 with the measured volume
+    /// fraction, and the applied ⟨σ⟩ (unknown components null).
+    fn with_unsolved(self, volume: Option<(f64, &str)>, measured: Option<(Mat3, f64)>, applied: Option<&Mat3>) -> Summary {
+        Summary {
+            volume: volume.map(|v| v.0),
+            volume_source: volume.map(|v| v.1.to_string()),
+            macro_stress_measured: measured.map(|(m, _)| arr(&m)),
+            measured_volume_fraction: measured.map(|(_, f)| f),
+            macro_stress_applied: applied.map(|m| arr(m).map(|r| r.map(|v| v.is_finite().then_some(v)))),
+            ..self
+        }
+    }
+
     /// The summary of a solve that failed: the structural counts (and the rank where the error
     /// knows it), Ω and the measured and applied ⟨σ⟩; nothing of a solution.
     pub fn failed(method: &str, failed: &FailedIncrement) -> Summary {
@@ -329,12 +330,7 @@ impl Summary {
             SolveError::RankDeficient { .. } | SolveError::Underdetermined { .. } => "rank_deficient",
             _ => "solve_failed",
         };
-        let mut s = Summary::of_counts(status, Some(error.to_string()), method, &failed.counts);
-        s.volume = failed.volume.map(|v| v.0);
-        s.volume_source = failed.volume.map(|v| v.1.to_string());
-        s.macro_stress_measured = failed.macro_measured.map(|(m, _)| arr(&m));
-        s.measured_volume_fraction = failed.macro_measured.map(|(_, f)| f);
-        s.macro_stress_applied = failed.macro_applied.as_ref().map(|m| arr(m).map(|r| r.map(|v| v.is_finite().then_some(v))));
+        let mut s = Summary::of_counts(status, Some(error.to_string()), method, &failed.counts).with_unsolved(failed.volume, failed.macro_measured, failed.macro_applied.as_ref());
         if let SolveError::RankDeficient { rank, condition, local, .. } = error {
             s.rank = Some(*rank);
             s.condition = condition.is_finite().then_some(*condition);

@@ -331,8 +331,8 @@ fn strains_to_stresses(
     let located: Vec<usize> = (0..table.rows.len()).filter(|&i| table.rows[i].grain.position_known).collect();
     // Only a strain table's ids can be CT labels: a 3DXRD tool numbers its grains its own way
     // (ImageD11 by their order in the file), so without positions they cannot be paired at all.
-    let by_id = located.is_empty() && !table.rows.is_empty() && format == StrainFormat::Table;
-    if located.is_empty() && !table.rows.is_empty() && !by_id {
+    let by_id = located.is_empty() && !table.rows.is_empty();
+    if by_id && format != StrainFormat::Table {
         return Err(at_key(
             m,
             inc,

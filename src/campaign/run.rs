@@ -217,18 +217,10 @@ pub fn flag_rule(settings: &Settings) -> String {
 
 /// The per-increment network statistics, declared as extra variables of the results file.
 pub fn network_variables() -> Vec<ExtraVariable> {
-    let mut v: Vec<ExtraVariable> = diagnostics::network::NETWORK_SCALARS
-        .iter()
-        .map(|&(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() })
-        .collect();
-    v.extend(MACRO_INCREMENT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() }));
-    let (n, u, l) = VOLUME_INCREMENT_VARIABLE;
-    v.push(ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() });
-    v.extend(FIT_INCREMENT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Increment, units: u.to_string(), long_name: l.to_string() }));
-    let (n, u, l) = CUT_GRAIN_VARIABLE;
-    v.push(ExtraVariable { name: n.to_string(), kind: ExtraKind::Grain, units: u.to_string(), long_name: l.to_string() });
-    v.extend(GRAIN_FIT_VARIABLES.iter().map(|(n, u, l)| ExtraVariable { name: n.to_string(), kind: ExtraKind::Grain, units: u.to_string(), long_name: l.to_string() }));
-    v
+    let var = |kind: ExtraKind| move |&(n, u, l): &(&str, &str, &str)| ExtraVariable { name: n.to_string(), kind, units: u.to_string(), long_name: l.to_string() };
+    let increment = diagnostics::network::NETWORK_SCALARS.iter().chain(&MACRO_INCREMENT_VARIABLES).chain([&VOLUME_INCREMENT_VARIABLE]).chain(&FIT_INCREMENT_VARIABLES);
+    let grain = [&CUT_GRAIN_VARIABLE].into_iter().chain(&GRAIN_FIT_VARIABLES);
+    increment.map(var(ExtraKind::Increment)).chain(grain.map(var(ExtraKind::Grain))).collect()
 }
 
 fn add_network_stats(r: &mut IncrementRecord, res: &IncrementResult, settings: &Settings) {

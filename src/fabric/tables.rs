@@ -51,12 +51,7 @@ impl Table {
     /// As [`Table::read`], from bytes already in memory (`path` is used in messages only).
     pub fn from_bytes(path: &Path, data: &[u8], required: &[&str], optional: &[&str]) -> Result<Table, InputError> {
         let fmt_err = |msg: String| InputError::new(InputErrorKind::Format, path, msg);
-        let mut rdr = csv::ReaderBuilder::new()
-            .comment(Some(b'#'))
-            .trim(csv::Trim::All)
-            .flexible(true)
-            .has_headers(true)
-            .from_reader(data);
+        let mut rdr = csv_reader().from_reader(data);
         let headers = rdr.headers().map_err(|e| csv_error(path, e))?.clone();
         let header_line = (rdr.position().line().saturating_sub(1)).max(1) as usize;
         if headers.is_empty() || headers.iter().all(str::is_empty) {
@@ -175,6 +170,21 @@ impl Row<'_> {
         t.parse()
             .map_err(|_| self.error(InputErrorKind::Value, column, format!("'{t}' is not an integer id")))
     }
+}
+
+/// The tables' CSV dialect: a header, `#` comment lines, fields trimmed, rows checked against
+/// the header by [`Table`] itself.
+fn csv_reader() -> csv::ReaderBuilder {
+    let mut b = csv::ReaderBuilder::new();
+    b.comment(Some(b'#')).trim(csv::Trim::All).flexible(true).has_headers(true);
+    b
+}
+
+/// The column names of the header of `path`, read as [`Table::read`] reads it (nothing else of
+/// the file); `None` where the header cannot be read (the table's own read then says why).
+pub fn header_columns(path: &Path) -> Option<Vec<String>> {
+    let mut r = csv_reader().from_path(path).ok()?;
+    Some(r.headers().ok()?.iter().map(str::to_string).collect())
 }
 
 fn csv_error(path: &Path, e: csv::Error) -> InputError {

@@ -222,6 +222,19 @@ impl NetcdfError {
             NetcdfError::Write(w) => &w.path,
         }
     }
+
+    /// `self` naming `path` where it is a library error (or its explained form: a full disk, a
+    /// file-size limit) on the temporary file `tmp`. An error about another file (a source being
+    /// read into the file, in [`write_results_from`]) keeps its own path: it is that file that is
+    /// damaged.
+    pub(crate) fn renamed(mut self, tmp: &std::path::Path, path: &std::path::Path) -> NetcdfError {
+        if let NetcdfError::Library { path: p, .. } | NetcdfError::NoSpace { path: p, .. } | NetcdfError::TooLarge { path: p, .. } = &mut self {
+            if p.as_path() == tmp {
+                *p = path.to_path_buf();
+            }
+        }
+        self
+    }
 }
 
 /// A contact as identified across increments: by its pair of grains, or by its grain and the

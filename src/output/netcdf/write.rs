@@ -231,39 +231,8 @@ pub(super) fn write_atomically(
             let e = super::explain_write_failure(e, &tmp);
             let _ = std::fs::remove_file(&tmp);
             // Name the target, not the temporary file, in the message.
-            Err(rename_path(e, &tmp, path))
+            Err(e.renamed(&tmp, path))
         }
-    }
-}
-
-/// `e` naming `path` where it names the temporary file `tmp`. An error about another file (a
-/// source being read into the file, in [`write_results_from`](super::write_results_from)) keeps
-/// its own path: it is that file that is damaged.
-fn rename_path(e: NetcdfError, tmp: &Path, path: &Path) -> NetcdfError {
-    match e {
-        NetcdfError::Library {
-            path: p, context, source,
-        } if p == tmp => NetcdfError::Library {
-            path: path.to_path_buf(),
-            context,
-            source,
-        },
-        NetcdfError::NoSpace {
-            path: p, context, source,
-        } if p == tmp => NetcdfError::NoSpace {
-            path: path.to_path_buf(),
-            context,
-            source,
-        },
-        NetcdfError::TooLarge {
-            path: p, context, limit, source,
-        } if p == tmp => NetcdfError::TooLarge {
-            path: path.to_path_buf(),
-            context,
-            limit,
-            source,
-        },
-        other => other,
     }
 }
 
