@@ -149,6 +149,10 @@ pub struct System {
     /// Standard deviation of each row's right-hand side in scaled units, where measured (stress rows
     /// of grains with a `std`).
     pub row_std: Vec<Option<f64>>,
+    /// Per grain, the shape of its stress-noise covariance where its components are correlated
+    /// ([`GrainStresses::noise_shape`]; empty if no grain has one): the fit statistics'
+    /// `Cov(σ_p) = std_p² · shape`.
+    pub noise_shape: Vec<Option<Box<crate::fabric::NoiseShape>>>,
     /// `F`, N.
     pub force_scale: f64,
     /// The row std that weighs 1 under [`crate::solve::Weighting::Measurement`] (scaled units):
@@ -476,6 +480,12 @@ pub fn assemble(fabric: &Fabric, stresses: &GrainStresses, params: &AssemblePara
     let symbolic = SymbolicSparseColMat::new_checked(nrows, ncols, col_ptr, None, row_idx);
     let k = SparseColMat::new(symbolic, vals);
     let weight_std = params.weight_std.or_else(|| crate::fabric::median(&mut row_std.iter().flatten().copied().collect::<Vec<f64>>()));
+    // A shape counts only with the std it shapes.
+    let noise_shape = if stresses.noise_shape.iter().any(Option::is_some) {
+        (0..ng).map(|p| if stresses.std[p].is_some() && stresses.stress[p].is_some() { stresses.noise_shape.get(p).cloned().flatten() } else { None }).collect()
+    } else {
+        Vec::new()
+    };
     System {
         dim,
         k,
@@ -484,6 +494,7 @@ pub fn assemble(fabric: &Fabric, stresses: &GrainStresses, params: &AssemblePara
         unknowns,
         row_scale,
         row_std,
+        noise_shape,
         force_scale,
         weight_std,
         contact_unknowns,

@@ -561,10 +561,14 @@ fn fixture_campaign_loads_the_true_stresses_in_the_ct_frame() {
             let got = got.unwrap_or_else(|| panic!("increment {k}: grain {} unmeasured", i + 1)).0;
             worst = worst.max((got - truth).amax() / truth.amax());
             // The RMS of the stress components' stds for the grain's orientation (the file's
-            // rounded one in the tool).
-            let std_expected = material.stress_std(1e-5, Some(&g.orient[k][i]));
+            // rounded one in the tool), in the CT frame, and the shape of their covariance.
+            let cov = material.stress_noise_covariance(Some(&g.orient[k][i]), &r).unwrap();
+            let std_expected = 1e-5 * (cov.trace() / 6.0).sqrt();
             let sd = li.stresses.std[i].expect("a std");
             assert!((sd - std_expected).abs() <= 1e-6 * std_expected, "increment {k} grain {}: std {sd} against {std_expected}", i + 1);
+            let shape = li.stresses.shape(i).expect("a noise shape");
+            assert!((shape - cov / (cov.trace() / 6.0)).amax() < 1e-5, "increment {k} grain {}: noise shape", i + 1);
+            assert!((shape.trace() - 6.0).abs() < 1e-12);
         }
         assert!(worst < 1e-9, "increment {k}: worst relative stress error {worst:e}");
         let mo = li.report.matching.as_ref().unwrap();
@@ -728,6 +732,7 @@ fn hdf5_tables_round_trip_and_locate_errors() {
     let stresses = grainforce::fabric::GrainStresses {
         stress: (0..n).map(|i| (i % 3 != 0).then(|| Stress::from_voigt([i as f64, -1.0, 2.0, 0.5, -0.25, 3.0]))).collect(),
         std: (0..n).map(|i| (i % 2 == 0).then_some(1e3)).collect(),
+        noise_shape: vec![None; n],
     };
     let d = tempfile::tempdir().unwrap();
     let p = d.path().join("fabric.h5");

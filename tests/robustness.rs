@@ -248,7 +248,7 @@ const CASES: &[Case] = &[
     Case { what: "material: unknown stress unit", reader: Reader::Material, text: "model = \"isotropic\"\nyoungs_modulus = 70\npoisson_ratio = 0.25\nstress_unit = \"psi\"\n", line: Some(4), needles: &["column 'stress_unit'", "unknown stress unit 'psi'"] },
     Case { what: "material: missing stress unit", reader: Reader::Material, text: "model = \"isotropic\"\nyoungs_modulus = 70\npoisson_ratio = 0.25\n", line: None, needles: &["column 'stress_unit'", "stress_unit is required"] },
     Case { what: "material: unknown key", reader: Reader::Material, text: "model = \"isotropic\"\nyoungs_modulus = 70\npoisons_ratio = 0.25\n", line: Some(3), needles: &["poisons_ratio"] },
-    Case { what: "material: bad Poisson ratio", reader: Reader::Material, text: "model = \"isotropic\"\nyoungs_modulus = 70\npoisson_ratio = 0.7\nstress_unit = \"GPa\"\n", line: Some(2), needles: &["column 'youngs_modulus'", "0.7"] },
+    Case { what: "material: bad Poisson ratio", reader: Reader::Material, text: "model = \"isotropic\"\nyoungs_modulus = 70\npoisson_ratio = 0.7\nstress_unit = \"GPa\"\n", line: Some(3), needles: &["column 'poisson_ratio'", "0.7"] },
     Case { what: "material: reference cell of 5 numbers", reader: Reader::Material, text: "preset = \"quartz\"\nreference_cell = [1, 2, 3, 4, 5]\n", line: Some(2), needles: &["column 'reference_cell'", "found 5"] },
     // ---- PLACEHOLDER (readers written in parallel by others; add their cases here) ----------
     // manifest (`campaign.toml`): units missing or unknown (`length_unit = "furlong"`), a 2D

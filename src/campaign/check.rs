@@ -539,7 +539,7 @@ mod tests {
     #[test]
     fn the_warning_counts_and_names_the_contacts() {
         let f = pair(Vec3::new(-1.0, 0.0, 0.0), Vec3::new(0.0, 0.0, 1.0));
-        let stresses = crate::fabric::GrainStresses { stress: vec![None; 2], std: vec![None; 2] };
+        let stresses = crate::fabric::GrainStresses::none(2);
         let counts = assemble(&f, &stresses, &AssembleParams::default()).counts;
         let w = physics_warnings(&f, &stresses, &counts, None, true, 1e-3, None);
         let w = w.iter().find(|w| w.kind == WarningKind::ContactPointFar).expect("the warning");
@@ -560,7 +560,7 @@ mod tests {
         assert_eq!(got.len(), 1);
         assert_eq!(got[0].0, 1);
         assert!((got[0].1 - 0.6).abs() < 1e-15, "{got:?}");
-        let stresses = crate::fabric::GrainStresses { stress: vec![None; 2], std: vec![None; 2] };
+        let stresses = crate::fabric::GrainStresses::none(2);
         let counts = assemble(&f, &stresses, &AssembleParams::default()).counts;
         let w = physics_warnings(&f, &stresses, &counts, None, true, 1e-3, None);
         let w = w.iter().find(|w| w.kind == WarningKind::TangentialOnSmooth).expect("the warning");

@@ -124,7 +124,15 @@ pub fn load_increment_cached(m: &Manifest, inc: &IncrementSpec, cache: &TableCac
             FabricSpec::Hdf5 { path } => path.clone(),
             _ => m.path.clone(),
         };
-        return Err(InputError::new(
+        // The second contact's line in a contacts table (read again: this is the error path).
+        let line = match &inc.fabric {
+            FabricSpec::Tables { contacts, .. } => crate::fabric::tables::read_contacts(contacts, m.dim, &m.units)
+                .ok()
+                .and_then(|rows| rows.into_iter().find(|r| r.id == fabric.contacts[j].id))
+                .and_then(|r| r.line),
+            _ => None,
+        };
+        let err = InputError::new(
             InputErrorKind::Duplicate,
             &file,
             format!(
@@ -134,7 +142,11 @@ pub fn load_increment_cached(m: &Manifest, inc: &IncrementSpec, cache: &TableCac
                 fabric.describe_contact(j)
             ),
         )
-        .in_column("grain_b"));
+        .in_column("grain_b");
+        return Err(match line {
+            Some(l) => err.at_line(l),
+            None => err,
+        });
     }
     let mut report = LoadReport { cut_grains, ..LoadReport::default() };
     let stresses = match &inc.stress {
@@ -440,7 +452,17 @@ fn strains_to_stresses(
             return Err(if row.grain.line > 0 { e.at_line(row.grain.line) } else { e });
         }
         out.stress[ci] = Some(Stress(s));
-        out.std[ci] = row.stress_std.or(default_std.map(|e| material.stress_std(e, row.grain.orientation.as_ref())));
+        // From the strain std: the stress errors' covariance in the CT frame (correlated, unequal
+        // components), its RMS as the std and its shape for the fit statistics.
+        let strain_based = row.grain.strain_std.or(default_std).and_then(|e| material.stress_noise_covariance(row.grain.orientation.as_ref(), &rot).map(|c| (e, c)));
+        match strain_based {
+            Some((e, c)) if c.trace() > 0.0 => {
+                let mean = c.trace() / 6.0;
+                out.std[ci] = Some(e * mean.sqrt());
+                out.noise_shape[ci] = Some(Box::new(c / mean));
+            }
+            _ => out.std[ci] = row.stress_std.or(default_std.map(|e| material.stress_std(e, row.grain.orientation.as_ref()))),
+        }
     }
     let dif_id = |di: usize| table.rows[dif_rows[di]].grain.id;
     let ambiguous = match_report

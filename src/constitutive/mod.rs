@@ -505,7 +505,9 @@ impl Material {
                     let e = raw.youngs_modulus.ok_or_else(|| err("model", "model = \"isotropic\" needs youngs_modulus".into()))?;
                     let nu = raw.poisson_ratio.ok_or_else(|| err("model", "model = \"isotropic\" needs poisson_ratio".into()))?;
                     let e = e * unit()?;
-                    Material::isotropic(e, nu).map_err(|x| err("youngs_modulus", x.to_string()))?
+                    // Name the key that is out of range (E > 0, −1 < ν < 1/2).
+                    let key = if e > 0.0 && e.is_finite() { "poisson_ratio" } else { "youngs_modulus" };
+                    Material::isotropic(e, nu).map_err(|x| err(key, x.to_string()))?
                 }
                 Some("crystal") => {
                     for (k, given) in [("youngs_modulus", raw.youngs_modulus.is_some()), ("poisson_ratio", raw.poisson_ratio.is_some())] {
@@ -616,22 +618,35 @@ impl Material {
     /// The standard deviation of a stress component from that of each strain component, for a
     /// grain of `orientation` (crystal → sample; ignored for isotropic materials): with the six
     /// tensor strain components independent, each of std `s`, the stress components have the
-    /// covariance `s² M Mᵀ`, `M` the sample-frame map from tensor-strain to tensor-stress Voigt
-    /// vectors; one std for all six (what the weighting takes) is their RMS,
-    /// `std_σ = s ‖M‖_F / √6`. (It was `‖C‖ s` until session 18, `‖C‖` the largest Mandel
-    /// eigenvalue: a bound 1.3–1.6× the RMS, which made the force stds and χ² too wide.) An
-    /// orientation that is not a rotation falls back to that bound.
+    /// covariance `s² M Mᵀ` ([`Material::stress_noise_covariance`]); one std for all six (what the
+    /// weighting takes) is their RMS, `std_σ = s ‖M‖_F / √6`. (It was `‖C‖ s` until session 18,
+    /// `‖C‖` the largest Mandel eigenvalue: a bound 1.3–1.6× the RMS, which made the force stds
+    /// and χ² too wide.) An orientation that is not a rotation falls back to that bound.
     pub fn stress_std(&self, strain_std: f64, orientation: Option<&Mat3>) -> f64 {
-        let mut ss = 0.0;
+        match self.stress_noise_covariance(orientation, &Mat3::identity()) {
+            Some(c) => strain_std * (c.trace() / 6.0).sqrt(),
+            None => self.stiffness.norm() * strain_std,
+        }
+    }
+
+    /// The covariance of the stress Voigt components (`xx yy zz yz xz xy`, Pa² per unit strain
+    /// variance) that Hooke's law gives when the six tensor strain components of the diffraction
+    /// (sample) frame are independent with unit std, expressed in the frame `x' = rotation x`:
+    /// `Σ = M Mᵀ`, column `k` of `M` the Voigt vector of `R σ(e_k) Rᵀ`, `e_k` the unit tensor
+    /// strain of component `k`. The components are correlated (a hydrostatic strain error moves
+    /// the three normal stresses together) and unequal (a shear strain error weighs twice in
+    /// `σ = C : ε`), so one std for all six would make the χ² of a grain wider-tailed than χ²
+    /// (docs/diagnostics.md). `None` if the orientation is not a rotation.
+    pub fn stress_noise_covariance(&self, orientation: Option<&Mat3>, rotation: &Mat3) -> Option<nalgebra::Matrix6<f64>> {
+        let mut m = nalgebra::Matrix6::<f64>::zeros();
         for k in 0..6 {
             let mut e = [0.0; 6];
             e[k] = 1.0;
-            match self.stress(&crate::tensor::sym_from_voigt(e), orientation) {
-                Ok(s) => ss += crate::tensor::voigt_of_sym(&s.0).iter().map(|v| v * v).sum::<f64>(),
-                Err(_) => return self.stiffness.norm() * strain_std,
-            }
+            let s = self.stress(&crate::tensor::sym_from_voigt(e), orientation).ok()?;
+            let r = rotation * s.0 * rotation.transpose();
+            m.set_column(k, &nalgebra::Vector6::from(crate::tensor::voigt_of_sym(&r)));
         }
-        strain_std * (ss / 6.0).sqrt()
+        Some(m * m.transpose())
     }
 }
 

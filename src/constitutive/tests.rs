@@ -226,3 +226,15 @@ fn stress_std_is_the_rms_of_the_component_stds_under_strain_noise() {
         assert!(m.stiffness.norm() * s > 1.2 * got, "{name}");
     }
 }
+
+#[test]
+fn an_isotropic_constant_out_of_range_is_named_by_its_key() {
+    for (text, key, line) in [
+        ("model = \"isotropic\"\nyoungs_modulus = 70\npoisson_ratio = 0.5\nstress_unit = \"GPa\"\n", "poisson_ratio", 3),
+        ("model = \"isotropic\"\nyoungs_modulus = -70\npoisson_ratio = 0.2\nstress_unit = \"GPa\"\n", "youngs_modulus", 2),
+    ] {
+        let e = Material::from_toml(&p(), text).unwrap_err();
+        assert_eq!(e.column.as_deref(), Some(key), "{e}");
+        assert_eq!(e.line, Some(line), "{e}");
+    }
+}

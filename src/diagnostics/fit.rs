@@ -15,7 +15,9 @@
 //!
 //! Noise enters only the measured rows: `b_s + e`, `Cov(W_s e) = κ² D` with `D` diagonal,
 //! `D_i = (w_i s_i)²`, `s_i` the row's std ([`System::row_std`]) or, where unknown, the median
-//! measured std (1 if none is known) — i.e. a row without std is trusted as its weight says.
+//! measured std (1 if none is known) — i.e. a row without std is trusted as its weight says —,
+//! except over the stress rows of a grain whose components' errors are correlated (stresses from
+//! strains, [`System::noise_shape`]): there `D_G = (w s)² · shape[G, G]` ([`NoiseCov`]).
 //!
 //! # Standardised misfit of a grain (its group of stress rows G)
 //! With `ρ = W_s (b_s − K_s x)` the weighted residual and `P = W_s K_s T K_sᵀ W_s` (the S block of
@@ -291,7 +293,7 @@ struct Linear {
     /// `W_s K_s`.
     ws_ks: SparseColMat<usize, f64>,
     /// `D` on the measured rows.
-    d: Vec<f64>,
+    noise: NoiseCov,
     /// Median measured row std (scaled), if any.
     med_std: Option<f64>,
     /// Rows of `K`.
@@ -480,7 +482,7 @@ impl Linear {
         let ws_ks = select_rows(sys.k.as_ref(), &st_rows, Some(&w));
         let med_std = sys.weight_std;
         let c = med_std.unwrap_or(1.0);
-        let d = st_rows.iter().map(|&r| (w[r] * sys.row_std[r].unwrap_or(c)).powi(2)).collect();
+        let noise = NoiseCov::new(sys, &st_rows, &w, c);
         let csr = Csr::from_csc(sys.k.as_ref());
         let all: Vec<usize> = (0..sys.rows.len()).collect();
         let (inverse, op) = match params.method {
@@ -508,7 +510,7 @@ impl Linear {
                 }
             }
         };
-        Ok(Linear { n, w, s_pos, ws_ks, d, med_std, csr, inverse, op })
+        Ok(Linear { n, w, s_pos, ws_ks, noise, med_std, csr, inverse, op })
     }
 
     /// `A⁻¹ X` for the columns of `x`, in place.
@@ -646,8 +648,119 @@ struct RowData {
     k: Vec<(usize, f64)>,
     w: f64,
     b: f64,
+    /// `(w s)²`: the row's variance were the grain's components independent.
     d: f64,
+    /// The row's Voigt component (stress rows; 0 for others).
+    comp: usize,
     pos: Option<usize>,
+}
+
+/// `D = Cov(W_s e)` on the measured rows (module docs): diagonal, but for the stress rows of a
+/// grain whose components' errors are correlated ([`System::noise_shape`]), a block
+/// `D_G = (w s)² · shape[G, G]` over its rows.
+struct NoiseCov {
+    /// Variance of each measured row (the diagonal of `D`).
+    d: Vec<f64>,
+    /// The correlated blocks: first measured row, `D_G` and its Cholesky factor `L_G`.
+    blocks: Vec<(usize, DMatrix<f64>, DMatrix<f64>)>,
+}
+
+/// The variance block of a grain's rows (`d`: their `(w s)²`, `comp`: their Voigt components):
+/// `√(d_a d_b) · shape[c_a, c_b]`, or `diag(d)` without a shape.
+fn grain_d(d: &[f64], comp: &[usize], shape: Option<&crate::fabric::NoiseShape>) -> DMatrix<f64> {
+    let g = d.len();
+    match shape {
+        Some(sh) => DMatrix::from_fn(g, g, |a, b| (d[a] * d[b]).sqrt() * sh[(comp[a], comp[b])]),
+        None => DMatrix::from_diagonal(&DVector::from_column_slice(d)),
+    }
+}
+
+impl NoiseCov {
+    /// From the system's measured rows `st_rows` (in order), weights `w` and the std `c` of the
+    /// rows without one.
+    fn new(sys: &System, st_rows: &[usize], w: &[f64], c: f64) -> NoiseCov {
+        let mut d: Vec<f64> = st_rows.iter().map(|&r| (w[r] * sys.row_std[r].unwrap_or(c)).powi(2)).collect();
+        let mut blocks = Vec::new();
+        let shape_of = |r: usize| match sys.rows[r].kind {
+            RowKind::Stress(v) => sys.noise_shape.get(sys.rows[r].owner).and_then(Option::as_deref).map(|sh| (sys.rows[r].owner, v as usize, sh)),
+            _ => None,
+        };
+        let mut k = 0;
+        while k < st_rows.len() {
+            let Some((owner, _, sh)) = shape_of(st_rows[k]) else {
+                k += 1;
+                continue;
+            };
+            // The grain's stress rows are consecutive among the measured rows.
+            let start = k;
+            let mut comp = Vec::new();
+            while k < st_rows.len() && shape_of(st_rows[k]).is_some_and(|(o, _, _)| o == owner) {
+                comp.push(shape_of(st_rows[k]).map_or(0, |(_, v, _)| v));
+                k += 1;
+            }
+            let dg = grain_d(&d[start..k], &comp, Some(sh));
+            match dg.clone().cholesky() {
+                Some(ch) => {
+                    for (a, di) in d[start..k].iter_mut().enumerate() {
+                        *di = dg[(a, a)];
+                    }
+                    blocks.push((start, dg, ch.l()));
+                }
+                // Not positive definite (it cannot be, from a positive definite stiffness): keep
+                // the diagonal model for this grain.
+                None => {}
+            }
+        }
+        NoiseCov { d, blocks }
+    }
+
+    /// `D v`.
+    fn apply(&self, v: &[f64]) -> Vec<f64> {
+        let mut out: Vec<f64> = v.iter().zip(&self.d).map(|(v, d)| v * d).collect();
+        for (start, dg, _) in &self.blocks {
+            let g = dg.nrows();
+            for a in 0..g {
+                out[start + a] = (0..g).map(|b| dg[(a, b)] * v[start + b]).sum();
+            }
+        }
+        out
+    }
+
+    /// `v ← L v` (`D = L Lᵀ`): simulated noise from independent standard normals.
+    fn apply_l(&self, v: &mut [f64]) {
+        self.apply_factor(v, false)
+    }
+
+    /// `v ← Lᵀ v`: `uᵀ D v = (Lᵀu)·(Lᵀv)`.
+    fn apply_lt(&self, v: &mut [f64]) {
+        self.apply_factor(v, true)
+    }
+
+    fn apply_factor(&self, v: &mut [f64], transposed: bool) {
+        let mut blk = [0.0f64; 6];
+        for (start, _, l) in &self.blocks {
+            let g = l.nrows();
+            let raw = &v[*start..start + g];
+            for (a, out) in blk.iter_mut().enumerate().take(g) {
+                *out = if transposed { (a..g).map(|b| l[(b, a)] * raw[b]).sum() } else { (0..=a).map(|b| l[(a, b)] * raw[b]).sum() };
+            }
+            // Marked for the pass below: these rows take their block's product.
+            v[*start..start + g].copy_from_slice(&blk[..g]);
+        }
+        let mut next = self.blocks.iter().map(|(s, dg, _)| (*s, s + dg.nrows())).peekable();
+        let mut i = 0;
+        while i < v.len() {
+            if let Some(&(s0, s1)) = next.peek() {
+                if i == s0 {
+                    i = s1;
+                    next.next();
+                    continue;
+                }
+            }
+            v[i] *= self.d[i].sqrt();
+            i += 1;
+        }
+    }
 }
 
 /// The statistic of one grain.
@@ -669,27 +782,26 @@ fn dot_sparse(k: &[(usize, f64)], x: &[f64]) -> f64 {
 /// `a` among them (present grains). For a removed grain, `influence` turns the change of the
 /// solution on reinstating it into the change of ⟨σ⟩.
 #[allow(clippy::too_many_arguments)]
-fn grain_stat(rows: &[RowData], v: &[&[f64]], p: &[Vec<f64>], d: &[f64], own: Option<&[usize]>, x: &[f64], influence: Option<&Influence<'_>>) -> GrainStat {
+fn grain_stat(rows: &[RowData], v: &[&[f64]], p: &[Vec<f64>], noise: &NoiseCov, shape: Option<&crate::fabric::NoiseShape>, own: Option<&[usize]>, x: &[f64], influence: Option<&Influence<'_>>) -> GrainStat {
     let g = rows.len();
     let rho = DVector::from_iterator(g, rows.iter().map(|r| r.w * (r.b - dot_sparse(&r.k, x))));
+    let dg = grain_d(&rows.iter().map(|r| r.d).collect::<Vec<_>>(), &rows.iter().map(|r| r.comp).collect::<Vec<_>>(), shape);
+    let dp: Vec<Vec<f64>> = p.iter().map(|pb| noise.apply(pb)).collect();
     let mut c = DMatrix::<f64>::zeros(g, g);
     for a in 0..g {
         for b in 0..g {
-            let pdp: f64 = p[a].iter().zip(&p[b]).zip(d).map(|((x, y), d)| x * y * d).sum();
-            let mut val = pdp;
-            if a == b {
-                val += rows[a].d;
-            }
+            // P_G: D P_G:ᵀ + D_G (− P_GG D_G − D_G P_GGᵀ for a present grain).
+            let mut val = p[a].iter().zip(&dp[b]).map(|(x, y)| x * y).sum::<f64>() + dg[(a, b)];
             if let Some(own) = own {
-                let pab = p[a][own[b]];
-                let pba = p[b][own[a]];
-                val -= pab * rows[b].d + rows[a].d * pba;
+                for k in 0..g {
+                    val -= p[a][own[k]] * dg[(k, b)] + dg[(a, k)] * p[b][own[k]];
+                }
             }
             c[(a, b)] = val;
         }
     }
     let c = (&c + c.transpose()) * 0.5;
-    let dmax = rows.iter().map(|r| r.d).fold(0.0f64, f64::max);
+    let dmax = (0..g).map(|a| dg[(a, a)]).fold(0.0f64, f64::max);
     let (chi2, dof) = chi2_of(c, &rho, dmax);
     let influence = influence.filter(|_| own.is_none()).and_then(|inf| {
         // S = I + Uᵀ T U with U = K_Gᵀ W_G; Δx = T U S⁻¹ ρ_G.
@@ -715,6 +827,14 @@ fn grain_stat(rows: &[RowData], v: &[&[f64]], p: &[Vec<f64>], d: &[f64], own: Op
 /// The change of ⟨σ⟩ (Pa) for a change of the scaled solution, if the volume is known.
 type Influence<'a> = dyn Fn(&[f64]) -> Option<Mat3> + Sync + 'a;
 
+/// The Voigt component of row `i` of `sys` (0 for a row that is not a stress row).
+fn comp_of(sys: &System, i: usize) -> usize {
+    match sys.rows[i].kind {
+        RowKind::Stress(v) => v as usize,
+        _ => 0,
+    }
+}
+
 /// The stress rows of each grain in `sys`.
 fn stress_rows(sys: &System, ng: usize) -> Vec<Vec<usize>> {
     let mut out = vec![Vec::new(); ng];
@@ -733,8 +853,7 @@ fn stress_rows(sys: &System, ng: usize) -> Vec<Vec<usize>> {
 fn sampled_covariances(lin: &Linear, own: &[Vec<usize>], samples: usize, seed: u64) -> Vec<DMatrix<f64>> {
     use rand::SeedableRng;
     use rand_distr::{Distribution, StandardNormal};
-    let m_s = lin.d.len();
-    let sqrt_d: Vec<f64> = lin.d.iter().map(|d| d.sqrt()).collect();
+    let m_s = lin.noise.d.len();
     let nblocks = samples.div_ceil(BLOCK);
     let partial: Vec<Vec<DMatrix<f64>>> = (0..nblocks)
         .into_par_iter()
@@ -743,10 +862,11 @@ fn sampled_covariances(lin: &Linear, own: &[Vec<usize>], samples: usize, seed: u
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (blk as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
             let mut e = Mat::<f64>::zeros(m_s, k);
             for c in 0..k {
-                for i in 0..m_s {
-                    let z: f64 = StandardNormal.sample(&mut rng);
-                    e[(i, c)] = sqrt_d[i] * z;
+                let ec = e.col_as_slice_mut(c);
+                for ei in ec.iter_mut() {
+                    *ei = StandardNormal.sample(&mut rng);
                 }
+                lin.noise.apply_l(ec);
             }
             // x_k = T (W_s K_s)ᵀ e_k, ρ_k = e_k − W_s K_s x_k.
             let mut v = Mat::<f64>::zeros(lin.n, k);
@@ -831,7 +951,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
     let rows: Vec<Option<Vec<RowData>>> = (0..ng)
         .map(|g| {
             if !in_sys[g].is_empty() {
-                Some(in_sys[g].iter().map(|&i| RowData { k: lin.row(i), w: lin.w[i], b: sys.b[i], d: lin.d[lin.s_pos[i]], pos: Some(lin.s_pos[i]) }).collect())
+                Some(in_sys[g].iter().map(|&i| RowData { k: lin.row(i), w: lin.w[i], b: sys.b[i], d: (lin.w[i] * sys.row_std[i].unwrap_or(c)).powi(2), comp: comp_of(sys, i), pos: Some(lin.s_pos[i]) }).collect())
             } else if !in_full[g].is_empty() {
                 Some(
                     in_full[g]
@@ -839,7 +959,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
                         .map(|&i| {
                             let w = weight_for(full.row_std[i], lin.med_std, weighting);
                             let k = scaled_row(full_csr, i, 1.0);
-                            RowData { k, w, b: full.b[i], d: (w * full.row_std[i].unwrap_or(c)).powi(2), pos: None }
+                            RowData { k, w, b: full.b[i], d: (w * full.row_std[i].unwrap_or(c)).powi(2), comp: comp_of(full, i), pos: None }
                         })
                         .collect(),
                 )
@@ -888,7 +1008,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
                     first += r.len();
                     let p: Vec<Vec<f64>> = cols.iter().map(|c| matvec(lin.ws_ks.as_ref(), c)).collect();
                     let own: Option<Vec<usize>> = r.iter().map(|row| row.pos).collect();
-                    (g, grain_stat(r, &cols, &p, &lin.d, own.as_deref(), x, influence))
+                    (g, grain_stat(r, &cols, &p, &lin.noise, full.noise_shape.get(g).and_then(Option::as_deref), own.as_deref(), x, influence))
                 })
                 .collect()
         })
@@ -918,7 +1038,13 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
                 // units of the std there too).
                 let (st, sd) = (measured.stress[g]?, measured.std[g]?);
                 let v = st.voigt();
-                return (sd > 0.0).then(|| GrainStat { chi2_raw: comps.iter().map(|&c| (v[c] / sd).powi(2)).sum(), dof: comps.len(), influence: None });
+                let sig = DVector::from_iterator(comps.len(), comps.iter().map(|&c| v[c] / sd));
+                // With correlated components: σᵀ (s² shape)⁻¹ σ over the grain's components.
+                let chi2_raw = match measured.shape(g).and_then(|sh| DMatrix::from_fn(comps.len(), comps.len(), |a, b| sh[(comps[a], comps[b])]).cholesky()) {
+                    Some(ch) => sig.dot(&ch.solve(&sig)),
+                    None => sig.norm_squared(),
+                };
+                return (sd > 0.0).then_some(GrainStat { chi2_raw, dof: comps.len(), influence: None });
             };
             if exact_stat.is_some() {
                 return exact_stat;
@@ -1095,6 +1221,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         let st = GrainStresses {
             stress: stresses.stress.iter().zip(&flagged).map(|(s, &f)| if f { None } else { *s }).collect(),
             std: stresses.std.clone(),
+            noise_shape: stresses.noise_shape.clone(),
         };
         let sys = if it == 0 { full.clone() } else { assemble(fabric, &st, &ap) };
         // The re-solves drop stress rows of the same fabric: they keep the rank analysis of the
@@ -1224,7 +1351,6 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
 
 /// Per contact, the std of each Cartesian force component (N) for noise scale `κ² = kappa2`.
 fn contact_std(lin: &Linear, sys: &System, kappa2: f64) -> Vec<Vec3> {
-    let sqrt_d: Vec<f64> = lin.d.iter().map(|d| d.sqrt()).collect();
     // Contacts in groups of about BLOCK unknowns.
     let nc = sys.contact_unknowns.len();
     let mut groups: Vec<std::ops::Range<usize>> = Vec::new();
@@ -1250,7 +1376,14 @@ fn contact_std(lin: &Linear, sys: &System, kappa2: f64) -> Vec<Vec3> {
             if last > first {
                 lin.t(&mut e);
             }
-            let g: Vec<Vec<f64>> = (0..last - first).map(|a| matvec(lin.ws_ks.as_ref(), col(&e, a)).iter().zip(&sqrt_d).map(|(x, s)| x * s).collect()).collect();
+            // Cov = G D Gᵀ with the rows of G = W_s K_s T: (Lᵀ g_a)·(Lᵀ g_b).
+            let g: Vec<Vec<f64>> = (0..last - first)
+                .map(|a| {
+                    let mut ga = matvec(lin.ws_ks.as_ref(), col(&e, a));
+                    lin.noise.apply_lt(&mut ga);
+                    ga
+                })
+                .collect();
             range.clone().map(move |c| {
                 let (f0, n) = sys.contact_unknowns[c];
                 let mut cov = Mat3::zeros();
@@ -1403,7 +1536,7 @@ mod tests {
         let params = SolveParams { method: Method::LeastSquares, ..Default::default() };
         let full = assemble(&syn.fabric, &st, &AssembleParams::default());
         let first = Linear::new(&full, &params).expect("factor");
-        let none = GrainStresses { stress: vec![None; ng], std: st.std.clone() };
+        let none = GrainStresses { stress: vec![None; ng], std: st.std.clone(), noise_shape: st.noise_shape.clone() };
         let sys = assemble(&syn.fabric, &none, &AssembleParams { force_scale: Some(full.force_scale), weight_std: full.weight_std });
         let (csr, w) = (Csr::from_csc(full.k.as_ref()), row_weights(&full, params.weighting));
         let removed = removed_rows(&csr, &stress_rows(&full, ng), &w, 0..ng);
@@ -1441,5 +1574,76 @@ mod tests {
         // The 0.999 quantile of χ²_6 maps to ≈ z = 3.09.
         let z = wilson_hilferty(chi2_quantile(6.0, 0.999), 6);
         assert!((z - 3.090).abs() < 0.05, "{z}");
+    }
+}
+
+#[cfg(test)]
+mod correlated_noise {
+    use super::*;
+    use crate::constitutive::Material;
+    use crate::synth::{generate, Admissibility, SynthParams};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    /// Stresses from strains have correlated, unequal component errors (an isotropic glass:
+    /// `Cov(σ) ∝ M Mᵀ` has one eigenvalue, the hydrostatic one, 4.7× the other five). With the
+    /// noise's shape the exact χ² of every grain is χ²-distributed: `z = (χ² − dof)/√(2 dof)` has
+    /// mean 0 and variance 1 over grains and draws. Taking the components as independent with
+    /// their RMS std (the fit before session 19) misstates the residual covariance: here the mean
+    /// of `z` is −0.26 to −0.29. (On quartz campaigns the same error doubled the fraction of good
+    /// grains with p < 1e-3: docs/diagnostics.md.)
+    #[test]
+    fn correlated_stress_noise_gives_a_calibrated_chi2_with_its_shape() {
+        let p = SynthParams {
+            dim: Dim::Three,
+            n_grains: 60,
+            seed: 7,
+            boundary_stress: Mat3::from_diagonal(&Vec3::new(-1e5, -1.6e5, -1e5)),
+            admissibility: Admissibility::Exact,
+            ..Default::default()
+        };
+        let syn = generate(&p).expect("packing");
+        let n = syn.fabric.grains.len();
+        let cov = Material::preset("glass").unwrap().stress_noise_covariance(None, &Mat3::identity()).unwrap();
+        let mean = cov.trace() / 6.0;
+        let l = cov.cholesky().expect("positive definite").l();
+        let norms: Vec<f64> = syn.true_stress.iter().map(Stress::norm).filter(|v| *v > 0.0).collect();
+        let sd = 0.01 * norms.iter().sum::<f64>() / norms.len() as f64;
+        let strain_sd = sd / mean.sqrt();
+        let opts = FlagOptions { flag: false, force_std: false, leverage: Leverage::Exact, ..FlagOptions::default() };
+        let (mut with, mut without) = (Vec::new(), Vec::new());
+        for draw in 0..60u64 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(100 + draw);
+            let mut st = GrainStresses::none(n);
+            for g in 0..n {
+                let z = nalgebra::Vector6::from_fn(|_, _| StandardNormal.sample(&mut rng));
+                let e = l * z * strain_sd;
+                let v = syn.true_stress[g].voigt();
+                st.stress[g] = Some(Stress::from_voigt(std::array::from_fn(|k| v[k] + e[k])));
+                st.std[g] = Some(sd);
+                st.noise_shape[g] = Some(Box::new(cov / mean));
+            }
+            let shaped = fit_and_flag(&syn.fabric, &st, &SolveParams::default(), &opts).unwrap();
+            st.noise_shape = vec![None; n];
+            let plain = fit_and_flag(&syn.fabric, &st, &SolveParams::default(), &opts).unwrap();
+            for (out, zs) in [(&shaped, &mut with), (&plain, &mut without)] {
+                for gf in &out.grains {
+                    if let (Some(c), d) = (gf.chi2, gf.dof) {
+                        if d > 0 {
+                            zs.push((c - d as f64) / (2.0 * d as f64).sqrt());
+                        }
+                    }
+                }
+            }
+        }
+        let mean_var = |z: &[f64]| {
+            let m = z.iter().sum::<f64>() / z.len() as f64;
+            (m, z.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (z.len() - 1) as f64)
+        };
+        let ((mw, vw), (mo, vo)) = (mean_var(&with), mean_var(&without));
+        eprintln!("z: with the shape mean {mw:.3} variance {vw:.3}; without mean {mo:.3} variance {vo:.3}; {} values", with.len());
+        assert!(with.len() > 3000, "{} grains tested", with.len());
+        assert!(mw.abs() < 0.15 && (0.8..1.2).contains(&vw), "with the shape: z has mean {mw}, variance {vw}");
+        assert!(mo < -0.2, "without it: z has mean {mo}, variance {vo}");
     }
 }

@@ -526,17 +526,30 @@ pub struct GrainStresses {
     pub stress: Vec<Option<Stress>>,
     /// Standard deviation of each stress component, Pa, where known.
     pub std: Vec<Option<f64>>,
+    /// Where the components' errors are correlated (stresses from strains): the shape of their
+    /// covariance in Voigt order (`xx yy zz yz xz xy`), normalised to trace 6, so that
+    /// `Cov(σ_p) = std_p² · shape` and `std_p` stays the RMS of the components' stds. `None`
+    /// (or an empty vector): independent components, each of std `std_p`. Only the fit
+    /// statistics use it (χ², flags, force stds); the rows are weighted by `std_p`.
+    pub noise_shape: Vec<Option<Box<NoiseShape>>>,
 }
 
+/// The shape of a grain's stress-noise covariance (see [`GrainStresses::noise_shape`]).
+pub type NoiseShape = nalgebra::Matrix6<f64>;
+
 impl GrainStresses {
+    /// The noise shape of grain `p`, if its errors are correlated.
+    pub fn shape(&self, p: usize) -> Option<&NoiseShape> {
+        self.noise_shape.get(p).and_then(Option::as_deref)
+    }
     /// No measurement for any of `n` grains.
     pub fn none(n: usize) -> Self {
-        GrainStresses { stress: vec![None; n], std: vec![None; n] }
+        GrainStresses { stress: vec![None; n], std: vec![None; n], noise_shape: vec![None; n] }
     }
     /// Every grain measured, no uncertainties.
     pub fn from_stresses(s: Vec<Stress>) -> Self {
         let n = s.len();
-        GrainStresses { stress: s.into_iter().map(Some).collect(), std: vec![None; n] }
+        GrainStresses { stress: s.into_iter().map(Some).collect(), std: vec![None; n], noise_shape: vec![None; n] }
     }
 }
 

@@ -189,7 +189,31 @@ pub fn read_strain(path: &Path, format: StrainFormat, options: &ReadOptions) -> 
         StrainFormat::Midas => read_midas(path, options)?,
         StrainFormat::Table => table::read_table_with(path, options.dim, options.length_unit.map(LengthUnit::to_si))?,
     };
+    check_positions(path, &grains)?;
     apply_filter(path, grains, &options.filter)
+}
+
+/// Refuses a diffraction grain whose centre of mass lies beyond the fabric's coordinate bound
+/// ([`crate::fabric::MAX_COORDINATE`]): such a position is a unit or column error, and would
+/// otherwise only be left unmatched.
+fn check_positions(path: &Path, grains: &[DiffractionGrain]) -> Result<(), InputError> {
+    const AXES: [&str; 3] = ["x", "y", "z"];
+    for g in grains.iter().filter(|g| g.position_known) {
+        if let Some(k) = (0..3).find(|&k| !(g.position[k].abs() <= crate::fabric::MAX_COORDINATE)) {
+            return Err(InputError::new(
+                InputErrorKind::Physics,
+                path,
+                format!(
+                    "diffraction grain {}: its position {} is {:e} m, beyond ±{:e} m: check the file's length unit and its position columns",
+                    g.id,
+                    AXES[k],
+                    g.position[k],
+                    crate::fabric::MAX_COORDINATE
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Splits `grains` into accepted and rejected by `filter`. A filter on a quantity the file does

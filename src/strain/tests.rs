@@ -670,3 +670,22 @@ fn midas_columns_in_another_order_read_the_same() {
         assert_eq!((x.id, x.position, x.strain, x.orientation, x.size), (y.id, y.position, y.strain, y.orientation, y.size));
     }
 }
+
+#[test]
+fn a_position_beyond_the_coordinate_bound_or_a_malformed_radius_is_refused() {
+    // HEXRD: t_vec_c x (column 6) of 1e300 mm: refused by read_strain, naming the grain.
+    let src = fx("hexrd/ruby-multi-dexelas.grains.out");
+    let (_d, p) = temp_file("grains.out", &edit_line(&src, 3, |l| l.replacen("1.9399107857596323e-02", "1e300", 1)));
+    assert_eq!(read_hexrd(&p, &ReadOptions::default()).unwrap().iter().find(|g| g.id == 1).unwrap().position.x, 1e297);
+    let e = read_strain(&p, StrainFormat::Hexrd, &ReadOptions::default()).unwrap_err();
+    let s = e.to_string();
+    assert!(s.contains("diffraction grain 1: its position x is 1e297 m") && s.contains("length unit"), "{s}");
+    // MIDAS: a GrainRadius (column 23) that is not a number is located like its other columns.
+    let src = fx("midas/GrainsSim.csv");
+    let (_d, p) = temp_file("Grains.csv", &edit_line(&src, 10, |l| {
+        let mut f: Vec<String> = l.split('\t').map(String::from).collect();
+        f[22] = "big".into();
+        f.join("\t")
+    }));
+    assert_located(&read_midas(&p, &ReadOptions::default()).unwrap_err(), &p, 10, "column 'GrainRadius': 'big' is not a number");
+}

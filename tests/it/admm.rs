@@ -368,7 +368,7 @@ fn reordered(fabric: &Fabric, stresses: &grainforce::fabric::GrainStresses) -> (
         })
         .collect();
     let f = Fabric::new(fabric.dim, grains, records, fabric.boundaries.clone(), &FabricSources::generated()).unwrap();
-    let s = GrainStresses { stress: (0..ng).rev().map(|g| stresses.stress[g]).collect(), std: (0..ng).rev().map(|g| stresses.std[g]).collect() };
+    let s = GrainStresses { stress: (0..ng).rev().map(|g| stresses.stress[g]).collect(), std: (0..ng).rev().map(|g| stresses.std[g]).collect(), noise_shape: (0..ng).rev().map(|g| stresses.noise_shape.get(g).cloned().flatten()).collect() };
     (f, s, order)
 }
 

@@ -625,6 +625,8 @@ fn a_campaign_refuses_a_second_contact_of_a_pair_and_goes_on() {
     let i5 = r.increment(5).unwrap();
     assert_eq!(i5.status, status::INPUT_ERROR);
     assert!(i5.message.contains("twice.csv") && i5.message.contains("join the same pair") && i5.message.contains("contact 99999"), "{}", i5.message);
+    // …on the line of the second contact of the pair (the table's last).
+    assert!(i5.message.contains(&format!("twice.csv:{}:", lines.len())), "{}", i5.message);
 }
 
 /// What was not assessed is not reported as assessed: a grain without a measured stress has
