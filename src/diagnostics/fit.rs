@@ -316,6 +316,8 @@ enum Inverse {
         z: Mat<f64>,
         /// `S⁻¹`.
         s_inv: Mat<f64>,
+        /// Per removed row of the full system, its column of `U` and its weight.
+        u_rows: std::collections::HashMap<usize, (usize, f64)>,
     },
 }
 
@@ -323,7 +325,7 @@ impl Inverse {
     fn solve(&self, mut x: MatMut<'_, f64>) {
         match self {
             Inverse::Factor(chol) => chol.solve_columns_in_place(x),
-            Inverse::Downdated { base, u, z, s_inv } => {
+            Inverse::Downdated { base, u, z, s_inv, .. } => {
                 base.solve_columns_in_place(x.as_mut());
                 let k = x.ncols();
                 let c = Mat::<f64>::from_fn(u.len(), k, |a, j| u[a].iter().map(|&(i, v)| v * x[(i, j)]).sum());
@@ -425,7 +427,8 @@ impl Linear {
     /// (`S`'s eigenvalues are one minus the leverages of the removed rows in `base`'s fit: one
     /// that reaches 1 means `sys` lost the rank). Exact only if every row `sys` keeps has the
     /// weight it had in `base` (the same [`System::weight_std`]) and the same penalty `γ`.
-    fn downdated(sys: &System, params: &SolveParams, base: &Base, removed: &[Vec<(usize, f64)>]) -> Result<Linear, SolveError> {
+    fn downdated(sys: &System, params: &SolveParams, base: &Base, rem: &Removed) -> Result<Linear, SolveError> {
+        let removed = &rem.cols;
         let n = sys.unknowns.len();
         let r = removed.len();
         if r == 0 {
@@ -456,7 +459,8 @@ impl Linear {
         let inv_l = DMatrix::from_diagonal(&eig.eigenvalues.map(|l| 1.0 / l));
         let s_inv = &eig.eigenvectors * inv_l * eig.eigenvectors.transpose();
         let s_inv = Mat::<f64>::from_fn(r, r, |a, b| s_inv[(a, b)]);
-        let inverse = Inverse::Downdated { base: base.chol.clone(), u: removed.to_vec(), z, s_inv };
+        let u_rows = rem.rows.iter().enumerate().map(|(c, &(i, w))| (i, (c, w))).collect();
+        let inverse = Inverse::Downdated { base: base.chol.clone(), u: removed.to_vec(), z, s_inv, u_rows };
         Self::build(sys, params, Some((inverse, base.gamma)), &FactorCache::disabled())
     }
 
@@ -516,6 +520,19 @@ impl Linear {
     /// `A⁻¹ X` for the columns of `x`, in place.
     fn solve_a(&self, x: MatMut<'_, f64>) {
         self.inverse.solve(x);
+    }
+
+    /// `T U_G` for removed rows `(row of the full system, weight)` of a least-squares downdate,
+    /// without a solve: `A⁻¹U = A₀⁻¹U + Z S⁻¹ ZᵀU = Z (I + S⁻¹(I − S)) = Z S⁻¹`, a column of `Z S⁻¹`
+    /// per row (scaled by the ratio of the weights). `None` where that does not apply (another
+    /// estimator, no downdate, a row that is not in `U`).
+    fn removed_columns(&self, rows: &[(usize, f64)]) -> Option<Mat<f64>> {
+        let (Op::Normal { .. }, Inverse::Downdated { z, s_inv, u_rows, .. }) = (&self.op, &self.inverse) else { return None };
+        let cols: Vec<(usize, f64)> = rows.iter().map(|&(i, w)| u_rows.get(&i).map(|&(c, wu)| (c, w / wu))).collect::<Option<_>>()?;
+        let sel = Mat::<f64>::from_fn(s_inv.nrows(), cols.len(), |a, b| s_inv[(a, cols[b].0)] * cols[b].1);
+        let mut v = Mat::<f64>::zeros(self.n, cols.len());
+        faer::linalg::matmul::matmul(v.as_mut(), faer::Accum::Replace, z.as_ref(), sel.as_ref(), 1.0, Par::Seq);
+        Some(v)
     }
 
     /// `T V` for the columns of `v` (n × k), in place, to working accuracy.
@@ -633,8 +650,16 @@ fn scaled_row(csr: &Csr, i: usize, scale: f64) -> Vec<(usize, f64)> {
 
 /// The weighted stress rows `w_i k_i` of `grains` (`rows[g]`: grain g's rows of `csr`), the
 /// columns of `U` for [`Linear::downdated`].
-fn removed_rows(csr: &Csr, rows: &[Vec<usize>], w: &[f64], grains: impl Iterator<Item = usize>) -> Vec<Vec<(usize, f64)>> {
-    grains.flat_map(|g| rows[g].iter().map(|&i| scaled_row(csr, i, w[i]))).collect()
+/// The removed stress rows `U` of a downdate: each weighted row, with its row in the full system
+/// and its weight.
+struct Removed {
+    cols: Vec<Vec<(usize, f64)>>,
+    rows: Vec<(usize, f64)>,
+}
+
+fn removed_rows(csr: &Csr, rows: &[Vec<usize>], w: &[f64], grains: impl Iterator<Item = usize>) -> Removed {
+    let ids: Vec<usize> = grains.flat_map(|g| rows[g].iter().copied()).collect();
+    Removed { cols: ids.iter().map(|&i| scaled_row(csr, i, w[i])).collect(), rows: ids.iter().map(|&i| (i, w[i])).collect() }
 }
 
 fn diag_of(h: &SparseColMat<usize, f64>, j: usize) -> f64 {
@@ -652,6 +677,8 @@ struct RowData {
     d: f64,
     /// The row's Voigt component (stress rows; 0 for others).
     comp: usize,
+    /// Its row: in the solved system (present grains) or in the full one (removed grains).
+    row: usize,
     pos: Option<usize>,
 }
 
@@ -951,7 +978,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
     let rows: Vec<Option<Vec<RowData>>> = (0..ng)
         .map(|g| {
             if !in_sys[g].is_empty() {
-                Some(in_sys[g].iter().map(|&i| RowData { k: lin.row(i), w: lin.w[i], b: sys.b[i], d: (lin.w[i] * sys.row_std[i].unwrap_or(c)).powi(2), comp: comp_of(sys, i), pos: Some(lin.s_pos[i]) }).collect())
+                Some(in_sys[g].iter().map(|&i| RowData { k: lin.row(i), w: lin.w[i], b: sys.b[i], d: (lin.w[i] * sys.row_std[i].unwrap_or(c)).powi(2), comp: comp_of(sys, i), row: i, pos: Some(lin.s_pos[i]) }).collect())
             } else if !in_full[g].is_empty() {
                 Some(
                     in_full[g]
@@ -959,7 +986,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
                         .map(|&i| {
                             let w = weight_for(full.row_std[i], lin.med_std, weighting);
                             let k = scaled_row(full_csr, i, 1.0);
-                            RowData { k, w, b: full.b[i], d: (w * full.row_std[i].unwrap_or(c)).powi(2), comp: comp_of(full, i), pos: None }
+                            RowData { k, w, b: full.b[i], d: (w * full.row_std[i].unwrap_or(c)).powi(2), comp: comp_of(full, i), row: i, pos: None }
                         })
                         .collect(),
                 )
@@ -973,10 +1000,15 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
     // blocks of whole grains of about BLOCK columns (multi-column solves are several times faster
     // per column than single ones); each block keeps only its grains' statistics, so the memory
     // is that of one block per thread, however many grains are exact.
+    // Removed grains in chunks of their own: under a least-squares downdate their `V = T U` is
+    // a product with `Z S⁻¹` ([`Linear::removed_columns`]), no solve.
+    let removed_grain = |g: usize| rows[g].as_ref().is_some_and(|r| r[0].pos.is_none());
     let mut chunks: Vec<Vec<usize>> = Vec::new();
     let mut width = 0;
-    for g in (0..ng).filter(|&g| exact(g)) {
-        if chunks.is_empty() || width >= BLOCK {
+    let order = (0..ng).filter(|&g| exact(g) && !removed_grain(g)).chain((0..ng).filter(|&g| exact(g) && removed_grain(g)));
+    for g in order {
+        let kind_changes = chunks.last().and_then(|c| c.last()).is_some_and(|&h| removed_grain(h) != removed_grain(g));
+        if chunks.is_empty() || width >= BLOCK || kind_changes {
             chunks.push(Vec::new());
             width = 0;
         }
@@ -988,17 +1020,27 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
         .par_iter()
         .map(|chunk| {
             let k: usize = chunk.iter().map(|&g| rows[g].as_ref().map_or(0, Vec::len)).sum();
-            let mut v = Mat::<f64>::zeros(lin.n, k);
-            let mut c = 0;
-            for &g in chunk {
-                for r in rows[g].as_ref().expect("has rows") {
-                    for &(j, val) in &r.k {
-                        v[(j, c)] = r.w * val;
+            let direct = chunk.iter().all(|&g| removed_grain(g)).then(|| {
+                let ids: Vec<(usize, f64)> = chunk.iter().flat_map(|&g| rows[g].iter().flatten().map(|r| (r.row, r.w))).collect();
+                lin.removed_columns(&ids)
+            });
+            let v = match direct.flatten() {
+                Some(v) => v,
+                None => {
+                    let mut v = Mat::<f64>::zeros(lin.n, k);
+                    let mut c = 0;
+                    for &g in chunk {
+                        for r in rows[g].as_ref().expect("has rows") {
+                            for &(j, val) in &r.k {
+                                v[(j, c)] = r.w * val;
+                            }
+                            c += 1;
+                        }
                     }
-                    c += 1;
+                    lin.t(&mut v);
+                    v
                 }
-            }
-            lin.t(&mut v);
+            };
             let mut first = 0;
             chunk
                 .iter()
@@ -1232,7 +1274,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
             if it > 0 {
                 sol.rank = first_rank.clone();
             }
-            let fits = |r: &Vec<Vec<(usize, f64)>>| r.len() <= max_downdate_rows && downdate_fits(sys.unknowns.len(), r.len(), solve::sparse::memory_budget().map(|(b, _)| b));
+            let fits = |r: &Removed| r.cols.len() <= max_downdate_rows && downdate_fits(sys.unknowns.len(), r.cols.len(), solve::sparse::memory_budget().map(|(b, _)| b));
             let removed = base.as_ref().map(|_| removed_rows(&full_csr, &full_rows, &full_w, (0..ng).filter(|&g| flagged[g]))).filter(fits);
             if removed.is_none() {
                 // Too many rows for a downdate (or a `Z` too large for the memory budget): a new
@@ -1512,7 +1554,7 @@ mod tests {
             let (csr, w) = (Csr::from_csc(full.k.as_ref()), row_weights(&full, params.weighting));
             let rows = stress_rows(&full, ng);
             let removed = removed_rows(&csr, &rows, &w, drop.iter().copied());
-            assert_eq!(removed.len(), 6 * drop.len());
+            assert_eq!(removed.cols.len(), 6 * drop.len());
             let down = Linear::downdated(&sys, &params, &first.base().expect("own factor"), &removed).expect("downdate");
             let fresh = Linear::new(&sys, &params).expect("factor");
             let n = sys.unknowns.len();
