@@ -648,8 +648,6 @@ fn scaled_row(csr: &Csr, i: usize, scale: f64) -> Vec<(usize, f64)> {
     (csr.row_ptr[i]..csr.row_ptr[i + 1]).map(|q| (csr.col[q], scale * csr.val[q])).collect()
 }
 
-/// The weighted stress rows `w_i k_i` of `grains` (`rows[g]`: grain g's rows of `csr`), the
-/// columns of `U` for [`Linear::downdated`].
 /// The removed stress rows `U` of a downdate: each weighted row, with its row in the full system
 /// and its weight.
 struct Removed {
@@ -657,6 +655,8 @@ struct Removed {
     rows: Vec<(usize, f64)>,
 }
 
+/// The weighted stress rows `w_i k_i` of `grains` (`rows[g]`: grain g's rows of `csr`), the
+/// columns of `U` for [`Linear::downdated`].
 fn removed_rows(csr: &Csr, rows: &[Vec<usize>], w: &[f64], grains: impl Iterator<Item = usize>) -> Removed {
     let ids: Vec<usize> = grains.flat_map(|g| rows[g].iter().copied()).collect();
     Removed { cols: ids.iter().map(|&i| scaled_row(csr, i, w[i])).collect(), rows: ids.iter().map(|&i| (i, w[i])).collect() }
@@ -726,16 +726,13 @@ impl NoiseCov {
                 k += 1;
             }
             let dg = grain_d(&d[start..k], &comp, Some(sh));
-            match dg.clone().cholesky() {
-                Some(ch) => {
-                    for (a, di) in d[start..k].iter_mut().enumerate() {
-                        *di = dg[(a, a)];
-                    }
-                    blocks.push((start, dg, ch.l()));
+            // Not positive definite (it cannot be, from a positive definite stiffness): the
+            // diagonal model stays for this grain.
+            if let Some(ch) = dg.clone().cholesky() {
+                for (a, di) in d[start..k].iter_mut().enumerate() {
+                    *di = dg[(a, a)];
                 }
-                // Not positive definite (it cannot be, from a positive definite stiffness): keep
-                // the diagonal model for this grain.
-                None => {}
+                blocks.push((start, dg, ch.l()));
             }
         }
         NoiseCov { d, blocks }
