@@ -454,14 +454,16 @@ fn strains_to_stresses(
         out.stress[ci] = Some(Stress(s));
         // From the strain std: the stress errors' covariance in the CT frame (correlated, unequal
         // components), its RMS as the std and its shape for the fit statistics.
-        let strain_based = row.grain.strain_std.or(default_std).and_then(|e| material.stress_noise_covariance(row.grain.orientation.as_ref(), &rot).map(|c| (e, c)));
-        match strain_based {
-            Some((e, c)) if c.trace() > 0.0 => {
-                let mean = c.trace() / 6.0;
-                out.std[ci] = Some(e * mean.sqrt());
-                out.noise_shape[ci] = Some(Box::new(c / mean));
+        // (`row.stress_std` is the same RMS in the diffraction frame.)
+        if let Some(e) = row.grain.strain_std.or(default_std) {
+            match material.stress_noise_covariance(row.grain.orientation.as_ref(), &rot) {
+                Some(c) if c.trace() > 0.0 => {
+                    let mean = c.trace() / 6.0;
+                    out.std[ci] = Some(e * mean.sqrt());
+                    out.noise_shape[ci] = Some(Box::new(c / mean));
+                }
+                _ => out.std[ci] = Some(material.stress_std(e, row.grain.orientation.as_ref())),
             }
-            _ => out.std[ci] = row.stress_std.or(default_std.map(|e| material.stress_std(e, row.grain.orientation.as_ref()))),
         }
     }
     let dif_id = |di: usize| table.rows[dif_rows[di]].grain.id;

@@ -194,14 +194,7 @@ impl RunArgs {
         if self.unweighted {
             p.weighting = Weighting::Unit;
         }
-        if !matches!(p.method, Method::Conic { .. }) {
-            if self.tikhonov.is_some_and(|t| t != 0.0) {
-                return Err("--tikhonov only applies to --method conic".into());
-            }
-            if self.conic_solver.is_some_and(|c| c != ConicSolverArg::Auto) {
-                return Err("--conic-solver only applies to --method conic".into());
-            }
-        }
+        conic_only(matches!(p.method, Method::Conic { .. }), self.tikhonov.is_some_and(|t| t != 0.0), self.conic_solver.is_some_and(|c| c != ConicSolverArg::Auto))?;
         Ok(Some(p))
     }
 }
@@ -641,15 +634,7 @@ impl SolverArgs {
         if !(self.tikhonov.is_finite() && self.tikhonov >= 0.0) {
             return Err(format!("--tikhonov {}: must be ≥ 0", self.tikhonov));
         }
-        // As --friction: an option that would be ignored is refused, not silently dropped.
-        if self.method != MethodArg::Conic {
-            if self.tikhonov != 0.0 {
-                return Err("--tikhonov only applies to --method conic".into());
-            }
-            if self.conic_solver != ConicSolverArg::Auto {
-                return Err("--conic-solver only applies to --method conic".into());
-            }
-        }
+        conic_only(self.method == MethodArg::Conic, self.tikhonov != 0.0, self.conic_solver != ConicSolverArg::Auto)?;
         Ok(SolveParams {
             method: match self.method {
                 MethodArg::Lsq => Method::LeastSquares,
@@ -856,6 +841,19 @@ impl CliError {
 /// The command line as typed, for provenance headers.
 pub fn command_line() -> String {
     std::env::args().collect::<Vec<_>>().join(" ")
+}
+
+/// As `--friction`: `--tikhonov` and `--conic-solver`, given (`tikhonov`, `solver`) for an
+/// estimator other than the conic one (`conic` false), would be ignored; they are refused, not
+/// silently dropped.
+fn conic_only(conic: bool, tikhonov: bool, solver: bool) -> Result<(), String> {
+    if !conic && tikhonov {
+        return Err("--tikhonov only applies to --method conic".into());
+    }
+    if !conic && solver {
+        return Err("--conic-solver only applies to --method conic".into());
+    }
+    Ok(())
 }
 
 /// Bad input (exit 2), before any work, if the output file `path` is a directory, or the

@@ -688,8 +688,16 @@ struct RowData {
 struct NoiseCov {
     /// Variance of each measured row (the diagonal of `D`).
     d: Vec<f64>,
+    /// `√d` outside the blocks, 1 inside them (their rows take the block's product).
+    scale: Vec<f64>,
     /// The correlated blocks: first measured row, `D_G` and its Cholesky factor `L_G`.
     blocks: Vec<(usize, DMatrix<f64>, DMatrix<f64>)>,
+}
+
+/// `(w s)²`: the variance of a row of weight `w` and std `s` (`c` where it has none), were a
+/// grain's components independent.
+fn row_variance(w: f64, std: Option<f64>, c: f64) -> f64 {
+    (w * std.unwrap_or(c)).powi(2)
 }
 
 /// The variance block of a grain's rows (`d`: their `(w s)²`, `comp`: their Voigt components):
@@ -706,36 +714,41 @@ impl NoiseCov {
     /// From the system's measured rows `st_rows` (in order), weights `w` and the std `c` of the
     /// rows without one.
     fn new(sys: &System, st_rows: &[usize], w: &[f64], c: f64) -> NoiseCov {
-        let mut d: Vec<f64> = st_rows.iter().map(|&r| (w[r] * sys.row_std[r].unwrap_or(c)).powi(2)).collect();
+        let mut d: Vec<f64> = st_rows.iter().map(|&r| row_variance(w[r], sys.row_std[r], c)).collect();
+        let mut scale: Vec<f64> = d.iter().map(|d| d.sqrt()).collect();
         let mut blocks = Vec::new();
-        let shape_of = |r: usize| match sys.rows[r].kind {
-            RowKind::Stress(v) => sys.noise_shape.get(sys.rows[r].owner).and_then(Option::as_deref).map(|sh| (sys.rows[r].owner, v as usize, sh)),
-            _ => None,
-        };
+        // Per measured row, (its grain, its component, the grain's shape) where it has one.
+        let shaped: Vec<Option<(usize, usize, &crate::fabric::NoiseShape)>> = st_rows
+            .iter()
+            .map(|&r| match sys.rows[r].kind {
+                RowKind::Stress(v) => sys.noise_shape.get(sys.rows[r].owner).and_then(Option::as_deref).map(|sh| (sys.rows[r].owner, v as usize, sh)),
+                _ => None,
+            })
+            .collect();
         let mut k = 0;
         while k < st_rows.len() {
-            let Some((owner, _, sh)) = shape_of(st_rows[k]) else {
+            let Some((owner, _, sh)) = shaped[k] else {
                 k += 1;
                 continue;
             };
             // The grain's stress rows are consecutive among the measured rows.
             let start = k;
-            let mut comp = Vec::new();
-            while k < st_rows.len() && shape_of(st_rows[k]).is_some_and(|(o, _, _)| o == owner) {
-                comp.push(shape_of(st_rows[k]).map_or(0, |(_, v, _)| v));
+            while k < st_rows.len() && shaped[k].is_some_and(|(o, _, _)| o == owner) {
                 k += 1;
             }
+            let comp: Vec<usize> = shaped[start..k].iter().flatten().map(|s| s.1).collect();
             let dg = grain_d(&d[start..k], &comp, Some(sh));
             // Not positive definite (it cannot be, from a positive definite stiffness): the
             // diagonal model stays for this grain.
             if let Some(ch) = dg.clone().cholesky() {
-                for (a, di) in d[start..k].iter_mut().enumerate() {
-                    *di = dg[(a, a)];
+                for a in 0..k - start {
+                    d[start + a] = dg[(a, a)];
+                    scale[start + a] = 1.0;
                 }
                 blocks.push((start, dg, ch.l()));
             }
         }
-        NoiseCov { d, blocks }
+        NoiseCov { d, scale, blocks }
     }
 
     /// `D v`.
@@ -768,21 +781,11 @@ impl NoiseCov {
             for (a, out) in blk.iter_mut().enumerate().take(g) {
                 *out = if transposed { (a..g).map(|b| l[(b, a)] * raw[b]).sum() } else { (0..=a).map(|b| l[(a, b)] * raw[b]).sum() };
             }
-            // Marked for the pass below: these rows take their block's product.
             v[*start..start + g].copy_from_slice(&blk[..g]);
         }
-        let mut next = self.blocks.iter().map(|(s, dg, _)| (*s, s + dg.nrows())).peekable();
-        let mut i = 0;
-        while i < v.len() {
-            if let Some(&(s0, s1)) = next.peek() {
-                if i == s0 {
-                    i = s1;
-                    next.next();
-                    continue;
-                }
-            }
-            v[i] *= self.d[i].sqrt();
-            i += 1;
+        // The blocks' rows have scale 1.
+        for (x, s) in v.iter_mut().zip(&self.scale) {
+            *x *= s;
         }
     }
 }
@@ -975,7 +978,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
     let rows: Vec<Option<Vec<RowData>>> = (0..ng)
         .map(|g| {
             if !in_sys[g].is_empty() {
-                Some(in_sys[g].iter().map(|&i| RowData { k: lin.row(i), w: lin.w[i], b: sys.b[i], d: (lin.w[i] * sys.row_std[i].unwrap_or(c)).powi(2), comp: comp_of(sys, i), row: i, pos: Some(lin.s_pos[i]) }).collect())
+                Some(in_sys[g].iter().map(|&i| RowData { k: lin.row(i), w: lin.w[i], b: sys.b[i], d: row_variance(lin.w[i], sys.row_std[i], c), comp: comp_of(sys, i), row: i, pos: Some(lin.s_pos[i]) }).collect())
             } else if !in_full[g].is_empty() {
                 Some(
                     in_full[g]
@@ -983,7 +986,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
                         .map(|&i| {
                             let w = weight_for(full.row_std[i], lin.med_std, weighting);
                             let k = scaled_row(full_csr, i, 1.0);
-                            RowData { k, w, b: full.b[i], d: (w * full.row_std[i].unwrap_or(c)).powi(2), comp: comp_of(full, i), row: i, pos: None }
+                            RowData { k, w, b: full.b[i], d: row_variance(w, full.row_std[i], c), comp: comp_of(full, i), row: i, pos: None }
                         })
                         .collect(),
                 )

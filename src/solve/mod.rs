@@ -836,7 +836,6 @@ fn conic_by_admm(sys: &System, fabric: &Fabric, w: &[f64], friction: Option<f64>
     Ok((out.x, out.iterations, Some(status)))
 }
 
-/// The first row of `K` or `b` with a non-finite value.
 /// Whose equation row `row` of `sys` is, for messages: "grain 12's stress equation, xx".
 fn describe_row(sys: &System, fabric: &Fabric, row: usize) -> String {
     let Some(r) = sys.rows.get(row) else { return format!("row {row}") };
@@ -850,6 +849,7 @@ fn describe_row(sys: &System, fabric: &Fabric, row: usize) -> String {
     }
 }
 
+/// The first row of `K` or `b` with a non-finite value.
 fn first_non_finite(sys: &System) -> Option<usize> {
     if let Some(i) = sys.b.iter().position(|v| !v.is_finite()) {
         return Some(i);
