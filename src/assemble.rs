@@ -26,7 +26,7 @@ use crate::fabric::{Dim, Fabric, GrainStresses, Partner};
 use crate::tensor::Vec3;
 
 /// What a row of the system expresses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum RowKind {
     /// Force balance of a grain, component 0..N_sd.
     Force(u8),
@@ -50,7 +50,7 @@ impl RowKind {
 }
 
 /// One row: its kind and the grain (or boundary) it belongs to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct RowInfo {
     /// What it expresses.
     pub kind: RowKind,

@@ -328,29 +328,31 @@ fn fit_timing() {
 
 #[test]
 fn flags_that_alternate_between_two_sets_stop_the_iteration_and_say_so() {
-    // A 3D packing where the iteration does not settle: after the first re-solves the flags
-    // alternate between a set of 29 and one of 31 grains (found by a search over seeds: 2 of 48
-    // cases of 600 grains with 5 % corrupted at 5–20× the noise did, since the margin for
-    // reinstating a grain). Such cases used to run to the cap of 10 solves; this one stops at the
-    // first repeat, with the flags of its last solve, and says why.
-    let (syn, p, s) = packing(Dim::Three, 600, 3);
-    let mut st = noisy(&syn, &p, s, 103);
-    let bad = corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 10.0, s, 30, 203);
+    // A 3D packing where the iteration does not settle: the flags alternate between a set of 27
+    // grains and one of 29 that contains it (found by a search over seeds: 3 of 36 cases of 600
+    // grains with 5 % corrupted at 5, 10 and 20× the noise did, session 20). With the two
+    // grains left out, their predictions fall back inside the reinstating level; with them
+    // present, they exceed the threshold. The iteration stops at the first repeat (it used to run
+    // to the cap of 10 solves), solves once more without the union of the two sets, and says why.
+    let (syn, p, s) = packing(Dim::Three, 600, 5);
+    let mut st = noisy(&syn, &p, s, 105);
+    let bad = corrupt(&mut st, &syn.true_stress, Dim::Three, Mode::Additive, 10.0, s, 30, 206);
     let out = fit_and_flag(&syn.fabric, &st, &eq_params(), &FlagOptions { force_std: false, ..Default::default() }).unwrap();
     let why = out.stopped.clone().expect("not settled");
     eprintln!("{:?}: {why}", out.flagged_per_iteration);
-    assert!(why.contains("alternate between two sets"), "{why}");
+    assert!(why.contains("alternate between two sets") && why.contains("union"), "{why}");
     assert!(out.iterations < 10, "stopped at the repeat, not at the cap: {:?}", out.flagged_per_iteration);
+    // The last three proposals: B (solved with A), A (solved with B), then the union's own.
     let h = &out.flagged_per_iteration;
-    assert_eq!(h[h.len() - 1], h[h.len() - 3], "the last proposal repeats the one two solves before: {h:?}");
-    // The reported flags are those the final solution was made without.
+    let (a, b) = (h[h.len() - 2], h[h.len() - 3]);
     let flagged = out.flagged();
-    assert_eq!(flagged.len(), h[h.len() - 2]);
+    assert!(flagged.len() >= a.max(b) && flagged.len() <= a + b, "the union of {a} and {b} grains: {}", flagged.len());
+    assert!(why.contains(&format!("their union ({} grains)", flagged.len())), "{why}");
+    // The reported flags are those the final solution was made without.
     assert!(flagged.iter().all(|&g| out.grains[g].predicted.is_some() && out.grains[g].flagged));
     let hit = bad.iter().filter(|g| flagged.contains(g)).count();
     assert!(hit * 10 >= bad.len() * 8, "most corrupted grains flagged: {hit} of {}", bad.len());
 }
-
 
 #[test]
 fn many_strongly_corrupted_grains_do_not_swamp_the_flags() {
@@ -429,3 +431,4 @@ fn increments_on_one_fabric_share_their_factorisations_and_get_the_same_answers(
     assert_eq!(c.factorised, 1, "{c:?}");
     assert!(c.reused >= 5, "{c:?}");
 }
+

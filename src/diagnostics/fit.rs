@@ -49,6 +49,16 @@
 //! the hat matrix is not local (leverages ≈ 0.85, so `I − P_GG` is small and sensitive), and even
 //! two-contact patches underestimated `χ²` by 32 % on average (67 % for the grain alone).
 //!
+//! The simulated noise is drawn once, over the first solve's measured rows, and every re-solve
+//! uses it restricted to its own rows (common random numbers, [`SampledNoise`]). Drawing anew per
+//! solve gave each grain near the threshold a new sampling error of its `Ĉ_G` (≈ 8 % rms in χ²
+//! at s = 256) at every solve: the flags crept up solve after solve (17 → 28 over 9 solves on a
+//! 10,000-grain increment) and rarely settled. Flagged grains are tested from the same draws
+//! (`e_G − W_G K_G x_k`): for one grain the test while present and the test of its prediction
+//! once removed are then the same statistic, as they are exactly. Under a least-squares downdate
+//! the re-solve's simulated residuals follow from the first solve's without a solve,
+//! `ρ = ρ₀ + W_s K_s Z S⁻¹ ρ₀[R]`, and a removed grain's `(S⁻¹ ρ₀[R])_G`.
+//!
 //! # Re-solves without the flagged grains
 //! Every solve after the first keeps the first's force scale and row weights
 //! ([`AssembleParams::weight_std`]), so its `A` is the first one's `A₀` minus the removed stress
@@ -142,7 +152,10 @@ pub enum Leverage {
     /// `ρ_Gᵀ Ĉ_G⁻¹ ρ_G` is Hotelling's T² (`E[Ĉ⁻¹] = C⁻¹ s/(s − p − 1)`): the reported χ² is
     /// `T² (s − p − 1)/s`, unbiased, whose χ²_p p-value is off by a relative `O(p/s)` in the tail
     /// (at s = 256, p = 6, a nominal α = 10⁻³ is an actual false-flag rate of 1.3·10⁻³ under the exact `F` law).
-    /// Deterministic from `seed`. (Flagged grains, which are few, stay exact.)
+    /// Deterministic from `seed`. The draws are made once per call of [`fit_and_flag`], over
+    /// the first system's measured rows; every re-solve of the flagging iteration uses them
+    /// restricted to its rows, and tests the flagged grains' predictions from the same draws
+    /// (their influence stays exact).
     Sampled {
         /// Number of simulated measurements `s` (> dof + 1; a few hundred).
         samples: usize,
@@ -251,7 +264,8 @@ pub struct FitOutcome {
     /// Standard deviation of every force component (N, per contact), if asked.
     pub force_std: Option<Vec<Vec3>>,
     /// Why the iteration stopped before the flags settled (the cap reached, the flags alternating
-    /// between two sets, or a re-solve failed), if it did.
+    /// between two sets — the final solve then leaves out their union —, or a re-solve failed),
+    /// if it did.
     pub stopped: Option<String>,
 }
 
@@ -685,6 +699,7 @@ struct RowData {
 /// `D = Cov(W_s e)` on the measured rows (module docs): diagonal, but for the stress rows of a
 /// grain whose components' errors are correlated ([`System::noise_shape`]), a block
 /// `D_G = (w s)² · shape[G, G]` over its rows.
+#[derive(Clone)]
 struct NoiseCov {
     /// Variance of each measured row (the diagonal of `D`).
     d: Vec<f64>,
@@ -873,25 +888,130 @@ fn stress_rows(sys: &System, ng: usize) -> Vec<Vec<usize>> {
     out
 }
 
-/// `Ĉ_G` of [`Leverage::Sampled`] for every present grain (`own[g]`: its rows' positions among
-/// the measured rows; empty for grains that are not sampled), summed over `samples` simulated
-/// noise vectors in blocks of [`BLOCK`] (in a fixed order: the result does not depend on the
-/// thread count).
-fn sampled_covariances(lin: &Linear, own: &[Vec<usize>], samples: usize, seed: u64) -> Vec<DMatrix<f64>> {
+/// The simulated noise of [`Leverage::Sampled`] for one increment, drawn once over the first
+/// (full) system's measured rows: every re-solve of the flagging iteration uses the same draws
+/// restricted to its own rows (a removed grain takes its rows' noise with it; `D` is
+/// block-diagonal by grain, so the restriction of `e ~ N(0, D)` is `N(0, D')` of the re-solve).
+/// With common draws a grain's χ² moves from one solve to the next by what the removals changed,
+/// not by a new sampling error of its `Ĉ_G`. The first solve's residuals `ρ₀ = (I − P₀) e` are
+/// kept where the memory allows, so that a least-squares re-solve by downdate has its own
+/// without a solve ([`sampled_covariances_downdated`]).
+struct SampledNoise {
+    samples: usize,
+    seed: u64,
+    /// Measured rows of the full system.
+    m_s: usize,
+    /// Position among them of each of the full system's measured rows, by (kind, owner).
+    position: std::collections::HashMap<crate::assemble::RowInfo, usize>,
+    /// `D` of the full system: the draws of a removed grain's rows.
+    full_noise: NoiseCov,
+    /// `ρ₀` per block of [`BLOCK`] samples (`m_s × k`), if kept.
+    rho0: Option<Vec<Mat<f64>>>,
+}
+
+impl SampledNoise {
+    /// Of `full`, whose [`Linear`] is `lin`.
+    fn new(full: &System, lin: &Linear, samples: usize, seed: u64) -> SampledNoise {
+        let position = full.rows.iter().enumerate().filter(|&(i, _)| lin.s_pos[i] != usize::MAX).map(|(i, r)| (*r, lin.s_pos[i])).collect();
+        SampledNoise { samples, seed, m_s: lin.noise.d.len(), position, full_noise: lin.noise.clone(), rho0: None }
+    }
+
+    /// For each measured row of `sys` (whose [`Linear`] is `lin`), its position among the full
+    /// system's measured rows (`None` if one is not there: a re-solve's rows are the first
+    /// system's less the removed grains', so only a system of another fabric).
+    fn positions_of(&self, sys: &System, lin: &Linear) -> Option<Vec<usize>> {
+        let mut out = vec![0; lin.noise.d.len()];
+        for (i, r) in sys.rows.iter().enumerate() {
+            if lin.s_pos[i] != usize::MAX {
+                out[lin.s_pos[i]] = *self.position.get(r)?;
+            }
+        }
+        Some(out)
+    }
+
+    /// Whether `ρ₀` (`m_s × samples` values) fits in an eighth of the memory budget `budget`
+    /// (bytes; `None`: no budget known): a smaller share than a downdate's `Z` takes.
+    fn fits(m_s: usize, samples: usize, budget: Option<u64>) -> bool {
+        budget.is_none_or(|b| (m_s as u64).saturating_mul(samples as u64).saturating_mul(8) <= b / 8)
+    }
+}
+
+/// Block `blk` (`k` columns) of the standard normal draws over the full system's `m_s` measured
+/// rows (a fixed stream per block: the result does not depend on the thread count).
+fn standard_draws(m_s: usize, k: usize, seed: u64, blk: usize) -> Mat<f64> {
     use rand::SeedableRng;
     use rand_distr::{Distribution, StandardNormal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (blk as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut e = Mat::<f64>::zeros(m_s, k);
+    for c in 0..k {
+        for ei in e.col_as_slice_mut(c).iter_mut() {
+            *ei = StandardNormal.sample(&mut rng);
+        }
+    }
+    e
+}
+
+/// `Σ_k ρ_kG ρ_kGᵀ` for every grain of `own` over the columns of `rho` (lower triangles).
+fn accumulate(rho: &Mat<f64>, own: &[Vec<usize>]) -> Vec<DMatrix<f64>> {
+    own.iter()
+        .map(|pos| {
+            let g = pos.len();
+            let mut cg = DMatrix::<f64>::zeros(g, g);
+            for c in 0..rho.ncols() {
+                let rc = col(rho, c);
+                for a in 0..g {
+                    for b in 0..=a {
+                        cg[(a, b)] += rc[pos[a]] * rc[pos[b]];
+                    }
+                }
+            }
+            cg
+        })
+        .collect()
+}
+
+/// The sums of the blocks' [`accumulate`]s, symmetrised, over `samples`.
+fn total_covariances(partial: Vec<Vec<DMatrix<f64>>>, own: &[Vec<usize>], samples: usize) -> Vec<DMatrix<f64>> {
+    let mut total: Vec<DMatrix<f64>> = own.iter().map(|pos| DMatrix::zeros(pos.len(), pos.len())).collect();
+    for blk in partial {
+        for (t, p) in total.iter_mut().zip(blk) {
+            *t += p;
+        }
+    }
+    for t in &mut total {
+        let g = t.nrows();
+        for a in 0..g {
+            for b in 0..a {
+                t[(b, a)] = t[(a, b)];
+            }
+        }
+        *t /= samples as f64;
+    }
+    total
+}
+
+/// `Ĉ_G` of [`Leverage::Sampled`] for every present grain (`own[g]`: its rows' positions among
+/// the measured rows; empty for grains that are not sampled), summed over the simulated noise
+/// vectors of `noise` restricted to this system's rows (`to_full`: the position of each of its
+/// measured rows among the full system's), in blocks of [`BLOCK`]; and those of the removed
+/// grains' predictions `e_G − W_G K_G x_k` of the same draws (`removed[g]`: a removed grain's
+/// rows). With `keep`, also the residuals `ρ_k` of each block (for the full system: `to_full`
+/// the identity).
+fn sampled_covariances(lin: &Linear, own: &[Vec<usize>], removed: &[Vec<RemovedRow<'_>>], noise: &SampledNoise, to_full: &[usize], keep: bool) -> SampledCovariances {
+    let samples = noise.samples;
     let m_s = lin.noise.d.len();
     let nblocks = samples.div_ceil(BLOCK);
-    let partial: Vec<Vec<DMatrix<f64>>> = (0..nblocks)
+    type Block = ((Vec<DMatrix<f64>>, Vec<DMatrix<f64>>), Option<Mat<f64>>);
+    let partial: Vec<Block> = (0..nblocks)
         .into_par_iter()
         .map(|blk| {
             let k = BLOCK.min(samples - blk * BLOCK);
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (blk as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let z = standard_draws(noise.m_s, k, noise.seed, blk);
             let mut e = Mat::<f64>::zeros(m_s, k);
             for c in 0..k {
-                let ec = e.col_as_slice_mut(c);
-                for ei in ec.iter_mut() {
-                    *ei = StandardNormal.sample(&mut rng);
+                let (zc, ec) = (z.col_as_slice(c), e.col_as_slice_mut(c));
+                for (ei, &p) in ec.iter_mut().zip(to_full) {
+                    *ei = zc[p];
                 }
                 lin.noise.apply_l(ec);
             }
@@ -909,39 +1029,108 @@ fn sampled_covariances(lin: &Linear, own: &[Vec<usize>], samples: usize, seed: u
                     *r -= q;
                 }
             }
-            own.iter()
-                .map(|pos| {
-                    let g = pos.len();
+            let sums = accumulate(&rho, own);
+            let removed_sums = if removed.iter().all(Vec::is_empty) {
+                vec![DMatrix::zeros(0, 0); removed.len()]
+            } else {
+                let mut pred = Mat::<f64>::zeros(removed.iter().map(Vec::len).sum(), k);
+                for j in 0..k {
+                    let mut e_full = z.col_as_slice(j).to_vec();
+                    noise.full_noise.apply_l(&mut e_full);
+                    let xj = col(&v, j);
+                    for (q, r) in removed.iter().flatten().enumerate() {
+                        pred[(q, j)] = r.ratio * e_full[r.full_pos] - r.w * dot_sparse(r.k, xj);
+                    }
+                }
+                let mut first = 0;
+                let pos: Vec<Vec<usize>> = removed.iter().map(|r| {
+                    first += r.len();
+                    (first - r.len()..first).collect()
+                }).collect();
+                accumulate(&pred, &pos)
+            };
+            ((sums, removed_sums), keep.then_some(rho))
+        })
+        .collect();
+    let (sums, kept): (Vec<_>, Vec<_>) = partial.into_iter().unzip();
+    let (sums, removed_sums): (Vec<_>, Vec<_>) = sums.into_iter().unzip();
+    let removed_pos: Vec<Vec<usize>> = removed.iter().map(|r| (0..r.len()).collect()).collect();
+    SampledCovariances { present: total_covariances(sums, own, samples), removed: total_covariances(removed_sums, &removed_pos, samples), rho0: keep.then(|| kept.into_iter().flatten().collect()) }
+}
+
+/// A removed grain's row for [`sampled_covariances`]: its position among the full system's
+/// measured rows, its weight and `K` row, and the ratio of its weight to the full system's.
+struct RemovedRow<'a> {
+    full_pos: usize,
+    w: f64,
+    k: &'a [(usize, f64)],
+    ratio: f64,
+}
+
+/// What [`sampled_covariances`] gives: `Ĉ_G` of the present and of the removed grains, and the
+/// residuals `ρ_k` by block if asked.
+struct SampledCovariances {
+    present: Vec<DMatrix<f64>>,
+    removed: Vec<DMatrix<f64>>,
+    rho0: Option<Vec<Mat<f64>>>,
+}
+
+/// [`sampled_covariances`] of a least-squares re-solve by downdate, from the first solve's
+/// residuals `ρ₀` of the same draws, without a solve. With `A⁻¹ = A₀⁻¹ + Z S⁻¹ Zᵀ` and the
+/// re-solve's `(W_s K_s)ᵀ e' = (W_s K_s)ᵀ e − U e_R` (`R` the removed rows, `U` their weighted
+/// rows as columns), `x' = x₀ − Z S⁻¹ ρ₀[R]` (since `Uᵀ x₀ = e_R − ρ₀[R]` and `UᵀZ = I − S`),
+/// so `ρ' = ρ₀ + W_s K_s Z S⁻¹ ρ₀[R]` on the rows it keeps; and a removed grain's prediction
+/// residual `e_G − W_G K_G x'` of the same draws is `(S⁻¹ ρ₀[R])_G` (`U_Gᵀ Z = (I − S)_G:`).
+/// `removed_own[g]`: a removed grain's rows as (column of `U`, ratio of its weight to `U`'s);
+/// the second result are their `Ĉ_G`. `None` where that does not apply (another estimator, no
+/// downdate, `ρ₀` not kept).
+fn sampled_covariances_downdated(lin: &Linear, own: &[Vec<usize>], removed_own: &[Vec<(usize, f64)>], noise: &SampledNoise, to_full: &[usize], full: &System) -> Option<(Vec<DMatrix<f64>>, Vec<DMatrix<f64>>)> {
+    let (Op::Normal { .. }, Inverse::Downdated { z, s_inv, u_rows, .. }) = (&lin.op, &lin.inverse) else { return None };
+    let rho0 = noise.rho0.as_ref()?;
+    let r = s_inv.nrows();
+    // The full measured position of each column of U.
+    let mut removed = vec![usize::MAX; r];
+    for (&row, &(c, _)) in u_rows {
+        removed[c] = *noise.position.get(&full.rows[row])?;
+    }
+    let partial: Vec<(Vec<DMatrix<f64>>, Vec<DMatrix<f64>>)> = rho0
+        .par_iter()
+        .map(|r0| {
+            let k = r0.ncols();
+            let c0 = Mat::<f64>::from_fn(r, k, |a, j| r0[(removed[a], j)]);
+            let c = s_inv * &c0;
+            let mut dx = Mat::<f64>::zeros(lin.n, k);
+            faer::linalg::matmul::matmul(dx.as_mut(), faer::Accum::Replace, z.as_ref(), c.as_ref(), 1.0, Par::Seq);
+            let mut rho = Mat::<f64>::zeros(to_full.len(), k);
+            for j in 0..k {
+                let dr = matvec(lin.ws_ks.as_ref(), col(&dx, j));
+                let (src, out) = (r0.col_as_slice(j), rho.col_as_slice_mut(j));
+                for ((o, &p), d) in out.iter_mut().zip(to_full).zip(&dr) {
+                    *o = src[p] + d;
+                }
+            }
+            // The removed grains' prediction residuals of the same draws: ρ'[R] = S⁻¹ ρ₀[R].
+            let removed_sums: Vec<DMatrix<f64>> = removed_own
+                .iter()
+                .map(|cols| {
+                    let g = cols.len();
                     let mut cg = DMatrix::<f64>::zeros(g, g);
-                    for c in 0..k {
-                        let rc = col(&rho, c);
+                    for j in 0..k {
                         for a in 0..g {
                             for b in 0..=a {
-                                cg[(a, b)] += rc[pos[a]] * rc[pos[b]];
+                                cg[(a, b)] += cols[a].1 * c[(cols[a].0, j)] * cols[b].1 * c[(cols[b].0, j)];
                             }
                         }
                     }
                     cg
                 })
-                .collect()
+                .collect();
+            (accumulate(&rho, own), removed_sums)
         })
         .collect();
-    let mut total: Vec<DMatrix<f64>> = own.iter().map(|pos| DMatrix::zeros(pos.len(), pos.len())).collect();
-    for blk in partial {
-        for (t, p) in total.iter_mut().zip(blk) {
-            *t += p;
-        }
-    }
-    for t in &mut total {
-        let g = t.nrows();
-        for a in 0..g {
-            for b in 0..a {
-                t[(b, a)] = t[(a, b)];
-            }
-        }
-        *t /= samples as f64;
-    }
-    total
+    let (present, removed): (Vec<_>, Vec<_>) = partial.into_iter().unzip();
+    let removed_pos: Vec<Vec<usize>> = removed_own.iter().map(|c| (0..c.len()).collect()).collect();
+    Some((total_covariances(present, own, noise.samples), total_covariances(removed, &removed_pos, noise.samples)))
 }
 
 /// χ² and dof of a weighted residual `rho` with covariance (estimate) `c` (eigenvalues below
@@ -965,7 +1154,7 @@ fn chi2_of(c: DMatrix<f64>, rho: &DVector<f64>, dmax: f64) -> (f64, usize) {
 /// (measured in `full` but not in `sys`) from `full`'s rows. Present grains use `leverage`;
 /// removed ones are always exact (their Δx needs `T` exactly, and they are few).
 #[allow(clippy::too_many_arguments)]
-fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured: &GrainStresses, x: &[f64], weighting: Weighting, influence: Option<&Influence<'_>>, leverage: Leverage) -> Vec<Option<GrainStat>> {
+fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured: &GrainStresses, x: &[f64], weighting: Weighting, influence: Option<&Influence<'_>>, leverage: Leverage, draws: &mut Option<SampledNoise>) -> Vec<Option<GrainStat>> {
     let ng = sys.grain_row.len();
     let in_sys = stress_rows(sys, ng);
     let in_full = stress_rows(full, ng);
@@ -996,6 +1185,33 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
         })
         .collect();
     let exact = |g: usize| rows[g].as_ref().is_some_and(|r| sampled.is_none() || r[0].pos.is_none());
+    // The simulated noise: drawn by the first solve (of `full`), restricted to their rows by the
+    // re-solves.
+    let mut state = sampled.map(|(samples, seed)| {
+        let reused = draws.take().filter(|d| d.samples == samples && d.seed == seed).and_then(|d| {
+            let to_full = d.positions_of(sys, lin)?;
+            Some((d, to_full))
+        });
+        let first = reused.is_none();
+        let (noise, to_full) = reused.unwrap_or_else(|| (SampledNoise::new(sys, lin, samples, seed), (0..lin.noise.d.len()).collect()));
+        (noise, to_full, first)
+    });
+    // The removed grains' χ² are taken from the same draws as the present grains' (their exact
+    // blocks still give the influence): for one grain, the test while present and the test of its
+    // prediction once removed are then the same statistic, as they are exactly (the
+    // deleted-residual identity), and a grain at the threshold is not flagged by one and
+    // reinstated by the other in turn. Under a least-squares downdate with the first solve's
+    // residuals kept they need no solve (`removed_own`: their rows as columns of `U`).
+    let u_cols = match (&lin.op, &lin.inverse) {
+        (Op::Normal { .. }, Inverse::Downdated { u_rows, .. }) if state.as_ref().is_some_and(|(n, _, _)| n.rho0.is_some()) => Some(u_rows),
+        _ => None,
+    };
+    let removed_own: Vec<Vec<(usize, f64)>> = (0..ng)
+        .map(|g| match (u_cols, rows[g].as_ref()) {
+            (Some(u), Some(r)) if r[0].pos.is_none() => r.iter().map(|row| u.get(&row.row).map(|&(c, wu)| (c, row.w / wu))).collect::<Option<Vec<_>>>().unwrap_or_default(),
+            _ => Vec::new(),
+        })
+        .collect();
     // The exact grains' statistics, from `V = T U` of each grain's rows and `P = W_s K_s V`, by
     // blocks of whole grains of about BLOCK columns (multi-column solves are several times faster
     // per column than single ones); each block keeps only its grains' statistics, so the memory
@@ -1060,9 +1276,46 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
     }
     let comps: &[usize] = if sys.dim == Dim::Two { &[0, 1, 5] } else { &[0, 1, 2, 3, 4, 5] };
     let mut cov: Vec<Option<DMatrix<f64>>> = vec![None; ng];
-    if let Some((samples, seed)) = sampled {
+    let mut removed_cov: Vec<Option<DMatrix<f64>>> = vec![None; ng];
+    if let Some((mut noise, to_full, first)) = state.take() {
+        let samples = noise.samples;
         let own: Vec<Vec<usize>> = (0..ng).map(|g| rows[g].as_ref().filter(|_| !exact(g)).map_or_else(Vec::new, |r| r.iter().filter_map(|row| row.pos).collect())).collect();
-        for (g, c) in sampled_covariances(lin, &own, samples, seed).into_iter().enumerate() {
+        let covs = match sampled_covariances_downdated(lin, &own, &removed_own, &noise, &to_full, full) {
+            Some((c, removed)) => {
+                for (g, c) in removed.into_iter().enumerate() {
+                    if !removed_own[g].is_empty() {
+                        removed_cov[g] = Some(c);
+                    }
+                }
+                c
+            }
+            None => {
+                // ρ₀ serves later least-squares downdates of this factor.
+                let keep = first && sys.rows.len() == full.rows.len() && matches!((&lin.op, &lin.inverse), (Op::Normal { .. }, Inverse::Factor(_))) && SampledNoise::fits(noise.m_s, samples, solve::sparse::memory_budget().map(|(b, _)| b));
+                let full_w = row_weights(full, weighting);
+                let removed: Vec<Vec<RemovedRow<'_>>> = (0..ng)
+                    .map(|g| match rows[g].as_ref() {
+                        Some(r) if r[0].pos.is_none() => r
+                            .iter()
+                            .filter_map(|row| Some(RemovedRow { full_pos: *noise.position.get(&full.rows[row.row])?, w: row.w, k: &row.k, ratio: row.w / full_w[row.row] }))
+                            .collect(),
+                        _ => Vec::new(),
+                    })
+                    .collect();
+                let out = sampled_covariances(lin, &own, &removed, &noise, &to_full, keep);
+                if keep {
+                    noise.rho0 = out.rho0;
+                }
+                for (g, c) in out.removed.into_iter().enumerate() {
+                    if !removed[g].is_empty() && removed[g].len() == rows[g].as_ref().map_or(0, Vec::len) {
+                        removed_cov[g] = Some(c);
+                    }
+                }
+                out.present
+            }
+        };
+        *draws = Some(noise);
+        for (g, c) in covs.into_iter().enumerate() {
             if !own[g].is_empty() {
                 cov[g] = Some(c);
             }
@@ -1070,9 +1323,9 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
     }
     rows.par_iter()
         .zip(exact_stats.into_par_iter())
-        .zip(cov.into_par_iter())
+        .zip(cov.into_par_iter().zip(removed_cov.into_par_iter()))
         .enumerate()
-        .map(|(g, ((r, exact_stat), cov))| {
+        .map(|(g, ((r, exact_stat), (cov, removed_cov)))| {
             let Some(r) = r.as_ref() else {
                 // A rattler (no contact, so no rows) with a measured stress and std: its stress is
                 // zero, so the whole measurement is the residual, with no leverage:
@@ -1088,16 +1341,19 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
                 };
                 return (sd > 0.0).then_some(GrainStat { chi2_raw, dof: comps.len(), influence: None });
             };
-            if exact_stat.is_some() {
-                return exact_stat;
-            }
-            let (c, (samples, _)) = (cov?, sampled?);
+            let influence = exact_stat.as_ref().and_then(|s| s.influence);
+            let c = match (exact_stat, removed_cov, cov) {
+                (_, Some(c), _) => c,
+                (Some(st), None, _) => return Some(st),
+                (None, None, c) => c?,
+            };
+            let (samples, _) = sampled?;
             let rho = DVector::from_iterator(r.len(), r.iter().map(|row| row.w * (row.b - dot_sparse(&row.k, x))));
             let dmax = r.iter().map(|row| row.d).fold(0.0f64, f64::max);
             let (t2, dof) = chi2_of(c, &rho, dmax);
             // Hotelling's T² with s samples: E[Ĉ⁻¹] = C⁻¹ s/(s − p − 1).
             let unbias = (samples as f64 - dof as f64 - 1.0).max(1.0) / samples as f64;
-            Some(GrainStat { chi2_raw: t2 * unbias, dof, influence: None })
+            Some(GrainStat { chi2_raw: t2 * unbias, dof, influence })
         })
         .collect()
 }
@@ -1259,6 +1515,10 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
     let mut stopped = None;
     let mut last = None;
     let mut first_rank = None;
+    // The simulated noise of sampled leverages: drawn by the first solve, kept for the others.
+    let mut draws: Option<SampledNoise> = None;
+    // After a 2-cycle: one more solve, without the union of the two sets.
+    let mut union_solve = false;
     for it in 0..max_it {
         let st = GrainStresses {
             stress: stresses.stress.iter().zip(&flagged).map(|(s, &f)| if f { None } else { *s }).collect(),
@@ -1303,7 +1563,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
             Err(e) => return Err(e),
         };
         let influence = |dx: &[f64]| volume.map(|v| super::macro_stress_reconstructed(fabric, &force_change(&sys, dx), v));
-        let stats = all_stats(&lin, &sys, &full, &full_csr, stresses, &sol.x, params.weighting, Some(&influence), opts.leverage);
+        let stats = all_stats(&lin, &sys, &full, &full_csr, stresses, &sol.x, params.weighting, Some(&influence), opts.leverage, &mut draws);
         let present: Vec<bool> = (0..ng).map(|g| !flagged[g]).collect();
         let kappa2_est = robust_kappa2(&stats, &present).max(kappa2_floor);
         let kappa2 = if known { 1.0 } else { kappa2_est };
@@ -1321,19 +1581,24 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
         let cycle = previous.as_ref() == Some(&new_flags) && !converged;
         let used = flagged.clone();
         last = Some((sys, sol, lin, stats, kappa2, kappa2_est, used, new_flags.clone()));
-        if !opts.flag || converged {
+        if !opts.flag || converged || union_solve {
             break;
         }
         if cycle {
             let count = |f: &[bool]| f.iter().filter(|&&x| x).count();
             let differ = flagged.iter().zip(&new_flags).filter(|(a, b)| a != b).count();
-            stopped = Some(format!(
-                "the flags alternate between two sets ({} and {} grains, {differ} differing) from solve {} on; the flags are those of the last solve",
-                count(&flagged),
-                count(&new_flags),
-                it
-            ));
-            break;
+            let union: Vec<bool> = flagged.iter().zip(&new_flags).map(|(&a, &b)| a || b).collect();
+            let what = format!("the flags alternate between two sets ({} and {} grains, {differ} differing) from solve {it} on", count(&flagged), count(&new_flags));
+            if it + 1 == max_it {
+                stopped = Some(format!("{what}; the flags are those of the last solve"));
+                break;
+            }
+            // Grains that the data cannot tell apart (one flagged while the other is present,
+            // in turn): the last solve leaves out both sets, and is not tested again.
+            stopped = Some(format!("{what}; the last solve leaves out their union ({} grains)", count(&union)));
+            union_solve = true;
+            previous = Some(std::mem::replace(&mut flagged, union));
+            continue;
         }
         if it + 1 == max_it {
             stopped = Some(format!("no convergence in {max_it} solves; the flags are those of the last solve"));
@@ -1530,6 +1795,98 @@ mod tests {
                 let largest = fb.iter().map(|v| v.norm()).fold(0.0, f64::max);
                 for (a, b) in fa.iter().zip(&fb) {
                     assert!((a - b).norm() <= 1e-7 * largest, "force std {a} against {b} (largest {largest:e})");
+                }
+            }
+        }
+    }
+
+    /// A least-squares re-solve by downdate takes its simulated residuals from the first solve's,
+    /// `ρ' = ρ₀ + W_s K_s Z S⁻¹ ρ₀[R]`, without a solve: the same `Ĉ_G` as solving the re-solve's
+    /// own system with the same draws restricted to its rows. The correction matters: the first
+    /// solve's `Ĉ_G` of the removed grains' neighbours is not the re-solve's.
+    #[test]
+    fn downdated_sampled_residuals_equal_a_solve_with_the_same_draws() {
+        let (syn, st) = corrupted_packing(200, 0);
+        let ng = syn.fabric.grains.len();
+        let drop: Vec<usize> = (0..ng).filter(|&g| st.stress[g].is_some() && g % 23 == 4).take(4).collect();
+        let mut st2 = st.clone();
+        for &g in &drop {
+            st2.stress[g] = None;
+        }
+        for method in [Method::LeastSquares, Method::Equilibrium] {
+            let params = SolveParams { method, ..Default::default() };
+            let full = assemble(&syn.fabric, &st, &AssembleParams::default());
+            let first = Linear::new(&full, &params).expect("factor");
+            let own_of = |sys: &System, lin: &Linear| -> Vec<Vec<usize>> { stress_rows(sys, ng).iter().map(|r| r.iter().map(|&i| lin.s_pos[i]).collect()).collect() };
+            let mut noise = SampledNoise::new(&full, &first, 96, 11);
+            let identity: Vec<usize> = (0..first.noise.d.len()).collect();
+            let none: Vec<Vec<RemovedRow<'_>>> = (0..ng).map(|_| Vec::new()).collect();
+            let out = sampled_covariances(&first, &own_of(&full, &first), &none, &noise, &identity, true);
+            let before = out.present;
+            noise.rho0 = out.rho0;
+            let sys = assemble(&syn.fabric, &st2, &AssembleParams { force_scale: Some(full.force_scale), weight_std: full.weight_std });
+            let (csr, w) = (Csr::from_csc(full.k.as_ref()), row_weights(&full, params.weighting));
+            let removed = removed_rows(&csr, &stress_rows(&full, ng), &w, drop.iter().copied());
+            let down = Linear::downdated(&sys, &params, &first.base().expect("own factor"), &removed).expect("downdate");
+            let to_full = noise.positions_of(&sys, &down).expect("the re-solve's rows are the first's");
+            assert_eq!(to_full.len() + 6 * drop.len(), identity.len());
+            let own = own_of(&sys, &down);
+            // The removed grains' rows as columns of U (6 per grain, in order), weight ratio 1.
+            let full_rows = stress_rows(&full, ng);
+            let removed_own: Vec<Vec<(usize, f64)>> = (0..ng).map(|g| drop.iter().position(|&d| d == g).map_or_else(Vec::new, |k| (6 * k..6 * k + 6).map(|c| (c, 1.0)).collect())).collect();
+            let reused = sampled_covariances_downdated(&down, &own, &removed_own, &noise, &to_full, &full);
+            if method == Method::Equilibrium {
+                assert!(reused.is_none(), "the penalty operator's T is not A⁻¹: it solves");
+                continue;
+            }
+            let (reused, reused_removed) = reused.expect("a least-squares downdate");
+            // The general path: the same draws, solved, the removed grains' predictions included.
+            let removed_general: Vec<Vec<RemovedRow<'_>>> = (0..ng)
+                .map(|g| match drop.iter().position(|&d| d == g) {
+                    Some(k_d) => full_rows[g].iter().enumerate().map(|(a, &i)| RemovedRow { full_pos: first.s_pos[i], w: 1.0, k: &removed.cols[6 * k_d + a], ratio: 1.0 }).collect(),
+                    None => Vec::new(),
+                })
+                .collect();
+            let general = sampled_covariances(&down, &own, &removed_general, &noise, &to_full, false);
+            let solved = general.present;
+            let mut moved = 0.0f64;
+            for g in (0..ng).filter(|&g| !own[g].is_empty()) {
+                let scale = solved[g].amax();
+                let diff = (&reused[g] - &solved[g]).amax() / scale;
+                assert!(diff < 1e-9, "grain {g}: reused Ĉ_G off by {diff:e}");
+                moved = moved.max((&before[g] - &solved[g]).amax() / scale);
+            }
+            assert!(moved > 1e-2, "the removals change some grain's Ĉ_G (by {moved:e})");
+            // A removed grain's prediction residuals e_G − U_Gᵀ x' of the same draws, solved.
+            let mut direct: Vec<DMatrix<f64>> = drop.iter().map(|_| DMatrix::zeros(6, 6)).collect();
+            for blk in 0..noise.samples.div_ceil(BLOCK) {
+                let k = BLOCK.min(noise.samples - blk * BLOCK);
+                let z = standard_draws(noise.m_s, k, noise.seed, blk);
+                for j in 0..k {
+                    let mut e_full = z.col_as_slice(j).to_vec();
+                    first.noise.apply_l(&mut e_full);
+                    let mut e: Vec<f64> = to_full.iter().map(|&p| z.col_as_slice(j)[p]).collect();
+                    down.noise.apply_l(&mut e);
+                    for (a, &p) in e.iter().zip(&to_full) {
+                        assert!((a - e_full[p]).abs() <= 1e-12 * e_full[p].abs().max(1.0), "the re-solve's draws are the first's restricted");
+                    }
+                    let mut xv = Mat::<f64>::zeros(down.n, 1);
+                    xv.col_as_slice_mut(0).copy_from_slice(&matvec_t(down.ws_ks.as_ref(), &e));
+                    down.t_rough(&mut xv);
+                    for (k_d, &g) in drop.iter().enumerate() {
+                        let rho: Vec<f64> = full_rows[g].iter().enumerate().map(|(a, &i)| e_full[first.s_pos[i]] - dot_sparse(&removed.cols[6 * k_d + a], xv.col_as_slice(0))).collect();
+                        for a in 0..6 {
+                            for b in 0..6 {
+                                direct[k_d][(a, b)] += rho[a] * rho[b] / noise.samples as f64;
+                            }
+                        }
+                    }
+                }
+            }
+            for (k_d, &g) in drop.iter().enumerate() {
+                for (what, got) in [("reused", &reused_removed[g]), ("solved", &general.removed[g])] {
+                    let diff = (got - &direct[k_d]).amax() / direct[k_d].amax();
+                    assert!(diff < 1e-9, "removed grain {g}: {what} Ĉ_G of its prediction off by {diff:e}");
                 }
             }
         }

@@ -200,7 +200,7 @@ fn check_positions(path: &Path, grains: &[DiffractionGrain]) -> Result<(), Input
     const AXES: [&str; 3] = ["x", "y", "z"];
     for g in grains.iter().filter(|g| g.position_known) {
         if let Some(k) = (0..3).find(|&k| !(g.position[k].abs() <= crate::fabric::MAX_COORDINATE)) {
-            return Err(InputError::new(
+            let e = InputError::new(
                 InputErrorKind::Physics,
                 path,
                 format!(
@@ -210,7 +210,9 @@ fn check_positions(path: &Path, grains: &[DiffractionGrain]) -> Result<(), Input
                     g.position[k],
                     crate::fabric::MAX_COORDINATE
                 ),
-            ));
+            );
+            // HDF5 records have no line (0).
+            return Err(if g.line > 0 { e.at_line(g.line) } else { e });
         }
     }
     Ok(())

@@ -679,7 +679,8 @@ fn a_position_beyond_the_coordinate_bound_or_a_malformed_radius_is_refused() {
     assert_eq!(read_hexrd(&p, &ReadOptions::default()).unwrap().iter().find(|g| g.id == 1).unwrap().position.x, 1e297);
     let e = read_strain(&p, StrainFormat::Hexrd, &ReadOptions::default()).unwrap_err();
     let s = e.to_string();
-    assert!(s.contains("diffraction grain 1: its position x is 1e297 m") && s.contains("length unit"), "{s}");
+    assert_located(&e, &p, 3, "diffraction grain 1: its position x is 1e297 m");
+    assert!(s.contains("length unit"), "{s}");
     // MIDAS: a GrainRadius (column 23) that is not a number is located like its other columns.
     let src = fx("midas/GrainsSim.csv");
     let (_d, p) = temp_file("Grains.csv", &edit_line(&src, 10, |l| {
