@@ -441,7 +441,15 @@ impl Linear {
     /// (`S`'s eigenvalues are one minus the leverages of the removed rows in `base`'s fit: one
     /// that reaches 1 means `sys` lost the rank). Exact only if every row `sys` keeps has the
     /// weight it had in `base` (the same [`System::weight_std`]) and the same penalty `γ`.
+    #[cfg(test)]
     fn downdated(sys: &System, params: &SolveParams, base: &Base, rem: &Removed) -> Result<Linear, SolveError> {
+        Self::downdated_from(sys, params, base, rem, None)
+    }
+
+    /// [`Linear::downdated`], taking the columns of `Z` that `previous` (a downdate of the same
+    /// base) already has for the same rows with the same weights: a column depends only on its
+    /// row, and the removed sets of successive re-solves differ by a few grains.
+    fn downdated_from(sys: &System, params: &SolveParams, base: &Base, rem: &Removed, previous: Option<&Linear>) -> Result<Linear, SolveError> {
         let removed = &rem.cols;
         let n = sys.unknowns.len();
         let r = removed.len();
@@ -449,16 +457,33 @@ impl Linear {
             // Only grains without rows (rattlers) were removed: `A = A₀`.
             return Self::build(sys, params, Some((Inverse::Factor(base.chol.clone()), base.gamma)), &FactorCache::disabled());
         }
-        // Z = A₀⁻¹ U, in blocks of columns.
-        let mut z = Mat::<f64>::zeros(n, r);
-        z.par_col_chunks_mut(BLOCK).enumerate().for_each(|(blk, mut zc)| {
+        let known: Vec<Option<usize>> = match previous.map(|p| &p.inverse) {
+            Some(Inverse::Downdated { base: b, u_rows, .. }) if Arc::ptr_eq(b, &base.chol) => rem.rows.iter().map(|&(i, w)| u_rows.get(&i).filter(|&&(_, pw)| pw == w).map(|&(c, _)| c)).collect(),
+            _ => vec![None; r],
+        };
+        // Z = A₀⁻¹ U: the new columns solved in blocks, the others copied.
+        let new: Vec<usize> = (0..r).filter(|&c| known[c].is_none()).collect();
+        let mut fresh = Mat::<f64>::zeros(n, new.len());
+        fresh.par_col_chunks_mut(BLOCK).enumerate().for_each(|(blk, mut zc)| {
             for c in 0..zc.ncols() {
-                for &(j, v) in &removed[blk * BLOCK + c] {
+                for &(j, v) in &removed[new[blk * BLOCK + c]] {
                     zc[(j, c)] = v;
                 }
             }
             base.chol.solve_columns_in_place(zc);
         });
+        let mut z = Mat::<f64>::zeros(n, r);
+        let mut next = 0;
+        for c in 0..r {
+            let src = match (known[c], previous.map(|p| &p.inverse)) {
+                (Some(pc), Some(Inverse::Downdated { z: pz, .. })) => pz.col_as_slice(pc),
+                _ => {
+                    next += 1;
+                    fresh.col_as_slice(next - 1)
+                }
+            };
+            z.col_as_slice_mut(c).copy_from_slice(src);
+        }
         let mut s = DMatrix::<f64>::identity(r, r);
         for a in 0..r {
             for b in 0..r {
@@ -1513,7 +1538,8 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
     let mut previous: Option<Vec<bool>> = None;
     let mut history = Vec::new();
     let mut stopped = None;
-    let mut last = None;
+    // The last solve: system, solution, operator, statistics, κ², κ̂², flags used, flags proposed.
+    let mut last: Option<(System, Solution, Linear, Vec<Option<GrainStat>>, f64, f64, Vec<bool>, Vec<bool>)> = None;
     let mut first_rank = None;
     // The simulated noise of sampled leverages: drawn by the first solve, kept for the others.
     let mut draws: Option<SampledNoise> = None;
@@ -1543,7 +1569,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
                 base = None;
             }
             match (&base, &removed) {
-                (Some(b), Some(r)) => Linear::downdated(&sys, params, b, r),
+                (Some(b), Some(r)) => Linear::downdated_from(&sys, params, b, r, last.as_ref().map(|l| &l.2)),
                 _ => Linear::new_cached(&sys, params, cache),
             }
             .map(|lin| (sol, lin))
