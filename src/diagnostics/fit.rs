@@ -1067,20 +1067,14 @@ fn sampled_covariances(lin: &Linear, own: &[Vec<usize>], removed: &[Vec<RemovedR
                         pred[(q, j)] = r.ratio * e_full[r.full_pos] - r.w * dot_sparse(r.k, xj);
                     }
                 }
-                let mut first = 0;
-                let pos: Vec<Vec<usize>> = removed.iter().map(|r| {
-                    first += r.len();
-                    (first - r.len()..first).collect()
-                }).collect();
-                accumulate(&pred, &pos)
+                accumulate(&pred, &consecutive(removed))
             };
             ((sums, removed_sums), keep.then_some(rho))
         })
         .collect();
     let (sums, kept): (Vec<_>, Vec<_>) = partial.into_iter().unzip();
     let (sums, removed_sums): (Vec<_>, Vec<_>) = sums.into_iter().unzip();
-    let removed_pos: Vec<Vec<usize>> = removed.iter().map(|r| (0..r.len()).collect()).collect();
-    SampledCovariances { present: total_covariances(sums, own, samples), removed: total_covariances(removed_sums, &removed_pos, samples), rho0: keep.then(|| kept.into_iter().flatten().collect()) }
+    SampledCovariances { present: total_covariances(sums, own, samples), removed: total_covariances(removed_sums, &consecutive(removed), samples), rho0: keep.then(|| kept.into_iter().flatten().collect()) }
 }
 
 /// A removed grain's row for [`sampled_covariances`]: its position among the full system's
@@ -1135,27 +1129,26 @@ fn sampled_covariances_downdated(lin: &Linear, own: &[Vec<usize>], removed_own: 
                 }
             }
             // The removed grains' prediction residuals of the same draws: ρ'[R] = S⁻¹ ρ₀[R].
-            let removed_sums: Vec<DMatrix<f64>> = removed_own
-                .iter()
-                .map(|cols| {
-                    let g = cols.len();
-                    let mut cg = DMatrix::<f64>::zeros(g, g);
-                    for j in 0..k {
-                        for a in 0..g {
-                            for b in 0..=a {
-                                cg[(a, b)] += cols[a].1 * c[(cols[a].0, j)] * cols[b].1 * c[(cols[b].0, j)];
-                            }
-                        }
-                    }
-                    cg
-                })
-                .collect();
-            (accumulate(&rho, own), removed_sums)
+            let flat: Vec<(usize, f64)> = removed_own.iter().flatten().copied().collect();
+            let pred = Mat::<f64>::from_fn(flat.len(), k, |q, j| flat[q].1 * c[(flat[q].0, j)]);
+            (accumulate(&rho, own), accumulate(&pred, &consecutive(removed_own)))
         })
         .collect();
     let (present, removed): (Vec<_>, Vec<_>) = partial.into_iter().unzip();
-    let removed_pos: Vec<Vec<usize>> = removed_own.iter().map(|c| (0..c.len()).collect()).collect();
-    Some((total_covariances(present, own, noise.samples), total_covariances(removed, &removed_pos, noise.samples)))
+    Some((total_covariances(present, own, noise.samples), total_covariances(removed, &consecutive(removed_own), noise.samples)))
+}
+
+/// Positions `0..` of the items of `lists`, list by list, in order (the rows of a matrix that
+/// stacks them).
+fn consecutive<T>(lists: &[Vec<T>]) -> Vec<Vec<usize>> {
+    let mut first = 0;
+    lists
+        .iter()
+        .map(|l| {
+            first += l.len();
+            (first - l.len()..first).collect()
+        })
+        .collect()
 }
 
 /// χ² and dof of a weighted residual `rho` with covariance (estimate) `c` (eigenvalues below
