@@ -474,9 +474,9 @@ impl Linear {
         });
         let mut z = Mat::<f64>::zeros(n, r);
         let mut next = 0;
-        for c in 0..r {
-            let src = match (known[c], previous.map(|p| &p.inverse)) {
-                (Some(pc), Some(Inverse::Downdated { z: pz, .. })) => pz.col_as_slice(pc),
+        for (c, known_c) in known.iter().enumerate() {
+            let src = match (known_c, previous.map(|p| &p.inverse)) {
+                (Some(pc), Some(Inverse::Downdated { z: pz, .. })) => pz.col_as_slice(*pc),
                 _ => {
                     next += 1;
                     fresh.col_as_slice(next - 1)
@@ -1026,7 +1026,7 @@ fn sampled_covariances(lin: &Linear, own: &[Vec<usize>], removed: &[Vec<RemovedR
     let samples = noise.samples;
     let m_s = lin.noise.d.len();
     let nblocks = samples.div_ceil(BLOCK);
-    type Block = ((Vec<DMatrix<f64>>, Vec<DMatrix<f64>>), Option<Mat<f64>>);
+    type Block = ((Covariances, Covariances), Option<Mat<f64>>);
     let partial: Vec<Block> = (0..nblocks)
         .into_par_iter()
         .map(|blk| {
@@ -1086,6 +1086,9 @@ struct RemovedRow<'a> {
     ratio: f64,
 }
 
+/// One `Ĉ_G` (or sum) per grain.
+type Covariances = Vec<DMatrix<f64>>;
+
 /// What [`sampled_covariances`] gives: `Ĉ_G` of the present and of the removed grains, and the
 /// residuals `ρ_k` by block if asked.
 struct SampledCovariances {
@@ -1103,7 +1106,7 @@ struct SampledCovariances {
 /// `removed_own[g]`: a removed grain's rows as (column of `U`, ratio of its weight to `U`'s);
 /// the second result are their `Ĉ_G`. `None` where that does not apply (another estimator, no
 /// downdate, `ρ₀` not kept).
-fn sampled_covariances_downdated(lin: &Linear, own: &[Vec<usize>], removed_own: &[Vec<(usize, f64)>], noise: &SampledNoise, to_full: &[usize], full: &System) -> Option<(Vec<DMatrix<f64>>, Vec<DMatrix<f64>>)> {
+fn sampled_covariances_downdated(lin: &Linear, own: &[Vec<usize>], removed_own: &[Vec<(usize, f64)>], noise: &SampledNoise, to_full: &[usize], full: &System) -> Option<(Covariances, Covariances)> {
     let (Op::Normal { .. }, Inverse::Downdated { z, s_inv, u_rows, .. }) = (&lin.op, &lin.inverse) else { return None };
     let rho0 = noise.rho0.as_ref()?;
     let r = s_inv.nrows();
@@ -1112,7 +1115,7 @@ fn sampled_covariances_downdated(lin: &Linear, own: &[Vec<usize>], removed_own: 
     for (&row, &(c, _)) in u_rows {
         removed[c] = *noise.position.get(&full.rows[row])?;
     }
-    let partial: Vec<(Vec<DMatrix<f64>>, Vec<DMatrix<f64>>)> = rho0
+    let partial: Vec<(Covariances, Covariances)> = rho0
         .par_iter()
         .map(|r0| {
             let k = r0.ncols();
@@ -1496,6 +1499,10 @@ pub fn fit_and_flag_cached(fabric: &Fabric, stresses: &GrainStresses, params: &S
     fit_and_flag_with(fabric, stresses, params, opts, MAX_DOWNDATE_ROWS, cache)
 }
 
+/// One solve of the flagging iteration: system, solution, operator, statistics, κ², κ̂², the
+/// flags it was made with, the flags it proposes.
+type Round = (System, Solution, Linear, Vec<Option<GrainStat>>, f64, f64, Vec<bool>, Vec<bool>);
+
 /// [`fit_and_flag_cached`], downdating the first factor for at most `max_downdate_rows` removed
 /// rows.
 fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolveParams, opts: &FlagOptions, max_downdate_rows: usize, cache: &FactorCache) -> Result<FitOutcome, SolveError> {
@@ -1531,8 +1538,7 @@ fn fit_and_flag_with(fabric: &Fabric, stresses: &GrainStresses, params: &SolvePa
     let mut previous: Option<Vec<bool>> = None;
     let mut history = Vec::new();
     let mut stopped = None;
-    // The last solve: system, solution, operator, statistics, κ², κ̂², flags used, flags proposed.
-    let mut last: Option<(System, Solution, Linear, Vec<Option<GrainStat>>, f64, f64, Vec<bool>, Vec<bool>)> = None;
+    let mut last: Option<Round> = None;
     let mut first_rank = None;
     // The simulated noise of sampled leverages: drawn by the first solve, kept for the others.
     let mut draws: Option<SampledNoise> = None;
