@@ -1092,8 +1092,8 @@ type Covariances = Vec<DMatrix<f64>>;
 /// What [`sampled_covariances`] gives: `Ĉ_G` of the present and of the removed grains, and the
 /// residuals `ρ_k` by block if asked.
 struct SampledCovariances {
-    present: Vec<DMatrix<f64>>,
-    removed: Vec<DMatrix<f64>>,
+    present: Covariances,
+    removed: Covariances,
     rho0: Option<Vec<Mat<f64>>>,
 }
 
@@ -1172,8 +1172,10 @@ fn chi2_of(c: DMatrix<f64>, rho: &DVector<f64>, dmax: f64) -> (f64, usize) {
 }
 
 /// Statistics of every measured grain with contacts: present grains from `sys`, removed ones
-/// (measured in `full` but not in `sys`) from `full`'s rows. Present grains use `leverage`;
-/// removed ones are always exact (their Δx needs `T` exactly, and they are few).
+/// (measured in `full` but not in `sys`) from `full`'s rows, by `leverage`. A removed grain's
+/// influence is always exact (its Δx needs `T U_G` exactly, and they are few); with sampled
+/// leverages its χ² is sampled from the same draws as the present grains' (`draws`: drawn by the
+/// first solve, kept for the re-solves).
 #[allow(clippy::too_many_arguments)]
 fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured: &GrainStresses, x: &[f64], weighting: Weighting, influence: Option<&Influence<'_>>, leverage: Leverage, draws: &mut Option<SampledNoise>) -> Vec<Option<GrainStat>> {
     let ng = sys.grain_row.len();
@@ -1208,7 +1210,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
     let exact = |g: usize| rows[g].as_ref().is_some_and(|r| sampled.is_none() || r[0].pos.is_none());
     // The simulated noise: drawn by the first solve (of `full`), restricted to their rows by the
     // re-solves.
-    let mut state = sampled.map(|(samples, seed)| {
+    let state = sampled.map(|(samples, seed)| {
         let reused = draws.take().filter(|d| d.samples == samples && d.seed == seed).and_then(|d| {
             let to_full = d.positions_of(sys, lin)?;
             Some((d, to_full))
@@ -1298,7 +1300,7 @@ fn all_stats(lin: &Linear, sys: &System, full: &System, full_csr: &Csr, measured
     let comps: &[usize] = if sys.dim == Dim::Two { &[0, 1, 5] } else { &[0, 1, 2, 3, 4, 5] };
     let mut cov: Vec<Option<DMatrix<f64>>> = vec![None; ng];
     let mut removed_cov: Vec<Option<DMatrix<f64>>> = vec![None; ng];
-    if let Some((mut noise, to_full, first)) = state.take() {
+    if let Some((mut noise, to_full, first)) = state {
         let samples = noise.samples;
         let own: Vec<Vec<usize>> = (0..ng).map(|g| rows[g].as_ref().filter(|_| !exact(g)).map_or_else(Vec::new, |r| r.iter().filter_map(|row| row.pos).collect())).collect();
         let covs = match sampled_covariances_downdated(lin, &own, &removed_own, &noise, &to_full, full) {
