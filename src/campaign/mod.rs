@@ -7,3 +7,4 @@ pub mod load;
 pub mod check;
 pub mod run;
 pub mod demo;
+pub mod digest;

@@ -35,6 +35,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
+use super::digest::{self, input_digest, FileHashes};
 use super::increment::{process_cached, process_solved, FitNoise, IncrementResult, VolumeSpec};
 use super::load::{expected_keys, load_increment_cached, LoadedIncrement};
 use super::manifest::{parse_ids, IncrementSpec, Manifest};
@@ -443,13 +444,25 @@ fn checkpoint_path(dir: &Path, id: i64) -> PathBuf {
 
 /// Processes one increment into its record; never fails: a failure is the record's status.
 pub fn process_increment(m: &Manifest, spec: &IncrementSpec, settings: &Settings) -> IncrementRecord {
-    process_increment_cached(m, spec, settings, &TableCache::disabled(), &FactorCache::new())
+    process_increment_cached(m, spec, settings, &TableCache::disabled(), &FactorCache::new(), &FileHashes::new())
 }
 
 /// [`process_increment`], reading the fabric tables through `cache` and taking the normal
 /// matrix's factor from `factors` where an earlier increment made it (a run's increments often
 /// share one fabric, and with the same stds one normal matrix: [`crate::solve::reuse`]).
-pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &Settings, cache: &TableCache, factors: &FactorCache) -> IncrementRecord {
+///
+/// The record's `input_digest` is taken before the inputs are read (with the hashes of `files`),
+/// so that a file changed during the run is caught by the next `--resume`, not recorded as read;
+/// it is empty if an input cannot be read (the increment then fails to load, and `--resume`
+/// computes failed increments again).
+pub fn process_increment_cached(m: &Manifest, spec: &IncrementSpec, settings: &Settings, cache: &TableCache, factors: &FactorCache, files: &FileHashes) -> IncrementRecord {
+    let digest = input_digest(m, spec, files).unwrap_or_default();
+    let mut rec = process_unhashed(m, spec, settings, cache, factors);
+    rec.input_digest = digest;
+    rec
+}
+
+fn process_unhashed(m: &Manifest, spec: &IncrementSpec, settings: &Settings, cache: &TableCache, factors: &FactorCache) -> IncrementRecord {
     let loaded = match load_increment_cached(m, spec, cache) {
         Ok(l) => l,
         Err(e) => return failed_record(spec, status::INPUT_ERROR, e.to_string()),
@@ -710,8 +723,12 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     let mut done: BTreeMap<i64, IncrementSource> = BTreeMap::new();
     let mut rows: Vec<RunRow> = Vec::new();
     let mut warnings: Vec<String> = Vec::new();
+    // The content hashes of the input files, shared by the resume check and the workers.
+    let files = FileHashes::new();
     if opts.resume {
         let wanted: BTreeSet<i64> = specs.iter().map(|s| s.id).collect();
+        let mut stale: BTreeMap<i64, String> = BTreeMap::new();
+        let mut kept_unchecked: Vec<String> = Vec::new();
         let mut sources: Vec<PathBuf> = Vec::new();
         if output.is_file() {
             sources.push(output.to_path_buf());
@@ -762,11 +779,26 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
                         }
                         Err(error) => return Err(RunError::Resume { error }),
                     };
+                    // Reused only if made from the same inputs; inputs that cannot be read now
+                    // (raw data archived elsewhere) keep the result, with a warning.
+                    let spec = specs.iter().find(|s| s.id == id).expect("a wanted increment");
+                    match input_digest(m, spec, &files) {
+                        Ok(now) => {
+                            if let Some(why) = digest::changes(&rec.input_digest, &now) {
+                                stale.insert(id, format!("increment {id} of {}: computed again: {why}", src.display()));
+                                continue;
+                            }
+                        }
+                        Err(e) => kept_unchecked.push(format!("increment {id} kept from {}, unchecked: {e}", src.display())),
+                    }
                     rows.push(RunRow::of_record(&rec, true));
                     done.insert(id, IncrementSource { id, path: src.clone(), position });
                 }
             }
         }
+        // A stale copy is not worth a warning where a current one was found after it.
+        warnings.extend(stale.into_iter().filter(|(id, _)| !done.contains_key(id)).map(|(_, w)| w));
+        warnings.extend(kept_unchecked);
     } else if dir.exists() {
         // Checkpoints of an earlier, interrupted run: not wanted without --resume.
         std::fs::remove_dir_all(&dir).map_err(|e| RunError::Io { path: dir.clone(), message: format!("cannot remove the stale checkpoints of an earlier run: {e}") })?;
@@ -797,7 +829,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
         let i = next.fetch_add(1, Ordering::SeqCst);
         let Some(spec) = todo.get(i) else { return };
         let step = || -> Result<(RunRow, IncrementRecord), RunError> {
-            let rec = process_increment_cached(m, spec, &settings, &cache, &factors);
+            let rec = process_increment_cached(m, spec, &settings, &cache, &factors, &files);
             let mut one = ResultsFile::from_increments(meta.clone(), dim, vec![rec])?;
             write_checkpoint(&checkpoint_path(&dir, spec.id), &one)?;
             let rec = one.increments.pop().expect("one increment");

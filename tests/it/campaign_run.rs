@@ -316,6 +316,83 @@ fn a_killed_run_leaves_no_results_file_and_resume_completes_it() {
     assert_eq!(std::fs::read(d.join("fresh.nc")).unwrap().len(), bytes.len() / 2, "left as it was");
 }
 
+/// The ids `--summary` lists as reused.
+fn reused_ids(summary: &Path) -> Vec<i64> {
+    let js: serde_json::Value = serde_json::from_slice(&std::fs::read(summary).unwrap()).unwrap();
+    js.as_array().unwrap().iter().filter(|r| r["reused"] == true).map(|r| r["id"].as_i64().unwrap()).collect()
+}
+
+#[test]
+fn resume_computes_again_exactly_the_increments_whose_inputs_changed() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    write_campaign(d, Dim::Three, 80, &loads(Dim::Three, 3), "");
+    let resume = |d: &Path| run(d, &["run", "campaign.toml", "-o", "results.nc", "--resume", "-q", "--summary", "s.json"]);
+    let o = run(d, &["run", "campaign.toml", "-o", "results.nc", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let first = read_results(&d.join("results.nc")).unwrap();
+    assert!(first.increments.iter().all(|r| r.input_digest.starts_with("grainforce-input-1 settings:")), "every increment records its inputs");
+    let digests: Vec<&str> = first.increments.iter().map(|r| r.input_digest.as_str()).collect();
+    assert_ne!(digests[0], digests[1], "increments with other stress files and loads differ");
+
+    // Nothing changed: everything reused, silently.
+    let o = resume(d);
+    assert!(o.status.success() && !text(&o).contains("warning"), "{}", text(&o));
+    assert_eq!(reused_ids(&d.join("s.json")), vec![0, 1, 2]);
+
+    // Increment 1's stress file re-processed, and a comment added to the manifest: only 1 is
+    // computed again, with a warning naming what changed, and the file is what a fresh run gives.
+    std::fs::copy(d.join("inc002/stress.csv"), d.join("inc001/stress.csv")).unwrap();
+    let mut m = std::fs::read_to_string(d.join("campaign.toml")).unwrap();
+    m.insert_str(0, "# re-processed increment 1\n");
+    std::fs::write(d.join("campaign.toml"), &m).unwrap();
+    let o = resume(d);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("warning: increment 1 of results.nc: computed again: its stress or strain input changed since it was computed"), "{}", text(&o));
+    assert_eq!(text(&o).matches("computed again").count(), 1, "{}", text(&o));
+    assert_eq!(reused_ids(&d.join("s.json")), vec![0, 2]);
+    let resumed = read_results(&d.join("results.nc")).unwrap();
+    assert!(!resumed.same_data(&first), "increment 1 has new forces");
+    let o = run(d, &["run", "campaign.toml", "-o", "fresh.nc", "-q"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(resumed.same_data(&read_results(&d.join("fresh.nc")).unwrap()), "resume gives what a fresh run on the new inputs gives");
+
+    // The campaign moved to another directory: contents, not paths, are compared.
+    let moved = tempfile::tempdir().unwrap();
+    let e = moved.path();
+    for sub in ["fabric", "inc000", "inc001", "inc002"] {
+        std::fs::create_dir_all(e.join(sub)).unwrap();
+        for f in std::fs::read_dir(d.join(sub)).unwrap() {
+            let f = f.unwrap().path();
+            std::fs::copy(&f, e.join(sub).join(f.file_name().unwrap())).unwrap();
+        }
+    }
+    for f in ["campaign.toml", "results.nc"] {
+        std::fs::copy(d.join(f), e.join(f)).unwrap();
+    }
+    let o = resume(e);
+    assert!(o.status.success() && !text(&o).contains("warning"), "{}", text(&o));
+    assert_eq!(reused_ids(&e.join("s.json")), vec![0, 1, 2]);
+
+    // A campaign-wide setting changed (a platen's area): every increment computed again.
+    let line = m.lines().find(|l| l.starts_with("area = ")).unwrap().to_string();
+    let area: f64 = line["area = ".len()..].parse().unwrap();
+    std::fs::write(d.join("campaign.toml"), m.replacen(&line, &format!("area = {:?}", area * 1.01), 1)).unwrap();
+    let o = resume(d);
+    assert!(o.status.success(), "{}", text(&o));
+    for id in 0..3 {
+        assert!(text(&o).contains(&format!("increment {id} of results.nc: computed again: the manifest's campaign-wide settings")), "{}", text(&o));
+    }
+    assert_eq!(reused_ids(&d.join("s.json")), Vec::<i64>::new());
+
+    // An input that cannot be read any more (archived): its result is kept, with a warning.
+    std::fs::remove_file(d.join("inc002/stress.csv")).unwrap();
+    let o = resume(d);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("warning: increment 2 kept from results.nc, unchecked: inc002/stress.csv: cannot read it to check it for changes"), "{}", text(&o));
+    assert_eq!(reused_ids(&d.join("s.json")), vec![0, 1, 2]);
+}
+
 #[test]
 fn a_full_disk_gives_an_error_and_leaves_no_partial_results_file() {
     let dir = tempfile::tempdir().unwrap();

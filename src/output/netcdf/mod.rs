@@ -569,6 +569,9 @@ pub struct IncrementRecord {
     pub status: i32,
     /// Why the increment failed, or warnings; empty when all went well.
     pub message: String,
+    /// What the increment was computed from (`input_digest`,
+    /// [`crate::campaign::digest::input_digest`]); empty where not recorded.
+    pub input_digest: String,
     /// Grains in the increment.
     pub n_grains: i64,
     /// Contacts in the increment.
@@ -609,6 +612,7 @@ impl IncrementRecord {
             applied_load: None,
             status: status::OK,
             message: String::new(),
+            input_digest: String::new(),
             n_grains: 0,
             n_contacts: 0,
             n_unknowns: 0,
@@ -924,6 +928,7 @@ impl IncrementRecord {
             && of_eq(self.applied_load, o.applied_load)
             && self.status == o.status
             && self.message == o.message
+            && self.input_digest == o.input_digest
             && (
                 self.n_grains,
                 self.n_contacts,

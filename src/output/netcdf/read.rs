@@ -569,6 +569,12 @@ impl Reader<'_> {
         let applied: Vec<f64> = self.values_in("applied_load", &i1, r())?;
         let status: Vec<i32> = self.values_in("status", &i1, r())?;
         let messages = self.strings_in("status_message", "increment", r())?;
+        // Files written before the digest was recorded have none: empty, "not recorded".
+        let digests = if self.file.variable("input_digest").is_some() {
+            self.strings_in("input_digest", "increment", r())?
+        } else {
+            vec![String::new(); inc.len()]
+        };
         let counts: Vec<Vec<i64>> = [
             "n_grains",
             "n_contacts",
@@ -648,6 +654,7 @@ impl Reader<'_> {
             rec.applied_load = opt(applied[q]);
             rec.status = status[q];
             rec.message = messages[q].clone();
+            rec.input_digest = digests[q].clone();
             rec.n_grains = counts[0][q];
             rec.n_contacts = counts[1][q];
             rec.n_unknowns = counts[2][q];

@@ -38,6 +38,7 @@ pub(crate) const BUILTIN_NAMES: &[&str] = &[
     "applied_load",
     "status",
     "status_message",
+    "input_digest",
     "n_grains",
     "n_contacts",
     "n_unknowns",
@@ -789,6 +790,14 @@ impl Writer<'_> {
                 "why the increment failed, or warnings; empty when all went well",
             ),
         )?;
+        self.def_strings(
+            "input_digest",
+            "increment",
+            attrs(
+                "1",
+                "hashes of what the increment was computed from (settings, fabric, stress, entry), which run --resume compares; empty where not recorded",
+            ),
+        )?;
         for (name, long_name) in COUNTS {
             self.def::<i64>(name, &inc, attrs("1", long_name), None)?;
         }
@@ -954,6 +963,7 @@ impl Writer<'_> {
         )?;
         self.put_at("status", k, &[], &[inc.status])?;
         self.put_strings("status_message", k..k + 1, std::slice::from_ref(&inc.message))?;
+        self.put_strings("input_digest", k..k + 1, std::slice::from_ref(&inc.input_digest))?;
         let counts = [
             inc.n_grains,
             inc.n_contacts,
