@@ -24,6 +24,7 @@ pub mod diagnostics;
 pub mod error;
 pub mod fabric;
 pub mod output;
+pub mod probe;
 pub mod solve;
 pub mod strain;
 pub mod synth;

@@ -78,6 +78,22 @@ pub enum Command {
     /// file that crashes or hangs the netCDF library fails here, in a child process.
     #[command(name = "probe-netcdf", hide = true)]
     ProbeNetcdf(ProbeArgs),
+    /// Internal: read an HDF5 label volume whole in this process and exit 0, or 2 with the error.
+    /// The fabric extraction runs it on every HDF5 volume before opening it, so that a damaged
+    /// file that crashes or hangs libhdf5 fails here, in a child process.
+    #[command(name = "probe-labels", hide = true)]
+    ProbeLabels(ProbeLabelsArgs),
+}
+
+/// `grainforce probe-labels` (internal).
+#[derive(Debug, clap::Args)]
+pub struct ProbeLabelsArgs {
+    /// The dataset of the labels.
+    #[arg(long, value_name = "NAME")]
+    pub dataset: String,
+    /// The HDF5 file.
+    #[arg(value_name = "FILE")]
+    pub file: PathBuf,
 }
 
 /// `grainforce probe-netcdf` (internal).
@@ -766,7 +782,7 @@ pub struct ReportArgs {
 /// since a damaged one may crash or hang the C library (`output::netcdf::guard`). Without the
 /// executable's path, no probe.
 pub fn enable_netcdf_probe(args: &Args) {
-    if !matches!(args.command, Command::ProbeNetcdf(_)) {
+    if !matches!(args.command, Command::ProbeNetcdf(_) | Command::ProbeLabels(_)) {
         if let Ok(exe) = std::env::current_exe() {
             crate::output::netcdf::enable_probe(exe);
         }
@@ -791,6 +807,7 @@ pub fn run(args: Args) -> i32 {
         Command::Report(a) => report::run(a),
         Command::ExportSystem(a) => export::run(a),
         Command::ProbeNetcdf(a) => crate::output::netcdf::probe_file(&a.file).map(|()| EXIT_OK).map_err(CliError::usage),
+        Command::ProbeLabels(a) => crate::fabric::volume::source::read_h5_through(&a.file, &a.dataset).map(|()| EXIT_OK).map_err(CliError::usage),
     };
     match result {
         Ok(code) => code,

@@ -342,6 +342,7 @@ pub fn extract_fabric(path: &Path, params: &VolumeParams, progress: &dyn Fn(usiz
             let name = params.dataset.as_deref().ok_or_else(|| {
                 InputError::new(InputErrorKind::Format, path, "an HDF5 file: give the path of the label dataset inside it with --dataset (e.g. /labels)")
             })?;
+            source::guard_h5(path, name)?;
             let (ds, shape, td, ty) = source::probe_h5(path, name)?;
             match ty {
                 LabelType::U8 => run(&mut H5Reader::<u8>::new(path, name, ds, shape, td), params, progress),

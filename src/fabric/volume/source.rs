@@ -383,6 +383,54 @@ pub fn missing_filter(ds: &hdf5::Dataset) -> Option<String> {
     ))
 }
 
+/// The hidden subcommand whose child reads an HDF5 label volume whole ([`read_h5_through`]).
+pub const PROBE_LABELS_SUBCOMMAND: &str = "probe-labels";
+
+/// Checks, in a child process (`grainforce probe-labels --dataset NAME FILE`, where probing is
+/// enabled: [`crate::probe`]), that reading dataset `name` of the HDF5 volume `path` neither
+/// crashes nor hangs libhdf5, which a damaged file can make it do (docs/robustness.md: 3
+/// segfaults in 300 byte-damaged label files). An error the child met cleanly is left to the
+/// reader here, which meets it too and says where.
+pub fn guard_h5(path: &Path, name: &str) -> Result<(), InputError> {
+    use crate::probe::{ChildEnd, PROBE_TIMEOUT_ENV};
+    let damaged = |d: String| InputError::new(InputErrorKind::Format, path, format!("damaged file: {d}; restore it from a copy, or export the labels again")).in_column(name);
+    match crate::probe::run_child(&[PROBE_LABELS_SUBCOMMAND.into(), "--dataset".into(), name.into()], path) {
+        None | Some(ChildEnd::Sound) | Some(ChildEnd::Failed(Some(2), _)) => Ok(()),
+        Some(ChildEnd::Signal(sig)) => Err(damaged(format!("the HDF5 library crashed reading it, {}", ChildEnd::signal_name(sig)))),
+        Some(ChildEnd::TimedOut(t)) => Err(damaged(format!(
+            "the HDF5 library did not finish reading it in {:.1} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
+            t.as_secs_f64()
+        ))),
+        Some(ChildEnd::Failed(code, stderr)) => {
+            let line = crate::probe::error_line(&stderr);
+            Err(damaged(format!(
+                "the check of it in a child process failed (exit {}){}",
+                code.map_or("?".to_string(), |c| c.to_string()),
+                if line.is_empty() { String::new() } else { format!(": {line}") }
+            )))
+        }
+    }
+}
+
+/// What the child of [`guard_h5`] does: opens dataset `name` of `path` as the extraction does
+/// ([`probe_h5`]) and reads every z-slice once, discarding it (memory: one slab, ≈ 64 MB).
+///
+/// What it cannot catch: a damaged chunk that makes libhdf5 write past its buffer without
+/// crashing the child (1 such file in 600 byte-damaged ones crashed the extraction, whose memory
+/// is laid out otherwise, and not this read, once or twice over).
+pub fn read_h5_through(path: &Path, name: &str) -> Result<(), InputError> {
+    fn all<T: Label + hdf5::H5Type>(mut r: H5Reader<T>) -> Result<(), InputError> {
+        while r.next_slice()?.is_some() {}
+        Ok(())
+    }
+    let (ds, shape, td, ty) = probe_h5(path, name)?;
+    match ty {
+        LabelType::U8 => all(H5Reader::<u8>::new(path, name, ds, shape, td)),
+        LabelType::U16 => all(H5Reader::<u16>::new(path, name, ds, shape, td)),
+        LabelType::U32 => all(H5Reader::<u32>::new(path, name, ds, shape, td)),
+    }
+}
+
 /// Opens dataset `name` of the HDF5 file `path`; returns it, its shape `[nz, ny, nx]`, stored type
 /// and the label type to read it as.
 pub fn probe_h5(path: &Path, name: &str) -> Result<(hdf5::Dataset, [usize; 3], hdf5::types::TypeDescriptor, LabelType), InputError> {
@@ -409,6 +457,16 @@ pub fn probe_h5(path: &Path, name: &str) -> Result<(hdf5::Dataset, [usize; 3], h
             InputErrorKind::Format,
             path,
             format!("dataset has {} dimensions {:?}: a label volume has 3, ordered (z, y, x)", sh.len(), sh),
+        )
+        .in_column(name));
+    }
+    // A damaged header can give any shape; a buffer is sized from it, so an absurd one must be
+    // an error here, not an allocation failure (an abort) in the reader.
+    if sh.iter().any(|&n| n as u64 >= (1 << 31)) || (sh[1] as u64).saturating_mul(sh[2] as u64) > (1 << 32) {
+        return Err(InputError::new(
+            InputErrorKind::Format,
+            path,
+            format!("dataset shape (z, y, x) = {sh:?} is not a label volume's (an axis of 2³¹ voxels or more, or a z-slice of more than 2³² voxels): a damaged file? restore it from a copy, or export the labels again"),
         )
         .in_column(name));
     }

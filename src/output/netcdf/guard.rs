@@ -23,13 +23,9 @@
 //! open each file many times, one increment at a time.
 
 use std::cell::Cell;
-use std::collections::HashMap;
-use std::io::Read;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::sync::{Mutex, Once, OnceLock};
-use std::time::{Duration, Instant, SystemTime};
+use std::sync::Once;
 
 use ::netcdf::types::NcVariableType;
 
@@ -38,17 +34,7 @@ use super::{NcStr, NetcdfError};
 /// The hidden subcommand that runs [`probe_file`] in the child.
 pub const PROBE_SUBCOMMAND: &str = "probe-netcdf";
 
-/// The environment variable that overrides [`PROBE_BASE_TIMEOUT`], in seconds (tests use a short
-/// one; a slow file system may need a longer one).
-pub const PROBE_TIMEOUT_ENV: &str = "GRAINFORCE_PROBE_TIMEOUT";
-
-/// The probe's timeout for an empty file; it adds one second per [`PROBE_BYTES_PER_SECOND`]. The
-/// probe of a valid 8 MB results file takes 0.04 s (docs/robustness.md): the timeout is far
-/// beyond what a sound file needs, and a hang costs that long before it is reported.
-pub const PROBE_BASE_TIMEOUT: Duration = Duration::from_secs(10);
-
-/// The slowest read rate the probe's timeout allows for, bytes per second.
-pub const PROBE_BYTES_PER_SECOND: u64 = 5_000_000;
+pub use crate::probe::{probe_timeout, PROBE_TIMEOUT_ENV};
 
 thread_local! {
     /// Depth of [`contained`] calls on this thread: the panic hook is silent inside one.
@@ -95,156 +81,47 @@ pub(crate) fn contained<T>(path: &Path, f: impl FnOnce() -> Result<T, NetcdfErro
     }
 }
 
-/// The executable the probe re-invokes; unset: no probe.
-static PROBE_EXE: OnceLock<PathBuf> = OnceLock::new();
-
-/// Files probed (or written by this process) and found sound: path → (size, modification time).
-fn sound() -> &'static Mutex<HashMap<PathBuf, (u64, SystemTime)>> {
-    static SOUND: OnceLock<Mutex<HashMap<PathBuf, (u64, SystemTime)>>> = OnceLock::new();
-    SOUND.get_or_init(|| Mutex::new(HashMap::new()))
-}
-
-fn stamp(path: &Path) -> Option<(u64, SystemTime)> {
-    let m = std::fs::metadata(path).ok()?;
-    Some((m.len(), m.modified().ok()?))
-}
-
 /// Probe every results file in a child process, `exe probe-netcdf FILE`, before reading it in
-/// this one. The command line calls this with `std::env::current_exe()`; `exe` must be a
-/// `grainforce` binary.
+/// this one (and every HDF5 label volume, `exe probe-labels`: [`crate::probe`]). The command line
+/// calls this with `std::env::current_exe()`; `exe` must be a `grainforce` binary.
 pub fn enable_probe(exe: PathBuf) {
-    let _ = PROBE_EXE.set(exe);
+    crate::probe::enable(exe);
 }
 
 /// Records `path`, just written by this process, as sound: the readers do not probe it.
 pub(crate) fn trust(path: &Path) {
-    if PROBE_EXE.get().is_none() {
-        return;
-    }
-    if let Some(s) = stamp(path) {
-        sound().lock().unwrap_or_else(|p| p.into_inner()).insert(path.to_path_buf(), s);
-    }
-}
-
-/// The probe's timeout for a file of `bytes`: [`PROBE_BASE_TIMEOUT`] (or the environment's
-/// [`PROBE_TIMEOUT_ENV`]) plus one second per [`PROBE_BYTES_PER_SECOND`].
-pub fn probe_timeout(bytes: u64) -> Duration {
-    let base = std::env::var(PROBE_TIMEOUT_ENV)
-        .ok()
-        .and_then(|s| s.trim().parse::<f64>().ok())
-        .filter(|s| !s.is_nan() && *s > 0.0)
-        .map_or(PROBE_BASE_TIMEOUT, |s| Duration::try_from_secs_f64(s).unwrap_or(Duration::MAX));
-    base.saturating_add(Duration::from_secs_f64(bytes as f64 / PROBE_BYTES_PER_SECOND as f64))
+    crate::probe::trust(path);
 }
 
 /// Checks, in a child process, that reading `path` neither crashes nor hangs the netCDF stack
 /// (where [`enable_probe`] was called; otherwise does nothing). A file that does not exist, or
 /// whose child cannot be started, is left to the reader's own error.
 pub(crate) fn probe(path: &Path) -> Result<(), NetcdfError> {
-    let Some(exe) = PROBE_EXE.get() else {
-        return Ok(());
-    };
-    let Some(s) = stamp(path) else {
-        return Ok(());
-    };
-    if sound().lock().unwrap_or_else(|p| p.into_inner()).get(path) == Some(&s) {
-        return Ok(());
-    }
+    use crate::probe::ChildEnd;
     let damaged = |detail: String| NetcdfError::Damaged { path: path.to_path_buf(), detail };
-    let Ok(mut child) = Command::new(exe)
-        .arg(PROBE_SUBCOMMAND)
-        .arg("--") // a file named `-x.nc` is not an option
-        .arg(path)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-    else {
-        return Ok(());
-    };
-    // Read stderr to its end while waiting (a child blocked on a full pipe would look like a
-    // hang), keeping its last 64 KiB: the error is the last line.
-    let mut pipe = child.stderr.take();
-    let reader = std::thread::spawn(move || {
-        const KEEP: usize = 64 * 1024;
-        let mut kept: Vec<u8> = Vec::new();
-        if let Some(p) = pipe.as_mut() {
-            let mut buf = [0u8; 8192];
-            while let Ok(n) = p.read(&mut buf) {
-                if n == 0 {
-                    break;
-                }
-                kept.extend_from_slice(&buf[..n]);
-                if kept.len() > 2 * KEEP {
-                    kept.drain(..kept.len() - KEEP);
-                }
-            }
+    let (code, stderr) = match crate::probe::run_child(&[PROBE_SUBCOMMAND.into()], path) {
+        None | Some(ChildEnd::Sound) => return Ok(()),
+        Some(ChildEnd::TimedOut(timeout)) => {
+            return Err(damaged(format!(
+                "the netCDF library did not finish reading it in {:.1} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
+                timeout.as_secs_f64()
+            )))
         }
-        String::from_utf8_lossy(&kept).into_owned()
-    });
-    let timeout = probe_timeout(s.0);
-    let t0 = Instant::now();
-    let mut pause = Duration::from_millis(1);
-    let status = loop {
-        match child.try_wait() {
-            Ok(Some(st)) => break Some(st),
-            Ok(None) if t0.elapsed() >= timeout => {
-                let _ = child.kill();
-                let _ = child.wait();
-                break None;
-            }
-            Ok(None) => {
-                std::thread::sleep(pause);
-                pause = (pause * 2).min(Duration::from_millis(20));
-            }
-            Err(_) => {
-                let _ = child.kill();
-                let _ = child.wait();
-                return Ok(());
-            }
+        Some(ChildEnd::Signal(sig)) => {
+            return Err(damaged(format!("the netCDF/HDF5 library crashed reading it, {}", ChildEnd::signal_name(sig))))
         }
+        Some(ChildEnd::Failed(code, stderr)) => (code, stderr),
     };
-    let stderr = reader.join().unwrap_or_default();
-    let Some(status) = status else {
-        return Err(damaged(format!(
-            "the netCDF library did not finish reading it in {:.1} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
-            timeout.as_secs_f64()
-        )));
-    };
-    if status.success() {
-        sound().lock().unwrap_or_else(|p| p.into_inner()).insert(path.to_path_buf(), s);
-        return Ok(());
-    }
-    #[cfg(unix)]
-    {
-        use std::os::unix::process::ExitStatusExt;
-        if let Some(sig) = status.signal() {
-            let name = match sig {
-                11 => " (SIGSEGV)",
-                7 => " (SIGBUS)",
-                6 => " (SIGABRT)",
-                9 => " (SIGKILL: out of memory?)",
-                _ => "",
-            };
-            return Err(damaged(format!("the netCDF/HDF5 library crashed reading it, signal {sig}{name}")));
-        }
-    }
     // The child's own error (it names the file), e.g. not netCDF at all, or an error the library
     // returned: the file is not read here, since the child stopped there and did not look further.
-    let message = stderr
-        .lines()
-        .rev()
-        .find_map(|l| l.strip_prefix("error: "))
-        .or_else(|| stderr.lines().rev().find(|l| !l.trim().is_empty()))
-        .unwrap_or("")
-        .trim();
+    let message = crate::probe::error_line(&stderr);
     // The child's own finding that the file is damaged (a contained panic) is that error here.
     let prefix = format!("{}: damaged file: ", path.display());
     if let Some(rest) = message.strip_prefix(&prefix) {
         let detail = rest.split("; restore it from a copy").next().unwrap_or(rest);
         return Err(damaged(detail.to_string()));
     }
-    match status.code() {
+    match code {
         Some(2) if !message.is_empty() => Err(NetcdfError::Probe { path: path.to_path_buf(), message: message.to_string() }),
         code => Err(damaged(format!(
             "the check of it in a child process failed (exit {}){}",
@@ -263,7 +140,7 @@ pub(crate) fn probe_files(paths: &[&Path]) -> Result<(), NetcdfError> {
 /// [`probe`] of each of `paths`, several at a time; the outcome of each, in the order of `paths`.
 pub fn probe_each(paths: &[&Path]) -> Vec<Result<(), NetcdfError>> {
     use rayon::prelude::*;
-    if PROBE_EXE.get().is_none() {
+    if !crate::probe::enabled() {
         return paths.iter().map(|_| Ok(())).collect();
     }
     paths.par_iter().map(|p| probe(p)).collect()
