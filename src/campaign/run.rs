@@ -438,6 +438,21 @@ pub fn checkpoint_dir(output: &Path) -> PathBuf {
     output.with_file_name(name)
 }
 
+/// Sorted ids as ranges: `0–3, 7, 9–10`.
+fn id_ranges(ids: &[i64]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < ids.len() {
+        let mut j = i;
+        while j + 1 < ids.len() && ids[j + 1] == ids[j] + 1 {
+            j += 1;
+        }
+        out.push(if j > i { format!("{}–{}", ids[i], ids[j]) } else { ids[i].to_string() });
+        i = j + 1;
+    }
+    out.join(", ")
+}
+
 fn checkpoint_path(dir: &Path, id: i64) -> PathBuf {
     dir.join(format!("increment_{id}.nc"))
 }
@@ -727,7 +742,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
     let files = FileHashes::new();
     if opts.resume {
         let wanted: BTreeSet<i64> = specs.iter().map(|s| s.id).collect();
-        let mut stale: BTreeMap<i64, String> = BTreeMap::new();
+        let mut stale: BTreeMap<i64, (PathBuf, String)> = BTreeMap::new();
         let mut kept_unchecked: Vec<String> = Vec::new();
         let mut sources: Vec<PathBuf> = Vec::new();
         if output.is_file() {
@@ -785,7 +800,7 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
                     match input_digest(m, spec, &files) {
                         Ok(now) => {
                             if let Some(why) = digest::changes(&rec.input_digest, &now) {
-                                stale.insert(id, format!("increment {id} of {}: computed again: {why}", src.display()));
+                                stale.insert(id, (src.clone(), why));
                                 continue;
                             }
                         }
@@ -796,8 +811,16 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
                 }
             }
         }
-        // A stale copy is not worth a warning where a current one was found after it.
-        warnings.extend(stale.into_iter().filter(|(id, _)| !done.contains_key(id)).map(|(_, w)| w));
+        // A stale copy is not worth a warning where a current one was found after it. One line
+        // per file and reason (an output of an earlier grainforce: every increment, one line).
+        let mut grouped: BTreeMap<(PathBuf, String), Vec<i64>> = BTreeMap::new();
+        for (id, key) in stale.into_iter().filter(|(id, _)| !done.contains_key(id)) {
+            grouped.entry(key).or_default().push(id);
+        }
+        for ((src, why), ids) in grouped {
+            let which = if ids.len() == 1 { format!("increment {}", ids[0]) } else { format!("increments {}", id_ranges(&ids)) };
+            warnings.push(format!("{which} of {}: computed again: {why}", src.display()));
+        }
         warnings.extend(kept_unchecked);
     } else if dir.exists() {
         // Checkpoints of an earlier, interrupted run: not wanted without --resume.
@@ -1029,6 +1052,13 @@ fn check_compatible(path: &Path, file_meta: &ResultsMeta, file_dim: usize, meta:
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn id_ranges_join_consecutive_ids() {
+        assert_eq!(id_ranges(&[0, 1, 2, 3, 7, 9, 10]), "0–3, 7, 9–10");
+        assert_eq!(id_ranges(&[5]), "5");
+        assert_eq!(id_ranges(&[-2, -1, 4]), "-2–-1, 4");
+    }
 
     /// schemas/results.cdl lists the extra variables `grainforce run` declares, in their order,
     /// with their units and long names, and docs/results-file.md names each.

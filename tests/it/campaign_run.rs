@@ -380,9 +380,8 @@ fn resume_computes_again_exactly_the_increments_whose_inputs_changed() {
     std::fs::write(d.join("campaign.toml"), m.replacen(&line, &format!("area = {:?}", area * 1.01), 1)).unwrap();
     let o = resume(d);
     assert!(o.status.success(), "{}", text(&o));
-    for id in 0..3 {
-        assert!(text(&o).contains(&format!("increment {id} of results.nc: computed again: the manifest's campaign-wide settings")), "{}", text(&o));
-    }
+    assert!(text(&o).contains("warning: increments 0–2 of results.nc: computed again: the manifest's campaign-wide settings"), "{}", text(&o));
+    assert_eq!(text(&o).matches("computed again").count(), 1, "one line for the three: {}", text(&o));
     assert_eq!(reused_ids(&d.join("s.json")), Vec::<i64>::new());
 
     // An input that cannot be read any more (archived): its result is kept, with a warning.
