@@ -7,8 +7,9 @@
 //!
 //! This module is what the probes share: the executable ([`enable`]), the files found sound (by
 //! path, size and modification time: a file is probed once per process), the timeout, and running
-//! the child ([`run_child`]). [`crate::output::netcdf`] probes results files with it,
-//! [`crate::fabric::volume`] HDF5 label volumes.
+//! the child ([`run_child`], [`check_input`]). [`crate::output::netcdf`] probes results files
+//! with it, [`crate::fabric::volume`] HDF5 label volumes, and the readers of HDF5 tables and
+//! ImageD11 grain files their files ([`PROBE_HDF5_SUBCOMMAND`], [`read_hdf5_through`]).
 
 use std::collections::HashMap;
 use std::ffi::OsString;
@@ -194,4 +195,75 @@ pub fn error_line(stderr: &str) -> &str {
         .or_else(|| stderr.lines().rev().find(|l| !l.trim().is_empty()))
         .unwrap_or("")
         .trim()
+}
+
+/// The hidden subcommand whose child reads an HDF5 input file whole ([`read_hdf5_through`]).
+pub const PROBE_HDF5_SUBCOMMAND: &str = "probe-hdf5";
+
+/// For an input file: runs the child `exe <args…> -- path` ([`run_child`]) and says whether the
+/// file is damaged: `Err(detail)` if the child was killed by a signal, was still reading at the
+/// timeout, or failed otherwise than with a clean error (exit 2, which the reader in this process
+/// meets too, and reports with its place).
+pub fn check_input(args: &[OsString], path: &Path) -> Result<(), String> {
+    match run_child(args, path) {
+        None | Some(ChildEnd::Sound) | Some(ChildEnd::Failed(Some(2), _)) => Ok(()),
+        Some(ChildEnd::Signal(sig)) => Err(format!("the HDF5 library crashed reading it, {}", ChildEnd::signal_name(sig))),
+        Some(ChildEnd::TimedOut(t)) => Err(format!(
+            "the HDF5 library did not finish reading it in {:.1} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
+            t.as_secs_f64()
+        )),
+        Some(ChildEnd::Failed(code, stderr)) => {
+            let line = error_line(&stderr);
+            Err(format!(
+                "the check of it in a child process failed (exit {}){}",
+                code.map_or("?".to_string(), |c| c.to_string()),
+                if line.is_empty() { String::new() } else { format!(": {line}") }
+            ))
+        }
+    }
+}
+
+/// [`check_input`] of an HDF5 tables or grain file by [`read_hdf5_through`] in the child, as an
+/// [`crate::error::InputError`] naming the file.
+pub fn check_hdf5_input(path: &Path) -> Result<(), crate::error::InputError> {
+    check_input(&[PROBE_HDF5_SUBCOMMAND.into()], path).map_err(|d| {
+        crate::error::InputError::new(crate::error::InputErrorKind::Format, path, format!("damaged file: {d}; restore it from a copy, or write it again"))
+    })
+}
+
+/// What the child of [`check_hdf5_input`] does: opens `path` with libhdf5 and reads every group,
+/// every attribute and every dataset whole (as numbers, or as variable-length strings), as the
+/// readers of HDF5 tables (`fabric::h5tables`) and ImageD11 grain files do. The library's error
+/// returns are ignored (the readers report them): only a crash or a hang matters here. Not for
+/// label volumes, which are read by z-slabs ([`crate::fabric::volume::source::read_h5_through`]).
+pub fn read_hdf5_through(path: &Path) -> Result<(), crate::error::InputError> {
+    use hdf5_metno as hdf5;
+    use hdf5::types::{VarLenAscii, VarLenUnicode};
+    fn attrs(loc: &hdf5::Location) {
+        for name in loc.attr_names().unwrap_or_default() {
+            if let Ok(a) = loc.attr(&name) {
+                let _ = a.read_raw::<f64>().is_ok() || a.read_raw::<i64>().is_ok() || a.read_raw::<VarLenUnicode>().is_ok() || a.read_raw::<VarLenAscii>().is_ok();
+            }
+        }
+    }
+    fn walk(g: &hdf5::Group, depth: usize) {
+        attrs(g);
+        if depth > 32 {
+            return;
+        }
+        for m in g.member_names().unwrap_or_default() {
+            if let Ok(sub) = g.group(&m) {
+                walk(&sub, depth + 1);
+            } else if let Ok(ds) = g.dataset(&m) {
+                attrs(&ds);
+                let _ = crate::fabric::volume::source::missing_filter(&ds);
+                let _ = ds.shape();
+                let _ = ds.dtype().and_then(|t| t.to_descriptor());
+                let _ = ds.read_raw::<f64>().is_ok() || ds.read_raw::<i64>().is_ok() || ds.read_raw::<VarLenUnicode>().is_ok() || ds.read_raw::<VarLenAscii>().is_ok();
+            }
+        }
+    }
+    let file = hdf5::File::open(path).map_err(|e| crate::error::InputError::new(crate::error::InputErrorKind::Io, path, format!("cannot open as HDF5: {e}")))?;
+    walk(&file, 0);
+    Ok(())
 }

@@ -83,6 +83,10 @@ pub enum Command {
     /// file that crashes or hangs libhdf5 fails here, in a child process.
     #[command(name = "probe-labels", hide = true)]
     ProbeLabels(ProbeLabelsArgs),
+    /// Internal: read an HDF5 tables or grain file whole in this process and exit 0 (or 2 if it
+    /// cannot be opened). The readers run it on every such file before opening it.
+    #[command(name = "probe-hdf5", hide = true)]
+    ProbeHdf5(ProbeArgs),
 }
 
 /// `grainforce probe-labels` (internal).
@@ -96,10 +100,14 @@ pub struct ProbeLabelsArgs {
     pub file: PathBuf,
 }
 
-/// `grainforce probe-netcdf` (internal).
+/// Set (to anything but the empty string), the `grainforce` executable reads netCDF and HDF5
+/// files in its own process only, without the child-process probe (docs/robustness.md).
+pub const NO_PROBE_ENV: &str = "GRAINFORCE_NO_PROBE";
+
+/// `grainforce probe-netcdf` and `probe-hdf5` (internal).
 #[derive(Debug, clap::Args)]
 pub struct ProbeArgs {
-    /// The netCDF file.
+    /// The netCDF (or HDF5) file.
     #[arg(value_name = "FILE")]
     pub file: PathBuf,
 }
@@ -778,11 +786,15 @@ pub struct ReportArgs {
 }
 
 /// Before [`run`] in the `grainforce` executable (only there: the probe re-invokes the running
-/// executable as `grainforce probe-netcdf`): every netCDF file is first read by a child process,
-/// since a damaged one may crash or hang the C library (`output::netcdf::guard`). Without the
-/// executable's path, no probe.
+/// executable as `grainforce probe-netcdf`, `probe-labels` or `probe-hdf5`): every netCDF and
+/// HDF5 file is first read by a child process, since a damaged one may crash or hang the C
+/// library ([`crate::probe`]). Without the executable's path, or with the environment variable
+/// [`NO_PROBE_ENV`] set (tests that show what an unguarded read does), no probe.
 pub fn enable_netcdf_probe(args: &Args) {
-    if !matches!(args.command, Command::ProbeNetcdf(_) | Command::ProbeLabels(_)) {
+    if std::env::var_os(NO_PROBE_ENV).is_some_and(|v| !v.is_empty()) {
+        return;
+    }
+    if !matches!(args.command, Command::ProbeNetcdf(_) | Command::ProbeLabels(_) | Command::ProbeHdf5(_)) {
         if let Ok(exe) = std::env::current_exe() {
             crate::output::netcdf::enable_probe(exe);
         }
@@ -808,6 +820,7 @@ pub fn run(args: Args) -> i32 {
         Command::ExportSystem(a) => export::run(a),
         Command::ProbeNetcdf(a) => crate::output::netcdf::probe_file(&a.file).map(|()| EXIT_OK).map_err(CliError::usage),
         Command::ProbeLabels(a) => crate::fabric::volume::source::read_h5_through(&a.file, &a.dataset).map(|()| EXIT_OK).map_err(CliError::usage),
+        Command::ProbeHdf5(a) => crate::probe::read_hdf5_through(&a.file).map(|()| EXIT_OK).map_err(CliError::usage),
     };
     match result {
         Ok(code) => code,

@@ -66,6 +66,8 @@ fn open(path: &Path) -> Result<File, InputError> {
     if !path.exists() {
         return Err(InputError::new(InputErrorKind::Io, path, "cannot read: no such file"));
     }
+    // A damaged file can crash or hang libhdf5: read it in a child process first.
+    crate::probe::check_hdf5_input(path)?;
     File::open(path).map_err(|e| InputError::new(InputErrorKind::Io, path, format!("cannot open as HDF5: {e}")))
 }
 

@@ -241,6 +241,8 @@ fn make_grain(
 pub fn read_imaged11_h5(path: &Path, options: &ReadOptions) -> Result<Vec<DiffractionGrain>, InputError> {
     let cell = need_cell(path, options)?;
     let h5err = |ds: &str, msg: String| InputError::new(InputErrorKind::Format, path, msg).in_column(ds);
+    // A damaged file can crash or hang libhdf5: read it in a child process first.
+    crate::probe::check_hdf5_input(path)?;
     let file = hdf5_metno::File::open(path).map_err(|e| InputError::new(InputErrorKind::Io, path, format!("cannot open as HDF5: {e}")))?;
     let group = file
         .group("grains")

@@ -392,24 +392,9 @@ pub const PROBE_LABELS_SUBCOMMAND: &str = "probe-labels";
 /// segfaults in 300 byte-damaged label files). An error the child met cleanly is left to the
 /// reader here, which meets it too and says where.
 pub fn guard_h5(path: &Path, name: &str) -> Result<(), InputError> {
-    use crate::probe::{ChildEnd, PROBE_TIMEOUT_ENV};
-    let damaged = |d: String| InputError::new(InputErrorKind::Format, path, format!("damaged file: {d}; restore it from a copy, or export the labels again")).in_column(name);
-    match crate::probe::run_child(&[PROBE_LABELS_SUBCOMMAND.into(), "--dataset".into(), name.into()], path) {
-        None | Some(ChildEnd::Sound) | Some(ChildEnd::Failed(Some(2), _)) => Ok(()),
-        Some(ChildEnd::Signal(sig)) => Err(damaged(format!("the HDF5 library crashed reading it, {}", ChildEnd::signal_name(sig)))),
-        Some(ChildEnd::TimedOut(t)) => Err(damaged(format!(
-            "the HDF5 library did not finish reading it in {:.1} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
-            t.as_secs_f64()
-        ))),
-        Some(ChildEnd::Failed(code, stderr)) => {
-            let line = crate::probe::error_line(&stderr);
-            Err(damaged(format!(
-                "the check of it in a child process failed (exit {}){}",
-                code.map_or("?".to_string(), |c| c.to_string()),
-                if line.is_empty() { String::new() } else { format!(": {line}") }
-            )))
-        }
-    }
+    crate::probe::check_input(&[PROBE_LABELS_SUBCOMMAND.into(), "--dataset".into(), name.into()], path).map_err(|d| {
+        InputError::new(InputErrorKind::Format, path, format!("damaged file: {d}; restore it from a copy, or export the labels again")).in_column(name)
+    })
 }
 
 /// What the child of [`guard_h5`] does: opens dataset `name` of `path` as the extraction does
