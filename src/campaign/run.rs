@@ -744,6 +744,12 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
         let wanted: BTreeSet<i64> = specs.iter().map(|s| s.id).collect();
         let mut stale: BTreeMap<i64, (PathBuf, String)> = BTreeMap::new();
         let mut kept_unchecked: Vec<String> = Vec::new();
+        // The wanted increments' inputs hashed now, several files at a time (the workers then
+        // find the hashes of the increments they compute in `files`).
+        let digests: BTreeMap<i64, Result<String, digest::DigestError>> = {
+            use rayon::prelude::*;
+            specs.par_iter().map(|s| (s.id, input_digest(m, s, &files))).collect()
+        };
         let mut sources: Vec<PathBuf> = Vec::new();
         if output.is_file() {
             sources.push(output.to_path_buf());
@@ -796,10 +802,9 @@ pub fn run_campaign(m: &Manifest, opts: &RunOptions, output: &Path, progress: &d
                     };
                     // Reused only if made from the same inputs; inputs that cannot be read now
                     // (raw data archived elsewhere) keep the result, with a warning.
-                    let spec = specs.iter().find(|s| s.id == id).expect("a wanted increment");
-                    match input_digest(m, spec, &files) {
+                    match &digests[&id] {
                         Ok(now) => {
-                            if let Some(why) = digest::changes(&rec.input_digest, &now) {
+                            if let Some(why) = digest::changes(&rec.input_digest, now) {
                                 stale.insert(id, (src.clone(), why));
                                 continue;
                             }
