@@ -12,10 +12,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
+/// Byte edits of a file: (offset, new byte).
+type Edits = &'static [(usize, u8)];
+
 /// Name, (offset, new byte) edits of `labels.h5`, and what the error must say. Read in-process,
 /// the first makes the reader allocate from a damaged shape (8e18 bytes: an abort), the second
 /// makes it abort on a damaged chunk size, and the third makes libhdf5 read for 20 s or more.
-const DAMAGED: [(&str, &[(usize, u8)], &str); 3] = [
+const DAMAGED: [(&str, Edits, &str); 3] = [
     ("shape", &[(854, 164)], "dataset shape (z, y, x) = [24, 24, 46161896180547608] is not a label volume's"),
     ("sigabrt", &[(851, 9), (1703, 202)], "damaged file: the HDF5 library crashed reading it, signal 6 (SIGABRT); restore it from a copy"),
     ("slow", &[(19776, 40), (850, 55), (2090, 122)], "damaged file: the HDF5 library did not finish reading it in 1.0 s"),
@@ -90,7 +93,7 @@ fn a_damaged_volume_is_an_error_naming_it_not_a_crash_or_a_hang() {
 
 /// `fabric.h5` edited: the first makes libhdf5 dereference a bad pointer (SIGSEGV), the second
 /// loop for ever (still reading after 60 s), both while the fabric tables are read in-process.
-const DAMAGED_TABLES: [(&str, &[(usize, u8)]); 2] = [("sigsegv", &[(3457, 81), (3539, 205)]), ("endless", &[(3952, 24)])];
+const DAMAGED_TABLES: [(&str, Edits); 2] = [("sigsegv", &[(3457, 81), (3539, 205)]), ("endless", &[(3952, 24)])];
 
 #[test]
 fn a_campaign_increment_with_damaged_fabric_tables_fails_and_the_others_finish() {

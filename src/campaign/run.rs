@@ -934,7 +934,7 @@ const MAX_WAITING: usize = 4;
 
 /// An increment waiting for its turn in the output.
 enum Waiting {
-    Record(IncrementRecord),
+    Record(Box<IncrementRecord>),
     Checkpoint(PathBuf),
 }
 
@@ -978,7 +978,7 @@ impl<'a> Sink<'a> {
         }
         {
             let mut w = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
-            let item = if w.len() >= MAX_WAITING { Waiting::Checkpoint(checkpoint_path(dir, id)) } else { Waiting::Record(rec) };
+            let item = if w.len() >= MAX_WAITING { Waiting::Checkpoint(checkpoint_path(dir, id)) } else { Waiting::Record(Box::new(rec)) };
             w.insert(i, item);
         }
         loop {
@@ -997,7 +997,7 @@ impl<'a> Sink<'a> {
                 let ok = match writer.as_mut() {
                     Some(live) => {
                         let rec = match item {
-                            Waiting::Record(r) => Some(r),
+                            Waiting::Record(r) => Some(*r),
                             Waiting::Checkpoint(p) => read_increment(&p, 0).ok(),
                         };
                         // An increment outside the expected layout, or a failed write: the output
