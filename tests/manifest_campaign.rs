@@ -714,8 +714,26 @@ fn missing_and_bad_files_are_named_with_the_manifest_line() {
 
 // ------------------------------------------------------------------ HDF5 tables
 
+/// Held while a child process is spawned and while an HDF5 file of this process is open for
+/// writing. HDF5 opens files without `O_CLOEXEC` and locks them with `flock`: a child spawned by
+/// another test meanwhile inherits the descriptor and keeps the lock, and the next `H5Fopen` of the
+/// file fails with "unable to lock file, errno = 11" (seen once in CI, session 21; as in
+/// tests/volume_files.rs).
+static CHILD_OR_HDF5: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn child_or_hdf5() -> std::sync::MutexGuard<'static, ()> {
+    CHILD_OR_HDF5.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// `cmd.output()`, spawned while no HDF5 file of this process is open for writing.
+fn output_serial(cmd: &mut std::process::Command) -> std::process::Output {
+    let _g = child_or_hdf5();
+    cmd.output().unwrap()
+}
+
 #[test]
 fn hdf5_tables_round_trip_and_locate_errors() {
+    let _serial = child_or_hdf5();
     let dir = ensure_fixture();
     let units = InputUnits { length: grainforce::units::LengthUnit::Mm, ..InputUnits::default() };
     let bounds = vec![
@@ -1014,14 +1032,14 @@ fn manifest_platen_label_is_a_boundary_not_a_grain() {
     // The command refuses a platen label absent from the volume (a typo), as `platens` does,
     // before writing anything.
     let out = vol.with_file_name("typo");
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_grainforce")).arg("fabric").arg(&vol).args(["--voxel-size", "10um", "--platen", "99=top", "-q", "-o"]).arg(&out).output().unwrap();
+    let o = output_serial(std::process::Command::new(env!("CARGO_BIN_EXE_grainforce")).arg("fabric").arg(&vol).args(["--voxel-size", "10um", "--platen", "99=top", "-q", "-o"]).arg(&out));
     let e = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{e}");
     assert!(e.contains("--platen 99=top") && e.contains("no voxel has that label"), "{e}");
     assert!(!out.exists());
     // An output that is a file is refused before the extraction.
     std::fs::write(&out, "not a directory").unwrap();
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_grainforce")).arg("fabric").arg(&vol).args(["--voxel-size", "10um", "-q", "-o"]).arg(&out).output().unwrap();
+    let o = output_serial(std::process::Command::new(env!("CARGO_BIN_EXE_grainforce")).arg("fabric").arg(&vol).args(["--voxel-size", "10um", "-q", "-o"]).arg(&out));
     let e = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{e}");
     assert!(e.contains("is a file") && e.contains("typo"), "{e}");
@@ -1083,13 +1101,10 @@ fn cut_grains_are_marked_in_the_results_file() {
     let m = Manifest::read(&mp).unwrap();
     assert_eq!(load_increment(&m, &m.increments[0]).unwrap().report.cut_grains, Some(vec![4]));
     for fmt in ["csv", "h5"] {
-        let o = std::process::Command::new(bin)
-            .arg("fabric")
+        let o = output_serial(std::process::Command::new(bin).arg("fabric")
             .arg(&vol)
             .args(["--voxel-size", "10um", "--platen", "1=top", "--boundary", "zmin=bottom", "--format", fmt, "-q", "-o"])
-            .arg(d.path().join(fmt))
-            .output()
-            .unwrap();
+            .arg(d.path().join(fmt)));
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
     let from_tables = PLATEN_MANIFEST.replace("labels = \"platen.tif\"\nvoxel_size = 10.0\nplatens = { 1 = \"top\" }\n", "grains = \"csv/grains.csv\"\ncontacts = \"csv/contacts.csv\"\n");
@@ -1117,7 +1132,7 @@ fn cut_grains_are_marked_in_the_results_file() {
     write(d.path(), "stress.csv", "grain,sxx,syy,szz,syz,sxz,sxy\n2,0,0,-1,0,0,0\n3,0,0,-1,0,0,0\n4,0,0,0,0,0,0\n");
     let with_stress = PLATEN_MANIFEST.replace("voxel_size = 10.0\n", "voxel_size = 10.0\nstress = \"stress.csv\"\n");
     write(d.path(), "campaign.toml", &with_stress);
-    let o = std::process::Command::new(bin).current_dir(d.path()).args(["run", "campaign.toml", "-o", "r.nc", "-q"]).output().unwrap();
+    let o = output_serial(std::process::Command::new(bin).current_dir(d.path()).args(["run", "campaign.toml", "-o", "r.nc", "-q"]));
     let r = grainforce::output::netcdf::read_results(&d.path().join("r.nc")).unwrap_or_else(|e| panic!("{e}; {}", String::from_utf8_lossy(&o.stderr)));
     let inc = &r.increments[0];
     let cut: BTreeMap<i64, f64> = inc.grains.iter().map(|g| (g.id, g.extra.get("grain_cut").copied().unwrap_or(f64::NAN))).collect();
