@@ -1,5 +1,5 @@
-//! Reading a file first in a child process: libhdf5 (under netCDF-4 results files and HDF5 label
-//! volumes alike) can crash (SIGSEGV, SIGABRT) or loop forever on a damaged file, and neither is an
+//! Reading a file first in a child process: libhdf5 (under netCDF-4 results files, HDF5 label
+//! volumes, tables and grain files alike) can crash (SIGSEGV, SIGABRT) or loop forever on a damaged file, and neither is an
 //! error return that the reader could report. The readers therefore have the file read by the
 //! running executable, re-invoked with a hidden subcommand, under a timeout that grows with the
 //! file's size; a child killed by a signal or still running at the timeout makes the file damaged,
@@ -185,6 +185,14 @@ pub fn run_child(args: &[OsString], path: &Path) -> Option<ChildEnd> {
     Some(ChildEnd::Failed(status.code(), stderr))
 }
 
+/// Why a file whose child `library` did not finish reading in `timeout` is called damaged.
+pub fn timed_out(library: &str, timeout: Duration) -> String {
+    format!(
+        "the {library} library did not finish reading it in {:.1} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
+        timeout.as_secs_f64()
+    )
+}
+
 /// The error line of a child's standard error: its last `error: …` line, or its last non-empty
 /// line.
 pub fn error_line(stderr: &str) -> &str {
@@ -208,10 +216,7 @@ pub fn check_input(args: &[OsString], path: &Path) -> Result<(), String> {
     match run_child(args, path) {
         None | Some(ChildEnd::Sound) | Some(ChildEnd::Failed(Some(2), _)) => Ok(()),
         Some(ChildEnd::Signal(sig)) => Err(format!("the HDF5 library crashed reading it, {}", ChildEnd::signal_name(sig))),
-        Some(ChildEnd::TimedOut(t)) => Err(format!(
-            "the HDF5 library did not finish reading it in {:.1} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
-            t.as_secs_f64()
-        )),
+        Some(ChildEnd::TimedOut(t)) => Err(timed_out("HDF5", t)),
         Some(ChildEnd::Failed(code, stderr)) => {
             let line = error_line(&stderr);
             Err(format!(

@@ -388,9 +388,9 @@ pub const PROBE_LABELS_SUBCOMMAND: &str = "probe-labels";
 
 /// Checks, in a child process (`grainforce probe-labels --dataset NAME FILE`, where probing is
 /// enabled: [`crate::probe`]), that reading dataset `name` of the HDF5 volume `path` neither
-/// crashes nor hangs libhdf5, which a damaged file can make it do (docs/robustness.md: 3
-/// segfaults in 300 byte-damaged label files). An error the child met cleanly is left to the
-/// reader here, which meets it too and says where.
+/// crashes nor hangs libhdf5, which a damaged file can make it do (docs/robustness.md, "Damaged
+/// HDF5 inputs"). An error the child met cleanly is left to the reader here, which meets it too
+/// and says where.
 pub fn guard_h5(path: &Path, name: &str) -> Result<(), InputError> {
     crate::probe::check_input(&[PROBE_LABELS_SUBCOMMAND.into(), "--dataset".into(), name.into()], path).map_err(|d| {
         InputError::new(InputErrorKind::Format, path, format!("damaged file: {d}; restore it from a copy, or export the labels again")).in_column(name)
@@ -401,8 +401,8 @@ pub fn guard_h5(path: &Path, name: &str) -> Result<(), InputError> {
 /// ([`probe_h5`]) and reads every z-slice once, discarding it (memory: one slab, ≈ 64 MB).
 ///
 /// What it cannot catch: a damaged chunk that makes libhdf5 write past its buffer without
-/// crashing the child (1 such file in 600 byte-damaged ones crashed the extraction, whose memory
-/// is laid out otherwise, and not this read, once or twice over).
+/// crashing the child (2 of 1,600 byte-damaged volumes crashed the extraction, whose memory is
+/// laid out otherwise, and not this read; docs/robustness.md, "Damaged HDF5 inputs").
 pub fn read_h5_through(path: &Path, name: &str) -> Result<(), InputError> {
     fn all<T: Label + hdf5::H5Type>(mut r: H5Reader<T>) -> Result<(), InputError> {
         while r.next_slice()?.is_some() {}

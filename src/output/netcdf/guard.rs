@@ -82,8 +82,8 @@ pub(crate) fn contained<T>(path: &Path, f: impl FnOnce() -> Result<T, NetcdfErro
 }
 
 /// Probe every results file in a child process, `exe probe-netcdf FILE`, before reading it in
-/// this one (and every HDF5 label volume, `exe probe-labels`: [`crate::probe`]). The command line
-/// calls this with `std::env::current_exe()`; `exe` must be a `grainforce` binary.
+/// this one (and every HDF5 input: `exe probe-labels`, `exe probe-hdf5`, [`crate::probe`]). The
+/// command line calls this with `std::env::current_exe()`; `exe` must be a `grainforce` binary.
 pub fn enable_probe(exe: PathBuf) {
     crate::probe::enable(exe);
 }
@@ -102,10 +102,7 @@ pub(crate) fn probe(path: &Path) -> Result<(), NetcdfError> {
     let (code, stderr) = match crate::probe::run_child(&[PROBE_SUBCOMMAND.into()], path) {
         None | Some(ChildEnd::Sound) => return Ok(()),
         Some(ChildEnd::TimedOut(timeout)) => {
-            return Err(damaged(format!(
-                "the netCDF library did not finish reading it in {:.1} s (a damaged file can make it loop forever; if the file is sound and the file system this slow, raise {PROBE_TIMEOUT_ENV}, in seconds)",
-                timeout.as_secs_f64()
-            )))
+            return Err(damaged(crate::probe::timed_out("netCDF", timeout)))
         }
         Some(ChildEnd::Signal(sig)) => {
             return Err(damaged(format!("the netCDF/HDF5 library crashed reading it, {}", ChildEnd::signal_name(sig))))
