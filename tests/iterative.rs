@@ -222,6 +222,44 @@ fn export_system_round_trips_through_matrix_market() {
     let s0: Vec<f64> = (0..k.ncols()).map(|j| (cp[j]..cp[j + 1]).map(|p| v[p] * b[ri[p]]).sum()).collect();
     let ns = s.iter().map(|v| v * v).sum::<f64>().sqrt() / s0.iter().map(|v| v * v).sum::<f64>().sqrt();
     assert!(ns < 1e-10, "{ns:.1e}");
+
+    // rows.csv and unknowns.csv say what each row and column is: one line each, as the system's,
+    // and every non-zero of a contact's columns lies in the rows of at most its two sides.
+    let rows = std::fs::read_to_string(dir.path().join("rows.csv")).unwrap();
+    let unknowns = std::fs::read_to_string(dir.path().join("unknowns.csv")).unwrap();
+    let rows: Vec<Vec<String>> = rows.lines().skip(1).map(|l| l.split(',').map(String::from).collect()).collect();
+    let unknowns: Vec<Vec<String>> = unknowns.lines().skip(1).map(|l| l.split(',').map(String::from).collect()).collect();
+    assert_eq!((rows.len(), unknowns.len()), (sys.rows.len(), sys.unknowns.len()));
+    // The columns are the schemas' (schemas/export-rows.schema.json, export-unknowns.schema.json).
+    for (file, schema) in [("rows.csv", "export-rows"), ("unknowns.csv", "export-unknowns")] {
+        let js: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(format!("{}/schemas/{schema}.schema.json", env!("CARGO_MANIFEST_DIR"))).unwrap()).unwrap();
+        let want: Vec<&str> = js["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+        let text = std::fs::read_to_string(dir.path().join(file)).unwrap();
+        assert_eq!(text.lines().next().unwrap().split(',').collect::<Vec<_>>(), want, "{file}");
+        let kinds: Vec<&str> = js["properties"]["kind"]["enum"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+        assert!(text.lines().skip(1).all(|l| kinds.contains(&l.split(',').nth(if file == "rows.csv" { 1 } else { 2 }).unwrap())), "{file}: a kind outside the schema's");
+    }
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r[0], i.to_string());
+        assert_eq!(r[3], sys.rows[i].owner.to_string(), "row {i}");
+        let kind = match sys.rows[i].kind {
+            grainforce::assemble::RowKind::Force(_) => "force",
+            grainforce::assemble::RowKind::Moment(_) => "moment",
+            grainforce::assemble::RowKind::Stress(_) => "stress",
+            grainforce::assemble::RowKind::BoundaryTotal(_) => "boundary_total",
+        };
+        assert_eq!(r[1], kind, "row {i}");
+    }
+    let mut sides: std::collections::HashMap<usize, std::collections::BTreeSet<(bool, String)>> = Default::default();
+    for (j, u) in unknowns.iter().enumerate() {
+        assert_eq!((u[0].clone(), u[1].clone()), (j.to_string(), sys.unknowns[j].contact.to_string()));
+        let s = sides.entry(sys.unknowns[j].contact).or_default();
+        for p in cp[j]..cp[j + 1] {
+            s.insert((rows[ri[p]][1] == "boundary_total", rows[ri[p]][3].clone()));
+        }
+    }
+    assert!(sides.values().all(|s| s.iter().filter(|(boundary, _)| !boundary).count() <= 2), "a contact acts on two grains at most");
+    assert!(unknowns.iter().all(|u| ["x", "y", "z", "normal"].contains(&u[2].as_str())));
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! `grainforce export-system`: the weighted, scaled least-squares system `min ‖WK x − Wb‖` as
 //! Matrix Market files, for comparisons with other solvers (`benches/compare.py`):
-//! `K.mtx` (`WK`, coordinate real general), `b.mtx` (`Wb`), `w.mtx` (the row weights `W`) and,
-//! unless `--no-solution`, `x.mtx` (grainforce's iterative answer, scaled unknowns), all written
+//! `K.mtx` (`WK`, coordinate real general), `b.mtx` (`Wb`), `w.mtx` (the row weights `W`),
+//! `rows.csv` and `unknowns.csv` (what each row and column is) and, unless `--no-solution`, `x.mtx` (grainforce's iterative answer, scaled unknowns), all written
 //! atomically into `-o DIR`.
 
 use std::io::{self, BufRead, Write};
@@ -132,7 +132,44 @@ fn parse_value(s: &str) -> Option<f64> {
     s.parse::<f64>().ok().filter(|v| v.is_finite())
 }
 
-/// Writes `K.mtx` (`WK`), `b.mtx` (`Wb`), `w.mtx` and, if given, `x.mtx` into `dir`.
+/// What each row of `K.mtx` is (0-based `row`): `kind` (`force`, `moment`, `stress`,
+/// `boundary_total`), `component` (force and moment: 0..3 for x y z; stress: the Voigt index
+/// `xx yy zz yz xz xy`; a boundary total: 0..3, or 3 for a smooth boundary's normal component) and
+/// `owner` (the grain's dense index, or the boundary's). Lets another solver, or a preconditioner
+/// prototype, group the rows by grain.
+pub fn write_rows_csv(w: &mut dyn Write, sys: &System) -> io::Result<()> {
+    use crate::assemble::RowKind;
+    writeln!(w, "row,kind,component,owner")?;
+    for (i, r) in sys.rows.iter().enumerate() {
+        let (kind, c) = match r.kind {
+            RowKind::Force(c) => ("force", c),
+            RowKind::Moment(c) => ("moment", c),
+            RowKind::Stress(c) => ("stress", c),
+            RowKind::BoundaryTotal(c) => ("boundary_total", c),
+        };
+        writeln!(w, "{i},{kind},{c},{}", r.owner)?;
+    }
+    Ok(())
+}
+
+/// What each column of `K.mtx` is (0-based `column`): its dense `contact` index and `kind`
+/// (`x`, `y`, `z`: a Cartesian component of the force on `grain_a`; `normal`: the signed magnitude
+/// along a smooth boundary's outward normal).
+pub fn write_unknowns_csv(w: &mut dyn Write, sys: &System) -> io::Result<()> {
+    use crate::assemble::UnknownKind;
+    writeln!(w, "column,contact,kind")?;
+    for (j, u) in sys.unknowns.iter().enumerate() {
+        let kind = match u.kind {
+            UnknownKind::Component(c) => ["x", "y", "z"][c as usize % 3],
+            UnknownKind::Normal => "normal",
+        };
+        writeln!(w, "{j},{},{kind}", u.contact)?;
+    }
+    Ok(())
+}
+
+/// Writes `K.mtx` (`WK`), `b.mtx` (`Wb`), `w.mtx`, `rows.csv`, `unknowns.csv` and, if given,
+/// `x.mtx` into `dir`.
 pub fn export_system(dir: &Path, sys: &System, w: &[f64], x: Option<&[f64]>, comment: &str) -> Result<(), crate::output::atomic::WriteError> {
     // By columns, as Matrix Market's coordinate format is written (the solver's own copies are
     // u32-indexed and private).
@@ -144,6 +181,8 @@ pub fn export_system(dir: &Path, sys: &System, w: &[f64], x: Option<&[f64]>, com
         write_atomic(&dir.join("K.mtx"), |f| write_mtx_sparse(f, wk.as_ref(), &format!("{comment}\nW K: the weighted, scaled GEM matrix")))?;
         write_atomic(&dir.join("b.mtx"), |f| write_mtx_vector(f, &bw, &format!("{comment}\nW b: the weighted, scaled right-hand side")))?;
         write_atomic(&dir.join("w.mtx"), |f| write_mtx_vector(f, w, &format!("{comment}\nW: the row weights")))?;
+        write_atomic(&dir.join("rows.csv"), |f| write_rows_csv(f, sys))?;
+        write_atomic(&dir.join("unknowns.csv"), |f| write_unknowns_csv(f, sys))?;
         if let Some(x) = x {
             write_atomic(&dir.join("x.mtx"), |f| write_mtx_vector(f, x, &format!("{comment}\nx: grainforce's least-squares answer (scaled unknowns), preconditioned CGLS to |e|_H <= 1e-12 |Wb|")))?;
         }
