@@ -47,6 +47,63 @@ pub fn enabled() -> bool {
     PROBE_EXE.get().is_some()
 }
 
+/// The executable given to [`enable`], if it was called.
+pub fn exe() -> Option<&'static Path> {
+    PROBE_EXE.get().map(PathBuf::as_path)
+}
+
+/// A command for a probe's child: `exe`, with no file descriptor of this process but its standard
+/// streams. libhdf5 opens files without `O_CLOEXEC` and `flock`s them; a child that inherited the
+/// descriptor of a results file being written by another thread would keep that file's lock for
+/// its whole life, and the next open of it for writing (a checkpoint) would fail with "unable to
+/// lock file". The streaming child of a label volume lives as long as the extraction.
+pub fn child_command(exe: &Path) -> Command {
+    let mut c = Command::new(exe);
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: between fork and exec only async-signal-safe calls (close_range, fcntl,
+        // getrlimit via sysconf) are made, on descriptors of the child's own copy of the table;
+        // nothing is allocated. Marked close-on-exec rather than closed: std's own pipe that
+        // reports a failed exec is already close-on-exec and must stay open until the exec.
+        unsafe {
+            c.pre_exec(|| {
+                if libc::syscall(libc::SYS_close_range, 3u32, u32::MAX, libc::CLOSE_RANGE_CLOEXEC) != 0 {
+                    let max = libc::sysconf(libc::_SC_OPEN_MAX);
+                    let max = if max < 0 { 1024 } else { max.min(1 << 20) as i32 };
+                    for fd in 3..max {
+                        libc::fcntl(fd, libc::F_SETFD, libc::FD_CLOEXEC);
+                    }
+                }
+                Ok(())
+            });
+        }
+    }
+    c
+}
+
+/// Reads a child's standard error to its end on a thread (a child blocked on a full pipe would
+/// look like a hang) and returns its last 64 KiB: the error is the last line.
+pub fn collect_stderr(mut pipe: Option<std::process::ChildStderr>) -> std::thread::JoinHandle<String> {
+    std::thread::spawn(move || {
+        const KEEP: usize = 64 * 1024;
+        let mut kept: Vec<u8> = Vec::new();
+        if let Some(p) = pipe.as_mut() {
+            let mut buf = [0u8; 8192];
+            while let Ok(n) = p.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                kept.extend_from_slice(&buf[..n]);
+                if kept.len() > 2 * KEEP {
+                    kept.drain(..kept.len() - KEEP);
+                }
+            }
+        }
+        String::from_utf8_lossy(&kept).into_owned()
+    })
+}
+
 /// Files probed (or written by this process) and found sound: path → (size, modification time).
 fn sound() -> &'static Mutex<HashMap<PathBuf, (u64, SystemTime)>> {
     static SOUND: OnceLock<Mutex<HashMap<PathBuf, (u64, SystemTime)>>> = OnceLock::new();
@@ -116,7 +173,7 @@ pub fn run_child(args: &[OsString], path: &Path) -> Option<ChildEnd> {
     if sound().lock().unwrap_or_else(|p| p.into_inner()).get(path) == Some(&s) {
         return None;
     }
-    let mut child = Command::new(exe)
+    let mut child = child_command(exe)
         .args(args)
         .arg("--") // a file named `-x.nc` is not an option
         .arg(path)
@@ -125,26 +182,7 @@ pub fn run_child(args: &[OsString], path: &Path) -> Option<ChildEnd> {
         .stderr(Stdio::piped())
         .spawn()
         .ok()?;
-    // Read stderr to its end while waiting (a child blocked on a full pipe would look like a
-    // hang), keeping its last 64 KiB: the error is the last line.
-    let mut pipe = child.stderr.take();
-    let reader = std::thread::spawn(move || {
-        const KEEP: usize = 64 * 1024;
-        let mut kept: Vec<u8> = Vec::new();
-        if let Some(p) = pipe.as_mut() {
-            let mut buf = [0u8; 8192];
-            while let Ok(n) = p.read(&mut buf) {
-                if n == 0 {
-                    break;
-                }
-                kept.extend_from_slice(&buf[..n]);
-                if kept.len() > 2 * KEEP {
-                    kept.drain(..kept.len() - KEEP);
-                }
-            }
-        }
-        String::from_utf8_lossy(&kept).into_owned()
-    });
+    let reader = collect_stderr(child.stderr.take());
     let timeout = probe_timeout(s.0);
     let t0 = Instant::now();
     let mut pause = Duration::from_millis(1);

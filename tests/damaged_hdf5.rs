@@ -1,9 +1,9 @@
 //! Damaged HDF5 inputs — label volumes, fabric tables — are errors that name the file, and never
-//! panics, crashes or hangs (`crate::probe`, `fabric::volume::source::guard_h5`); in a campaign
+//! panics, crashes or hangs (`crate::probe`, `fabric::volume::stream`); in a campaign
 //! such an increment fails and the others go on.
 //!
 //! `tests/data/damaged-hdf5/labels.h5` is a 24³ volume of 27 balls (uint16, `/labels`, chunks of
-//! 4 z-slices; written by h5py), `fabric.h5` its fabric as HDF5 tables (`grainforce fabric
+//! 4 z-slices; written by h5py), `labels-gzip.h5` the same volume gzip-compressed, `fabric.h5` its fabric as HDF5 tables (`grainforce fabric
 //! labels.h5 --format h5`) and `stress.csv` a stress for each of its grains. The damaged copies
 //! are made by the byte edits below, found by random byte flips (docs/robustness.md, "Damaged HDF5
 //! inputs"; `flip_bytes.py`).
@@ -51,6 +51,16 @@ fn fabric(dir: &Path, labels: &str) -> Output {
         .unwrap()
 }
 
+/// `grainforce fabric` of `labels` read in this process only (`GRAINFORCE_NO_PROBE`), into `out`.
+fn fabric_in_process(dir: &Path, labels: &str, out: &str) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_grainforce"))
+        .current_dir(dir)
+        .env("GRAINFORCE_NO_PROBE", "1")
+        .args(["fabric", labels, "--dataset", "/labels", "--voxel-size", "10um", "--output", out])
+        .output()
+        .unwrap()
+}
+
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
@@ -62,6 +72,26 @@ fn the_sound_volume_reads() {
     let o = fabric(dir.path(), "labels.h5");
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(String::from_utf8_lossy(&o.stdout).contains("27 grains"), "{}", String::from_utf8_lossy(&o.stdout));
+    // Its slices came from the child process (`fabric::volume::stream`); read in this process
+    // instead, the fabric is the same to the byte.
+    let o = fabric_in_process(dir.path(), "labels.h5", "in-process");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    for f in ["grains.csv", "contacts.csv"] {
+        let (a, b) = (std::fs::read(dir.path().join("out").join(f)).unwrap(), std::fs::read(dir.path().join("in-process").join(f)).unwrap());
+        assert!(a == b && a.len() > 100, "{f} differs between the streamed and the in-process read");
+    }
+    // A clean error of the reader in the child is reported as the same error.
+    let missing = |no_probe: bool| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_grainforce"));
+        if no_probe {
+            c.env("GRAINFORCE_NO_PROBE", "1");
+        }
+        c.current_dir(dir.path()).args(["fabric", "labels.h5", "--dataset", "/nope", "--voxel-size", "10um", "--output", "none"]).output().unwrap()
+    };
+    let (streamed, here) = (missing(false), missing(true));
+    assert_eq!((streamed.status.code(), here.status.code()), (Some(2), Some(2)));
+    assert_eq!(stderr(&streamed), stderr(&here));
+    assert!(stderr(&here).contains("labels.h5: column '/nope': no dataset '/nope' in the file"), "{}", stderr(&here));
 }
 
 #[test]
@@ -72,12 +102,7 @@ fn a_damaged_volume_is_an_error_naming_it_not_a_crash_or_a_hang() {
         edited("labels.h5", edits, &dir.path().join(&file));
         if name == "sigabrt" {
             // The reproducer still crashes an unguarded read.
-            let o = Command::new(env!("CARGO_BIN_EXE_grainforce"))
-                .current_dir(dir.path())
-                .env("GRAINFORCE_NO_PROBE", "1")
-                .args(["fabric", &file, "--dataset", "/labels", "--voxel-size", "10um", "--output", "out"])
-                .output()
-                .unwrap();
+            let o = fabric_in_process(dir.path(), &file, "out");
             assert_eq!(o.status.code(), None, "{name}: an unguarded read is killed by a signal: {}", stderr(&o));
         }
         let t0 = Instant::now();
@@ -89,6 +114,25 @@ fn a_damaged_volume_is_an_error_naming_it_not_a_crash_or_a_hang() {
         assert!(t0.elapsed() < Duration::from_secs(15), "{name}: {:?}", t0.elapsed());
         assert!(!dir.path().join("out").exists(), "{name}: no output");
     }
+}
+
+/// `labels-gzip.h5` edited so that libhdf5, decoding a damaged chunk, writes past its buffer: it
+/// kills a read in grainforce's own process (SIGSEGV), but not the child that reads the volume
+/// and sends its slices (`fabric::volume::stream`), where it did before the slices were streamed
+/// (the child then only read the file through, and the extraction's own read crashed).
+const OVERFLOW: Edits = &[(2221, 73), (516, 48), (1476, 77)];
+
+#[test]
+fn a_volume_whose_damage_overflows_a_buffer_is_read_in_a_child_only() {
+    let dir = tempfile::tempdir().unwrap();
+    edited("labels-gzip.h5", OVERFLOW, &dir.path().join("overflow.h5"));
+    let o = fabric_in_process(dir.path(), "overflow.h5", "in-process");
+    assert_eq!(o.status.code(), None, "an in-process read is killed by a signal: {}", stderr(&o));
+    let o = fabric(dir.path(), "overflow.h5");
+    // The child survives its overflow and sends what libhdf5 decoded (h5py reads the same
+    // labels), or fails cleanly: either way this process is not killed.
+    assert!(matches!(o.status.code(), Some(0) | Some(2)), "{:?}: {}", o.status, stderr(&o));
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
 }
 
 /// `fabric.h5` edited: the first makes libhdf5 dereference a bad pointer (SIGSEGV), the second

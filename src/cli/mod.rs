@@ -71,16 +71,18 @@ pub enum Command {
     /// extra statistic of a results file.
     Report(ReportArgs),
     /// Write the weighted, scaled least-squares system as Matrix Market files (K.mtx, b.mtx,
-    /// w.mtx, x.mtx) for comparisons with other solvers.
+    /// w.mtx, x.mtx; rows.csv and unknowns.csv say what each row and column is) for comparisons
+    /// with other solvers.
     ExportSystem(ExportArgs),
     /// Internal: read a netCDF file whole in this process and exit 0, or 2 with the error. The
     /// readers of the other commands run it on every file before opening it, so that a damaged
     /// file that crashes or hangs the netCDF library fails here, in a child process.
     #[command(name = "probe-netcdf", hide = true)]
     ProbeNetcdf(ProbeArgs),
-    /// Internal: read an HDF5 label volume whole in this process and exit 0, or 2 with the error.
-    /// The fabric extraction runs it on every HDF5 volume before opening it, so that a damaged
-    /// file that crashes or hangs libhdf5 fails here, in a child process.
+    /// Internal: read an HDF5 label volume in this process and exit 0, or 2 with the error; with
+    /// `--stream`, write its z-slices to standard output. The fabric extraction reads every HDF5
+    /// volume so, in a child process, so that a damaged file that crashes or hangs libhdf5
+    /// fails there.
     #[command(name = "probe-labels", hide = true)]
     ProbeLabels(ProbeLabelsArgs),
     /// Internal: read an HDF5 tables or grain file whole in this process and exit 0 (or 2 if it
@@ -92,6 +94,10 @@ pub enum Command {
 /// `grainforce probe-labels` (internal).
 #[derive(Debug, clap::Args)]
 pub struct ProbeLabelsArgs {
+    /// Write the z-slices to standard output for the parent process (`fabric::volume::stream`)
+    /// instead of discarding them.
+    #[arg(long)]
+    pub stream: bool,
     /// The dataset of the labels.
     #[arg(long, value_name = "NAME")]
     pub dataset: String,
@@ -819,6 +825,19 @@ pub fn run(args: Args) -> i32 {
         Command::Report(a) => report::run(a),
         Command::ExportSystem(a) => export::run(a),
         Command::ProbeNetcdf(a) => crate::output::netcdf::probe_file(&a.file).map(|()| EXIT_OK).map_err(CliError::usage),
+        Command::ProbeLabels(a) if a.stream => {
+            let out = std::io::stdout();
+            let mut out = std::io::BufWriter::with_capacity(1 << 20, out.lock());
+            match crate::fabric::volume::stream::write_stream(&a.file, &a.dataset, &mut out) {
+                Ok(()) => Ok(EXIT_OK),
+                Err(e) => {
+                    drop(out);
+                    // The parent reads this line back as the same error.
+                    eprintln!("{}", crate::fabric::volume::stream::error_record(&e));
+                    Err(CliError::usage(e))
+                }
+            }
+        }
         Command::ProbeLabels(a) => crate::fabric::volume::source::read_h5_through(&a.file, &a.dataset).map(|()| EXIT_OK).map_err(CliError::usage),
         Command::ProbeHdf5(a) => crate::probe::read_hdf5_through(&a.file).map(|()| EXIT_OK).map_err(CliError::usage),
     };

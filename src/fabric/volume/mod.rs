@@ -25,6 +25,7 @@
 pub mod phantom;
 pub mod scan;
 pub mod source;
+pub mod stream;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -38,6 +39,7 @@ use crate::tensor::{Mat3, Vec3};
 
 use scan::{Ball, BallSums, Pass1};
 use source::{FileKind, H5Reader, Label, LabelType, LabelVolume, MemReader, SliceReader, TiffReader};
+use stream::StreamReader;
 
 /// A face of the imaged domain (the box of voxel centres, extended by half a voxel).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -342,7 +344,17 @@ pub fn extract_fabric(path: &Path, params: &VolumeParams, progress: &dyn Fn(usiz
             let name = params.dataset.as_deref().ok_or_else(|| {
                 InputError::new(InputErrorKind::Format, path, "an HDF5 file: give the path of the label dataset inside it with --dataset (e.g. /labels)")
             })?;
-            source::guard_h5(path, name)?;
+            // Where the executable can be re-invoked, libhdf5 reads the file in a child process
+            // only, which streams the slices here (`stream`: a damaged file then cannot crash
+            // this process); otherwise (the library on its own, GRAINFORCE_NO_PROBE) here.
+            if let Some(opened) = stream::open(path, name) {
+                let (opened, header) = opened?;
+                return match header.1 {
+                    LabelType::U8 => run(&mut StreamReader::<u8>::new(path, name, opened, header), params, progress),
+                    LabelType::U16 => run(&mut StreamReader::<u16>::new(path, name, opened, header), params, progress),
+                    LabelType::U32 => run(&mut StreamReader::<u32>::new(path, name, opened, header), params, progress),
+                };
+            }
             let (ds, shape, td, ty) = source::probe_h5(path, name)?;
             match ty {
                 LabelType::U8 => run(&mut H5Reader::<u8>::new(path, name, ds, shape, td), params, progress),

@@ -16,7 +16,7 @@ use crate::error::{InputError, InputErrorKind};
 use hdf5_metno as hdf5;
 
 /// An unsigned integer label type: u8, u16 or u32.
-pub trait Label: Copy + Eq + Ord + Default + Send + Sync + std::fmt::Debug + 'static {
+pub trait Label: Copy + Eq + Ord + Default + Send + Sync + std::fmt::Debug + bytemuck::Pod + 'static {
     /// The label as u32.
     fn get(self) -> u32;
     /// `v` in this type, if it fits.
@@ -383,26 +383,13 @@ pub fn missing_filter(ds: &hdf5::Dataset) -> Option<String> {
     ))
 }
 
-/// The hidden subcommand whose child reads an HDF5 label volume whole ([`read_h5_through`]).
+/// The hidden subcommand whose child reads an HDF5 label volume: streams its slices to this
+/// process ([`super::stream`], with `--stream`) or reads it through ([`read_h5_through`]).
 pub const PROBE_LABELS_SUBCOMMAND: &str = "probe-labels";
 
-/// Checks, in a child process (`grainforce probe-labels --dataset NAME FILE`, where probing is
-/// enabled: [`crate::probe`]), that reading dataset `name` of the HDF5 volume `path` neither
-/// crashes nor hangs libhdf5, which a damaged file can make it do (docs/robustness.md, "Damaged
-/// HDF5 inputs"). An error the child met cleanly is left to the reader here, which meets it too
-/// and says where.
-pub fn guard_h5(path: &Path, name: &str) -> Result<(), InputError> {
-    crate::probe::check_input(&[PROBE_LABELS_SUBCOMMAND.into(), "--dataset".into(), name.into()], path).map_err(|d| {
-        InputError::new(InputErrorKind::Format, path, format!("damaged file: {d}; restore it from a copy, or export the labels again")).in_column(name)
-    })
-}
-
-/// What the child of [`guard_h5`] does: opens dataset `name` of `path` as the extraction does
-/// ([`probe_h5`]) and reads every z-slice once, discarding it (memory: one slab, ≈ 64 MB).
-///
-/// What it cannot catch: a damaged chunk that makes libhdf5 write past its buffer without
-/// crashing the child (2 of 1,600 byte-damaged volumes crashed the extraction, whose memory is
-/// laid out otherwise, and not this read; docs/robustness.md, "Damaged HDF5 inputs").
+/// `grainforce probe-labels` without `--stream`: opens dataset `name` of `path` as the extraction
+/// does ([`probe_h5`]) and reads every z-slice once, discarding it (memory: one slab, ≈ 64 MB).
+/// What a whole read costs, measured alone (docs/robustness.md).
 pub fn read_h5_through(path: &Path, name: &str) -> Result<(), InputError> {
     fn all<T: Label + hdf5::H5Type>(mut r: H5Reader<T>) -> Result<(), InputError> {
         while r.next_slice()?.is_some() {}
