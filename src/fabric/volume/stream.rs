@@ -176,7 +176,8 @@ fn spawn(exe: &Path, path: &Path, name: &str) -> Result<Streaming, InputError> {
     let stdout_thread = Some(std::thread::spawn(move || {
         let mut r = BufReader::with_capacity(1 << 20, stdout);
         let mut line = String::new();
-        let header = match r.read_line(&mut line) {
+        // The header is one short line; a stream without one is not read further.
+        let header = match r.by_ref().take(256).read_line(&mut line) {
             Ok(_) => parse_header(&line),
             Err(_) => None,
         };
@@ -190,11 +191,23 @@ fn spawn(exe: &Path, path: &Path, name: &str) -> Result<Streaming, InputError> {
         let ([nz, ny, nx], ty) = header;
         let bytes = ny.saturating_mul(nx).saturating_mul(width(ty));
         for k in 0..nz {
-            let mut buf = vec![0u8; bytes];
-            if r.read_exact(&mut buf).is_err() {
+            // A damaged file's shape is checked by the child, but a slice of up to 2³² voxels
+            // passes that check: past 256 MiB the buffer grows as the bytes arrive instead of
+            // being sized from the header up front (which is faster, hence not always).
+            let complete = if bytes <= 256 << 20 {
+                let mut b = vec![0u8; bytes];
+                r.read_exact(&mut b).map(|()| b).ok()
+            } else {
+                let mut b = Vec::with_capacity(64 << 20);
+                match r.by_ref().take(bytes as u64).read_to_end(&mut b) {
+                    Ok(n) if n == bytes => Some(b),
+                    _ => None,
+                }
+            };
+            let Some(buf) = complete else {
                 let _ = tx.send(Msg::End(Some(format!("the stream ended after {k} of {nz} z-slices"))));
                 return;
-            }
+            };
             if tx.send(Msg::Slice(buf)).is_err() {
                 return;
             }
