@@ -135,7 +135,7 @@ def main():
         spectrum(a)
         exact_deflation(a, b, o.tol)
         return
-    m, n = a.shape
+    n = a.shape[1]
     n_mat = (a.T @ a).tocsr()
     rhs = a.T @ b
     t = time.time()
@@ -149,7 +149,7 @@ def main():
         al = a[rows][:, cols].toarray()
         d = 1.0 / mult[cols]
         nd = n_mat[cols][:, cols].toarray() * d[:, None] * d[None, :]
-        w, v = la.eigh(al.T @ al, nd + 1e-12 * np.eye(len(cols)))
+        _, v = la.eigh(al.T @ al, nd + 1e-12 * np.eye(len(cols)))
         for j in range(min(o.nev, len(cols))):
             zr += list(cols)
             zc += [k] * len(cols)

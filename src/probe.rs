@@ -278,7 +278,7 @@ pub fn check_hdf5_input(path: &Path) -> Result<(), crate::error::InputError> {
 /// every attribute and every dataset whole (as numbers, or as variable-length strings), as the
 /// readers of HDF5 tables (`fabric::h5tables`) and ImageD11 grain files do. The library's error
 /// returns are ignored (the readers report them): only a crash or a hang matters here. Not for
-/// label volumes, which are read by z-slabs ([`crate::fabric::volume::source::read_h5_through`]).
+/// label volumes, which a child reads and streams ([`crate::fabric::volume::stream`]).
 pub fn read_hdf5_through(path: &Path) -> Result<(), crate::error::InputError> {
     use hdf5_metno as hdf5;
     use hdf5::types::{VarLenAscii, VarLenUnicode};

@@ -1,8 +1,8 @@
 //! `grainforce export-system`: the weighted, scaled least-squares system `min ‖WK x − Wb‖` as
 //! Matrix Market files, for comparisons with other solvers (`benches/compare.py`):
 //! `K.mtx` (`WK`, coordinate real general), `b.mtx` (`Wb`), `w.mtx` (the row weights `W`),
-//! `rows.csv` and `unknowns.csv` (what each row and column is) and, unless `--no-solution`, `x.mtx` (grainforce's iterative answer, scaled unknowns), all written
-//! atomically into `-o DIR`.
+//! `rows.csv` and `unknowns.csv` (what each row and column is) and, unless `--no-solution`,
+//! `x.mtx` (grainforce's iterative answer, scaled unknowns), all written atomically into `-o DIR`.
 
 use std::io::{self, BufRead, Write};
 use std::path::{Path, PathBuf};

@@ -79,10 +79,9 @@ pub enum Command {
     /// file that crashes or hangs the netCDF library fails here, in a child process.
     #[command(name = "probe-netcdf", hide = true)]
     ProbeNetcdf(ProbeArgs),
-    /// Internal: read an HDF5 label volume in this process and exit 0, or 2 with the error; with
-    /// `--stream`, write its z-slices to standard output. The fabric extraction reads every HDF5
-    /// volume so, in a child process, so that a damaged file that crashes or hangs libhdf5
-    /// fails there.
+    /// Internal: read an HDF5 label volume in this process and write its z-slices to standard
+    /// output, exit 0, or 2 with the error. The fabric extraction reads every HDF5 volume through
+    /// this child process, so that a damaged file that crashes or hangs libhdf5 fails there.
     #[command(name = "probe-labels", hide = true)]
     ProbeLabels(ProbeLabelsArgs),
     /// Internal: read an HDF5 tables or grain file whole in this process and exit 0 (or 2 if it
@@ -94,10 +93,6 @@ pub enum Command {
 /// `grainforce probe-labels` (internal).
 #[derive(Debug, clap::Args)]
 pub struct ProbeLabelsArgs {
-    /// Write the z-slices to standard output for the parent process (`fabric::volume::stream`)
-    /// instead of discarding them.
-    #[arg(long)]
-    pub stream: bool,
     /// The dataset of the labels.
     #[arg(long, value_name = "NAME")]
     pub dataset: String,
@@ -825,7 +820,7 @@ pub fn run(args: Args) -> i32 {
         Command::Report(a) => report::run(a),
         Command::ExportSystem(a) => export::run(a),
         Command::ProbeNetcdf(a) => crate::output::netcdf::probe_file(&a.file).map(|()| EXIT_OK).map_err(CliError::usage),
-        Command::ProbeLabels(a) if a.stream => {
+        Command::ProbeLabels(a) => {
             let out = std::io::stdout();
             let mut out = std::io::BufWriter::with_capacity(1 << 20, out.lock());
             match crate::fabric::volume::stream::write_stream(&a.file, &a.dataset, &mut out) {
@@ -838,7 +833,6 @@ pub fn run(args: Args) -> i32 {
                 }
             }
         }
-        Command::ProbeLabels(a) => crate::fabric::volume::source::read_h5_through(&a.file, &a.dataset).map(|()| EXIT_OK).map_err(CliError::usage),
         Command::ProbeHdf5(a) => crate::probe::read_hdf5_through(&a.file).map(|()| EXIT_OK).map_err(CliError::usage),
     };
     match result {

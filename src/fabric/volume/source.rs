@@ -383,25 +383,9 @@ pub fn missing_filter(ds: &hdf5::Dataset) -> Option<String> {
     ))
 }
 
-/// The hidden subcommand whose child reads an HDF5 label volume: streams its slices to this
-/// process ([`super::stream`], with `--stream`) or reads it through ([`read_h5_through`]).
+/// The hidden subcommand whose child reads an HDF5 label volume and streams its slices to this
+/// process ([`super::stream`]).
 pub const PROBE_LABELS_SUBCOMMAND: &str = "probe-labels";
-
-/// `grainforce probe-labels` without `--stream`: opens dataset `name` of `path` as the extraction
-/// does ([`probe_h5`]) and reads every z-slice once, discarding it (memory: one slab, ≈ 64 MB).
-/// What a whole read costs, measured alone (docs/robustness.md).
-pub fn read_h5_through(path: &Path, name: &str) -> Result<(), InputError> {
-    fn all<T: Label + hdf5::H5Type>(mut r: H5Reader<T>) -> Result<(), InputError> {
-        while r.next_slice()?.is_some() {}
-        Ok(())
-    }
-    let (ds, shape, td, ty) = probe_h5(path, name)?;
-    match ty {
-        LabelType::U8 => all(H5Reader::<u8>::new(path, name, ds, shape, td)),
-        LabelType::U16 => all(H5Reader::<u16>::new(path, name, ds, shape, td)),
-        LabelType::U32 => all(H5Reader::<u32>::new(path, name, ds, shape, td)),
-    }
-}
 
 /// Opens dataset `name` of the HDF5 file `path`; returns it, its shape `[nz, ny, nx]`, stored type
 /// and the label type to read it as.

@@ -1,5 +1,5 @@
 //! HDF5 label volumes read through a child process: the running executable, re-invoked as
-//! `grainforce probe-labels --stream --dataset NAME -- FILE`, opens the volume with libhdf5 and
+//! `grainforce probe-labels --dataset NAME -- FILE`, opens the volume with libhdf5 and
 //! writes its z-slices to a pipe; this process never calls libhdf5 on the file.
 //!
 //! Why: a damaged chunk can make libhdf5 crash, loop, or write past its buffer without crashing
@@ -162,7 +162,7 @@ fn damaged(path: &Path, name: &str, detail: &str) -> InputError {
 /// Starts the child; its stdout is read by a thread that parses the header and cuts the slices.
 fn spawn(exe: &Path, path: &Path, name: &str) -> Result<Streaming, InputError> {
     let mut child = crate::probe::child_command(exe)
-        .args([super::source::PROBE_LABELS_SUBCOMMAND, "--stream", "--dataset", name, "--"])
+        .args([super::source::PROBE_LABELS_SUBCOMMAND, "--dataset", name, "--"])
         .arg(path)
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
@@ -278,6 +278,17 @@ fn failure(s: &mut Streaming, path: &Path, name: &str, budget: Duration, timed_o
     )
 }
 
+/// Starts the child and waits (within `budget`, counted in `waited`) for its header.
+fn start(exe: &Path, path: &Path, name: &str, budget: Duration, waited: &mut Duration) -> Result<(Streaming, Header), InputError> {
+    let mut s = spawn(exe, path, name)?;
+    match recv(&s, budget, waited) {
+        Some(Msg::Header(h)) => Ok((s, h)),
+        None => Err(failure(&mut s, path, name, budget, true, None)),
+        Some(Msg::End(what)) => Err(failure(&mut s, path, name, budget, false, what)),
+        Some(Msg::Slice(_)) => Err(failure(&mut s, path, name, budget, false, Some("no header".into()))),
+    }
+}
+
 /// Opens dataset `name` of the HDF5 volume `path` through a child process of the executable
 /// given to [`crate::probe::enable`] (`None` if it was not called: the caller reads in-process).
 /// Returns the volume's shape and label type, and the running stream for [`StreamReader::new`].
@@ -285,16 +296,8 @@ pub fn open(path: &Path, name: &str) -> Option<Result<(Opened, Header), InputErr
     let exe = crate::probe::exe()?.to_path_buf();
     let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
     let budget = probe_timeout(bytes);
-    Some((|| {
-        let mut s = spawn(&exe, path, name)?;
-        let mut waited = Duration::ZERO;
-        match recv(&s, budget, &mut waited) {
-            Some(Msg::Header(h)) => Ok((Opened { exe, run: s, budget, waited }, h)),
-            None => Err(failure(&mut s, path, name, budget, true, None)),
-            Some(Msg::End(what)) => Err(failure(&mut s, path, name, budget, false, what)),
-            Some(Msg::Slice(_)) => Err(failure(&mut s, path, name, budget, false, Some("no header".into()))),
-        }
-    })())
+    let mut waited = Duration::ZERO;
+    Some(start(&exe, path, name, budget, &mut waited).map(|(run, h)| (Opened { exe, run, budget, waited }, h)))
 }
 
 /// A stream whose header has been read ([`open`]).
@@ -345,33 +348,28 @@ impl<T: Label> SliceReader<T> for StreamReader<T> {
     fn next_slice(&mut self) -> Result<Option<Vec<T>>, InputError> {
         let Some(run) = self.run.as_mut() else { return Ok(None) };
         let nz = self.header.0[0];
-        match recv(run, self.budget, &mut self.waited) {
-            Some(Msg::Slice(b)) if self.next < nz => {
+        let m = recv(run, self.budget, &mut self.waited);
+        if let Some(Msg::Slice(b)) = &m {
+            if self.next < nz {
                 self.next += 1;
-                Ok(Some(self.decode(&b)))
+                return Ok(Some(self.decode(b)));
             }
+        }
+        // The stream is over, well or not: this pass's child is done with.
+        let mut r = self.run.take().expect("running");
+        let (path, name, budget) = (&self.path, &self.name, self.budget);
+        match m {
+            // The child has sent everything; it must also have finished well.
             Some(Msg::End(None)) if self.next == nz => {
-                // The child has sent everything; it must also have finished well.
-                if exit_status(&mut run.child).is_some_and(|s| s.success()) {
-                    let mut r = self.run.take().expect("running");
+                if exit_status(&mut r.child).is_some_and(|s| s.success()) {
                     r.stop();
                     return Ok(None);
                 }
-                let mut r = self.run.take().expect("running");
-                Err(failure(&mut r, &self.path, &self.name, self.budget, false, None))
+                Err(failure(&mut r, path, name, budget, false, None))
             }
-            None => {
-                let mut r = self.run.take().expect("running");
-                Err(failure(&mut r, &self.path, &self.name, self.budget, true, None))
-            }
-            Some(Msg::End(what)) => {
-                let mut r = self.run.take().expect("running");
-                Err(failure(&mut r, &self.path, &self.name, self.budget, false, what))
-            }
-            Some(_) => {
-                let mut r = self.run.take().expect("running");
-                Err(failure(&mut r, &self.path, &self.name, self.budget, false, Some("a malformed stream".into())))
-            }
+            None => Err(failure(&mut r, path, name, budget, true, None)),
+            Some(Msg::End(what)) => Err(failure(&mut r, path, name, budget, false, what)),
+            Some(_) => Err(failure(&mut r, path, name, budget, false, Some("a malformed stream".into()))),
         }
     }
     fn rewind(&mut self) -> Result<(), InputError> {
@@ -380,17 +378,12 @@ impl<T: Label> SliceReader<T> for StreamReader<T> {
         }
         self.next = 0;
         self.waited = Duration::ZERO;
-        let mut s = spawn(&self.exe, &self.path, &self.name)?;
-        match recv(&s, self.budget, &mut self.waited) {
-            Some(Msg::Header(h)) if h == self.header => {
-                self.run = Some(s);
-                Ok(())
-            }
-            Some(Msg::Header(h)) => Err(damaged(&self.path, &self.name, &format!("it changed while it was read (shape and type {:?}, then {:?})", self.header, h))),
-            None => Err(failure(&mut s, &self.path, &self.name, self.budget, true, None)),
-            Some(Msg::End(what)) => Err(failure(&mut s, &self.path, &self.name, self.budget, false, what)),
-            Some(Msg::Slice(_)) => Err(failure(&mut s, &self.path, &self.name, self.budget, false, Some("no header".into()))),
+        let (s, h) = start(&self.exe, &self.path, &self.name, self.budget, &mut self.waited)?;
+        if h != self.header {
+            return Err(damaged(&self.path, &self.name, &format!("it changed while it was read (shape and type {:?}, then {:?})", self.header, h)));
         }
+        self.run = Some(s);
+        Ok(())
     }
 }
 
