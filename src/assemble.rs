@@ -171,9 +171,23 @@ pub struct System {
     pub grain_row: Vec<usize>,
     /// Structural counts.
     pub counts: Counts,
+    /// The contacts with unknowns in a fill-reducing order for sparse factorisations of the
+    /// normal matrix (nested dissection by grains, [`crate::solve::ordering::contact_order`]);
+    /// [`System::fill_permutation`] gives it by unknown.
+    pub contact_order: std::sync::Arc<Vec<u32>>,
 }
 
 impl System {
+    /// [`System::contact_order`] by unknown: `perm[new] = old`, a permutation of all the unknowns.
+    pub fn fill_permutation(&self) -> Vec<usize> {
+        let mut perm = Vec::with_capacity(self.unknowns.len());
+        for &c in self.contact_order.iter() {
+            let (first, n) = self.contact_unknowns[c as usize];
+            perm.extend(first..first + n as usize);
+        }
+        perm
+    }
+
     /// The contact forces (N, on `grain_a`) for a scaled solution `x`: the prescribed parts plus
     /// the unknowns along their directions.
     pub fn forces(&self, x: &[f64]) -> Vec<Vec3> {
@@ -486,6 +500,11 @@ pub fn assemble(fabric: &Fabric, stresses: &GrainStresses, params: &AssemblePara
     } else {
         Vec::new()
     };
+    let mut totalled = vec![false; fabric.boundaries.len()];
+    for r in rows.iter().filter(|r| matches!(r.kind, RowKind::BoundaryTotal(_))) {
+        totalled[r.owner] = true;
+    }
+    let contact_order = std::sync::Arc::new(crate::solve::ordering::contact_order(fabric, |c| contact_unknowns[c].1 > 0, |b| totalled[b]));
     System {
         dim,
         k,
@@ -503,6 +522,7 @@ pub fn assemble(fabric: &Fabric, stresses: &GrainStresses, params: &AssemblePara
         lever,
         grain_row,
         counts,
+        contact_order,
     }
 }
 

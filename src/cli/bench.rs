@@ -70,6 +70,9 @@ pub(super) fn run(a: BenchArgs) -> Result<i32, CliError> {
     if a.conic {
         return run_conic(&a, &sizes);
     }
+    if a.orderings {
+        return run_orderings(&a, &sizes);
+    }
     let pk = match a.preconditioner {
         PreconditionerArg::None => PreconditionerKind::None,
         PreconditionerArg::Jacobi => PreconditionerKind::BlockJacobi,
@@ -314,4 +317,46 @@ mod tests {
         assert!((growth_exponent(&pts).unwrap() - 1.25).abs() < 1e-12);
         assert_eq!(growth_exponent(&pts[..1]), None);
     }
+}
+
+/// `bench --orderings`: the factor of `KᵀW²K` under AMD and under the nested dissection by grains
+/// ([`crate::solve::ordering::contact_order`]), on the same generated packings as the least
+/// squares; what [`crate::solve::sparse::Factor::analyse_best`] chooses between.
+fn run_orderings(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
+    use crate::solve::sparse::{normal_upper, Factor};
+    println!("grainforce bench --orderings: 3D random packings (seed {}, noise {}); Cholesky of KᵀW²K, sequential; times in seconds", a.seed, a.noise);
+    println!("{:>8} {:>9} | {:>6} | {:>14} {:>7} {:>8} {:>7} | {:>14} {:>7} {:>8} {:>7} | {:>6}", "grains", "unknowns", "asm", "AMD nnz(L)", "analyse", "factor", "solve", "ND nnz(L)", "analyse", "factor", "solve", "ND/AMD");
+    for &n in sizes {
+        let noise = (a.noise > 0.0).then_some(Noise { std: NoiseStd::Relative(a.noise) });
+        let p = SynthParams { dim: Dim::Three, n_grains: n, seed: a.seed, admissibility: Admissibility::EquilibriumOnly, noise, ..SynthParams::default() };
+        let syn = generate(&p).map_err(CliError::failed)?;
+        let t = Instant::now();
+        let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+        let t_asm = t.elapsed().as_secs_f64();
+        let w = row_weights(&sys, Weighting::Measurement);
+        let h = normal_upper(crate::solve::weighted(&sys, &w).as_ref(), None, 0.0);
+        let perm = sys.fill_permutation();
+        let mut cells = Vec::new();
+        let mut nnz = Vec::new();
+        for perm in [None, Some(perm.as_slice())] {
+            let t = Instant::now();
+            let sym = std::sync::Arc::new(Factor::analyse(h.as_ref(), perm));
+            let t_an = t.elapsed().as_secs_f64();
+            nnz.push(sym.len_val() as f64);
+            let (mut t_f, mut t_s) = (None, None);
+            if n <= a.direct_up_to {
+                let t = Instant::now();
+                let f = Factor::llt_reusing(h.as_ref(), sym.clone()).map_err(|e| CliError::failed(anyhow::anyhow!("factorisation of {n} grains: {e:?}")))?;
+                t_f = Some(t.elapsed().as_secs_f64());
+                let mut x = vec![1.0; h.nrows()];
+                let t = Instant::now();
+                f.solve_in_place(&mut x);
+                t_s = Some(t.elapsed().as_secs_f64());
+            }
+            cells.push(format!("{:>14} {:>7.2} {:>8} {:>7}", sym.len_val(), t_an, opt(t_f, 2), opt(t_s, 3)));
+        }
+        println!("{:>8} {:>9} | {:>6.3} | {} | {} | {:>6.2}", n, h.nrows(), t_asm, cells[0], cells[1], nnz[1] / nnz[0]);
+    }
+    println!("(asm: the assembly, which orders the contacts by nested dissection; factor and solve only up to --direct-up-to grains)");
+    Ok(EXIT_OK)
 }

@@ -407,6 +407,11 @@ pub struct BenchArgs {
     /// ADMM over grains of `--conic-solver admm`) on equilibrium-only networks with noise.
     #[arg(long)]
     pub conic: bool,
+    /// Compare the fill-reducing orderings of the normal matrix's Cholesky factor instead: AMD
+    /// against the nested dissection by grains (non-zeros of the factor, symbolic analysis and,
+    /// up to --direct-up-to grains, numeric factorisation and a solve).
+    #[arg(long)]
+    pub orderings: bool,
     /// With --conic: the friction coefficient μ.
     #[arg(long, value_name = "MU", default_value_t = 0.5)]
     pub friction: f64,

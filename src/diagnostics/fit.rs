@@ -392,7 +392,7 @@ enum Op {
 /// numeric factorisation if factor and workspace would exceed
 /// [`crate::solve::sparse::memory_budget`].
 fn factorise(h: SparseColMatRef<'_, usize, f64>, cache: &FactorCache, sys: &System, what: &'static str) -> Result<Arc<Factor>, SolveError> {
-    cache.llt(h).map_err(|e| match e {
+    cache.llt_ordered(h, Some(&sys.fill_permutation())).map_err(|e| match e {
         FactorError::NotPositive { .. } => rank_error(sys, what),
         FactorError::TooLarge { need, budget, source } => SolveError::FactorTooLarge {
             what: "fit (misfit statistics, outlier flagging, force std)",

@@ -326,13 +326,15 @@ pub struct NormalSystem {
 }
 
 impl NormalSystem {
-    /// Forms `W K` and factorises its normal matrix.
+    /// Forms `W K` and factorises its normal matrix, in the order of [`Factor::llt_best`] (AMD or
+    /// the system's nested dissection, [`System::fill_permutation`]: the smaller factor).
     pub fn new(sys: &System, w: &[f64]) -> NormalSystem {
-        Self::with_ordering(sys, w, None)
+        let perm = sys.fill_permutation();
+        Self::formed(sys, w, |h| Factor::llt_best(h, Some(&perm)).map(std::sync::Arc::new))
     }
 
-    /// As [`NormalSystem::new`], with a fill-reducing permutation of the unknowns (e.g.
-    /// [`ordering::nested_dissection`]; `None`: AMD).
+    /// As [`NormalSystem::new`], with exactly this fill-reducing permutation of the unknowns
+    /// (`perm[new] = old`; `None`: AMD).
     pub fn with_ordering(sys: &System, w: &[f64], perm: Option<&[usize]>) -> NormalSystem {
         Self::formed(sys, w, |h| Factor::llt_ordered(h, perm).map(std::sync::Arc::new))
     }
@@ -341,7 +343,8 @@ impl NormalSystem {
     /// earlier solve of the same `KᵀW²K`, or made on its symbolic analysis if only the pattern is
     /// the same ([`reuse::FactorCache::llt`]).
     pub fn cached(sys: &System, w: &[f64], cache: &reuse::FactorCache) -> NormalSystem {
-        Self::formed(sys, w, |h| cache.llt(h))
+        let perm = sys.fill_permutation();
+        Self::formed(sys, w, |h| cache.llt_ordered(h, Some(&perm)))
     }
 
     /// `W K`, and `factorise` of the upper triangle of `KᵀW²K`.
@@ -436,7 +439,7 @@ pub fn analyse_normal(sys: &System, ns: &NormalSystem, limit: f64) -> RankReport
     // Null space: subspace iteration with (H + ε λmax I)⁻¹; a positive shift makes the normal
     // matrix definite, so only the budget can refuse it.
     let shifted = normal_upper(kw.as_ref(), None, 1e-10 * lmax);
-    let Ok(f) = Factor::llt(shifted.as_ref()) else {
+    let Ok(f) = Factor::llt_best(shifted.as_ref(), Some(&sys.fill_permutation())) else {
         return analyse_local(sys, &ns.w, limit);
     };
     let k = n.min(12);
@@ -610,7 +613,7 @@ pub fn analyse_local_with(sys: &System, w: &[f64], limit: f64, op: &iterative::O
     RankReport { rank: n - nullity, full_rank: nullity == 0, condition, undetermined: undetermined.into_iter().collect(), local: true }
 }
 
-fn weighted(sys: &System, w: &[f64]) -> faer::sparse::SparseColMat<usize, f64> {
+pub(crate) fn weighted(sys: &System, w: &[f64]) -> faer::sparse::SparseColMat<usize, f64> {
     let all: Vec<usize> = (0..sys.rows.len()).collect();
     select_rows(sys.k.as_ref(), &all, Some(w))
 }

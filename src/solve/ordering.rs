@@ -1,99 +1,166 @@
 //! Fill-reducing ordering of the normal matrix by geometric nested dissection.
 //!
-//! Two unknowns are coupled in `KᵀK` when their contacts share a grain. The contact network is
-//! a 3D mesh-like graph, for which minimum-degree orderings (AMD) produce much more fill than nested
-//! dissection. Contacts have positions, so the separators can be found geometrically: split the
-//! contacts at the median of their longest extent; every grain with contacts on both sides
-//! sends its contacts on the smaller side into the separator; order the two halves recursively,
-//! then the separator. The result is a permutation of the unknowns (contacts kept together).
+//! Two unknowns are coupled in `KᵀW²K` when their contacts share a grain (or a boundary with a
+//! total row). The contact network is a 3D mesh-like graph, for which minimum-degree orderings
+//! (AMD) give much more fill than nested dissection, and grains have positions, so the
+//! separators can be found geometrically ([`contact_order`]). Every sparse Cholesky
+//! factorisation of a normal matrix takes the smaller factor of this order and AMD
+//! ([`super::sparse::Factor::analyse_best`]). On random 3D packings (`grainforce bench
+//! --orderings`) the factor has 0.95, 0.92, 0.70 and 0.51 of AMD's non-zeros at 10³, 2·10³,
+//! 10⁴ and 10⁵ grains, and the numeric factorisation at 10⁴ grains takes 7.3 s instead of 16.2 s.
 //!
-//! Status: experimental, not used by default. On a jittered cubic lattice of 2,744 grains
-//! (26k unknowns) it gave nnz(L) = 17.7 M against AMD's 13.4 M (and the inverse permutation
-//! 85 M, which confirms the convention `perm[new] = old`): these separators are too thick (every
-//! contact of a straddling grain). Kept for the performance work of issue 8.
+//! A first version split the *contacts* at the median and put every contact of a straddling
+//! grain on one side into the separator: those separators are too thick (3.2× AMD's fill at 10⁴
+//! grains). Splitting the grains instead makes the separator the contacts between the halves.
 
-use crate::assemble::System;
 use crate::fabric::{Fabric, Partner};
 use crate::tensor::Vec3;
 
 /// Below this many contacts a part is ordered as it is.
 const LEAF: usize = 48;
 
-/// A nested-dissection permutation of the unknowns of `sys`: `perm[new] = old`.
-pub fn nested_dissection(sys: &System, fabric: &Fabric) -> Vec<usize> {
+/// The contacts in nested-dissection order by grains (the fill-reducing order of every sparse
+/// factorisation of a normal matrix, [`crate::assemble::System::fill_permutation`]): split the grains at the median
+/// of their longest extent; the contacts between the two halves are the separator, ordered after
+/// both halves (a contact's unknowns are coupled in `KᵀW²K` only to those of contacts sharing one
+/// of its grains, so nothing couples the halves but it); recurse to parts of at most [`LEAF`]
+/// contacts. The contacts with a boundary that has a total row (`totalled(b)`) come last: that
+/// row couples all of them. Other boundary contacts belong to their grain.
+/// `live(c)`: contact `c` has unknowns (the others are left out). O(N log N).
+pub fn contact_order(fabric: &Fabric, live: impl Fn(usize) -> bool, totalled: impl Fn(usize) -> bool) -> Vec<u32> {
     let nc = fabric.contacts.len();
-    let pos: Vec<Vec3> = fabric.contacts.iter().map(|c| c.point).collect();
-    let grains: Vec<[usize; 2]> = fabric
-        .contacts
-        .iter()
-        .map(|c| match c.b {
-            Partner::Grain(b) => [c.a, b],
-            Partner::Boundary(_) => [c.a, usize::MAX],
-        })
-        .collect();
+    let last = |c: usize| matches!(fabric.contacts[c].b, Partner::Boundary(b) if totalled(b));
+    let grains: Vec<usize> = (0..fabric.grains.len()).collect();
+    let inner: Vec<usize> = (0..nc).filter(|&c| live(c) && !last(c)).collect();
     let mut order = Vec::with_capacity(nc);
-    let mut stamp = vec![0u32; fabric.grains.len()];
-    let mut side = vec![0u8; fabric.grains.len()];
-    let mut epoch = 0u32;
-    let all: Vec<usize> = (0..nc).filter(|&c| sys.contact_unknowns[c].1 > 0).collect();
-    dissect(all, &pos, &grains, &mut order, &mut stamp, &mut side, &mut epoch);
-    let mut perm = Vec::with_capacity(sys.unknowns.len());
-    for c in order {
-        let (first, n) = sys.contact_unknowns[c];
-        perm.extend(first..first + n as usize);
-    }
-    perm
+    let mut part = vec![0u32; fabric.grains.len()];
+    let mut next = 1u32;
+    split_grains(grains, inner, fabric, &mut part, &mut next, &mut order);
+    order.extend((0..nc).filter(|&c| live(c) && last(c)));
+    order.into_iter().map(|c| c as u32).collect()
 }
 
-fn dissect(set: Vec<usize>, pos: &[Vec3], grains: &[[usize; 2]], order: &mut Vec<usize>, stamp: &mut [u32], side: &mut [u8], epoch: &mut u32) {
-    if set.len() <= LEAF {
-        order.extend(set);
+/// One level of [`contact_order`]: `set` the part's grains, `contacts` its contacts (both grains
+/// in `set`); `part` marks each grain's side (fresh marks from `next` at every level).
+fn split_grains(set: Vec<usize>, contacts: Vec<usize>, fabric: &Fabric, part: &mut [u32], next: &mut u32, order: &mut Vec<usize>) {
+    if contacts.len() <= LEAF || set.len() < 4 {
+        order.extend(contacts);
         return;
     }
-    // Longest extent.
+    let pos = |g: usize| fabric.grains[g].centroid;
     let mut lo = Vec3::repeat(f64::INFINITY);
     let mut hi = Vec3::repeat(f64::NEG_INFINITY);
-    for &c in &set {
-        lo = lo.inf(&pos[c]);
-        hi = hi.sup(&pos[c]);
+    for &g in &set {
+        lo = lo.inf(&pos(g));
+        hi = hi.sup(&pos(g));
     }
-    let ext = hi - lo;
-    let axis = ext.imax();
-    let mut keyed: Vec<(f64, usize)> = set.iter().map(|&c| (pos[c][axis], c)).collect();
+    let axis = (hi - lo).imax();
+    let mut keyed: Vec<(f64, usize)> = set.iter().map(|&g| (pos(g)[axis], g)).collect();
     let mid = keyed.len() / 2;
     keyed.select_nth_unstable_by(mid, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let mut left: Vec<usize> = keyed[..mid].iter().map(|k| k.1).collect();
-    let mut right: Vec<usize> = keyed[mid..].iter().map(|k| k.1).collect();
-    left.sort_unstable();
-    right.sort_unstable();
-    // Grains touched from each side (bit 1: left, bit 2: right).
-    *epoch += 1;
-    let e = *epoch;
-    for (bit, part) in [(1u8, &left), (2u8, &right)] {
-        for &c in part.iter() {
-            for &g in &grains[c] {
-                if g == usize::MAX {
-                    continue;
-                }
-                if stamp[g] != e {
-                    stamp[g] = e;
-                    side[g] = 0;
-                }
-                side[g] |= bit;
-            }
+    let (l, r) = (*next, *next + 1);
+    *next += 2;
+    let left: Vec<usize> = keyed[..mid].iter().map(|k| k.1).collect();
+    let right: Vec<usize> = keyed[mid..].iter().map(|k| k.1).collect();
+    for &g in &left {
+        part[g] = l;
+    }
+    for &g in &right {
+        part[g] = r;
+    }
+    let (mut cl, mut cr, mut sep) = (Vec::new(), Vec::new(), Vec::new());
+    for c in contacts {
+        let ct = &fabric.contacts[c];
+        let b = match ct.b {
+            Partner::Grain(b) => b,
+            Partner::Boundary(_) => ct.a,
+        };
+        match (part[ct.a] == l, part[b] == l) {
+            (true, true) => cl.push(c),
+            (false, false) => cr.push(c),
+            _ => sep.push(c),
         }
     }
-    let straddles = |c: usize, stamp: &[u32], side: &[u8]| grains[c].iter().any(|&g| g != usize::MAX && stamp[g] == e && side[g] == 3);
-    // The separator: right-side contacts of straddling grains.
-    let (sep, rest): (Vec<usize>, Vec<usize>) = right.into_iter().partition(|&c| straddles(c, stamp, side));
-    if rest.is_empty() || left.is_empty() {
-        // No progress possible (degenerate geometry): order as is.
-        order.extend(left);
-        order.extend(rest);
-        order.extend(sep);
-        return;
-    }
-    dissect(left, pos, grains, order, stamp, side, epoch);
-    dissect(rest, pos, grains, order, stamp, side, epoch);
+    split_grains(left, cl, fabric, part, next, order);
+    split_grains(right, cr, fabric, part, next, order);
     order.extend(sep);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::assemble::{assemble, AssembleParams};
+    use crate::solve::sparse::{from_columns, normal_upper, Factor};
+    use crate::solve::{lsq_qr, row_weights, weighted, NormalSystem, Weighting};
+    use crate::synth::{generate, Admissibility, Noise, NoiseStd, Synthetic, SynthParams};
+
+    fn packing(n: usize) -> Synthetic {
+        let p = SynthParams { dim: crate::fabric::Dim::Three, n_grains: n, seed: 4, admissibility: Admissibility::EquilibriumOnly, noise: Some(Noise { std: NoiseStd::Relative(0.05) }), ..SynthParams::default() };
+        generate(&p).unwrap()
+    }
+
+    /// Every contact with unknowns once, and the contacts of totalled boundaries last (that the
+    /// separators separate shows in the fill, below).
+    #[test]
+    fn the_order_is_a_permutation_with_totalled_boundaries_last() {
+        let syn = packing(600);
+        let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+        let order = &sys.contact_order;
+        let mut seen = vec![false; syn.fabric.contacts.len()];
+        for &c in order.iter() {
+            assert!(!seen[c as usize], "contact {c} twice");
+            seen[c as usize] = true;
+        }
+        for (c, s) in seen.iter().enumerate() {
+            assert_eq!(*s, sys.contact_unknowns[c].1 > 0, "contact {c}");
+        }
+        let first_wall = order.iter().position(|&c| matches!(syn.fabric.contacts[c as usize].b, Partner::Boundary(_))).unwrap();
+        assert!(order[first_wall..].iter().all(|&c| matches!(syn.fabric.contacts[c as usize].b, Partner::Boundary(_))), "wall contacts after the grains' (every wall has a total row)");
+        let perm = sys.fill_permutation();
+        let mut by_unknown = perm.clone();
+        by_unknown.sort_unstable();
+        assert_eq!(by_unknown, (0..sys.unknowns.len()).collect::<Vec<_>>());
+        // Without total rows the wall contacts stay with their grains.
+        let grains_only = contact_order(&syn.fabric, |c| sys.contact_unknowns[c].1 > 0, |_| false);
+        assert_eq!(grains_only.len(), order.len());
+        assert!(!grains_only[first_wall..].iter().all(|&c| matches!(syn.fabric.contacts[c as usize].b, Partner::Boundary(_))));
+    }
+
+    /// On a 3D packing the dissection has less fill than AMD, `analyse_best` takes it, and the
+    /// least squares through it is the sparse QR's answer.
+    #[test]
+    fn nested_dissection_beats_amd_on_a_packing_and_gives_the_qr_answer() {
+        let syn = packing(1500);
+        let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+        let w = row_weights(&sys, Weighting::Measurement);
+        let h = normal_upper(weighted(&sys, &w).as_ref(), None, 0.0);
+        let perm = sys.fill_permutation();
+        let amd = Factor::analyse(h.as_ref(), None).len_val();
+        let nd = Factor::analyse(h.as_ref(), Some(&perm)).len_val();
+        assert!((nd as f64) < 0.97 * amd as f64, "nested dissection {nd} against AMD {amd}");
+        assert_eq!(Factor::analyse_best(h.as_ref(), Some(&perm)).len_val(), nd);
+        let ns = NormalSystem::new(&sys, &w);
+        assert_eq!(ns.factor.as_ref().unwrap().symbolic().len_val(), nd);
+        let (x, _) = ns.solve(&sys.b).unwrap();
+        let q = lsq_qr(&sys, &w);
+        let d = x.iter().zip(&q).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt() / q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(d < 1e-9, "{d}");
+    }
+
+    /// A bad offered order loses to AMD: a tridiagonal matrix, ordered by the bit reversal of its
+    /// indices (AMD keeps the fill at zero).
+    #[test]
+    fn analyse_best_keeps_amd_where_the_offered_order_is_worse() {
+        let n = 256;
+        let h = from_columns(n, n, (0..n).map(|j| if j == 0 { vec![(0, 4.0)] } else { vec![(j - 1, -1.0), (j, 4.0)] }).collect());
+        let bad: Vec<usize> = (0..n).map(|i| (i as u8).reverse_bits() as usize).collect();
+        let amd = Factor::analyse(h.as_ref(), None).len_val();
+        assert!(Factor::analyse(h.as_ref(), Some(&bad)).len_val() > amd);
+        assert_eq!(Factor::analyse_best(h.as_ref(), Some(&bad)).len_val(), amd);
+        let f = Factor::llt_best(h.as_ref(), Some(&bad)).unwrap();
+        let mut x = vec![1.0; n];
+        f.solve_in_place(&mut x);
+        // H x = 1: the middle rows of the answer are 1/2.
+        assert!((x[n / 2] - 0.5).abs() < 1e-12, "{}", x[n / 2]);
+    }
 }

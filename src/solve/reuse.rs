@@ -18,8 +18,9 @@
 //! With a kept factor, the rank analysis made with it is kept too ([`FactorCache::rank`]), for the
 //! same `W K` bit for bit and the same condition limit.
 //!
-//! Every factor is made the same way (AMD, sequential numeric factorisation), so a kept factor is
-//! the one a new factorisation would give, bit for bit: results do not depend on which increment
+//! Every factor is made the same way (the smaller factor of AMD and the ordering offered,
+//! sequential numeric factorisation), and is shared only with a call offering the same ordering,
+//! so a kept factor is the one a new factorisation would give, bit for bit: results do not depend on which increment
 //! ran first, or on which thread.
 //!
 //! Memory: at most [`FactorCache::new`]'s `capacity` entries, each `H` (the key) and its factor;
@@ -52,8 +53,9 @@ pub struct ReuseCounts {
 }
 
 struct Entry {
-    /// The key: the upper triangle that was factorised.
+    /// The key: the upper triangle that was factorised, and the ordering offered with it.
     h: SparseColMat<usize, f64>,
+    order: Option<Vec<usize>>,
     factor: Arc<Factor>,
     /// When it was last reused (a tick of the cache's clock; 0: never).
     last_hit: u64,
@@ -90,8 +92,8 @@ struct State {
     counts: ReuseCounts,
     /// The clock of `last_hit`, and of the tickets of `pending`.
     clock: u64,
-    /// Matrices being factorised by some thread (to be kept), with their tickets.
-    pending: Vec<(u64, SparseColMat<usize, f64>)>,
+    /// Matrices being factorised by some thread (to be kept), with their tickets and orderings.
+    pending: Vec<(u64, SparseColMat<usize, f64>, Option<Vec<usize>>)>,
 }
 
 /// Ends a pending factorisation when dropped (also if the factorisation panicked), and wakes
@@ -104,7 +106,7 @@ struct PendingGuard<'a> {
 impl Drop for PendingGuard<'_> {
     fn drop(&mut self) {
         if let Some(t) = self.ticket {
-            self.cache.lock().pending.retain(|(k, _)| *k != t);
+            self.cache.lock().pending.retain(|(k, _, _)| *k != t);
             self.cache.done.notify_all();
         }
     }
@@ -166,16 +168,25 @@ impl FactorCache {
     /// kept factor of the same `h`, or one made on a kept symbolic analysis of `h`'s pattern, or
     /// a new one. Errors as [`Factor::llt`].
     pub fn llt(&self, h: SparseColMatRef<'_, usize, f64>) -> Result<Arc<Factor>, FactorError> {
-        let same = |a: &SparseColMat<usize, f64>| same_matrix(a.as_ref(), h);
+        self.llt_ordered(h, None)
+    }
+
+    /// [`FactorCache::llt`] with the ordering of [`Factor::llt_best`]: the smaller factor of AMD
+    /// and `perm` (`perm[new] = old`, e.g. [`crate::assemble::System::fill_permutation`]). A kept
+    /// factor or symbolic analysis is shared only with a call that offers the same `perm`, so
+    /// that it is the one a new factorisation would give.
+    pub fn llt_ordered(&self, h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> Result<Arc<Factor>, FactorError> {
+        let same_order = |o: &Option<Vec<usize>>| o.as_deref() == perm;
+        let same = |a: &SparseColMat<usize, f64>, o: &Option<Vec<usize>>| same_order(o) && same_matrix(a.as_ref(), h);
         let mut pending = PendingGuard { cache: self, ticket: None };
         let symbolic = {
             let mut st = self.lock();
             // Another thread factorising this same matrix: wait for its factor.
-            while st.pending.iter().any(|(_, p)| same(p)) {
+            while st.pending.iter().any(|(_, p, o)| same(p, o)) {
                 st = self.done.wait(st).unwrap_or_else(|p| p.into_inner());
             }
             let State { entries, counts, clock, pending: in_progress } = &mut *st;
-            if let Some(k) = entries.iter().position(|e| same(&e.h)) {
+            if let Some(k) = entries.iter().position(|e| same(&e.h, &e.order)) {
                 // Most recently used last.
                 let mut e = entries.remove(k);
                 *clock += 1;
@@ -185,7 +196,7 @@ impl FactorCache {
                 counts.reused += 1;
                 return Ok(f);
             }
-            let symbolic = entries.iter().rev().find(|e| same_pattern(e.h.as_ref(), h)).map(|e| e.factor.symbolic().clone());
+            let symbolic = entries.iter().rev().find(|e| same_order(&e.order) && same_pattern(e.h.as_ref(), h)).map(|e| e.factor.symbolic().clone());
             // Room for the new factor before it is made.
             evict(entries, self.capacity.saturating_sub(1));
             match symbolic {
@@ -197,7 +208,7 @@ impl FactorCache {
             if self.capacity > 0 {
                 if let Some(key) = copy(h) {
                     *clock += 1;
-                    in_progress.push((*clock, key));
+                    in_progress.push((*clock, key, perm.map(<[usize]>::to_vec)));
                     pending.ticket = Some(*clock);
                 }
             }
@@ -206,20 +217,20 @@ impl FactorCache {
         // Factorised outside the lock: other threads' solves of other matrices go on meanwhile.
         let factor = Arc::new(match symbolic {
             Some(s) => Factor::llt_reusing(h, s)?,
-            None => Factor::llt(h)?,
+            None => Factor::llt_best(h, perm)?,
         });
         let small = memory_budget().is_none_or(|(budget, _)| (factor.factor_nnz() as u64) * 8 <= budget / 4);
         if self.capacity > 0 && small {
             let mut st = self.lock();
             // The key of the pending entry becomes the kept entry's (none: it could not be
             // allocated, and the factor is not kept).
-            let key = pending.ticket.and_then(|t| st.pending.iter().position(|(k, _)| *k == t)).map(|i| st.pending.swap_remove(i).1);
+            let key = pending.ticket.and_then(|t| st.pending.iter().position(|(k, _, _)| *k == t)).map(|i| st.pending.swap_remove(i)).map(|(_, h, o)| (h, o));
             // The guard, dropped on return, wakes the threads waiting for this matrix: they
             // find it kept (or, if it was not, factorise it themselves).
-            if let Some(key) = key {
-                if !st.entries.iter().any(|e| same(&e.h)) {
+            if let Some((key, order)) = key {
+                if !st.entries.iter().any(|e| same(&e.h, &e.order)) {
                     evict(&mut st.entries, self.capacity - 1);
-                    st.entries.push(Entry { h: key, factor: factor.clone(), last_hit: 0, rank: None });
+                    st.entries.push(Entry { h: key, order, factor: factor.clone(), last_hit: 0, rank: None });
                 }
             }
         }
@@ -423,5 +434,27 @@ mod tests {
         assert!(matches!(cache.llt(indefinite.as_ref()), Err(FactorError::NotPositive { .. })));
         assert!(matches!(cache.llt(indefinite.as_ref()), Err(FactorError::NotPositive { .. })));
         assert_eq!(cache.counts(), ReuseCounts { factorised: 2, numeric_only: 0, reused: 0 });
+    }
+
+    /// A kept factor is shared only with a call offering the same ordering (else it would not be
+    /// the factor a new factorisation gives).
+    #[test]
+    fn another_ordering_does_not_share_a_kept_factor() {
+        let cache = FactorCache::new();
+        let h = tridiagonal(40, 4.0);
+        let ident: Vec<usize> = (0..40).collect();
+        let rev: Vec<usize> = (0..40).rev().collect();
+        let a = cache.llt_ordered(h.as_ref(), Some(&ident)).unwrap();
+        let b = cache.llt_ordered(h.as_ref(), Some(&ident)).unwrap();
+        assert!(Arc::ptr_eq(&a, &b));
+        let c = cache.llt_ordered(h.as_ref(), Some(&rev)).unwrap();
+        assert!(!Arc::ptr_eq(&a, &c));
+        let d = cache.llt(h.as_ref()).unwrap();
+        assert!(!Arc::ptr_eq(&a, &d) && !Arc::ptr_eq(&c, &d));
+        assert_eq!(cache.counts(), ReuseCounts { factorised: 3, numeric_only: 0, reused: 1 });
+        for f in [&a, &c, &d] {
+            let hx = apply_sym(&h, &solve(f, &[1.0; 40]));
+            assert!(hx.iter().all(|v| (v - 1.0).abs() < 1e-12), "{hx:?}");
+        }
     }
 }

@@ -204,9 +204,30 @@ impl Factor {
             .expect("symbolic Cholesky analysis of a valid sparse matrix")
     }
 
+    /// The symbolic analysis with the smaller factor of AMD and the permutation `perm` (as
+    /// CHOLMOD tries several orderings): AMD alone when `perm` is `None`. A symbolic analysis
+    /// costs a small fraction of the numeric factorisation (0.7 s of 8 s at 10⁵ unknowns), and
+    /// neither ordering wins everywhere: nested dissection has a third less fill on 3D packings,
+    /// AMD wins on small or thin ones.
+    pub fn analyse_best(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> SymbolicCholesky<usize> {
+        let amd = Self::analyse(h, None);
+        match perm {
+            Some(p) if p.len() == h.nrows() => {
+                let nd = Self::analyse(h, Some(p));
+                if nd.len_val() < amd.len_val() { nd } else { amd }
+            }
+            _ => amd,
+        }
+    }
+
     /// `LLᵀ` of the symmetric positive definite matrix whose upper triangle is `h` (AMD ordering).
     pub fn llt(h: SparseColMatRef<'_, usize, f64>) -> Result<Factor, FactorError> {
         Self::llt_ordered(h, None)
+    }
+
+    /// `LLᵀ` with the ordering of [`Factor::analyse_best`] (AMD or `perm`, the smaller factor).
+    pub fn llt_best(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> Result<Factor, FactorError> {
+        Self::llt_reusing(h, Arc::new(Self::analyse_best(h, perm)))
     }
 
     /// `LLᵀ` with a given fill-reducing permutation (`perm[new] = old`), or AMD. Refused
