@@ -171,20 +171,61 @@ pub struct System {
     pub grain_row: Vec<usize>,
     /// Structural counts.
     pub counts: Counts,
-    /// The contacts with unknowns in a fill-reducing order for sparse factorisations of the
-    /// normal matrix (nested dissection by grains, [`crate::solve::ordering::contact_order`]);
-    /// [`System::fill_permutation`] gives it by unknown.
-    pub contact_order: std::sync::Arc<Vec<u32>>,
+    /// The contacts with unknowns in a fill-reducing order for sparse factorisations (nested
+    /// dissection by grains, [`crate::solve::ordering::contact_order`]);
+    /// [`System::fill_permutation`] and [`System::kkt_permutation`] give it by unknown.
+    pub fill_order: std::sync::Arc<crate::solve::ordering::FillOrder>,
 }
 
 impl System {
-    /// [`System::contact_order`] by unknown: `perm[new] = old`, a permutation of all the unknowns.
+    /// [`System::fill_order`] by unknown: `perm[new] = old`, a permutation of all the unknowns.
     pub fn fill_permutation(&self) -> Vec<usize> {
         let mut perm = Vec::with_capacity(self.unknowns.len());
-        for &c in self.contact_order.iter() {
+        for &c in self.fill_order.contacts.iter() {
             let (first, n) = self.contact_unknowns[c as usize];
             perm.extend(first..first + n as usize);
         }
+        perm
+    }
+
+    /// [`System::fill_order`] for the KKT system `[[H, K_eᵀ], [K_e, ·]]` of the unknowns and the
+    /// multipliers of the rows `eq_rows` (multiplier `i` of row `eq_rows[i]`, numbered after the
+    /// unknowns): each grain's multipliers just before the first contact of its part of the
+    /// dissection, those of other rows last. `perm[new] = old`.
+    pub fn kkt_permutation(&self, eq_rows: &[usize]) -> Vec<usize> {
+        let n = self.unknowns.len();
+        let order = &self.fill_order;
+        let ng = order.grain_start.len();
+        let nc = order.contacts.len();
+        // Balance rows are grains' (their owner); any other row goes last.
+        let slot = |i: usize| {
+            let r = self.rows[eq_rows[i]];
+            if r.kind.is_equilibrium() && r.owner < ng { (order.grain_start[r.owner] as usize).min(nc) } else { nc }
+        };
+        // The multipliers by slot (a counting sort, stable).
+        let mut at = vec![0usize; nc + 2];
+        for i in 0..eq_rows.len() {
+            at[slot(i) + 1] += 1;
+        }
+        for k in 1..at.len() {
+            at[k] += at[k - 1];
+        }
+        let mut mult = vec![0usize; eq_rows.len()];
+        for i in 0..eq_rows.len() {
+            let s = slot(i);
+            mult[at[s]] = n + i;
+            at[s] += 1;
+        }
+        // `at[k]` is now the end of slot k's multipliers.
+        let mut perm = Vec::with_capacity(n + eq_rows.len());
+        let mut m = 0;
+        for (k, &c) in order.contacts.iter().enumerate() {
+            perm.extend_from_slice(&mult[m..at[k]]);
+            m = at[k];
+            let (first, cnt) = self.contact_unknowns[c as usize];
+            perm.extend(first..first + cnt as usize);
+        }
+        perm.extend_from_slice(&mult[m..]);
         perm
     }
 
@@ -504,7 +545,7 @@ pub fn assemble(fabric: &Fabric, stresses: &GrainStresses, params: &AssemblePara
     for r in rows.iter().filter(|r| matches!(r.kind, RowKind::BoundaryTotal(_))) {
         totalled[r.owner] = true;
     }
-    let contact_order = std::sync::Arc::new(crate::solve::ordering::contact_order(fabric, |c| contact_unknowns[c].1 > 0, |b| totalled[b]));
+    let fill_order = std::sync::Arc::new(crate::solve::ordering::contact_order(fabric, |c| contact_unknowns[c].1 > 0, |b| totalled[b]));
     System {
         dim,
         k,
@@ -522,7 +563,7 @@ pub fn assemble(fabric: &Fabric, stresses: &GrainStresses, params: &AssemblePara
         lever,
         grain_row,
         counts,
-        contact_order,
+        fill_order,
     }
 }
 

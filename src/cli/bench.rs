@@ -356,7 +356,18 @@ fn run_orderings(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
             cells.push(format!("{:>14} {:>7.2} {:>8} {:>7}", sym.len_val(), t_an, opt(t_f, 2), opt(t_s, 3)));
         }
         println!("{:>8} {:>9} | {:>6.3} | {} | {} | {:>6.2}", n, h.nrows(), t_asm, cells[0], cells[1], nnz[1] / nnz[0]);
+        // The equilibrium estimator's KKT system (its pattern only).
+        let (eq_rows, st_rows) = sys.split_rows();
+        let hs = normal_upper(crate::solve::sparse::select_rows(sys.k.as_ref(), &st_rows, Some(&w)).as_ref(), None, 0.0);
+        let kkt = crate::solve::kkt_upper(&hs, &crate::solve::sparse::select_rows(sys.k.as_ref(), &eq_rows, None), 1.0, 1.0);
+        let t = Instant::now();
+        let amd = Factor::analyse(kkt.as_ref(), None).len_val();
+        let t_amd = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let nd = Factor::analyse(kkt.as_ref(), Some(&sys.kkt_permutation(&eq_rows))).len_val();
+        let t_nd = t.elapsed().as_secs_f64();
+        println!("{:>8} {:>9} |    KKT | {:>14} {:>7.2} {:>8} {:>7} | {:>14} {:>7.2} {:>8} {:>7} | {:>6.2}", "", kkt.nrows(), amd, t_amd, "-", "-", nd, t_nd, "-", "-", nd as f64 / amd as f64);
     }
-    println!("(asm: the assembly, which orders the contacts by nested dissection; factor and solve only up to --direct-up-to grains)");
+    println!("(asm: the assembly, which orders the contacts by nested dissection; factor and solve only up to --direct-up-to grains; KKT: the equilibrium estimator's [[H_s, K_eᵀ], [K_e, −δ]], symbolic only)");
     Ok(EXIT_OK)
 }

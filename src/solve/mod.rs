@@ -914,7 +914,7 @@ pub fn equilibrium(sys: &System, w: &[f64]) -> Result<(Vec<f64>, usize), SolveEr
     let (rho, delta) = (1e-9 * scale, 1e-9);
     let kkt = kkt_upper(&hs, &ke, rho, delta);
     let signs: Vec<i8> = (0..n + me).map(|i| if i < n { 1 } else { -1 }).collect();
-    let f = Factor::ldlt(kkt.as_ref(), &signs, 1e-14 * scale, 1e-7 * scale).map_err(|e| match e {
+    let f = Factor::ldlt_best(kkt.as_ref(), Some(&sys.kkt_permutation(&eq_rows)), &signs, 1e-14 * scale, 1e-7 * scale).map_err(|e| match e {
         sparse::FactorError::NotPositive { pivot } => SolveError::Singular { what: "equilibrium KKT", pivot },
         e => factor_too_large(&e, "equilibrium estimator (KKT LDLᵀ)", n, "use --method lsq (with --backend iterative it needs no factor) or --method conic --conic-solver admm, or run on a machine with more memory"),
     })?;
@@ -953,7 +953,7 @@ pub(crate) fn diag_of(h: &faer::sparse::SparseColMat<usize, f64>, j: usize) -> f
 }
 
 /// Upper triangle of `[[H + ρI, Eᵀ], [E, −δI]]`.
-fn kkt_upper(h: &faer::sparse::SparseColMat<usize, f64>, e: &faer::sparse::SparseColMat<usize, f64>, rho: f64, delta: f64) -> faer::sparse::SparseColMat<usize, f64> {
+pub(crate) fn kkt_upper(h: &faer::sparse::SparseColMat<usize, f64>, e: &faer::sparse::SparseColMat<usize, f64>, rho: f64, delta: f64) -> faer::sparse::SparseColMat<usize, f64> {
     let n = h.ncols();
     let me = e.nrows();
     let (cp, ri, v) = (h.symbolic().col_ptr(), h.symbolic().row_idx(), h.val());

@@ -27,7 +27,11 @@ const LEAF: usize = 48;
 /// contacts. The contacts with a boundary that has a total row (`totalled(b)`) come last: that
 /// row couples all of them. Other boundary contacts belong to their grain.
 /// `live(c)`: contact `c` has unknowns (the others are left out). O(N log N).
-pub fn contact_order(fabric: &Fabric, live: impl Fn(usize) -> bool, totalled: impl Fn(usize) -> bool) -> Vec<u32> {
+///
+/// Also, per grain, where its part of the dissection begins ([`FillOrder::grain_start`]): a
+/// grain's balance rows couple only its own contacts, which a measured grain's stress rows couple
+/// already, so in a KKT system its multipliers are eliminated first there, without fill.
+pub fn contact_order(fabric: &Fabric, live: impl Fn(usize) -> bool, totalled: impl Fn(usize) -> bool) -> FillOrder {
     let nc = fabric.contacts.len();
     let last = |c: usize| matches!(fabric.contacts[c].b, Partner::Boundary(b) if totalled(b));
     let grains: Vec<usize> = (0..fabric.grains.len()).collect();
@@ -35,15 +39,29 @@ pub fn contact_order(fabric: &Fabric, live: impl Fn(usize) -> bool, totalled: im
     let mut order = Vec::with_capacity(nc);
     let mut part = vec![0u32; fabric.grains.len()];
     let mut next = 1u32;
-    split_grains(grains, inner, fabric, &mut part, &mut next, &mut order);
+    let mut grain_start = vec![0u32; fabric.grains.len()];
+    split_grains(grains, inner, fabric, &mut part, &mut next, &mut order, &mut grain_start);
     order.extend((0..nc).filter(|&c| live(c) && last(c)));
-    order.into_iter().map(|c| c as u32).collect()
+    FillOrder { contacts: order.into_iter().map(|c| c as u32).collect(), grain_start }
+}
+
+/// A fill-reducing order of a system's contacts ([`contact_order`]).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct FillOrder {
+    /// The contacts with unknowns, in elimination order.
+    pub contacts: Vec<u32>,
+    /// Per grain, the number of contacts of [`FillOrder::contacts`] ordered before the
+    /// dissection's part (leaf) that holds the grain.
+    pub grain_start: Vec<u32>,
 }
 
 /// One level of [`contact_order`]: `set` the part's grains, `contacts` its contacts (both grains
 /// in `set`); `part` marks each grain's side (fresh marks from `next` at every level).
-fn split_grains(set: Vec<usize>, contacts: Vec<usize>, fabric: &Fabric, part: &mut [u32], next: &mut u32, order: &mut Vec<usize>) {
+fn split_grains(set: Vec<usize>, contacts: Vec<usize>, fabric: &Fabric, part: &mut [u32], next: &mut u32, order: &mut Vec<usize>, grain_start: &mut [u32]) {
     if contacts.len() <= LEAF || set.len() < 4 {
+        for g in set {
+            grain_start[g] = order.len() as u32;
+        }
         order.extend(contacts);
         return;
     }
@@ -81,8 +99,8 @@ fn split_grains(set: Vec<usize>, contacts: Vec<usize>, fabric: &Fabric, part: &m
             _ => sep.push(c),
         }
     }
-    split_grains(left, cl, fabric, part, next, order);
-    split_grains(right, cr, fabric, part, next, order);
+    split_grains(left, cl, fabric, part, next, order, grain_start);
+    split_grains(right, cr, fabric, part, next, order, grain_start);
     order.extend(sep);
 }
 
@@ -105,7 +123,7 @@ mod tests {
     fn the_order_is_a_permutation_with_totalled_boundaries_last() {
         let syn = packing(600);
         let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
-        let order = &sys.contact_order;
+        let order = &sys.fill_order.contacts;
         let mut seen = vec![false; syn.fabric.contacts.len()];
         for &c in order.iter() {
             assert!(!seen[c as usize], "contact {c} twice");
@@ -121,7 +139,7 @@ mod tests {
         by_unknown.sort_unstable();
         assert_eq!(by_unknown, (0..sys.unknowns.len()).collect::<Vec<_>>());
         // Without total rows the wall contacts stay with their grains.
-        let grains_only = contact_order(&syn.fabric, |c| sys.contact_unknowns[c].1 > 0, |_| false);
+        let grains_only = contact_order(&syn.fabric, |c| sys.contact_unknowns[c].1 > 0, |_| false).contacts;
         assert_eq!(grains_only.len(), order.len());
         assert!(!grains_only[first_wall..].iter().all(|&c| matches!(syn.fabric.contacts[c as usize].b, Partner::Boundary(_))));
     }
@@ -145,6 +163,38 @@ mod tests {
         let q = lsq_qr(&sys, &w);
         let d = x.iter().zip(&q).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt() / q.iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!(d < 1e-9, "{d}");
+    }
+
+    /// The KKT order of the equilibrium estimator: a permutation of unknowns and multipliers,
+    /// with less fill than AMD on a 3D packing, and the estimator through it is the limit of
+    /// least squares with the balance rows weighted ever more (sparse QR).
+    #[test]
+    fn the_kkt_order_beats_amd_and_the_equilibrium_estimator_keeps_its_answer() {
+        use crate::solve::{equilibrium, kkt_upper, sparse::select_rows};
+        let syn = packing(2000);
+        let sys = assemble(&syn.fabric, &syn.stresses, &AssembleParams::default());
+        let w = row_weights(&sys, Weighting::Measurement);
+        let (eq_rows, st_rows) = sys.split_rows();
+        let n = sys.unknowns.len();
+        let perm = sys.kkt_permutation(&eq_rows);
+        let mut sorted = perm.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, (0..n + eq_rows.len()).collect::<Vec<_>>());
+        let hs = normal_upper(select_rows(sys.k.as_ref(), &st_rows, Some(&w)).as_ref(), None, 0.0);
+        let kkt = kkt_upper(&hs, &select_rows(sys.k.as_ref(), &eq_rows, None), 1.0, 1.0);
+        let amd = Factor::analyse(kkt.as_ref(), None).len_val();
+        let nd = Factor::analyse(kkt.as_ref(), Some(&perm)).len_val();
+        assert!((nd as f64) < 0.95 * amd as f64, "nested dissection {nd} against AMD {amd}");
+        let (x, _) = equilibrium(&sys, &w).unwrap();
+        let off = |weight: f64| {
+            let heavy: Vec<f64> = (0..sys.rows.len()).map(|i| if sys.rows[i].kind.is_equilibrium() { weight } else { w[i] }).collect();
+            let q = lsq_qr(&sys, &heavy);
+            x.iter().zip(&q).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt() / q.iter().map(|v| v * v).sum::<f64>().sqrt()
+        };
+        // The penalty's error falls with the weight (as 1/weight² until the QR's round-off:
+        // 2.5e-5, then 2.6e-7 on 2,500 grains; 9.2e-9, then 3.3e-10 on these 2,000).
+        let (d4, d5) = (off(1e4), off(1e5));
+        assert!(d5 < 1e-6 && d5 < d4 / 10.0, "{d4} {d5}");
     }
 
     /// A bad offered order loses to AMD: a tridiagonal matrix, ordered by the bit reversal of its

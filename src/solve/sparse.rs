@@ -276,7 +276,14 @@ impl Factor {
     /// (or the matrix is not finite): then the error names the pivot. Refused, as
     /// [`Factor::llt_ordered`], beyond the [`memory_budget`].
     pub fn ldlt(h: SparseColMatRef<'_, usize, f64>, signs: &[i8], eps: f64, delta: f64) -> Result<Factor, FactorError> {
-        let symbolic = Self::analyse(h, None);
+        Self::ldlt_best(h, None, signs, eps, delta)
+    }
+
+    /// [`Factor::ldlt`] in the order of [`Factor::analyse_best`] (the smaller factor of AMD and
+    /// `perm`; `signs` stay in `h`'s own order). A quasi-definite matrix has an `LDLᵀ` in every
+    /// order, so the choice is free.
+    pub fn ldlt_best(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>, signs: &[i8], eps: f64, delta: f64) -> Result<Factor, FactorError> {
+        let symbolic = Self::analyse_best(h, perm);
         let par = Par::Seq;
         let scratch = symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default());
         within_budget(&symbolic, scratch)?;
