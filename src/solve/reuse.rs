@@ -20,8 +20,8 @@
 //!
 //! Every factor is made the same way (the smaller factor of AMD and the ordering offered,
 //! sequential numeric factorisation), and is shared only with a call offering the same ordering,
-//! so a kept factor is the one a new factorisation would give, bit for bit: results do not depend on which increment
-//! ran first, or on which thread.
+//! so a kept factor is the one a new factorisation would give, bit for bit: results do not depend
+//! on which increment ran first, or on which thread.
 //!
 //! Memory: at most [`FactorCache::new`]'s `capacity` entries, each `H` (the key) and its factor;
 //! the least recently used goes first, except the one reused last. Before a new factorisation
