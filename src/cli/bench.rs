@@ -307,18 +307,6 @@ fn run_conic(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
     Ok(EXIT_OK)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::growth_exponent;
-
-    #[test]
-    fn growth_exponent_of_a_power_law() {
-        let pts: Vec<(f64, f64)> = [1e3, 1e4, 1e5].iter().map(|&n: &f64| (n, 3.0 * n.powf(1.25))).collect();
-        assert!((growth_exponent(&pts).unwrap() - 1.25).abs() < 1e-12);
-        assert_eq!(growth_exponent(&pts[..1]), None);
-    }
-}
-
 /// `bench --orderings`: the factor of `KᵀW²K` under AMD and under the nested dissection by grains
 /// ([`crate::solve::ordering::contact_order`]), on the same generated packings as the least
 /// squares; what [`crate::solve::sparse::Factor::analyse_best`] chooses between.
@@ -370,4 +358,17 @@ fn run_orderings(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
     }
     println!("(asm: the assembly, which orders the contacts by nested dissection; factor and solve only up to --direct-up-to grains; KKT: the equilibrium estimator's [[H_s, K_eᵀ], [K_e, −δ]], symbolic only)");
     Ok(EXIT_OK)
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::growth_exponent;
+
+    #[test]
+    fn growth_exponent_of_a_power_law() {
+        let pts: Vec<(f64, f64)> = [1e3, 1e4, 1e5].iter().map(|&n: &f64| (n, 3.0 * n.powf(1.25))).collect();
+        assert!((growth_exponent(&pts).unwrap() - 1.25).abs() < 1e-12);
+        assert_eq!(growth_exponent(&pts[..1]), None);
+    }
 }

@@ -92,9 +92,12 @@ struct State {
     counts: ReuseCounts,
     /// The clock of `last_hit`, and of the tickets of `pending`.
     clock: u64,
-    /// Matrices being factorised by some thread (to be kept), with their tickets and orderings.
-    pending: Vec<(u64, SparseColMat<usize, f64>, Option<Vec<usize>>)>,
+    /// Matrices being factorised by some thread (to be kept).
+    pending: Vec<Pending>,
 }
+
+/// A factorisation in progress: its ticket, matrix and offered ordering.
+type Pending = (u64, SparseColMat<usize, f64>, Option<Vec<usize>>);
 
 /// Ends a pending factorisation when dropped (also if the factorisation panicked), and wakes
 /// whoever waits for it.
