@@ -360,7 +360,6 @@ fn run_orderings(a: &BenchArgs, sizes: &[usize]) -> Result<i32, CliError> {
     Ok(EXIT_OK)
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::growth_exponent;

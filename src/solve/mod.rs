@@ -333,12 +333,6 @@ impl NormalSystem {
         Self::formed(sys, w, |h| Factor::llt_best(h, Some(&perm)).map(std::sync::Arc::new))
     }
 
-    /// As [`NormalSystem::new`], with exactly this fill-reducing permutation of the unknowns
-    /// (`perm[new] = old`; `None`: AMD).
-    pub fn with_ordering(sys: &System, w: &[f64], perm: Option<&[usize]>) -> NormalSystem {
-        Self::formed(sys, w, |h| Factor::llt_ordered(h, perm).map(std::sync::Arc::new))
-    }
-
     /// As [`NormalSystem::new`], the factor taken from (or put into) `cache`: shared with an
     /// earlier solve of the same `KᵀW²K`, or made on its symbolic analysis if only the pattern is
     /// the same ([`reuse::FactorCache::llt`]).

@@ -7,7 +7,8 @@
 //! factorisation of a normal matrix takes the smaller factor of this order and AMD
 //! ([`super::sparse::Factor::analyse_best`]). On random 3D packings (`grainforce bench
 //! --orderings`) the factor has 0.95, 0.92, 0.70 and 0.51 of AMD's non-zeros at 10³, 2·10³,
-//! 10⁴ and 10⁵ grains, and the numeric factorisation at 10⁴ grains takes 7.3 s instead of 16.2 s.
+//! 10⁴ and 10⁵ grains, and the numeric factorisation at 10⁴ grains takes 6.9 s instead of 15.2 s
+//! (docs/benchmarks.md, "Session 23").
 //!
 //! A first version split the *contacts* at the median and put every contact of a straddling
 //! grain on one side into the separator: those separators are too thick (3.2× AMD's fill at 10⁴
@@ -20,11 +21,11 @@ use crate::tensor::Vec3;
 const LEAF: usize = 48;
 
 /// The contacts in nested-dissection order by grains (the fill-reducing order of every sparse
-/// factorisation of a normal matrix, [`crate::assemble::System::fill_permutation`]): split the grains at the median
-/// of their longest extent; the contacts between the two halves are the separator, ordered after
-/// both halves (a contact's unknowns are coupled in `KᵀW²K` only to those of contacts sharing one
-/// of its grains, so nothing couples the halves but it); recurse to parts of at most [`LEAF`]
-/// contacts. The contacts with a boundary that has a total row (`totalled(b)`) come last: that
+/// factorisation of a normal matrix, [`crate::assemble::System::fill_permutation`]): split the
+/// grains at the median of their longest extent; the contacts between the two halves are the
+/// separator, ordered after both halves (a contact's unknowns are coupled in `KᵀW²K` only to
+/// those of contacts sharing one of its grains, so nothing couples the halves but it); recurse to
+/// parts of at most [`LEAF`] contacts. The contacts with a boundary that has a total row (`totalled(b)`) come last: that
 /// row couples all of them. Other boundary contacts belong to their grain.
 /// `live(c)`: contact `c` has unknowns (the others are left out). O(N log N).
 ///

@@ -205,8 +205,9 @@ impl Factor {
     }
 
     /// The symbolic analysis with the smaller factor of AMD and the permutation `perm` (as
-    /// CHOLMOD tries several orderings): AMD alone when `perm` is `None`. A symbolic analysis
-    /// costs a small fraction of the numeric factorisation (0.7 s of 8 s at 10⁵ unknowns), and
+    /// CHOLMOD tries several orderings): AMD alone when `perm` is `None` (or not of `h`'s size).
+    /// Both analyses cost a small fraction of the numeric factorisation (0.6 s against 6.9 s at
+    /// 10⁵ unknowns), and
     /// neither ordering wins everywhere: nested dissection has a third less fill on 3D packings,
     /// AMD wins on small or thin ones.
     pub fn analyse_best(h: SparseColMatRef<'_, usize, f64>, perm: Option<&[usize]>) -> SymbolicCholesky<usize> {
